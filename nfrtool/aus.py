@@ -1,0 +1,270 @@
+"""Action-unit (blendshape weight) names and per-frame weight files.
+
+The 53 ICT FaceKit expression names, in ICT's order (``vertex_indices.json``),
+are the first 53 entries of NFR's expression code (z_FACS).
+
+ARKit / Live Link Face has 52 blendshapes. Mapping onto ICT's 53:
+
+* ``BrowInnerUp`` -> both ``browInnerUp_L`` and ``browInnerUp_R``
+* ``CheekPuff``   -> both ``cheekPuff_L`` and ``cheekPuff_R``
+* ``TongueOut``   -> dropped (ICT has no tongue shape); written as 0 on export
+* every other ``XxxLeft``/``XxxRight`` -> ``xxx_L``/``xxx_R``, the rest by name
+  (``JawOpen`` -> ``jawOpen``), matched case-insensitively.
+
+On export the ICT pairs ``browInnerUp_L/_R`` and ``cheekPuff_L/_R`` are averaged.
+"""
+from __future__ import annotations
+
+import csv
+import io as _io
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .errors import NfrError, UsageError
+
+#: The 53 ICT FaceKit expression names, ICT order.
+AU_NAMES: tuple[str, ...] = (
+    "browDown_L", "browDown_R", "browInnerUp_L", "browInnerUp_R", "browOuterUp_L",
+    "browOuterUp_R", "cheekPuff_L", "cheekPuff_R", "cheekSquint_L", "cheekSquint_R",
+    "eyeBlink_L", "eyeBlink_R", "eyeLookDown_L", "eyeLookDown_R", "eyeLookIn_L",
+    "eyeLookIn_R", "eyeLookOut_L", "eyeLookOut_R", "eyeLookUp_L", "eyeLookUp_R",
+    "eyeSquint_L", "eyeSquint_R", "eyeWide_L", "eyeWide_R", "jawForward", "jawLeft",
+    "jawOpen", "jawRight", "mouthClose", "mouthDimple_L", "mouthDimple_R",
+    "mouthFrown_L", "mouthFrown_R", "mouthFunnel", "mouthLeft", "mouthLowerDown_L",
+    "mouthLowerDown_R", "mouthPress_L", "mouthPress_R", "mouthPucker", "mouthRight",
+    "mouthRollLower", "mouthRollUpper", "mouthShrugLower", "mouthShrugUpper",
+    "mouthSmile_L", "mouthSmile_R", "mouthStretch_L", "mouthStretch_R",
+    "mouthUpperUp_L", "mouthUpperUp_R", "noseSneer_L", "noseSneer_R",
+)
+N_AU = len(AU_NAMES)
+AU_INDEX = {n: i for i, n in enumerate(AU_NAMES)}
+
+#: ARKit's 52 names in Live Link Face column order.
+ARKIT_NAMES: tuple[str, ...] = (
+    "EyeBlinkLeft", "EyeLookDownLeft", "EyeLookInLeft", "EyeLookOutLeft", "EyeLookUpLeft",
+    "EyeSquintLeft", "EyeWideLeft", "EyeBlinkRight", "EyeLookDownRight", "EyeLookInRight",
+    "EyeLookOutRight", "EyeLookUpRight", "EyeSquintRight", "EyeWideRight", "JawForward",
+    "JawRight", "JawLeft", "JawOpen", "MouthClose", "MouthFunnel", "MouthPucker",
+    "MouthRight", "MouthLeft", "MouthSmileLeft", "MouthSmileRight", "MouthFrownLeft",
+    "MouthFrownRight", "MouthDimpleLeft", "MouthDimpleRight", "MouthStretchLeft",
+    "MouthStretchRight", "MouthRollLower", "MouthRollUpper", "MouthShrugLower",
+    "MouthShrugUpper", "MouthPressLeft", "MouthPressRight", "MouthLowerDownLeft",
+    "MouthLowerDownRight", "MouthUpperUpLeft", "MouthUpperUpRight", "BrowDownLeft",
+    "BrowDownRight", "BrowInnerUp", "BrowOuterUpLeft", "BrowOuterUpRight", "CheekPuff",
+    "CheekSquintLeft", "CheekSquintRight", "NoseSneerLeft", "NoseSneerRight", "TongueOut",
+)
+_LIVELINK_TAIL = ("HeadYaw", "HeadPitch", "HeadRoll", "LeftEyeYaw", "LeftEyePitch",
+                  "LeftEyeRoll", "RightEyeYaw", "RightEyePitch", "RightEyeRoll")
+
+
+def arkit_to_ict_names(arkit: str) -> list[str]:
+    """ICT names fed by one ARKit name (0, 1 or 2 of them)."""
+    low = arkit.lower()
+    if low == "tongueout":
+        return []
+    if low == "browinnerup":
+        return ["browInnerUp_L", "browInnerUp_R"]
+    if low == "cheekpuff":
+        return ["cheekPuff_L", "cheekPuff_R"]
+    for suffix, tag in (("left", "_L"), ("right", "_R")):
+        if low.endswith(suffix) and not low.startswith(("jaw", "mouthleft", "mouthright")):
+            base = low[: -len(suffix)]
+            for n in AU_NAMES:
+                if n.lower() == base + tag.lower():
+                    return [n]
+    for n in AU_NAMES:
+        if n.lower() == low:
+            return [n]
+    return []
+
+
+def _ict_lookup() -> dict[str, str]:
+    return {n.lower(): n for n in AU_NAMES}
+
+
+def arkit_to_ict(weights: np.ndarray, names: list[str] | tuple[str, ...] = ARKIT_NAMES) -> np.ndarray:
+    """Map ARKit weights (N, len(names)) onto ICT's 53: (N, 53) float64."""
+    w = np.asarray(weights, dtype=np.float64)
+    out = np.zeros((w.shape[0], N_AU))
+    for j, name in enumerate(names):
+        for ict in arkit_to_ict_names(name):
+            out[:, AU_INDEX[ict]] = w[:, j]
+    return out
+
+
+def ict_to_arkit(weights: np.ndarray) -> np.ndarray:
+    """Map ICT weights (N, 53) to ARKit's 52 (Live Link order); pairs averaged, TongueOut 0."""
+    w = np.asarray(weights, dtype=np.float64)
+    out = np.zeros((w.shape[0], len(ARKIT_NAMES)))
+    for j, name in enumerate(ARKIT_NAMES):
+        targets = arkit_to_ict_names(name)
+        if targets:
+            out[:, j] = np.mean([w[:, AU_INDEX[t]] for t in targets], axis=0)
+    return out
+
+
+def parse_assignments(items: list[str] | tuple[str, ...]) -> np.ndarray:
+    """``["jawOpen=0.8", "mouthSmile_L=0.5"]`` -> (53,) weights. Names case-insensitive; ARKit names accepted."""
+    w = np.zeros(N_AU)
+    lookup = _ict_lookup()
+    for item in items:
+        if "=" not in item:
+            raise UsageError(f"--set expects NAME=VALUE, got {item!r}")
+        name, value = item.split("=", 1)
+        try:
+            val = float(value)
+        except ValueError:
+            raise UsageError(f"--set {item!r}: {value!r} is not a number") from None
+        targets = [lookup[name.strip().lower()]] if name.strip().lower() in lookup else arkit_to_ict_names(name.strip())
+        if not targets:
+            raise UsageError(f"--set {item!r}: unknown blendshape {name!r} (see `nfrtool aus`)")
+        for t in targets:
+            w[AU_INDEX[t]] = val
+    return w
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_weights(path: str | Path, weights: np.ndarray, frames: list[str] | None = None,
+                  extra: np.ndarray | None = None) -> None:
+    """Write (N, 53) weights as CSV (``frame`` + 53 names [+ ext_0..]) or JSON (by suffix), atomically."""
+    path = Path(path)
+    w = np.atleast_2d(np.asarray(weights, dtype=np.float64))
+    frames = [str(i) for i in range(len(w))] if frames is None else [str(f) for f in frames]
+    names = list(AU_NAMES)
+    cols = w
+    if extra is not None:
+        extra = np.atleast_2d(extra)
+        names += [f"ext_{i}" for i in range(extra.shape[1])]
+        cols = np.concatenate([w, extra], axis=1)
+    if path.suffix.lower() == ".json":
+        doc = {"names": names, "frames": [{"frame": f, "weights": dict(zip(names, map(float, row)))}
+                                          for f, row in zip(frames, cols)]}
+        _atomic_text(path, json.dumps(doc, indent=1))
+        return
+    buf = _io.StringIO()
+    wr = csv.writer(buf)
+    wr.writerow(["frame", *names])
+    for f, row in zip(frames, cols):
+        wr.writerow([f, *(f"{x:.6f}" for x in row)])
+    _atomic_text(path, buf.getvalue())
+
+
+def read_weights(path: str | Path) -> tuple[np.ndarray, list[str]]:
+    """Read weights written by :func:`write_weights`, or a Live Link Face CSV (auto-detected).
+
+    Returns ((N, 53) float64, frame labels). Columns not named are zero; names are matched
+    case-insensitively; ARKit names are mapped (see module docstring).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise NfrError("no such file", path)
+    if path.suffix.lower() == ".json":
+        try:
+            doc = json.loads(path.read_text())
+            lookup = _ict_lookup()
+            rows, frames = [], []
+            for fr in doc["frames"]:
+                w = np.zeros(N_AU)
+                for k, v in fr["weights"].items():
+                    if k.lower() in lookup:
+                        w[AU_INDEX[lookup[k.lower()]]] = float(v)
+                rows.append(w)
+                frames.append(str(fr.get("frame", len(frames))))
+        except (ValueError, KeyError, TypeError) as exc:
+            raise NfrError(f"not a weights JSON file ({exc})", path) from None
+        return np.array(rows).reshape(-1, N_AU), frames
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    if not rows or not rows[0]:
+        raise NfrError("empty weights file", path)
+    header = [h.strip() for h in rows[0]]
+    lower = [h.lower() for h in header]
+    if "timecode" in lower:
+        return read_livelink(path)
+    lookup = _ict_lookup()
+    cols = {}
+    for j, h in enumerate(lower):
+        if h in lookup:
+            cols[j] = [lookup[h]]
+        elif arkit_to_ict_names(h):
+            cols[j] = arkit_to_ict_names(h)
+    if not cols:
+        raise NfrError("no blendshape columns found in header", path)
+    fcol = lower.index("frame") if "frame" in lower else None
+    out, frames = [], []
+    for i, r in enumerate(rows[1:], start=2):
+        if not r:
+            continue
+        w = np.zeros(N_AU)
+        try:
+            for j, targets in cols.items():
+                for t in targets:
+                    w[AU_INDEX[t]] = float(r[j])
+        except (ValueError, IndexError):
+            raise NfrError(f"line {i}: not a number or missing column", path) from None
+        out.append(w)
+        frames.append(r[fcol] if fcol is not None else str(len(frames)))
+    return np.array(out).reshape(-1, N_AU), frames
+
+
+def read_livelink(path: str | Path) -> tuple[np.ndarray, list[str]]:
+    """Read a Live Link Face CSV: ((N, 53) ICT weights, timecodes)."""
+    path = Path(path)
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    if len(rows) < 2:
+        raise NfrError("Live Link CSV has no frames", path)
+    header = [h.strip() for h in rows[0]]
+    lower = [h.lower() for h in header]
+    arkit_cols = [(j, h) for j, h in enumerate(header) if h.lower() in {a.lower() for a in ARKIT_NAMES}]
+    if len(arkit_cols) < 10:
+        raise NfrError("not a Live Link Face CSV (too few ARKit blendshape columns)", path)
+    tc = lower.index("timecode") if "timecode" in lower else None
+    data, frames = [], []
+    for i, r in enumerate(rows[1:], start=2):
+        if not r:
+            continue
+        try:
+            data.append([float(r[j]) for j, _ in arkit_cols])
+        except (ValueError, IndexError):
+            raise NfrError(f"line {i}: not a number or missing column", path) from None
+        frames.append(r[tc] if tc is not None else str(len(frames)))
+    w = arkit_to_ict(np.array(data).reshape(-1, len(arkit_cols)), [h for _, h in arkit_cols])
+    return w, frames
+
+
+def write_livelink(path: str | Path, weights: np.ndarray, fps: float = 30.0,
+                   frames: list[str] | None = None) -> None:
+    """Write (N, 53) ICT weights as a Live Link Face CSV (head/eye angles 0)."""
+    arkit = ict_to_arkit(np.atleast_2d(weights))
+    buf = _io.StringIO()
+    wr = csv.writer(buf)
+    wr.writerow(["Timecode", "BlendShapeCount", *ARKIT_NAMES, *_LIVELINK_TAIL])
+    for i, row in enumerate(arkit):
+        if frames is not None and ":" in str(frames[i]):
+            tc = str(frames[i])
+        else:
+            t = i / fps
+            h, m, s = int(t // 3600), int(t // 60) % 60, int(t) % 60
+            fr = int(round((t - int(t)) * fps))
+            tc = f"{h:02d}:{m:02d}:{s:02d}:{fr:02d}.000"
+        wr.writerow([tc, len(ARKIT_NAMES) + len(_LIVELINK_TAIL),
+                     *(f"{x:.10f}" for x in row), *(["0.0"] * len(_LIVELINK_TAIL))])
+    _atomic_text(Path(path), buf.getvalue())

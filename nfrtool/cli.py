@@ -1,0 +1,180 @@
+"""The ``nfrtool`` command line: a thin layer over the library functions.
+
+Errors in the data (:class:`~nfrtool.errors.NfrError`) print one line and exit 1;
+usage errors exit 2; ``--verbose`` shows the traceback.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import traceback
+from pathlib import Path
+
+import click
+
+from . import __version__, progress
+from .errors import NfrError, UsageError
+
+
+class NfrGroup(click.Group):
+    """Click group that turns library errors into one-line messages."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except UsageError as exc:
+            if progress.VERBOSITY >= 2:
+                traceback.print_exc()
+            raise click.UsageError(str(exc)) from None
+        except NfrError as exc:
+            if progress.VERBOSITY >= 2:
+                traceback.print_exc()
+            raise click.ClickException(str(exc)) from None
+        except MemoryError:
+            raise click.ClickException("out of memory (try smaller batches or fewer frames)") from None
+
+    def list_commands(self, ctx):  # keep the order of registration, not alphabetical
+        return list(self.commands)
+
+
+def write_json_report(path: str | Path | None, report: dict) -> None:
+    """Write a machine-readable report (atomic) when ``--json PATH`` was given."""
+    if not path:
+        return
+    from .aus import _atomic_text
+
+    _atomic_text(Path(path), json.dumps(report, indent=2, default=_json_default))
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, Path):
+        return str(o)
+    if hasattr(o, "as_dict"):
+        return o.as_dict()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+json_option = click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
+                           help="Also write a machine-readable JSON report to this file.")
+
+
+@click.group(cls=NfrGroup, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, "--version", prog_name="nfrtool")
+@click.option("-v", "--verbose", is_flag=True, help="More messages; tracebacks on errors.")
+@click.option("-q", "--quiet", is_flag=True, help="Only errors; no progress bars.")
+def cli(verbose: bool, quiet: bool) -> None:
+    """Neural Face Rigging: rig and retarget face meshes of any triangulation.
+
+    Run `nfrtool COMMAND --help` for the options of each command.
+    """
+    progress.VERBOSITY = 0 if quiet else (2 if verbose else 1)
+
+
+# --------------------------------------------------------------------------- commands
+
+@cli.command("demo")
+@click.option("-o", "--out", "out_dir", type=click.Path(file_okay=False), default="nfr-demo", show_default=True,
+              help="Folder for the demo's outputs.")
+@click.option("--target", type=click.Path(dir_okay=False), default=None,
+              help="Your own neutral face mesh (same topology as the demo source is not needed).")
+@json_option
+def demo_cmd(out_dir: str, target: str | None, json_path: str | None) -> None:
+    """Run the whole chain on built-in procedural faces (no data needed)."""
+    from .demo import run_demo
+
+    report = run_demo(Path(out_dir), target=Path(target) if target else None)
+    write_json_report(json_path, report)
+    click.echo(report["summary"])
+
+
+@cli.command("transfer")
+@click.argument("meshes", nargs=-1, required=True)
+@click.option("-o", "--out", "out", required=True, type=click.Path(),
+              help="Output mesh file (one posed source) or folder (several).")
+@click.option("--correspondence", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Text/NPY file: one source vertex index per target vertex (for different topologies).")
+@click.option("--skip-existing", is_flag=True, help="Leave outputs that already exist (resume a killed job).")
+@json_option
+def transfer_cmd(meshes: tuple[str, ...], out: str, correspondence: str | None, skip_existing: bool,
+                 json_path: str | None) -> None:
+    """Classical deformation transfer (Sumner & Popovic 2004).
+
+    MESHES = SRC_NEUTRAL SRC_POSED... TGT_NEUTRAL. SRC_POSED may be files, folders, globs,
+    list files or `-` (paths on stdin). Source and target share topology unless
+    --correspondence is given.
+    """
+    from .transfer import transfer_files
+
+    if len(meshes) < 3:
+        raise UsageError("transfer needs SRC_NEUTRAL SRC_POSED... TGT_NEUTRAL (at least 3 arguments)")
+    report = transfer_files(meshes[0], list(meshes[1:-1]), meshes[-1], Path(out),
+                            correspondence=correspondence, skip_existing=skip_existing)
+    write_json_report(json_path, report)
+    progress.info(report["summary"])
+
+
+@cli.command("check")
+@click.argument("meshes", nargs=-1, required=True)
+@json_option
+def check_cmd(meshes: tuple[str, ...], json_path: str | None) -> None:
+    """Validate meshes and report problems (NaNs, degenerate faces, non-manifold edges...)."""
+    from .io import read_mesh, resolve_inputs
+
+    rows = []
+    for p in resolve_inputs(meshes):
+        m = read_mesh(p)
+        rep = m.meta["validation"]
+        rows.append({"file": str(p), **rep.as_dict()})
+        warn = "; ".join(rep.warnings) or "ok"
+        click.echo(f"{p}: {m.n_vertices} vertices, {m.n_faces} triangles, {rep.components} components, "
+                   f"{rep.boundary_edges} boundary edges: {warn}")
+    write_json_report(json_path, {"meshes": rows})
+
+
+@cli.command("aus")
+@click.option("--arkit", is_flag=True, help="Show the ARKit / Live Link Face name for each.")
+def aus_cmd(arkit: bool) -> None:
+    """List the 53 blendshape (AU) names of the expression code, in order."""
+    from .aus import ARKIT_NAMES, AU_NAMES, arkit_to_ict_names
+
+    back = {}
+    for a in ARKIT_NAMES:
+        for n in arkit_to_ict_names(a):
+            back[n] = a
+    for i, n in enumerate(AU_NAMES):
+        click.echo(f"{i:2d} {n}" + (f"\t{back.get(n, '-')}" if arkit else ""))
+
+
+def _register_optional() -> None:
+    """Commands that live in their own modules (one per stage)."""
+    import importlib
+
+    for mod, attr in (("cli_standardize", "standardize_cmd"), ("cli_augment", "augment_cmd"),
+                      ("cli_ict", "ict_group"), ("cli_data", "data_group")):
+        try:
+            m = importlib.import_module(f"nfrtool.{mod}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"nfrtool.{mod}":
+                continue
+            raise
+        cli.add_command(getattr(m, attr))
+
+
+_register_optional()
+
+
+def main() -> None:
+    """Console-script entry point."""
+    cli(prog_name="nfrtool")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

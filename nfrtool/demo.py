@@ -1,0 +1,100 @@
+"""``nfrtool demo``: the whole chain on procedural faces the package makes itself.
+
+Source: procedural identity "ada" on a regular grid, driven by a keyframed AU performance.
+Target: identity "bo" on a jittered Delaunay triangulation (or the user's ``--target``).
+The expression is transferred from source to target (different triangulations, vertex
+correspondence by nearest point in the canonical frame), written as OBJs with a weights
+CSV, scored against the procedural ground truth, and pictured in a contact sheet.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .aus import write_weights
+from .errors import NfrError
+from .geometry import PoissonSolver, deformation_transfer
+from .io import Mesh, atomic_path, read_mesh, write_mesh
+from .procedural import IDENTITIES, delaunay_face, expression_offsets, grid_face, keyframed_performance
+from .progress import info, progress_bar
+
+
+def nearest_correspondence(src_vertices: np.ndarray, tgt_vertices: np.ndarray) -> np.ndarray:
+    """(Vt,) index of the nearest source vertex for each target vertex (same frame and units)."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(src_vertices).query(tgt_vertices)[1].astype(np.int64)
+
+
+def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36) -> dict:
+    """Run the demo chain and write into ``out_dir``; returns a JSON-able report."""
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    src_v, src_f = grid_face(IDENTITIES["ada"])
+    if target is None:
+        tgt_v, tgt_f = delaunay_face(IDENTITIES["bo"])
+        tgt_mesh = Mesh(tgt_v, tgt_f)
+        truth_available = True
+    else:
+        tgt_mesh = read_mesh(target)
+        tgt_v, tgt_f = tgt_mesh.vertices, tgt_mesh.faces
+        truth_available = False
+    weights = keyframed_performance(n_frames)
+    frames = np.stack([src_v + expression_offsets(src_v, w) for w in weights])
+
+    info(f"demo: source {len(src_v)} vertices (grid), target {len(tgt_v)} vertices "
+         f"({'Delaunay' if target is None else target.name}), {n_frames} frames")
+    write_mesh(out_dir / "source_neutral.obj", vertices=src_v, faces=src_f)
+    write_mesh(out_dir / "target_neutral.obj", tgt_mesh)
+    for i in progress_bar(range(n_frames), desc="source frames"):
+        write_mesh(out_dir / "source" / f"frame_{i:03d}.obj", vertices=frames[i], faces=src_f)
+    write_weights(out_dir / "weights.csv", weights, frames=[f"frame_{i:03d}" for i in range(n_frames)])
+
+    corr = nearest_correspondence(src_v, tgt_v)
+    solver = PoissonSolver(tgt_v, tgt_f)
+    t1 = time.perf_counter()
+    out = deformation_transfer(src_v, src_f, frames, tgt_v, tgt_f, correspondence=corr, solver=solver)
+    t_transfer = time.perf_counter() - t1
+    for i in progress_bar(range(n_frames), desc="retargeted frames"):
+        write_mesh(out_dir / "retargeted" / f"frame_{i:03d}.obj", tgt_mesh.with_vertices(out[i]))
+
+    report: dict = {"command": "demo", "frames": n_frames, "source_vertices": len(src_v),
+                    "target_vertices": len(tgt_v), "method": "deformation transfer (Sumner & Popovic 2004)",
+                    "transfer_seconds": round(t_transfer, 3), "outputs": str(out_dir)}
+    if truth_available:
+        truth = np.stack([tgt_v + expression_offsets(tgt_v, w) for w in weights])
+        err_mm = 10.0 * np.linalg.norm((out - out.mean(1, keepdims=True)) - (truth - truth.mean(1, keepdims=True)), axis=-1)
+        still_mm = 10.0 * np.linalg.norm((truth - truth.mean(1, keepdims=True)) - (tgt_v - tgt_v.mean(0)), axis=-1)
+        report["error_mm"] = {"mean": float(err_mm.mean()), "median": float(np.median(err_mm)),
+                              "p90": float(np.percentile(err_mm, 90))}
+        report["doing_nothing_mm"] = {"mean": float(still_mm.mean())}
+    sheet = out_dir / "contact_sheet.png"
+    try:
+        _contact_sheet(sheet, src_f, frames, tgt_f, out, picks=np.linspace(0, n_frames - 1, 6).round().astype(int))
+        report["contact_sheet"] = str(sheet)
+    except NfrError as exc:
+        info(f"demo: no contact sheet ({exc})")
+    with atomic_path(out_dir / "report.json") as tmp:
+        tmp.write_text(json.dumps(report, indent=2))
+    dt = time.perf_counter() - t0
+    err = f", error {report['error_mm']['mean']:.2f} mm (doing nothing {report['doing_nothing_mm']['mean']:.2f} mm)" \
+        if truth_available else ""
+    report["summary"] = f"demo: {n_frames} frames retargeted in {dt:.1f} s{err}; outputs in {out_dir}/"
+    return report
+
+
+def _contact_sheet(path: Path, src_f: np.ndarray, src_frames: np.ndarray, tgt_f: np.ndarray,
+                   tgt_frames: np.ndarray, picks: np.ndarray) -> None:
+    from .render import Renderer, contact_sheet, save_png
+
+    r = Renderer(size=256)
+    imgs, labels = [], []
+    for row, (frames, faces, name) in enumerate(((src_frames, src_f, "source"), (tgt_frames, tgt_f, "target"))):
+        for i in picks:
+            rgb, _ = r.render(frames[i] - frames[i].mean(0), faces)
+            imgs.append(rgb)
+            labels.append(f"{name} {i}")
+    save_png(path, contact_sheet(imgs, ncols=len(picks), labels=labels))

@@ -1,0 +1,396 @@
+"""Mesh and sequence input/output.
+
+Vertex order is identity: nothing is merged, dropped or reordered on read.
+Polygons are fan-triangulated (``[p0, pk, pk+1]``), deterministically.
+OBJ texture coordinates and normals are kept per face corner so that a deformed
+mesh written back keeps its UV layout. Every write is atomic (temp file + rename).
+"""
+from __future__ import annotations
+
+import contextlib
+import glob as _glob
+import math
+import os
+import re
+import sys
+import tempfile
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from .errors import MeshError, NfrError, UsageError
+
+MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
+WRITE_SUFFIXES = (".obj", ".ply")
+
+
+@dataclass
+class Mesh:
+    """A triangle mesh as read from disk.
+
+    vertices: (V, 3) float64, file units.  faces: (F, 3) int64.
+    uv: (T, 2) float64 or None; face_uv: (F, 3) int64 indices into ``uv`` or None.
+    normals: (N, 3) float64 or None; face_normals_idx: (F, 3) int64 or None.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray | None = None
+    face_uv: np.ndarray | None = None
+    normals: np.ndarray | None = None
+    face_normals_idx: np.ndarray | None = None
+    path: Path | None = None
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.vertices.shape[0])
+
+    @property
+    def n_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+    def with_vertices(self, vertices: np.ndarray) -> "Mesh":
+        """Same topology and UVs, new positions (V, 3). Stored normals are dropped (they would be stale)."""
+        v = np.asarray(vertices, dtype=np.float64)
+        if v.shape != self.vertices.shape:
+            raise ValueError(f"with_vertices: shape {v.shape} != {self.vertices.shape}")
+        return replace(self, vertices=v, normals=None, face_normals_idx=None)
+
+
+# --------------------------------------------------------------------------- atomic writes
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """Yield a temp path beside ``path`` (same suffix); rename onto ``path`` only on success."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, path)
+    finally:
+        if tmp_path.exists():
+            tmp_path.unlink()
+
+
+# --------------------------------------------------------------------------- reading
+
+def _fan(poly: list[int]) -> list[tuple[int, int, int]]:
+    return [(poly[0], poly[k], poly[k + 1]) for k in range(1, len(poly) - 1)]
+
+
+def _read_obj(path: Path, vertices_only: bool = False) -> Mesh:
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError:
+        try:
+            text = path.read_bytes().decode("latin-1")
+            if "\x00" in text:
+                raise UnicodeDecodeError("x", b"", 0, 1, "nul")
+        except UnicodeDecodeError:
+            raise MeshError("not a text OBJ file (binary data)", path) from None
+    if "\x00" in text:
+        raise MeshError("not a text OBJ file (binary data)", path)
+    vlines: list[str] = []
+    vtlines: list[str] = []
+    vnlines: list[str] = []
+    flines: list[tuple[int, str]] = []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        if line.startswith("v "):
+            vlines.append(line[2:])
+        elif line.startswith("vt "):
+            vtlines.append(line[3:])
+        elif line.startswith("vn "):
+            vnlines.append(line[3:])
+        elif line.startswith("f ") and not vertices_only:
+            flines.append((lineno, line[2:]))
+    if not vlines:
+        raise MeshError("no vertices (empty or not an OBJ file)", path)
+
+    def parse_rows(rows: list[str], width: int, what: str) -> np.ndarray:
+        out = np.empty((len(rows), width))
+        try:
+            for i, r in enumerate(rows):
+                parts = r.split()
+                if len(parts) < width:
+                    raise ValueError
+                out[i] = [float(p) for p in parts[:width]]
+        except ValueError:
+            raise MeshError(f"{what} {i + 1} is malformed ({r.strip()[:40]!r}; truncated file?)", path) from None
+        return out
+
+    vertices = parse_rows(vlines, 3, "vertex")
+    uv = parse_rows(vtlines, 2, "texture coordinate") if vtlines else None
+    normals = parse_rows(vnlines, 3, "normal") if vnlines else None
+    if vertices_only:
+        return Mesh(vertices, np.zeros((0, 3), np.int64), path=path)
+    nv, nt, nn = len(vertices), 0 if uv is None else len(uv), 0 if normals is None else len(normals)
+    fv: list[tuple[int, int, int]] = []
+    ft: list[tuple[int, int, int]] = []
+    fn: list[tuple[int, int, int]] = []
+    has_t = has_n = True
+
+    def idx(tok: str, n: int, lineno: int) -> int:
+        k = int(tok)
+        k = k - 1 if k > 0 else n + k
+        if not 0 <= k < n:
+            raise MeshError(f"line {lineno}: face index {tok} out of range (1..{n})", path)
+        return k
+
+    for lineno, body in flines:
+        toks = body.split()
+        if len(toks) < 3:
+            raise MeshError(f"line {lineno}: face with {len(toks)} vertices (truncated file?)", path)
+        pv, pt, pn = [], [], []
+        try:
+            for tok in toks:
+                parts = tok.split("/")
+                pv.append(idx(parts[0], nv, lineno))
+                if len(parts) > 1 and parts[1]:
+                    pt.append(idx(parts[1], nt, lineno))
+                if len(parts) > 2 and parts[2]:
+                    pn.append(idx(parts[2], nn, lineno))
+        except ValueError:
+            raise MeshError(f"line {lineno}: malformed face {body.strip()[:40]!r}", path) from None
+        fv.extend(_fan(pv))
+        if len(pt) == len(pv):
+            ft.extend(_fan(pt))
+        else:
+            has_t = False
+        if len(pn) == len(pv):
+            fn.extend(_fan(pn))
+        else:
+            has_n = False
+    faces = np.array(fv, dtype=np.int64).reshape(-1, 3)
+    face_uv = np.array(ft, dtype=np.int64).reshape(-1, 3) if (has_t and uv is not None and ft) else None
+    face_n = np.array(fn, dtype=np.int64).reshape(-1, 3) if (has_n and normals is not None and fn) else None
+    return Mesh(vertices, faces, uv if face_uv is not None else None, face_uv,
+                normals if face_n is not None else None, face_n, path=path)
+
+
+def _read_trimesh(path: Path) -> Mesh:
+    import trimesh
+
+    try:
+        tm = trimesh.load(str(path), process=False, force="mesh", skip_materials=True)
+    except Exception as exc:  # trimesh raises many types on garbage
+        msg = str(exc).splitlines()[0][:80] if str(exc) else type(exc).__name__
+        raise MeshError(f"cannot parse {path.suffix[1:].upper()} file ({msg})", path) from None
+    vertices = np.asarray(getattr(tm, "vertices", np.zeros((0, 3))), dtype=np.float64).reshape(-1, 3)
+    faces = np.asarray(getattr(tm, "faces", np.zeros((0, 3))), dtype=np.int64).reshape(-1, 3)
+    if len(vertices) == 0:
+        raise MeshError("no vertices (empty or unreadable file)", path)
+    uv = None
+    vis = getattr(tm, "visual", None)
+    if vis is not None and getattr(vis, "uv", None) is not None and len(vis.uv) == len(vertices):
+        uv = np.asarray(vis.uv, dtype=np.float64)
+    return Mesh(vertices, faces, uv, faces.copy() if uv is not None else None, path=path)
+
+
+def read_mesh(path: str | Path, check: bool = True) -> Mesh:
+    """Read an OBJ, PLY (ASCII/binary), OFF or STL file.
+
+    Raises :class:`MeshError` (one line, naming the file) when the file is missing, empty,
+    truncated, has out-of-range indices, non-finite coordinates, or no usable triangles.
+    With ``check`` the mesh also goes through :func:`nfrtool.geometry.validate_mesh`.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise MeshError("no such file", path)
+    if path.is_dir():
+        raise MeshError("is a folder, not a mesh file", path)
+    if path.stat().st_size == 0:
+        raise MeshError("empty file", path)
+    suffix = path.suffix.lower()
+    if suffix not in MESH_SUFFIXES:
+        raise MeshError(f"unsupported mesh format {suffix!r} (use {', '.join(MESH_SUFFIXES)})", path)
+    mesh = _read_obj(path) if suffix == ".obj" else _read_trimesh(path)
+    if check:
+        from .geometry import validate_mesh
+
+        report = validate_mesh(mesh.vertices, mesh.faces, path=path)
+        mesh.meta["validation"] = report
+    return mesh
+
+
+def read_vertices(path: str | Path) -> np.ndarray:
+    """Only the (V, 3) float64 vertex positions of a mesh file (fast path for rigs)."""
+    path = Path(path)
+    if not path.exists():
+        raise MeshError("no such file", path)
+    if path.suffix.lower() == ".obj":
+        return _read_obj(path, vertices_only=True).vertices
+    return read_mesh(path, check=False).vertices
+
+
+# --------------------------------------------------------------------------- writing
+
+def _fmt_rows(prefix: str, arr: np.ndarray, fmt: str) -> str:
+    if len(arr) == 0:
+        return ""
+    line = prefix + " " + " ".join([fmt] * arr.shape[1]) + "\n"
+    return "".join(line % tuple(r) for r in arr)
+
+
+def _write_obj(path: Path, mesh: Mesh) -> None:
+    parts = ["# written by nfrtool\n", _fmt_rows("v", mesh.vertices, "%.8g")]
+    f1 = mesh.faces + 1
+    if mesh.uv is not None and mesh.face_uv is not None:
+        parts.append(_fmt_rows("vt", mesh.uv, "%.8g"))
+        t1 = mesh.face_uv + 1
+        stacked = np.stack([f1, t1], axis=2).reshape(len(f1), 6)
+        parts.append("".join("f %d/%d %d/%d %d/%d\n" % tuple(r) for r in stacked))
+    elif len(f1):
+        parts.append(_fmt_rows("f", f1, "%d"))
+    with open(path, "w") as fh:
+        fh.write("".join(parts))
+
+
+def _write_ply(path: Path, mesh: Mesh) -> None:
+    v = np.asarray(mesh.vertices, dtype="<f4")
+    f = np.asarray(mesh.faces)
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment written by nfrtool\n"
+        f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
+        f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    frec = np.zeros(len(f), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
+    frec["n"] = 3
+    frec["idx"] = f
+    with open(path, "wb") as fh:
+        fh.write(header.encode("ascii"))
+        fh.write(v.tobytes())
+        fh.write(frec.tobytes())
+
+
+def write_mesh(path: str | Path, mesh: Mesh | None = None, *, vertices: np.ndarray | None = None,
+               faces: np.ndarray | None = None) -> Path:
+    """Write OBJ (keeps UVs) or binary PLY by suffix, atomically. Returns the path."""
+    path = Path(path)
+    if mesh is None:
+        if vertices is None or faces is None:
+            raise ValueError("write_mesh needs a Mesh or vertices and faces")
+        mesh = Mesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
+    suffix = path.suffix.lower()
+    if suffix not in WRITE_SUFFIXES:
+        raise UsageError(f"{path}: cannot write {suffix!r} meshes (use .obj or .ply)")
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise NfrError("refusing to write non-finite vertex coordinates", path)
+    with atomic_path(path) as tmp:
+        (_write_obj if suffix == ".obj" else _write_ply)(tmp, mesh)
+    return path
+
+
+# --------------------------------------------------------------------------- sequences
+
+def natural_key(s: str | Path) -> list:
+    """Sort key that puts ``f2`` before ``f10``."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", str(s))]
+
+
+def _mesh_files_in(folder: Path) -> list[Path]:
+    return sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES
+                   and not p.name.startswith(".")), key=lambda p: natural_key(p.name))
+
+
+def resolve_inputs(specs: list[str] | tuple[str, ...], stdin=None) -> list[Path]:
+    """Expand mesh arguments into file paths, in order.
+
+    Each spec is a mesh file, a folder (its mesh files, natural order), a glob
+    (``'scans/*.obj'``, natural order), a text file listing one path per line
+    (``.txt``/``.lst``; relative paths are relative to the list), or ``-`` for
+    paths on stdin.
+    """
+    out: list[Path] = []
+    for spec in specs:
+        spec = str(spec)
+        if spec == "-":
+            stream = stdin if stdin is not None else sys.stdin
+            out.extend(Path(line.strip()) for line in stream if line.strip())
+            continue
+        p = Path(spec)
+        if p.is_dir():
+            files = _mesh_files_in(p)
+            if not files:
+                raise UsageError(f"{p}: folder holds no mesh files ({', '.join(MESH_SUFFIXES)})")
+            out.extend(files)
+        elif p.is_file() and p.suffix.lower() in (".txt", ".lst"):
+            for line in p.read_text().splitlines():
+                line = line.strip()
+                if line and not line.startswith("#"):
+                    q = Path(line)
+                    out.append(q if q.is_absolute() else p.parent / q)
+        elif any(ch in spec for ch in "*?["):
+            matches = sorted(_glob.glob(spec), key=natural_key)
+            if not matches:
+                raise UsageError(f"{spec}: pattern matches no files")
+            out.extend(Path(m) for m in matches)
+        else:
+            out.append(p)
+    if not out:
+        raise UsageError("no input meshes given")
+    return out
+
+
+def read_sequence(paths: list[Path], progress: bool = False) -> tuple[Mesh, np.ndarray]:
+    """Read frames sharing one topology: (first frame's Mesh, (N, V, 3) float64 positions).
+
+    Raises :class:`MeshError` naming the first frame whose topology differs from the first.
+    """
+    from .progress import progress_bar
+
+    if not paths:
+        raise UsageError("empty sequence")
+    first = read_mesh(paths[0])
+    frames = np.empty((len(paths), first.n_vertices, 3))
+    frames[0] = first.vertices
+    for i, p in enumerate(progress_bar(paths[1:], desc="reading", disable=not progress), start=1):
+        m = read_mesh(p)
+        if m.n_vertices != first.n_vertices or m.n_faces != first.n_faces or not np.array_equal(m.faces, first.faces):
+            raise MeshError(f"topology differs from the first frame {paths[0].name} "
+                            f"({m.n_vertices} vs {first.n_vertices} vertices, {m.n_faces} vs {first.n_faces} faces)", p)
+        frames[i] = m.vertices
+    return first, frames
+
+
+def output_paths(inputs: list[Path], out_dir: Path, suffix: str | None = None) -> list[Path]:
+    """Output file names mirroring the inputs' names inside ``out_dir`` (optionally new suffix).
+
+    Inputs with the same name from different folders get their parent folder's name prefixed.
+    """
+    names = [p.name if suffix is None else p.with_suffix(suffix).name for p in inputs]
+    if len(set(names)) != len(names):
+        names = [f"{p.parent.name}_{n}" for p, n in zip(inputs, names)]
+    return [Path(out_dir) / n for n in names]
+
+
+# --------------------------------------------------------------------------- units
+
+UNIT_TO_CM = {"mm": 0.1, "cm": 1.0, "m": 100.0}
+
+
+def guess_units(vertices: np.ndarray) -> str:
+    """Guess the unit of a face/head mesh from its bounding box: 'mm', 'cm' or 'm'.
+
+    The unit that makes the largest extent closest to 25 cm (a face with some head) wins.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    extent = float(np.max(v.max(axis=0) - v.min(axis=0)))
+    if not math.isfinite(extent) or extent <= 0:
+        raise NfrError("cannot guess units of a mesh with zero extent")
+    return min(UNIT_TO_CM, key=lambda u: abs(math.log(extent * UNIT_TO_CM[u] / 25.0)))
+
+
+def units_scale(units: str, vertices: np.ndarray) -> tuple[float, str]:
+    """(factor that converts to centimetres, unit name) for ``--units mm|cm|m|auto``."""
+    units = units.lower()
+    if units == "auto":
+        units = guess_units(vertices)
+    if units not in UNIT_TO_CM:
+        raise UsageError(f"unknown unit {units!r} (use mm, cm, m or auto)")
+    return UNIT_TO_CM[units], units
