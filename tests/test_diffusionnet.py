@@ -68,7 +68,7 @@ def test_cache_env_var(tmp_path, monkeypatch, blob_a):
     V, F = blob_a
     monkeypatch.setenv("NFRTOOL_CACHE", str(tmp_path / "env"))
     compute_operators(V, F, k=8)
-    assert len(list((tmp_path / "env").glob("*.npz"))) == 1
+    assert len(list((tmp_path / "env" / "operators").glob("*.npz"))) == 1
 
 
 def test_eigenvectors_m_orthonormal(tmp_path, blob_a):
