@@ -415,3 +415,69 @@ def save_png(path: str | Path, image: np.ndarray) -> Path:
             pass
         raise
     return path
+
+
+# --------------------------------------------------------------------------- previews for users
+
+
+def fit_to_box(vertices: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
+    """Centre and scale vertices (V,3) (any units) so they fill the canonical 25 cm box.
+
+    With ``reference`` the centre and scale come from it (so frames of a sequence and a
+    pair of meshes being compared share one framing).
+    """
+    ref = np.asarray(vertices if reference is None else reference, dtype=np.float64)
+    lo, hi = ref.min(axis=0), ref.max(axis=0)
+    scale = 0.85 * BOX_SIZE / max(float(np.max(hi - lo)), 1e-12)
+    return (np.asarray(vertices, dtype=np.float64) - (lo + hi) / 2) * scale
+
+
+def preview_images(frames: Sequence[np.ndarray], faces: np.ndarray, views: Sequence[str] = ("front",),
+                   colors: Sequence[np.ndarray | None] | None = None, size: int = 256,
+                   fit: bool = True) -> list[np.ndarray]:
+    """Shaded previews (H,W,3) float32 of each frame (V,3) and view, frame-major order.
+
+    ``fit`` frames everything with the first frame's box (any units, any placement).
+    """
+    out = []
+    with Renderer(size=size, flat=False) as r:
+        for i, v in enumerate(frames):
+            vv = fit_to_box(v, frames[0]) if fit else np.asarray(v)
+            c = None if colors is None else colors[i]
+            for view in views:
+                out.append(r.render(vv, faces, view=view, color=c)[0])
+    return out
+
+
+def distance_heatmap(a: np.ndarray, b: np.ndarray, faces: np.ndarray, size: int = 256,
+                     vmax: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Front/side images of mesh ``b`` coloured by per-vertex distance to ``a`` (same topology).
+
+    Returns (image (H, 2W, 3) uint8 with a colour bar row, distances (V,) in mesh units).
+    """
+    d = np.linalg.norm(np.asarray(a) - np.asarray(b), axis=1)
+    col = heatmap_colors(d, vmax=vmax)
+    imgs = preview_images([b], faces, views=("front", "side"), colors=[col], size=size)
+    sheet = contact_sheet(imgs, ncols=2, labels=[f"max {d.max():.3g}", f"mean {d.mean():.3g}"])
+    bar = (heatmap_colors(np.linspace(0, 1, sheet.shape[1]), vmax=1.0) * 255).astype(np.uint8)
+    return np.concatenate([sheet, np.repeat(bar[None], 12, axis=0)], axis=0), d
+
+
+def save_animation(path: str | Path, images: Sequence[np.ndarray], fps: float = 24.0) -> Path:
+    """Write frames (H,W,3) as GIF or MP4 (by suffix) with imageio, atomically."""
+    import imageio.v2 as imageio
+
+    from .io import atomic_path
+
+    path = Path(path)
+    frames = [_to_uint8(im) for im in images]
+    with atomic_path(path) as tmp:
+        if path.suffix.lower() == ".gif":
+            imageio.mimsave(tmp, frames, duration=1.0 / fps, loop=0)
+        else:
+            try:
+                imageio.mimsave(tmp, frames, fps=fps)
+            except Exception as err:
+                raise NfrError(f"cannot write {path.suffix} video ({err}); install imageio-ffmpeg or use .gif",
+                               path) from None
+    return path

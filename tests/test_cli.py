@@ -154,3 +154,23 @@ def test_demo_runs(tmp_path):
     assert rep["error_mm"]["mean"] < 0.5 * rep["doing_nothing_mm"]["mean"]
     assert (tmp_path / "demo" / "weights.csv").exists()
     assert len(list((tmp_path / "demo" / "retargeted").iterdir())) == rep["frames"]
+
+
+def test_render_command(tmp_path):
+    v, f = grid_face(n=20)
+    w = keyframed_performance(4)
+    for i in range(4):
+        write_mesh(tmp_path / "seq" / f"f{i}.obj", vertices=v + expression_offsets(v, w[i] + 0.5), faces=f)
+    r = CliRunner().invoke(cli, ["render", str(tmp_path / "seq"), "-o", str(tmp_path / "sheet.png")])
+    assert r.exit_code == 0, r.output
+    from PIL import Image
+
+    im = np.asarray(Image.open(tmp_path / "sheet.png"))
+    assert im.ndim == 3 and im.shape[0] >= 256 and im.std() > 5  # something was drawn
+    r = CliRunner().invoke(cli, ["render", str(tmp_path / "seq"), "-o", str(tmp_path / "a.gif"), "--view", "front"])
+    assert r.exit_code == 0 and (tmp_path / "a.gif").stat().st_size > 1000
+    r = CliRunner().invoke(cli, ["render", str(tmp_path / "seq" / "f3.obj"), "--compare", str(tmp_path / "seq" / "f0.obj"),
+                                 "-o", str(tmp_path / "heat.png")])
+    assert r.exit_code == 0 and "distance mean" in r.output
+    r = CliRunner().invoke(cli, ["render", str(tmp_path / "seq"), "-o", str(tmp_path / "x.jpg")])
+    assert r.exit_code == 2
