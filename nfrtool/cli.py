@@ -67,7 +67,7 @@ json_option = click.option("--json", "json_path", type=click.Path(dir_okay=False
                            help="Also write a machine-readable JSON report to this file.")
 
 
-@click.group(cls=NfrGroup, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.group(cls=NfrGroup, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110, "terminal_width": 110})
 @click.version_option(__version__, "--version", prog_name="nfrtool")
 @click.option("-v", "--verbose", is_flag=True, help="More messages; tracebacks on errors.")
 @click.option("-q", "--quiet", is_flag=True, help="Only errors; no progress bars.")
@@ -214,15 +214,19 @@ def _register_optional() -> None:
     """Commands that live in their own modules (one per stage)."""
     import importlib
 
-    for mod, attr in (("cli_standardize", "standardize_cmd"), ("cli_augment", "augment_cmd"),
-                      ("cli_ict", "ict_group"), ("cli_data", "data_group")):
+    for mod, attrs in (("cli_standardize", ["standardize_cmd"]), ("cli_augment", ["augment_cmd"]),
+                       ("cli_retarget", ["retarget_cmd", "encode_cmd", "rig_cmd", "animate_cmd", "blendshapes_cmd"]),
+                       ("cli_train", ["train_cmd", "eval_cmd", "info_cmd"]),
+                       ("cli_ict", ["ict_group"]), ("cli_data", ["data_group"])):
         try:
             m = importlib.import_module(f"nfrtool.{mod}")
         except ModuleNotFoundError as exc:
             if exc.name == f"nfrtool.{mod}":
                 continue
             raise
-        cli.add_command(getattr(m, attr))
+        for attr in attrs:
+            if hasattr(m, attr):
+                cli.add_command(getattr(m, attr))
 
 
 _register_optional()
