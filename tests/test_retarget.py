@@ -1,0 +1,136 @@
+"""retarget / encode / rig / animate / blendshapes end to end (CLI), on procedural faces.
+
+Uses a freshly initialised tiny NFR checkpoint (plumbing, shapes, frames, atomicity); the
+quality of the shipped model is measured in benchmarks and the model card.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from nfrtool.aus import AU_INDEX, AU_NAMES, read_weights, write_weights
+from nfrtool.cli import cli
+from nfrtool.gltf import read_glb_targets
+from nfrtool.io import Mesh, read_mesh, write_mesh
+from nfrtool.model import NFR, preset, save_checkpoint
+from nfrtool.procedural import IDENTITIES, delaunay_face, expression_offsets, grid_face, keyframed_performance
+from nfrtool.retarget import Prepared
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    torch.manual_seed(0)
+    m = NFR(preset("tiny", use_image=False))
+    p = tmp_path_factory.mktemp("model") / "tiny.pt"
+    save_checkpoint(p, m, step=0, meta={"note": "untrained, for plumbing tests"})
+    return p
+
+
+@pytest.fixture(scope="module")
+def faces_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("faces")
+    sv, sf = grid_face(IDENTITIES["ada"], n=28)
+    tv, tf = delaunay_face(IDENTITIES["bo"], n_points=900)
+    write_mesh(d / "tgt.obj", vertices=tv, faces=tf)
+    w = keyframed_performance(5)
+    for i in range(5):
+        write_mesh(d / "src" / f"f{i}.obj", vertices=sv + expression_offsets(sv, w[i]), faces=sf)
+    return d
+
+
+def _run(args):
+    r = CliRunner().invoke(cli, ["--quiet", *args])
+    assert r.exit_code == 0, r.output
+    return r
+
+
+def test_prepared_maps_back_and_set_aside_parts_follow():
+    v, f = grid_face(n=12)
+    extra = v[:5] + [0, 0, -1.0]  # a floating part the model does not see
+    user = Mesh(np.concatenate([v, extra]) * 10.0, f)  # millimetres
+    M = np.eye(4)
+    M[:3, :3] *= 0.1
+    p = Prepared(user, v, f, np.arange(len(v)), M)
+    np.testing.assert_allclose(p.to_canonical(user.vertices), v, atol=1e-12)
+    moved = v + [0, 0.5, 0]
+    back = p.to_user(moved[None])[0]
+    np.testing.assert_allclose(back[: len(v)], moved * 10, atol=1e-9)
+    np.testing.assert_allclose(back[len(v):], extra * 10 + [0, 5, 0], atol=1e-9)  # follows nearest kept vertex
+
+
+def test_retarget_cli_sequence(tmp_path, tiny_model, faces_dir):
+    out = tmp_path / "out"
+    _run(["retarget", str(faces_dir / "src"), str(faces_dir / "tgt.obj"), "-o", str(out), "--model", str(tiny_model),
+          "--no-standardize", "--codes", str(tmp_path / "codes.csv"), "--json", str(tmp_path / "r.json")])
+    tgt = read_mesh(faces_dir / "tgt.obj")
+    outs = sorted(out.iterdir())
+    assert [p.name for p in outs] == [f"f{i}.obj" for i in range(5)]
+    for p in outs:
+        m = read_mesh(p)
+        assert m.n_vertices == tgt.n_vertices and np.array_equal(m.faces, tgt.faces)
+        assert np.all(np.isfinite(m.vertices))
+        assert abs(np.ptp(m.vertices[:, 1]) - np.ptp(tgt.vertices[:, 1])) < 0.5 * np.ptp(tgt.vertices[:, 1])
+    w, frames = read_weights(tmp_path / "codes.csv")
+    assert w.shape == (5, 53) and frames == [f"f{i}" for i in range(5)]
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["method"] == "nfr" and rep["written"] == 5
+    _run(["retarget", str(faces_dir / "src"), str(faces_dir / "tgt.obj"), "-o", str(out), "--model", str(tiny_model),
+          "--no-standardize", "--skip-existing", "--json", str(tmp_path / "r2.json")])
+    assert json.loads((tmp_path / "r2.json").read_text())["skipped"] == 5
+
+
+def test_rig_zero_weights_is_neutral(tmp_path, tiny_model, faces_dir):
+    _run(["rig", str(faces_dir / "tgt.obj"), "--set", "jawOpen=0", "-o", str(tmp_path / "n.obj"),
+          "--model", str(tiny_model), "--no-standardize"])
+    np.testing.assert_allclose(read_mesh(tmp_path / "n.obj").vertices, read_mesh(faces_dir / "tgt.obj").vertices,
+                               atol=1e-5)
+    w = np.zeros((3, 53))
+    w[:, AU_INDEX["jawOpen"]] = [0, 0.5, 1]
+    write_weights(tmp_path / "w.csv", w, frames=["a", "b", "c"])
+    _run(["rig", str(faces_dir / "tgt.obj"), "--weights", str(tmp_path / "w.csv"), "-o", str(tmp_path / "frames"),
+          "--model", str(tiny_model), "--no-standardize"])
+    assert sorted(p.name for p in (tmp_path / "frames").iterdir()) == ["a.obj", "b.obj", "c.obj"]
+
+
+def test_animate_from_livelink(tmp_path, tiny_model, faces_dir, arkit_csv):
+    _run(["animate", str(faces_dir / "tgt.obj"), "--arkit", str(arkit_csv), "--every", "500", "--end", "1500",
+          "-o", str(tmp_path / "anim"), "--model", str(tiny_model), "--no-standardize"])
+    assert sorted(p.name for p in (tmp_path / "anim").iterdir()) == ["frame_00000.obj", "frame_00500.obj",
+                                                                    "frame_01000.obj"]
+
+
+def test_encode_csv_and_livelink(tmp_path, tiny_model, faces_dir):
+    _run(["encode", str(faces_dir / "src"), "-o", str(tmp_path / "w.csv"), "--extended", "--model", str(tiny_model),
+          "--no-standardize"])
+    header = (tmp_path / "w.csv").read_text().splitlines()[0].split(",")
+    assert header[0] == "frame" and header[1:54] == list(AU_NAMES) and len(header) == 1 + 128
+    _run(["encode", str(faces_dir / "src"), "-o", str(tmp_path / "ll.csv"), "--format", "livelink",
+          "--model", str(tiny_model), "--no-standardize"])
+    w, _ = read_weights(tmp_path / "ll.csv")
+    assert w.shape == (5, 53)
+
+
+def test_blendshapes_obj_and_glb(tmp_path, tiny_model, faces_dir):
+    out = tmp_path / "bs"
+    _run(["blendshapes", str(faces_dir / "tgt.obj"), "-o", str(out), "--model", str(tiny_model), "--no-standardize"])
+    names = sorted(p.stem for p in out.glob("*.obj"))
+    assert len(names) == 54 and "neutral" in names and "jawOpen" in names
+    glb = next(out.glob("*.glb"))
+    v, d, tn = read_glb_targets(glb)
+    assert tn == list(AU_NAMES) and d.shape == (53, len(v), 3)
+    jaw = read_mesh(out / "jawOpen.obj").vertices - read_mesh(out / "neutral.obj").vertices
+    np.testing.assert_allclose(d[AU_INDEX["jawOpen"]], jaw, atol=1e-4)
+    import trimesh
+
+    scene = trimesh.load(glb)  # an independent reader opens it
+    assert len(scene.geometry) == 1
+
+
+def test_missing_model_is_a_usage_error(tmp_path, faces_dir):
+    r = CliRunner().invoke(cli, ["retarget", str(faces_dir / "src"), str(faces_dir / "tgt.obj"), "-o",
+                                 str(tmp_path / "o"), "--model", str(tmp_path / "none.pt")])
+    assert r.exit_code == 2
