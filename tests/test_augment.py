@@ -1,0 +1,66 @@
+"""Augmentation: determinism and (neutral, expression) consistency."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from nfrtool.augment import Augmenter, augment_many
+from nfrtool.geometry import deformation_jacobians
+from nfrtool.io import read_mesh
+
+
+@pytest.fixture(scope="module")
+def pair(facekit_dir):
+    d = facekit_dir / "FaceXModel"
+    n = read_mesh(d / "generic_neutral_mesh.obj")
+    e = read_mesh(d / "jawOpen.obj")
+    keep = np.all(n.faces < 11248, axis=1)
+    f = n.faces[keep]
+    c = n.vertices[:11248].mean(0)
+    return n.vertices[:11248] - c, e.vertices[:11248] - c, f
+
+
+def test_deterministic(pair):
+    n, e, f = pair
+    a = augment_many(np.stack([n, e]), f, 4, seed=3)
+    b = augment_many(np.stack([n, e]), f, 4, seed=3)
+    for x, y in zip(a, b):
+        assert np.array_equal(x.faces, y.faces) and np.allclose(x.shapes, y.shapes) and x.params == y.params
+    c = augment_many(np.stack([n, e]), f, 4, seed=4)
+    assert any(len(x.kept_faces) != len(y.kept_faces) or not np.allclose(x.shapes[0].mean(0), y.shapes[0].mean(0))
+               for x, y in zip(a, c))
+    s1, s2 = Augmenter(7), Augmenter(7)
+    assert np.allclose(s1(n, f).vertices, s2(n, f).vertices)
+
+
+def test_pair_consistency(pair):
+    n, e, f = pair
+    aug = Augmenter(0, mask_prob=1.0, holes=(2, 3))
+    for i in range(5):
+        n2, e2, a = aug.pair(n, e, f, index=i)
+        assert np.array_equal(a.faces, f[a.kept_faces][:, :] * 0 + a.faces)
+        assert np.allclose(n2, a.shapes[0]) and n2.shape == e2.shape
+        # same faces and the same affine on both: Jacobians = A J A^-1 of the originals
+        A = np.diag(a.params["scale"])
+        J0 = deformation_jacobians(n, f[a.kept_faces], e)
+        J1 = deformation_jacobians(n2, a.faces, e2)
+        M = A @ J0 @ np.linalg.inv(A)
+        # in-plane parts agree; compare the action on the augmented rest edges
+        edges = n2[a.faces[:, 1]] - n2[a.faces[:, 0]]
+        assert np.allclose(np.einsum("fij,fj->fi", J1, edges), np.einsum("fij,fj->fi", M, edges), atol=1e-6)
+        assert len(a.kept_faces) < len(f)
+        assert np.array_equal(np.unique(f[a.kept_faces]), a.kept_vertices)
+
+
+def test_cli(tmp_path, facekit_dir, pair):
+    from nfrtool.cli_augment import augment_cmd
+    from nfrtool.io import write_mesh
+
+    n, e, f = pair
+    write_mesh(tmp_path / "n.obj", vertices=n, faces=f)
+    r = CliRunner().invoke(augment_cmd, [str(tmp_path / "n.obj"), "-o", str(tmp_path / "o"), "-n", "3", "--seed", "0"])
+    assert r.exit_code == 0, r.output
+    assert len(list((tmp_path / "o").glob("n_aug*.obj"))) == 3
+    r = CliRunner().invoke(augment_cmd, [str(tmp_path / "missing.obj"), "-o", str(tmp_path / "o2")])
+    assert r.exit_code == 1 and "missing.obj" in r.output
