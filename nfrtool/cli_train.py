@@ -1,0 +1,122 @@
+"""``nfrtool train`` / ``nfrtool eval`` / ``nfrtool info``: thin layers over train/evaluate/model."""
+from __future__ import annotations
+
+import json
+
+import click
+
+from .cli_ict import _ErrorGroup  # noqa: F401  (same error handling style as the other stages)
+from .errors import NfrError, UsageError
+
+
+def _run(fn):
+    try:
+        return fn()
+    except UsageError as exc:
+        raise click.UsageError(str(exc)) from None
+    except NfrError as exc:
+        raise click.ClickException(str(exc)) from None
+
+
+@click.command("train")
+@click.option("--preset", type=click.Choice(["tiny", "small", "paper"]), default="tiny", show_default=True)
+@click.option("--facekit", type=click.Path(exists=True, file_okay=False), default=None,
+              help="ICT-FaceKit root: builds the preset's dataset into OUT/data when --data is not given.")
+@click.option("--arkit", multiple=True, type=click.Path(exists=True, dir_okay=False),
+              help="Live Link Face CSV for ICT-Real-AU (repeatable).")
+@click.option("--data", "data", multiple=True, type=click.Path(exists=True, file_okay=False),
+              help="Existing dataset folder from `nfrtool data ict` (repeatable).")
+@click.option("--scans", multiple=True, type=click.Path(exists=True, file_okay=False),
+              help="Scan sequence folder for stage 2 (repeatable).")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Run folder.")
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="TOML file with training options ([model] table for network sizes).")
+@click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.pt.")
+@click.option("--steps", type=int, default=None, help="Stage-1 steps (overrides the preset).")
+@click.option("--stage2-steps", type=int, default=None, help="Stage-2 steps (needs --scans).")
+@click.option("--batch-size", type=int, default=None)
+@click.option("--lr", type=float, default=None)
+@click.option("--seed", type=int, default=None)
+@click.option("--device", default=None, help="cpu, cuda, cuda:1 (default: CUDA if available).")
+@click.option("--threads", type=int, default=None, help="torch CPU threads.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Write the summary here.")
+def train_cmd(preset, facekit, arkit, data, scans, out, config_file, resume, steps, stage2_steps, batch_size,
+              lr, seed, device, threads, json_path):
+    """Train NFR (stage 1 on ICT data, optional stage 2 with scan sequences)."""
+    from . import progress
+    from .train import TrainConfig, load_config_file, train
+
+    def go():
+        opts = load_config_file(config_file) if config_file else {}
+        p = opts.pop("preset", preset)
+        cli = dict(facekit=facekit, arkit=list(arkit) or None, data=list(data) or None, scans=list(scans) or None,
+                   out=out, resume=resume or None, steps=steps, stage2_steps=stage2_steps, batch_size=batch_size,
+                   lr=lr, seed=seed, device=device, threads=threads, progress=progress.VERBOSITY > 0)
+        opts.update({k: v for k, v in cli.items() if v is not None})
+        s = train(TrainConfig.from_preset(p, **opts))
+        progress.info(f"trained {s['steps']} steps in {s['time_s']:.0f} s; loss {s['first_loss']:.4g} -> "
+                      f"{s['last_loss']:.4g}; model {s['model']}")
+        if json_path:
+            from .evaluate import write_json
+
+            write_json(json_path, s)
+        return s
+
+    _run(go)
+
+
+@click.command("eval")
+@click.option("--model", "model_path", required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option("--data", required=True, type=click.Path(exists=True, file_okay=False), help="Dataset folder.")
+@click.option("--split", type=click.Choice(["train", "val", "test"]), default="test", show_default=True)
+@click.option("--dataset", type=click.Choice(["random_au", "real_au"]), default=None)
+@click.option("--max-samples", type=int, default=None)
+@click.option("--facekit", type=click.Path(exists=True, file_okay=False), default=None)
+@click.option("--no-baseline", is_flag=True, help="Skip the bounded least-squares baseline.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None)
+def eval_cmd(model_path, data, split, dataset, max_samples, facekit, no_baseline, json_path):
+    """Inverse-rigging errors (mm) of a trained model: NFR, ICT rig, bounded-LS baseline."""
+    from . import progress
+    from .evaluate import evaluate, write_json
+
+    def go():
+        r = evaluate(model_path, data, split=split, dataset=dataset, max_samples=max_samples, facekit=facekit,
+                     baseline=not no_baseline, progress=progress.VERBOSITY > 0)
+        click.echo(r["table"])
+        if json_path:
+            write_json(json_path, r)
+
+    _run(go)
+
+
+@click.command("info")
+@click.argument("model_path", type=click.Path(exists=True, dir_okay=False))
+@click.option("--faces", "n_faces", type=int, default=7007, show_default=True,
+              help="Triangle count for the FLOPs estimate.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None)
+def info_cmd(model_path, n_faces, json_path):
+    """Parameter counts, FLOPs per frame and training metadata of a checkpoint."""
+    from .model import count_parameters, flops_per_frame, load_checkpoint, load_model
+
+    def go():
+        doc = load_checkpoint(model_path)
+        model = load_model(model_path, device="cpu")
+        params = count_parameters(model)
+        flops = flops_per_frame(model, n_faces)
+        report = {"config": doc["config"].as_dict(), "step": doc["step"], "parameters": params,
+                  "flops_per_frame": flops, "faces": n_faces, "meta": doc["meta"]}
+        click.echo(f"model {model_path} (step {doc['step']})")
+        click.echo("parameters: " + ", ".join(f"{k} {v:,}" for k, v in params.items()))
+        click.echo(f"FLOPs per frame at {n_faces} triangles: " + ", ".join(f"{k} {v / 1e9:.3f} G"
+                                                                           for k, v in flops.items()))
+        click.echo("config: " + json.dumps(doc["config"].as_dict()))
+        t = doc["meta"].get("train", {})
+        if t:
+            click.echo(f"trained: preset {t.get('preset')}, lr {t.get('lr')}, batch {t.get('batch_size')}, "
+                       f"seed {t.get('seed')}, data {doc['meta'].get('data')}, created {doc['meta'].get('created')}")
+        if json_path:
+            from .evaluate import write_json
+
+            write_json(json_path, report)
+
+    _run(go)

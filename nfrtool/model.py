@@ -1,0 +1,396 @@
+"""The NFR network (Neural Face Rigging, SIGGRAPH 2023): encoders, Jacobian decoder, checkpoints.
+
+Architecture (paper Sec. "Architecture", NOTES-method.md):
+
+* :class:`ImageEncoder` (``CNN``): front rendering (RGB, optionally + depth) -> code c (128).
+  Four 4x4 stride-2 weight-normalised convolutions (16, 32, 64, 128 channels, LeakyReLU 0.2),
+  a global average pool (so any image size works) and a linear layer to 128.
+* ``DN_i`` (identity encoder): DiffusionNet, 2 blocks, on per-vertex [position, normal] of the
+  neutral M_i concatenated with c_i broadcast to the vertices; mass-weighted global mean -> z_i (100).
+* ``DN_e`` (expression encoder): DiffusionNet, 4 blocks, same input built from the expression
+  mesh M_e and its own image code c_e; global mean -> z_e (128) = [z_FACS (53), z_ext (75)].
+* decoder (NJF): MLP over triangles of M_i; input [centroid (3), normal (3), c_i, z_i, z_e];
+  bias-free linear layers, GroupNorm(32) + ReLU after each hidden layer; output 9 = 3x3
+  Jacobian in *normalised* units, un-normalised with the stored training mean/std buffers
+  (``jac_mean``, ``jac_std``) before the Poisson solve.
+
+The decoder's first layer is applied as ``W_tri @ tri_features + W_code @ codes``: the same
+linear map as on the concatenated input, but the code part is computed once per frame
+instead of once per triangle.
+
+Geometry is in centimetres, centred (mean subtracted) by :func:`prepare_mesh`.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .aus import N_AU
+from .diffusionnet import DiffusionNet, Operators, compute_operators
+from .errors import NfrError, UsageError
+from .geometry import PoissonSolver, face_centroids, face_normals, vertex_normals
+from .io import atomic_path
+
+__all__ = ["ModelConfig", "PRESETS", "preset", "ImageEncoder", "NFR", "prepare_mesh", "mesh_features",
+           "default_device", "save_checkpoint", "load_checkpoint", "load_model", "count_parameters",
+           "flops_per_frame", "Z_E", "Z_I", "C_IMG", "torch_vertex_normals"]
+
+Z_E = 128  #: expression code size (first 53 = z_FACS)
+Z_I = 100  #: identity code size
+C_IMG = 128  #: image code size
+CHECKPOINT_FORMAT = 1
+
+
+@dataclass
+class ModelConfig:
+    """Network sizes. ``use_image=False`` replaces the image codes by zeros (no renderer needed)."""
+
+    width: int = 128  #: DiffusionNet width
+    n_blocks_e: int = 4  #: expression encoder blocks
+    n_blocks_i: int = 2  #: identity encoder blocks
+    k_eig: int = 128  #: Laplacian eigenpairs for the DiffusionNet operators
+    image_size: int = 256  #: rendering size for the CNN
+    image_channels: int = 3  #: 3 = RGB (as the released code), 4 = RGB + depth
+    use_image: bool = True
+    dec_width: int = 256
+    dec_depth: int = 8  #: linear layers in the decoder MLP (depth-1 hidden layers + output)
+    groups: int = 32  #: GroupNorm groups (clamped to divide dec_width)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise UsageError(f"unknown model config keys: {', '.join(sorted(unknown))}")
+        return cls(**d)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+#: tiny: minutes on 2 CPU cores; small: a laptop-sized model; paper: the paper's sizes.
+PRESETS: dict[str, ModelConfig] = {
+    "tiny": ModelConfig(width=32, n_blocks_e=2, n_blocks_i=1, k_eig=32, image_size=64, dec_width=64,
+                        dec_depth=4, groups=8),
+    "small": ModelConfig(width=64, n_blocks_e=4, n_blocks_i=2, k_eig=64, image_size=128, dec_width=128,
+                         dec_depth=6, groups=16),
+    "paper": ModelConfig(),
+}
+
+
+def preset(name: str, **overrides) -> ModelConfig:
+    if name not in PRESETS:
+        raise UsageError(f"unknown preset {name!r} (use {', '.join(PRESETS)})")
+    return replace(PRESETS[name], **overrides)
+
+
+def default_device() -> torch.device:
+    """CUDA when available, else CPU."""
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+# --------------------------------------------------------------------------- parts
+
+class ImageEncoder(nn.Module):
+    """(B, C, H, W) rendering -> (B, 128) code; any H, W >= 16."""
+
+    def __init__(self, in_channels: int = 3, code: int = C_IMG, channels=(16, 32, 64, 128)):
+        super().__init__()
+        wn = nn.utils.parametrizations.weight_norm
+        layers: list[nn.Module] = []
+        c = in_channels
+        for co in channels:
+            layers += [wn(nn.Conv2d(c, co, kernel_size=4, stride=2, padding=1)), nn.LeakyReLU(0.2)]
+            c = co
+        self.convs = nn.Sequential(*layers)
+        self.fc = nn.Linear(c, code)
+        self.in_channels = in_channels
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        if img.dim() == 3:
+            img = img.unsqueeze(0)
+        h = self.convs(img[:, : self.in_channels])
+        return self.fc(h.mean(dim=(2, 3)))
+
+
+class JacobianDecoder(nn.Module):
+    """Per-triangle MLP: [tri features (6), codes (c_i, z_i, z_e)] -> 9 (normalised Jacobian)."""
+
+    def __init__(self, n_tri: int, n_code: int, width: int, depth: int, groups: int):
+        super().__init__()
+        if depth < 2:
+            raise UsageError("decoder depth must be >= 2")
+        g = max(1, min(groups, width))
+        while width % g:
+            g -= 1
+        self.n_tri, self.n_code = n_tri, n_code
+        self.first = nn.Linear(n_tri + n_code, width, bias=False)
+        self.norms = nn.ModuleList([nn.GroupNorm(g, width)])
+        self.hidden = nn.ModuleList()
+        for _ in range(depth - 2):
+            self.hidden.append(nn.Linear(width, width, bias=False))
+            self.norms.append(nn.GroupNorm(g, width))
+        self.out = nn.Linear(width, 9, bias=False)
+
+    def forward(self, tri: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
+        """tri (F, 6), codes (B, n_code) -> (B, F, 9)."""
+        W = self.first.weight
+        h = (tri @ W[:, : self.n_tri].T)[None] + (codes @ W[:, self.n_tri:].T)[:, None]  # (B,F,w)
+        B, F, w = h.shape
+        h = h.reshape(B * F, w)
+        h = torch.relu(self.norms[0](h))
+        for lin, norm in zip(self.hidden, self.norms[1:]):
+            h = torch.relu(norm(lin(h)))
+        return self.out(h).reshape(B, F, 9)
+
+
+class NFR(nn.Module):
+    """Neural Face Rigging network; see the module docstring."""
+
+    def __init__(self, config: ModelConfig | None = None):
+        super().__init__()
+        self.config = cfg = config or ModelConfig()
+        self.cnn = ImageEncoder(cfg.image_channels) if cfg.use_image else None
+        self.dn_i = DiffusionNet(6 + C_IMG, Z_I, width=cfg.width, n_block=cfg.n_blocks_i, outputs_at="global_mean")
+        self.dn_e = DiffusionNet(6 + C_IMG, Z_E, width=cfg.width, n_block=cfg.n_blocks_e, outputs_at="global_mean")
+        self.decoder = JacobianDecoder(6, C_IMG + Z_I + Z_E, cfg.dec_width, cfg.dec_depth, cfg.groups)
+        self.register_buffer("jac_mean", torch.eye(3).reshape(9).clone())
+        self.register_buffer("jac_std", torch.ones(9))
+
+    @property
+    def device(self) -> torch.device:
+        return self.jac_mean.device
+
+    def set_jacobian_stats(self, mean, std) -> None:
+        """Per-channel (9,) statistics of training Jacobians (std floored at 1e-3)."""
+        m = torch.as_tensor(np.asarray(mean, np.float32).reshape(9), device=self.device)
+        s = torch.as_tensor(np.maximum(np.asarray(std, np.float32).reshape(9), 1e-3), device=self.device)
+        self.jac_mean.copy_(m)
+        self.jac_std.copy_(s)
+
+    def normalise_jacobians(self, J: torch.Tensor) -> torch.Tensor:
+        return (J.reshape(*J.shape[:-2], 9) - self.jac_mean) / self.jac_std
+
+    # -- codes
+    def image_code(self, image: torch.Tensor | None, batch: int) -> torch.Tensor:
+        """(B, C, H, W) or (C, H, W) rendering -> (B, 128); zeros when images are off."""
+        if self.cnn is None or image is None:
+            return torch.zeros(batch, C_IMG, device=self.device)
+        return self.cnn(image.to(self.device))
+
+    def _dn_input(self, vfeat: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        if vfeat.dim() == 2:
+            vfeat = vfeat[None]
+        B, V, _ = vfeat.shape
+        if c.shape[0] != B:
+            c = c.expand(B, -1)
+        return torch.cat([vfeat, c[:, None, :].expand(B, V, C_IMG)], dim=-1)
+
+    def identity_code(self, vfeat: torch.Tensor, ops: Operators, image: torch.Tensor | None = None):
+        """Neutral mesh per-vertex [pos, normal] (V,6) or (B,V,6) -> (z_i (B,100), c_i (B,128))."""
+        B = 1 if vfeat.dim() == 2 else vfeat.shape[0]
+        c_i = self.image_code(image, B)
+        return self.dn_i(self._dn_input(vfeat, c_i), ops), c_i
+
+    def expression_code(self, vfeat: torch.Tensor, ops: Operators, image: torch.Tensor | None = None):
+        """Expression mesh per-vertex [pos, normal] (B,V,6) (+ its renderings (B,C,H,W)) -> z_e (B,128)."""
+        B = 1 if vfeat.dim() == 2 else vfeat.shape[0]
+        c_e = self.image_code(image, B)
+        return self.dn_e(self._dn_input(vfeat, c_e), ops)
+
+    # -- decoder
+    def decode_normalised(self, tri: torch.Tensor, z_e: torch.Tensor, z_i: torch.Tensor,
+                          c_i: torch.Tensor) -> torch.Tensor:
+        """(B, F, 9) Jacobians in normalised units."""
+        z_e = z_e.reshape(-1, Z_E)
+        B = z_e.shape[0]
+        z_i = z_i.reshape(-1, Z_I).expand(B, -1)
+        c_i = c_i.reshape(-1, C_IMG).expand(B, -1)
+        return self.decoder(tri.to(self.device), torch.cat([c_i, z_i, z_e], dim=-1))
+
+    def decode(self, tri: torch.Tensor, z_e: torch.Tensor, z_i: torch.Tensor, c_i: torch.Tensor) -> torch.Tensor:
+        """Per-triangle features (F,6) of M_i, z_e (B,128), z_i, c_i -> Jacobians (B,F,3,3)."""
+        n = self.decode_normalised(tri, z_e, z_i, c_i)
+        J = n * self.jac_std + self.jac_mean
+        return J.reshape(*J.shape[:-1], 3, 3)
+
+    def forward(self, mesh: dict, z_e: torch.Tensor) -> torch.Tensor:
+        """Deform a prepared mesh (see :func:`prepare_mesh`) with codes z_e (B,128) -> vertices (B,V,3)."""
+        z_i, c_i = self.identity_code(mesh["vfeat"], mesh["ops"], mesh.get("image"))
+        J = self.decode(mesh["tri"], z_e, z_i, c_i)
+        return mesh["solver"].torch_solve(J)
+
+    def encode_expression_mesh(self, mesh: dict, vertices, renderer=None) -> torch.Tensor:
+        """z_e (B,128) of expression frames (B,V,3) sharing ``mesh``'s topology (uses its operators)."""
+        V = np.asarray(vertices, np.float64)
+        if V.ndim == 2:
+            V = V[None]
+        V = V - V.mean(axis=1, keepdims=True)
+        vf = torch.as_tensor(np.stack([mesh_features(v, mesh["faces"])[0] for v in V]), device=self.device)
+        img = None
+        if self.cnn is not None and renderer is not None:
+            img = torch.as_tensor(renderer.render_batch(list(V), mesh["faces"]), device=self.device)
+        return self.expression_code(vf, mesh["ops"], img)
+
+
+def torch_vertex_normals(V: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Area-weighted unit vertex normals of (B,V,3) positions (differentiable)."""
+    p0, p1, p2 = V[:, faces[:, 0]], V[:, faces[:, 1]], V[:, faces[:, 2]]
+    fn = torch.cross(p1 - p0, p2 - p0, dim=-1)
+    n = torch.zeros_like(V)
+    for k in range(3):
+        n = n.index_add(1, faces[:, k], fn)
+    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+# --------------------------------------------------------------------------- mesh preparation
+
+#: positions enter the networks in decimetres (cm x 0.1): O(1) inputs like the normals
+POSITION_SCALE = 0.1
+
+
+def mesh_features(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(per-vertex [pos, normal] (V,6), per-triangle [centroid, normal] (F,6)) float32.
+
+    Positions (cm, centred) are multiplied by :data:`POSITION_SCALE`.
+    """
+    V = np.asarray(vertices, np.float64)
+    vf = np.concatenate([V * POSITION_SCALE, vertex_normals(V, faces)], axis=1).astype(np.float32)
+    tf = np.concatenate([face_centroids(V, faces) * POSITION_SCALE, face_normals(V, faces)],
+                        axis=1).astype(np.float32)
+    return vf, tf
+
+
+def prepare_mesh(vertices: np.ndarray, faces: np.ndarray, renderer=None, k: int = 128,
+                 device: str | torch.device | None = None, cache_dir=None, center: bool = True,
+                 solver: bool = True) -> dict:
+    """Everything a mesh needs once (reuse it for a whole sequence).
+
+    Returns dict(vertices (V,3) float64 centred, offset (3,) the subtracted mean, faces,
+    ops (torch Operators on ``device``), vfeat (V,6) / tri (F,6) float32 tensors,
+    image (C,H,W) tensor or None (when ``renderer`` is None), solver (:class:`PoissonSolver`),
+    faces_t (F,3) int64 tensor).
+    """
+    V = np.asarray(vertices, np.float64)
+    F = np.asarray(faces, np.int64)
+    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
+        raise NfrError(f"expected vertices (V,3) and faces (F,3), got {V.shape} and {F.shape}")
+    device = torch.device(device) if device is not None else default_device()
+    offset = V.mean(axis=0) if center else np.zeros(3)
+    V = V - offset
+    ops = compute_operators(V, F, k=k, cache_dir=cache_dir).to_torch(device)
+    vf, tf = mesh_features(V, F)
+    image = None
+    if renderer is not None:
+        image = torch.as_tensor(renderer.render_features(V, F), device=device)
+    return {"vertices": V, "offset": offset, "faces": F, "ops": ops,
+            "vfeat": torch.as_tensor(vf, device=device), "tri": torch.as_tensor(tf, device=device),
+            "image": image, "solver": PoissonSolver(V, F) if solver else None,
+            "faces_t": torch.as_tensor(F, device=device)}
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+def _plain_state(module: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
+
+
+def save_checkpoint(path: str | Path, model: NFR, optimizer: torch.optim.Optimizer | None = None,
+                    step: int = 0, meta: dict | None = None, extra_tensors: dict | None = None) -> Path:
+    """Atomically write {format, config, model (tensors), optimizer, step, meta (JSON text)}.
+
+    Loadable with ``torch.load(path, weights_only=True)``; ``meta`` must be JSON-serialisable.
+    """
+    meta = dict(meta or {})
+    try:
+        meta_text = json.dumps(meta)
+    except TypeError as exc:
+        raise UsageError(f"checkpoint metadata is not JSON-serialisable: {exc}") from None
+    doc = {"format": CHECKPOINT_FORMAT, "kind": "nfrtool-nfr", "config": json.dumps(model.config.as_dict()),
+           "model": _plain_state(model), "step": int(step), "meta": meta_text,
+           "extra": {k: v.detach().cpu().clone() for k, v in (extra_tensors or {}).items()}}
+    if optimizer is not None:
+        doc["optimizer"] = optimizer.state_dict()
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(doc, tmp)
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
+    """The checkpoint dict with ``config`` as :class:`ModelConfig` and ``meta`` as a dict."""
+    path = Path(path)
+    if not path.is_file():
+        raise NfrError("no such model checkpoint", path)
+    try:
+        doc = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:
+        raise NfrError(f"not a readable nfrtool checkpoint ({exc})", path) from None
+    if not isinstance(doc, dict) or doc.get("kind") != "nfrtool-nfr":
+        raise NfrError("not an nfrtool NFR checkpoint", path)
+    doc = dict(doc)
+    doc["config"] = ModelConfig.from_dict(json.loads(doc["config"]))
+    doc["meta"] = json.loads(doc["meta"])
+    return doc
+
+
+def load_model(path: str | Path, device: str | torch.device | None = None) -> NFR:
+    """NFR network from a checkpoint (eval mode, on ``device`` or the default device)."""
+    doc = load_checkpoint(path)
+    model = NFR(doc["config"])
+    model.load_state_dict(doc["model"])
+    model.meta = doc["meta"]
+    model.step = doc["step"]
+    return model.to(device if device is not None else default_device()).eval()
+
+
+# --------------------------------------------------------------------------- size and cost
+
+def count_parameters(model: NFR) -> dict[str, int]:
+    parts = {"image_cnn": model.cnn, "identity_encoder": model.dn_i, "expression_encoder": model.dn_e,
+             "decoder": model.decoder}
+    out = {k: (sum(p.numel() for p in m.parameters()) if m is not None else 0) for k, m in parts.items()}
+    out["total"] = sum(out.values())
+    return out
+
+
+def _dn_flops(dn: DiffusionNet, V: int, k: int) -> int:
+    fl = 0
+    for m in dn.modules():
+        if isinstance(m, nn.Linear):
+            fl += 2 * V * m.in_features * m.out_features
+    fl += dn.n_block * 2 * (2 * V * k * dn.width)  # to / from the spectral basis per block
+    return fl
+
+
+def flops_per_frame(model: NFR, n_faces: int, n_vertices: int | None = None) -> dict[str, int]:
+    """Matmul/conv FLOPs (2 per multiply-add) of one frame, analytically.
+
+    Counts the expression encoder (per frame) and the decoder; the identity encoder and the
+    identity image code are per mesh and reported separately. Sparse gradient products,
+    norms and activations are not counted. ``n_vertices`` defaults to n_faces / 2.
+    """
+    cfg = model.config
+    V = int(n_vertices if n_vertices is not None else max(3, n_faces // 2))
+    F = int(n_faces)
+    cnn = 0
+    if model.cnn is not None:
+        h = w = cfg.image_size
+        for m in model.cnn.convs:
+            if isinstance(m, nn.Conv2d):
+                h, w = h // 2, w // 2
+                cnn += 2 * h * w * m.in_channels * m.out_channels * 16
+        cnn += 2 * model.cnn.fc.in_features * model.cnn.fc.out_features
+    dec = model.decoder
+    w = dec.first.out_features
+    dec_fl = 2 * F * dec.n_tri * w + 2 * dec.n_code * w
+    dec_fl += sum(2 * F * l.in_features * l.out_features for l in dec.hidden) + 2 * F * w * 9
+    enc_e = _dn_flops(model.dn_e, V, cfg.k_eig)
+    enc_i = _dn_flops(model.dn_i, V, cfg.k_eig)
+    return {"image_cnn": cnn, "expression_encoder": enc_e, "decoder": dec_fl, "identity_encoder_per_mesh": enc_i,
+            "per_frame": cnn + enc_e + dec_fl}

@@ -1,0 +1,464 @@
+"""Training NFR (paper Sec. "Multi-dataset training" and "Implementation Details").
+
+Losses (per batch)::
+
+    L_dec = 10 L_v + 1 L_g + 1 L_n
+    L_v   = mean over vertices of |v_e - v_e*|^2   (cm^2, both zero-mean)
+    L_g   = mean over triangles and the 9 entries of (g - g*)^2, in the *normalised* Jacobian
+            units (training mean/std per entry; NOTES-method.md); g* = decoder output
+    L_n   = mean over vertices of |n_e - n_e*|^2   (area-weighted vertex normals)
+    L_enc = |z_FACS - z*_FACS|^2 + |z*_ext|^2      (ICT samples; squared norms, batch mean)
+          = sum L_r(z*_e)                          (scan samples: range penalty outside [0, 1])
+    L     = 0.1 L_enc + L_dec
+
+Stage 1 trains on the ICT datasets (every split-'train' sample of the given dataset folders);
+for the first ``warmup_steps`` the decoder is fed the ground-truth z_e = [z_FACS, 0], then the
+expression encoder's output. Stage 2 (``stage2_steps`` > 0 and ``scans`` given) alternates
+batches of scan sequences (range penalty, no code supervision) with ICT-Real-AU batches.
+
+Data pipeline: a batch holds frames of *one* identity (or scan subject), so the identity's
+prepared mesh (DiffusionNet operators, features, rendering, Poisson factorisation, Jacobian
+operator) is computed once and reused. Approximation (documented): the expression encoder
+runs on the expression frame's positions/normals/rendering but with the *neutral's*
+DiffusionNet operators (same topology), which avoids an eigen-decomposition per frame.
+
+Learning rate: ``lr`` decayed x``lr_decay`` (0.75) every ``lr_decay_every`` steps (paper:
+1e-4, every 100 epochs). The ``tiny`` preset uses lr 5e-3 (and warm-up for half its steps) so that it learns in minutes on a
+CPU. No multi-GPU (DDP/torchrun) support.
+
+Outputs in ``out``: ``checkpoint.pt`` (latest, atomic, every ``ckpt_every`` steps, used by
+``resume``), ``model.pt`` (final), ``log.csv``, ``summary.json``, ``config.json``.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .aus import N_AU
+from .errors import NfrError, UsageError
+from .geometry import JacobianOperator, vertex_normals
+from .io import atomic_path
+from .model import (NFR, PRESETS, Z_E, ModelConfig, default_device, load_checkpoint, mesh_features,
+                    prepare_mesh, save_checkpoint, torch_vertex_normals)
+from .progress import info, progress_bar
+
+__all__ = ["TrainConfig", "TRAIN_PRESETS", "train", "range_penalty", "load_config_file"]
+
+#: per-preset training schedules (steps) and dataset sizes used when the data is built here
+TRAIN_PRESETS: dict[str, dict] = {
+    "tiny": dict(steps=240, warmup_steps=120, batch_size=4, lr=5e-3, lr_decay_every=100, ckpt_every=100,
+                 val_every=60, val_samples=6,
+                 dataset_sizes=dict(n_random_ids=3, n_random_aus=12, n_real_ids=2, n_real_frames=20)),
+    "small": dict(steps=20000, warmup_steps=5000, batch_size=8, lr=3e-4, lr_decay_every=5000, ckpt_every=1000,
+                  val_every=1000, val_samples=32,
+                  dataset_sizes=dict(n_random_ids=8, n_random_aus=256, n_real_ids=22, n_real_frames=200)),
+    # paper: 300 epochs (100 warm-up), lr 1e-4 x0.75 every 100 epochs; steps derived from epochs
+    "paper": dict(epochs=300, warmup_epochs=100, lr_decay_epochs=100, batch_size=8, lr=1e-4, ckpt_every=2000,
+                  val_samples=256,
+                  dataset_sizes=dict(n_random_ids=8, n_random_aus=5819, n_real_ids=22, n_real_frames=1630)),
+}
+
+
+@dataclass
+class TrainConfig:
+    out: str = "run"
+    preset: str = "tiny"
+    data: list = field(default_factory=list)  #: dataset folders from build_dataset (built into out/data if empty)
+    facekit: str | None = None
+    arkit: list = field(default_factory=list)
+    dataset_sizes: dict = field(default_factory=dict)
+    template: str = "low"
+    scans: list = field(default_factory=list)  #: stage-2 scan sequence folders (see data.load_scan_sequence)
+    steps: int | None = None  #: stage-1 steps
+    warmup_steps: int | None = None
+    stage2_steps: int = 0
+    epochs: int | None = None  #: alternative to steps (paper preset)
+    warmup_epochs: int | None = None
+    lr_decay_epochs: int | None = None
+    batch_size: int = 4
+    lr: float = 1e-4
+    lr_decay: float = 0.75
+    lr_decay_every: int = 100
+    seed: int = 0
+    ckpt_every: int = 100
+    val_every: int | None = None  #: default: once per epoch
+    val_samples: int = 16
+    log_every: int = 1
+    resume: bool = False
+    device: str | None = None
+    threads: int | None = None
+    model: dict = field(default_factory=dict)  #: ModelConfig overrides of the preset
+    lambda_v: float = 10.0
+    lambda_g: float = 1.0
+    lambda_n: float = 1.0
+    lambda_e: float = 0.1
+    cache_dir: str | None = None
+    max_cached_images: int = 20000
+    progress: bool = True
+
+    @classmethod
+    def from_preset(cls, preset: str = "tiny", **overrides) -> "TrainConfig":
+        if preset not in TRAIN_PRESETS:
+            raise UsageError(f"unknown preset {preset!r} (use {', '.join(TRAIN_PRESETS)})")
+        known = {f.name for f in fields(cls)}
+        unknown = set(overrides) - known
+        if unknown:
+            raise UsageError(f"unknown training config keys: {', '.join(sorted(unknown))}")
+        d = dict(TRAIN_PRESETS[preset])
+        d.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(preset=preset, **d)
+
+
+def load_config_file(path: str | Path) -> dict:
+    """Training options from a TOML file (keys of :class:`TrainConfig`; ``[model]`` table for ModelConfig)."""
+    import tomllib
+
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise UsageError(f"{path}: cannot read training config ({exc})") from None
+
+
+def range_penalty(z: torch.Tensor) -> torch.Tensor:
+    """L_r: -x below 0, 0 in [0, 1], x - 1 above 1 (element-wise)."""
+    return torch.relu(-z) + torch.relu(z - 1.0)
+
+
+# --------------------------------------------------------------------------- data
+
+class _Source:
+    """One training subject: a prepared neutral mesh plus a way to fetch its frames."""
+
+    def __init__(self, key, neutral: np.ndarray, faces: np.ndarray, model_cfg: ModelConfig, renderer, device,
+                 cache_dir):
+        self.key = key
+        self.mesh = prepare_mesh(neutral, faces, renderer=renderer, k=model_cfg.k_eig, device=device,
+                                 cache_dir=cache_dir)
+        self.jop = JacobianOperator(self.mesh["vertices"], self.mesh["faces"])
+
+
+class _Data:
+    def __init__(self, cfg: TrainConfig, model_cfg: ModelConfig, device, rng):
+        from .data import ICTDataset, load_scan_sequence
+
+        self.cfg, self.model_cfg, self.device = cfg, model_cfg, device
+        self.renderer = None
+        if model_cfg.use_image:
+            from .render import Renderer
+
+            self.renderer = Renderer(model_cfg.image_size)
+        self.datasets = [ICTDataset(p, facekit=cfg.facekit, cache_dir=cfg.cache_dir) for p in cfg.data]
+        self.sources: dict = {}
+        self._images: dict = {}
+        # groups: identity key -> list of (dataset index, local index into ds.split(...))
+        self.train_groups = self._groups("train")
+        self.real_groups = self._groups("train", only="real_au")
+        self.val_items = [it for g in self._groups("val").values() for it in g]
+        if not self.train_groups:
+            raise NfrError("no training samples in the given datasets")
+        self.scans = []
+        for i, folder in enumerate(cfg.scans):
+            neutral, frames = load_scan_sequence(folder)
+            self.scans.append((("scan", i), neutral.vertices, neutral.faces, frames))
+
+    def _groups(self, split: str, only: str | None = None) -> dict:
+        groups: dict = {}
+        for di, ds in enumerate(self.datasets):
+            view = ds.split(split)
+            if only is not None:
+                view = view.subset(only)
+            ident = view._shared["samples"]["identity_index"][view.indices]
+            for j, g in enumerate(view.indices):
+                groups.setdefault((di, int(ident[j])), []).append((di, int(g)))
+        return groups
+
+    def source(self, key, neutral, faces) -> _Source:
+        s = self.sources.get(key)
+        if s is None:
+            s = self.sources[key] = _Source(key, neutral, faces, self.model_cfg, self.renderer, self.device,
+                                            self.cfg.cache_dir)
+        return s
+
+    def _render(self, key, V: np.ndarray, faces) -> np.ndarray:
+        img = self._images.get(key)
+        if img is None:
+            img = self.renderer.render_features(V, faces)
+            if len(self._images) < self.cfg.max_cached_images:
+                self._images[key] = img
+        return img
+
+    def ict_batch(self, items: list) -> dict:
+        """Frames of one identity -> tensors (all items share the dataset and identity)."""
+        di = items[0][0]
+        ds = self.datasets[di]
+        gidx = np.array([g for _, g in items])
+        local = np.searchsorted(ds.indices, gidx)  # ds.indices is sorted (np.arange)
+        b = ds.batch(local)
+        ident = int(ds._shared["samples"]["identity_index"][gidx[0]])
+        src = self.source((di, ident), b["neutral"][0], ds.faces)
+        batch = self._frames(src, b["expression"], [("ict", di, int(g)) for g in gidx])
+        z = np.zeros((len(items), Z_E), np.float32)
+        z[:, :N_AU] = b["aus"]
+        batch["z_gt"] = torch.as_tensor(z, device=self.device)
+        batch["identity"] = b["identity"]
+        batch["aus"] = b["aus"]
+        batch["expression_abs"] = b["expression"]
+        return batch
+
+    def scan_batch(self, si: int, frame_ids: np.ndarray) -> dict:
+        key, neutral, faces, frames = self.scans[si]
+        src = self.source(key, neutral, faces)
+        return self._frames(src, frames[frame_ids], [("scan", si, int(f)) for f in frame_ids])
+
+    def _frames(self, src: _Source, expression: np.ndarray, keys: list) -> dict:
+        faces = src.mesh["faces"]
+        E = expression - expression.mean(axis=1, keepdims=True)
+        vf = np.stack([mesh_features(e, faces)[0] for e in E])
+        out = {"src": src, "v_gt": torch.as_tensor(E, dtype=torch.float32, device=self.device),
+               "n_gt": torch.as_tensor(np.stack([vertex_normals(e, faces) for e in E]), dtype=torch.float32,
+                                       device=self.device),
+               "J_gt": torch.as_tensor(src.jop(E), dtype=torch.float32, device=self.device),
+               "vfeat": torch.as_tensor(vf, device=self.device), "image": None}
+        if self.renderer is not None:
+            out["image"] = torch.as_tensor(np.stack([self._render(k, e, faces) for k, e in zip(keys, E)]),
+                                           device=self.device)
+        return out
+
+    def jacobian_stats(self, rng, n: int = 64) -> tuple[np.ndarray, np.ndarray]:
+        items = [it for g in self.train_groups.values() for it in g]
+        pick = rng.choice(len(items), size=min(n, len(items)), replace=False)
+        Js = []
+        for i in pick:
+            di, g = items[i]
+            ds = self.datasets[di]
+            b = ds.batch(np.searchsorted(ds.indices, [g]))
+            E = b["expression"] - b["expression"].mean(axis=1, keepdims=True)
+            N = b["neutral"][0] - b["neutral"][0].mean(axis=0)
+            Js.append(JacobianOperator(N, ds.faces)(E).reshape(-1, 9))
+        J = np.concatenate(Js)
+        return J.mean(axis=0), J.std(axis=0)
+
+
+def _sample(groups: dict, batch_size: int, rng) -> list:
+    keys = list(groups)
+    sizes = np.array([len(groups[k]) for k in keys], np.float64)
+    g = groups[keys[rng.choice(len(keys), p=sizes / sizes.sum())]]
+    pick = rng.choice(len(g), size=min(batch_size, len(g)), replace=False)
+    return [g[i] for i in sorted(pick)]
+
+
+# --------------------------------------------------------------------------- losses
+
+def _step_losses(model: NFR, batch: dict, cfg: TrainConfig, use_gt_code: bool, scan: bool) -> dict:
+    src: _Source = batch["src"]
+    mesh = src.mesh
+    z_i, c_i = model.identity_code(mesh["vfeat"], mesh["ops"], mesh["image"])
+    z_pred = model.expression_code(batch["vfeat"], mesh["ops"], batch["image"])
+    z_dec = batch["z_gt"] if use_gt_code and not scan else z_pred
+    Jn = model.decode_normalised(mesh["tri"], z_dec, z_i, c_i)
+    J = (Jn * model.jac_std + model.jac_mean).reshape(*Jn.shape[:-1], 3, 3)
+    X = mesh["solver"].torch_solve(J)
+    L_v = (X - batch["v_gt"]).square().sum(-1).mean()
+    L_g = (Jn - model.normalise_jacobians(batch["J_gt"])).square().mean()
+    L_n = (torch_vertex_normals(X, mesh["faces_t"]) - batch["n_gt"]).square().sum(-1).mean()
+    if scan:
+        L_enc = range_penalty(z_pred).sum(-1).mean()
+    else:
+        z_gt = batch["z_gt"]
+        L_enc = (z_pred[:, :N_AU] - z_gt[:, :N_AU]).square().sum(-1).mean() + z_pred[:, N_AU:].square().sum(-1).mean()
+    L_dec = cfg.lambda_v * L_v + cfg.lambda_g * L_g + cfg.lambda_n * L_n
+    return {"loss": cfg.lambda_e * L_enc + L_dec, "L_v": L_v, "L_g": L_g, "L_n": L_n, "L_enc": L_enc,
+            "X": X, "z_pred": z_pred}
+
+
+@torch.no_grad()
+def _validate(model: NFR, data: _Data, items: list) -> float:
+    """Mean per-vertex error (mm) of decoder(encoder(M_e)) on validation frames."""
+    if not items:
+        return float("nan")
+    model.eval()
+    errs = []
+    by_group: dict = {}
+    for it in items:
+        di, g = it
+        ident = int(data.datasets[di]._shared["samples"]["identity_index"][g])
+        by_group.setdefault((di, ident), []).append(it)
+    for group in by_group.values():
+        for s in range(0, len(group), 8):
+            b = data.ict_batch(group[s:s + 8])
+            mesh = b["src"].mesh
+            z_i, c_i = model.identity_code(mesh["vfeat"], mesh["ops"], mesh["image"])
+            z = model.expression_code(b["vfeat"], mesh["ops"], b["image"])
+            X = mesh["solver"].torch_solve(model.decode(mesh["tri"], z, z_i, c_i))
+            errs.append((X - b["v_gt"]).norm(dim=-1).mean(dim=-1).cpu().numpy() * 10.0)
+    model.train()
+    return float(np.concatenate(errs).mean())
+
+
+# --------------------------------------------------------------------------- driver
+
+def _resolve(cfg: TrainConfig | dict) -> TrainConfig:
+    if isinstance(cfg, dict):
+        d = dict(cfg)
+        cfg = TrainConfig.from_preset(d.pop("preset", "tiny"), **d)
+    return cfg
+
+
+def _build_data_if_needed(cfg: TrainConfig, out: Path) -> None:
+    if cfg.data:
+        for p in cfg.data:
+            if not (Path(p) / "manifest.json").is_file():
+                raise NfrError("not an nfrtool dataset folder (no manifest.json)", p)
+        return
+    if not cfg.facekit:
+        raise UsageError("give dataset folders (data) or --facekit to build one")
+    from .data import build_dataset
+
+    folder = out / "data"
+    if not (folder / "manifest.json").is_file():
+        sizes = dict(cfg.dataset_sizes)
+        if not cfg.arkit:
+            sizes["n_real_ids"] = 0
+        info(f"building the training data in {folder}")
+        build_dataset(cfg.facekit, folder, list(cfg.arkit), template=cfg.template, seed=cfg.seed,
+                      cache_dir=cfg.cache_dir, **sizes)
+    cfg.data = [str(folder)]
+
+
+def train(config: TrainConfig | dict) -> dict:
+    """Train (or resume) a model; returns a summary dict (also written to ``out/summary.json``)."""
+    cfg = _resolve(config)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    device = torch.device(cfg.device) if cfg.device else default_device()
+    _build_data_if_needed(cfg, out)
+    if cfg.preset not in PRESETS:
+        raise UsageError(f"unknown preset {cfg.preset!r}")
+    model_cfg = ModelConfig.from_dict({**PRESETS[cfg.preset].as_dict(), **cfg.model})
+
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    data = _Data(cfg, model_cfg, device, rng)
+    n_train = sum(len(g) for g in data.train_groups.values())
+    steps_per_epoch = max(1, math.ceil(n_train / cfg.batch_size))
+    steps = cfg.steps if cfg.steps is not None else (cfg.epochs or 1) * steps_per_epoch
+    warmup = (cfg.warmup_steps if cfg.warmup_steps is not None
+              else (cfg.warmup_epochs or 0) * steps_per_epoch)
+    decay_every = cfg.lr_decay_every if cfg.lr_decay_epochs is None else cfg.lr_decay_epochs * steps_per_epoch
+    val_every = cfg.val_every or steps_per_epoch
+    total = steps + (cfg.stage2_steps if data.scans else 0)
+    if cfg.stage2_steps and not data.scans:
+        info("stage 2 skipped: no scan sequences given")
+
+    model = NFR(model_cfg).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    start = 0
+    ckpt_path = out / "checkpoint.pt"
+    if cfg.resume and ckpt_path.is_file():
+        doc = load_checkpoint(ckpt_path)
+        model.load_state_dict(doc["model"])
+        if "optimizer" in doc:
+            optimizer.load_state_dict(doc["optimizer"])
+        start = int(doc["step"])
+        st = doc["meta"].get("rng")
+        if st:
+            rng.bit_generator.state = st
+        if "torch_rng" in doc.get("extra", {}):
+            torch.set_rng_state(doc["extra"]["torch_rng"])
+        info(f"resuming from step {start}")
+    elif start == 0:
+        mean, std = data.jacobian_stats(rng)
+        model.set_jacobian_stats(mean, std)
+
+    (out / "config.json").write_text(json.dumps({"train": asdict(cfg), "model": model_cfg.as_dict()}, indent=2))
+    log_path = out / "log.csv"
+    new_log = not (cfg.resume and log_path.is_file() and start > 0)
+    cols = ["step", "stage", "lr", "loss", "L_v", "L_g", "L_n", "L_enc", "val_mm", "elapsed_s"]
+    log_f = open(log_path, "w" if new_log else "a", newline="")
+    writer = csv.writer(log_f)
+    if new_log:
+        writer.writerow(cols)
+
+    val_rng = np.random.default_rng(cfg.seed + 1)
+    val_items = data.val_items
+    if len(val_items) > cfg.val_samples:
+        val_items = [val_items[i] for i in sorted(val_rng.choice(len(val_items), cfg.val_samples, replace=False))]
+
+    def meta(step):
+        return {"train": asdict(cfg), "step": step, "steps_total": total, "n_train": n_train,
+                "rng": rng.bit_generator.state, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                "data": [str(p) for p in cfg.data]}
+
+    losses: list[float] = []
+    val_hist: list[tuple[int, float]] = []
+    t0 = time.perf_counter()
+    samples = 0
+    model.train()
+    bar = progress_bar(range(start, total), desc="train", total=total - start, disable=not cfg.progress)
+    last_val = float("nan")
+    try:
+        for step in bar:
+            lr = cfg.lr * cfg.lr_decay ** (step // max(1, decay_every))
+            for g in optimizer.param_groups:
+                g["lr"] = lr
+            stage = 1 if step < steps else 2
+            scan = stage == 2 and step % 2 == 0
+            if scan:
+                si = int(rng.integers(len(data.scans)))
+                nf = len(data.scans[si][3])
+                batch = data.scan_batch(si, np.sort(rng.choice(nf, size=min(cfg.batch_size, nf), replace=False)))
+            else:
+                groups = data.real_groups if (stage == 2 and data.real_groups) else data.train_groups
+                batch = data.ict_batch(_sample(groups, cfg.batch_size, rng))
+            res = _step_losses(model, batch, cfg, use_gt_code=step < warmup, scan=scan)
+            optimizer.zero_grad(set_to_none=True)
+            res["loss"].backward()
+            optimizer.step()
+            loss = float(res["loss"].detach())
+            if not math.isfinite(loss):
+                raise NfrError(f"training diverged at step {step} (loss {loss})")
+            losses.append(loss)
+            samples += batch["v_gt"].shape[0]
+            val_mm = ""
+            done = step + 1
+            if done % val_every == 0 or done == total:
+                last_val = _validate(model, data, val_items)
+                val_hist.append((done, last_val))
+                val_mm = f"{last_val:.4f}"
+            if done % cfg.log_every == 0 or val_mm:
+                writer.writerow([done, stage, f"{lr:.3g}", f"{loss:.6g}"]
+                                + [f"{float(res[k].detach()):.6g}" for k in ("L_v", "L_g", "L_n", "L_enc")]
+                                + [val_mm, f"{time.perf_counter() - t0:.2f}"])
+                log_f.flush()
+            if hasattr(bar, "set_postfix"):
+                bar.set_postfix(loss=f"{loss:.4f}", val_mm=f"{last_val:.3f}", stage=stage)
+            if done % cfg.ckpt_every == 0 or done == total:
+                save_checkpoint(ckpt_path, model, optimizer, done, meta(done),
+                                extra_tensors={"torch_rng": torch.get_rng_state()})
+    finally:
+        log_f.close()
+    elapsed = time.perf_counter() - t0
+    final = save_checkpoint(out / "model.pt", model, None, total, meta(total))
+    k = max(1, len(losses) // 5)
+    summary = {"steps": total, "start_step": start, "stage1_steps": steps, "warmup_steps": warmup,
+               "stage2_steps": total - steps, "time_s": round(elapsed, 2),
+               "samples_per_s": round(samples / elapsed, 3) if elapsed > 0 else None,
+               # initial = mean of the first 3 steps; final = mean of the last 20 % of the steps
+               "first_loss": float(np.mean(losses[:3])) if losses else None,
+               "last_loss": float(np.mean(losses[-k:])) if losses else None,
+               "val_mm": val_hist, "model": str(final), "checkpoint": str(ckpt_path), "log": str(log_path),
+               "n_train": n_train, "device": str(device)}
+    if losses:
+        summary["loss_ratio"] = summary["first_loss"] / max(summary["last_loss"], 1e-30)
+    with atomic_path(out / "summary.json") as tmp:
+        tmp.write_text(json.dumps(summary, indent=2))
+    return summary

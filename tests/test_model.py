@@ -1,0 +1,117 @@
+"""NFR network: shapes, triangulation independence, gradients, checkpoints, cost model."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from nfrtool.model import (NFR, C_IMG, Z_E, Z_I, ImageEncoder, count_parameters, flops_per_frame, load_checkpoint,
+                           load_model, prepare_mesh, preset, save_checkpoint)
+from nfrtool.procedural import delaunay_face, grid_face
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def meshes(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("ops")
+    out = []
+    for V, F in (grid_face(n=24), delaunay_face(n_points=500, seed=1)):
+        out.append(prepare_mesh(V, F, k=16, device="cpu", cache_dir=cache))
+    return out
+
+
+def _tiny(**kw):
+    torch.manual_seed(0)
+    return NFR(preset("tiny", **kw))
+
+
+def test_image_encoder_shapes():
+    enc = ImageEncoder(3)
+    assert enc(torch.rand(2, 4, 64, 64)).shape == (2, C_IMG)  # depth channel ignored with 3 channels
+    assert enc(torch.rand(3, 32, 32)).shape == (1, C_IMG)
+
+
+def test_shapes_and_two_triangulations(meshes):
+    model = _tiny(use_image=False)
+    assert meshes[0]["faces"].shape[0] != meshes[1]["faces"].shape[0]
+    for mesh in meshes:
+        V, F = mesh["vertices"].shape[0], mesh["faces"].shape[0]
+        z_i, c_i = model.identity_code(mesh["vfeat"], mesh["ops"])
+        assert z_i.shape == (1, Z_I) and c_i.shape == (1, C_IMG)
+        vf = mesh["vfeat"][None].repeat(3, 1, 1)
+        z_e = model.expression_code(vf, mesh["ops"])
+        assert z_e.shape == (3, Z_E)
+        J = model.decode(mesh["tri"], z_e, z_i, c_i)
+        assert J.shape == (3, F, 3, 3)
+        X = model(mesh, z_e)
+        assert X.shape == (3, V, 3) and torch.isfinite(X).all()
+        assert torch.allclose(X.mean(dim=1), torch.zeros(3, 3), atol=1e-4)
+
+
+def test_decoder_unnormalises_with_stored_stats(meshes):
+    model = _tiny(use_image=False)
+    mesh = meshes[0]
+    z_i, c_i = model.identity_code(mesh["vfeat"], mesh["ops"])
+    z = torch.zeros(1, Z_E)
+    n = model.decode_normalised(mesh["tri"], z, z_i, c_i)
+    model.set_jacobian_stats(np.arange(9), np.full(9, 2.0))
+    J = model.decode(mesh["tri"], z, z_i, c_i).reshape(1, -1, 9)
+    assert torch.allclose(J, n * 2.0 + torch.arange(9.0), atol=1e-5)
+
+
+def test_gradients_reach_all_parameters(meshes):
+    model = _tiny()  # with the image CNN
+    mesh = dict(meshes[1])
+    mesh["image"] = torch.rand(3, 64, 64)
+    z_i, c_i = model.identity_code(mesh["vfeat"], mesh["ops"], mesh["image"])
+    z_e = model.expression_code(mesh["vfeat"][None].repeat(2, 1, 1), mesh["ops"], torch.rand(2, 3, 64, 64))
+    X = mesh["solver"].torch_solve(model.decode(mesh["tri"], z_e, z_i, c_i))
+    (X.square().mean() + z_e.square().mean()).backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
+    assert not missing
+    zero = [n for n, p in model.named_parameters() if float(p.grad.abs().sum()) == 0.0]
+    assert not zero, zero
+
+
+def test_checkpoint_round_trip_bit_exact(tmp_path, meshes):
+    model = _tiny()
+    model.set_jacobian_stats(np.linspace(0.5, 1.5, 9), np.linspace(0.1, 0.2, 9))
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    mesh = meshes[0]
+    z_i, c_i = model.identity_code(mesh["vfeat"], mesh["ops"])
+    model.decode(mesh["tri"], torch.zeros(1, Z_E), z_i, c_i).sum().backward()
+    opt.step()
+    path = save_checkpoint(tmp_path / "m.pt", model, opt, step=7, meta={"note": "x", "rng": {"a": [1, 2]}})
+    raw = torch.load(path, weights_only=True)  # plain tensors and containers only
+    assert raw["step"] == 7 and isinstance(raw["model"], dict)
+    doc = load_checkpoint(path)
+    assert doc["meta"]["note"] == "x" and doc["config"] == model.config
+    loaded = load_model(path, device="cpu")
+    sd0, sd1 = model.state_dict(), loaded.state_dict()
+    assert sd0.keys() == sd1.keys()
+    for k in sd0:
+        assert torch.equal(sd0[k], sd1[k]), k
+    model.eval()
+    with torch.no_grad():
+        a = model(mesh, torch.full((1, Z_E), 0.3))
+        b = loaded(mesh, torch.full((1, Z_E), 0.3))
+    assert torch.equal(a, b)
+    opt2 = torch.optim.Adam(loaded.parameters(), lr=1e-3)
+    opt2.load_state_dict(raw["optimizer"])
+    assert not list(tmp_path.glob(".m.*"))  # no temp file left behind
+
+
+def test_presets_and_cost_model():
+    paper = NFR(preset("paper"))
+    assert len(paper.dn_e.blocks) == 4 and len(paper.dn_i.blocks) == 2
+    assert paper.decoder.first.out_features == 256 and len(paper.decoder.hidden) == 6  # 8 linear layers
+    assert all(lin.bias is None for lin in [paper.decoder.first, *paper.decoder.hidden, paper.decoder.out])
+    p = count_parameters(paper)
+    assert p["total"] == sum(v for k, v in p.items() if k != "total")
+    F, w = 7000, 256
+    fl = flops_per_frame(paper, F)
+    d_in = 6 + C_IMG + Z_I + Z_E
+    expected = 2 * F * 6 * w + 2 * (d_in - 6) * w + 6 * 2 * F * w * w + 2 * F * w * 9
+    assert fl["decoder"] == expected
+    assert fl["per_frame"] == fl["image_cnn"] + fl["expression_encoder"] + fl["decoder"]

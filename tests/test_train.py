@@ -1,0 +1,80 @@
+"""Training: tiny preset on a small ICT set (loss falls >= 5x), resume, stage 2 on generated scans."""
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from nfrtool.model import load_model
+from nfrtool.train import TRAIN_PRESETS, TrainConfig, range_penalty, train
+
+torch.set_num_threads(1)
+
+
+def test_range_penalty():
+    z = torch.tensor([-0.5, 0.0, 0.3, 1.0, 1.25])
+    assert torch.allclose(range_penalty(z), torch.tensor([0.5, 0.0, 0.0, 0.0, 0.25]))
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory, facekit_dir, arkit_csv):
+    from nfrtool.data import build_dataset
+
+    out = tmp_path_factory.mktemp("nfr-data") / "ict"
+    build_dataset(facekit_dir, out, [arkit_csv], seed=0, **TRAIN_PRESETS["tiny"]["dataset_sizes"])
+    return out
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory, tiny_data):
+    out = tmp_path_factory.mktemp("nfr-run")
+    # the warm-up phase (decoder fed the true codes) of the tiny preset
+    s = train(TrainConfig.from_preset("tiny", out=str(out), data=[str(tiny_data)], steps=120, warmup_steps=120,
+                                      threads=1, progress=False, ckpt_every=60, val_every=60))
+    return out, s
+
+
+def test_tiny_training_loss_falls(tiny_run):
+    out, s = tiny_run
+    assert s["steps"] == 120 and s["time_s"] < 180
+    assert s["loss_ratio"] >= 5.0, s
+    rows = list(csv.DictReader(open(out / "log.csv")))
+    assert len(rows) == 120 and rows[-1]["val_mm"] != ""
+    assert np.isfinite(float(rows[-1]["val_mm"]))
+    model = load_model(out / "model.pt", device="cpu")
+    assert model.meta["train"]["preset"] == "tiny"
+    assert not torch.allclose(model.jac_std, torch.ones(9))  # normalisation stats were fitted
+    assert (out / "summary.json").is_file() and (out / "checkpoint.pt").is_file()
+
+
+def test_resume_continues(tiny_run, tiny_data):
+    out, _ = tiny_run
+    s = train(TrainConfig.from_preset("tiny", out=str(out), data=[str(tiny_data)], steps=126, warmup_steps=120,
+                                      threads=1, progress=False, resume=True))
+    assert s["start_step"] == 120 and s["steps"] == 126
+    rows = list(csv.DictReader(open(out / "log.csv")))
+    assert [int(r["step"]) for r in rows][-6:] == list(range(121, 127))
+
+
+def test_stage2_with_generated_scans(tmp_path, tiny_data):
+    from nfrtool.aus import AU_INDEX, N_AU
+    from nfrtool.io import write_mesh
+    from nfrtool.procedural import expression_offsets, grid_face
+
+    V, F = grid_face(n=20)
+    scan = tmp_path / "scan"
+    scan.mkdir()
+    write_mesh(scan / "neutral.obj", vertices=V, faces=F)
+    for i, a in enumerate(np.linspace(0.1, 0.9, 4)):
+        w = np.zeros(N_AU)
+        w[AU_INDEX["jawOpen"]] = a
+        write_mesh(scan / f"frame_{i:03d}.obj", vertices=V + expression_offsets(V, w), faces=F)
+    s = train(TrainConfig.from_preset("tiny", out=str(tmp_path / "run"), data=[str(tiny_data)], scans=[str(scan)],
+                                      steps=2, warmup_steps=1, stage2_steps=4, threads=1, progress=False,
+                                      model={"use_image": False}))
+    assert s["stage2_steps"] == 4
+    rows = list(csv.DictReader(open(tmp_path / "run" / "log.csv")))
+    assert [r["stage"] for r in rows] == ["1", "1", "2", "2", "2", "2"]
+    assert all(np.isfinite(float(r["loss"])) for r in rows)
