@@ -220,7 +220,7 @@ class RigBackend:
     def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16) -> np.ndarray:
         from .fit import fit_expressions
 
-        weights = fit_expressions(frames, faces, self.rig)[0]
+        weights = fit_expressions(frames, faces, self.rig).weights
         return np.concatenate([weights, np.zeros((len(weights), 128 - N_AU))], axis=1)
 
     def target(self, vertices: np.ndarray, faces: np.ndarray) -> "RigTarget":

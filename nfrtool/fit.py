@@ -1,0 +1,764 @@
+"""Classical, model-free ICT FaceKit rig fitting (the baseline NFR is compared with).
+
+Everything here works on plain numpy arrays in the *canonical ICT frame*: centimetres,
+face looking +z, up +y, roughly centred (what :func:`nfrtool.standardize.standardize_mesh`
+produces). ``rig`` is an :class:`nfrtool.ict.ICTRig`, normally restricted to a template
+(``rig.restrict(make_template(rig, 'high' | 'low'))``); the full rig works too but is slow.
+
+* :func:`fit_neutral` -- similarity transform + identity (+ a little expression) by
+  two-way closest-point ICP and regularised linear least squares, then a non-rigid
+  refinement of the template onto the mesh (Laplacian-smooth offsets, decreasing
+  stiffness), and the mesh -> fitted-template correspondence.
+* :func:`blendshape_deltas` -- the 53 ICT expression displacements carried onto the mesh
+  (deformation-gradient Poisson solve softly anchored to barycentric copying, with a
+  distance falloff so far-away parts stay still).
+* :func:`fit_expressions` -- inverse rig on a sequence of meshes of any topology, no
+  neutral given: shared identity and pose, per-frame expression weights in [0, 1].
+* :func:`retarget_with_rig` -- linear-rig retargeting between two meshes of any topology.
+
+Model: the fitted template in the mesh's frame is
+``X = s * (neutral + identity.T @ w_id + expression.T @ w_ex) @ R.T + t``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.optimize import lsq_linear
+from scipy.spatial import cKDTree
+
+from .errors import UsageError
+from .geometry import edges_with_counts, face_areas, face_normals, gradient_operator, vertex_normals
+
+__all__ = ["NeutralFit", "ExpressionFit", "Correspondence", "closest_points", "fit_neutral",
+           "mesh_to_template", "blendshape_deltas", "fit_expressions", "retarget_with_rig"]
+
+
+# --------------------------------------------------------------------------- closest points
+
+@dataclass
+class Correspondence:
+    """Closest point on a triangle mesh for each query point.
+
+    triangle (Q,) int64 face index; bary (Q, 3) barycentric coordinates on that face;
+    point (Q, 3) the closest point; distance (Q,) in the vertices' units (cm);
+    on_boundary (Q,) bool: the closest point lies on a boundary edge of the mesh.
+    """
+
+    triangle: np.ndarray
+    bary: np.ndarray
+    point: np.ndarray
+    distance: np.ndarray
+    on_boundary: np.ndarray
+
+
+def _closest_bary(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Barycentric coordinates (n, 3) of the closest point on triangles T (n, 3, 3) to p (n, 3)."""
+    a, b, c = T[:, 0], T[:, 1], T[:, 2]
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
+    bp = p - b
+    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
+    cp = p - c
+    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    den = va + vb + vc
+    den = np.where(np.abs(den) < 1e-30, 1e-30, den)
+    v, w = vb / den, vc / den
+    bary = np.stack([1 - v - w, v, w], 1)
+    n = len(p)
+    z, o = np.zeros(n), np.ones(n)
+
+    def put(mask, bb):
+        bary[mask] = bb[mask]
+
+    def sdiv(x, y):
+        return x / np.where(y == 0, 1.0, y)
+
+    m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+    t = sdiv(d1, d1 - d3)
+    put(m, np.stack([1 - t, t, z], 1))
+    m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+    t = sdiv(d2, d2 - d6)
+    put(m, np.stack([1 - t, z, t], 1))
+    m = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+    t = sdiv(d4 - d3, (d4 - d3) + (d5 - d6))
+    put(m, np.stack([z, 1 - t, t], 1))
+    put((d1 <= 0) & (d2 <= 0), np.stack([o, z, z], 1))
+    put((d3 >= 0) & (d4 <= d3), np.stack([z, o, z], 1))
+    put((d6 >= 0) & (d5 <= d6), np.stack([z, z, o], 1))
+    return bary
+
+
+def _boundary_edge_mask(faces: np.ndarray) -> np.ndarray:
+    """(F, 3) bool: edge k of face f (corners k, k+1) is a boundary edge."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    key = np.sort(e, axis=1)
+    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return (counts[inv.reshape(-1)] == 1).reshape(3, -1).T
+
+
+class _Surface:
+    """A triangle mesh prepared for closest-point queries (KD-tree on face centroids)."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, bmask: np.ndarray | None = None):
+        self.v = np.asarray(vertices, np.float64)
+        self.f = np.asarray(faces, np.int64)
+        self.tri = self.v[self.f]
+        self.tree = cKDTree(self.tri.mean(axis=1))
+        self.bmask = _boundary_edge_mask(self.f) if bmask is None else bmask
+        e = np.linalg.norm(self.tri - np.roll(self.tri, 1, axis=1), axis=2)
+        self.max_edge = float(e.max()) if len(e) else 0.0
+        self._fn = None
+
+    @property
+    def face_normals(self) -> np.ndarray:
+        if self._fn is None:
+            self._fn = face_normals(self.v, self.f)
+        return self._fn
+
+    def query(self, p: np.ndarray, k: int = 8) -> Correspondence:
+        p = np.asarray(p, np.float64)
+        k = int(min(k, len(self.f)))
+        _, cand = self.tree.query(p, k=k)
+        cand = cand.reshape(len(p), k)
+        best_d = np.full(len(p), np.inf)
+        best_t = np.zeros(len(p), np.int64)
+        best_b = np.zeros((len(p), 3))
+        for j in range(k):
+            t = cand[:, j]
+            T = self.tri[t]
+            b = _closest_bary(T, p)
+            d = np.linalg.norm(np.einsum("nk,nkd->nd", b, T) - p, axis=1)
+            m = d < best_d
+            best_d[m], best_t[m], best_b[m] = d[m], t[m], b[m]
+        q = np.einsum("nk,nkd->nd", best_b, self.tri[best_t])
+        # on edge k (corners k, k+1) <=> bary of the opposite corner (k+2) vanishes
+        bm = self.bmask[best_t]
+        on_b = np.zeros(len(p), bool)
+        for kk in range(3):
+            on_b |= bm[:, kk] & (best_b[:, (kk + 2) % 3] < 1e-6)
+        return Correspondence(best_t, best_b, q, best_d, on_b)
+
+
+def closest_points(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, k: int = 8) -> Correspondence:
+    """Closest point on the mesh (vertices (V,3), faces (F,3)) for each of points (Q,3)."""
+    return _Surface(vertices, faces).query(points, k=k)
+
+
+# --------------------------------------------------------------------------- small helpers
+
+def _umeyama(src: np.ndarray, dst: np.ndarray, w: np.ndarray, scale: bool = True):
+    """Weighted similarity (s, R, t) minimising sum w |s R src + t - dst|^2."""
+    w = w / max(w.sum(), 1e-300)
+    ms, md = w @ src, w @ dst
+    a, b = src - ms, dst - md
+    C = (b * w[:, None]).T @ a
+    U, S, Vt = np.linalg.svd(C)
+    D = np.eye(3)
+    if np.linalg.det(U @ Vt) < 0:
+        D[2, 2] = -1
+    R = U @ D @ Vt
+    var = float(w @ np.einsum("ij,ij->i", a, a))
+    s = float(np.trace(np.diag(S) @ D) / var) if scale and var > 0 else 1.0
+    return s, R, md - s * R @ ms
+
+
+def _uniform_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
+    e, _ = edges_with_counts(faces)
+    A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    A = (A + A.T).tocsr()
+    deg = np.asarray(A.sum(axis=1)).reshape(-1)
+    return (sp.eye(n) - sp.diags(1.0 / np.maximum(deg, 1)) @ A).tocsr()
+
+
+def _bary_matrix(tri: np.ndarray, bary: np.ndarray, faces: np.ndarray, n: int) -> sp.csr_matrix:
+    rows = np.repeat(np.arange(len(tri)), 3)
+    return sp.csr_matrix((bary.reshape(-1), (rows, faces[tri].reshape(-1))), shape=(len(tri), n))
+
+
+def _check_mesh(vertices, faces, what="mesh"):
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise UsageError(f"{what} vertices must be (V, 3), got {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise UsageError(f"{what} faces must be (F, 3), got {f.shape}")
+    if f.min() < 0 or f.max() >= len(v):
+        raise UsageError(f"{what} face index out of range")
+    if not np.all(np.isfinite(v)):
+        raise UsageError(f"{what} has non-finite vertices")
+    return v, f
+
+
+def _falloff(d: np.ndarray, near: float, far: float) -> np.ndarray:
+    """1 below ``near``, 0 beyond ``far``, smoothstep between."""
+    x = np.clip((d - near) / max(far - near, 1e-12), 0.0, 1.0)
+    return 1.0 - x * x * (3 - 2 * x)
+
+
+def _landmark_rows(rig) -> np.ndarray | None:
+    """Template-local indices of LANDMARKS_68 (-1 where the template lacks one)."""
+    from .ict import LANDMARKS_68
+
+    lm = np.asarray(LANDMARKS_68, np.int64)
+    if rig.vertex_ids is None:
+        return lm
+    pos = {int(g): i for i, g in enumerate(rig.vertex_ids)}
+    return np.array([pos.get(int(g), -1) for g in lm], np.int64)
+
+
+# --------------------------------------------------------------------------- the linear model
+
+class _Model:
+    """The rig's selected modes as a dense (K, V, 3) basis around the neutral."""
+
+    def __init__(self, rig, use_identity: bool = True, use_expression: bool = True):
+        parts, self.kinds = [], []
+        if use_identity:
+            parts.append(rig.identity)
+            self.kinds += ["id"] * rig.identity.shape[0]
+        if use_expression:
+            parts.append(rig.expression)
+            self.kinds += ["ex"] * rig.expression.shape[0]
+        self.B = np.concatenate(parts, axis=0) if parts else np.zeros((0,) + rig.neutral.shape)
+        self.neutral = rig.neutral
+        self.kinds = np.array(self.kinds)
+
+    def shape(self, c: np.ndarray) -> np.ndarray:
+        return self.neutral + np.tensordot(c, self.B, axes=1)
+
+
+def _rows(B: np.ndarray, base: np.ndarray, corr_idx, corr_w, target, normal, w, beta):
+    """Linear least-squares rows for correspondences in the rig frame.
+
+    Model point = sum_k corr_w[:, k] * (base + B c)[corr_idx[:, k]]. Rows: point-to-plane
+    (weight 1) + point-to-point (weight beta), each scaled by sqrt(w). Returns (A, b).
+    """
+    Bc = np.einsum("nk,jnkd->njd", corr_w, B[:, corr_idx])  # (n, K, 3)
+    x0 = np.einsum("nk,nkd->nd", corr_w, base[corr_idx])  # (n, 3)
+    r0 = target - x0
+    sw = np.sqrt(w)[:, None]
+    Ap = np.einsum("njd,nd->nj", Bc, normal) * sw
+    bp = np.einsum("nd,nd->n", r0, normal) * sw[:, 0]
+    Aq = (np.sqrt(beta) * sw[:, :, None] * np.transpose(Bc, (0, 2, 1))).reshape(-1, B.shape[0])
+    bq = (np.sqrt(beta) * sw * r0).reshape(-1)
+    return np.concatenate([Ap, Aq]), np.concatenate([bp, bq])
+
+
+def _bounded_solve(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, x0=None,
+                   max_iter: int = 100) -> np.ndarray:
+    """min 1/2 c^T H c - g^T c subject to lo <= c <= hi (H SPD): projected Newton with an
+    active set (Bertsekas) and a projected backtracking line search."""
+    H = 0.5 * (H + H.T)
+    if np.all(np.isinf(lo)) and np.all(np.isinf(hi)):
+        return sla.solve(H, g, assume_a="pos")
+    x = np.clip(sla.solve(H, g, assume_a="pos") if x0 is None else np.asarray(x0, np.float64), lo, hi)
+
+    def f(z):
+        return 0.5 * z @ H @ z - g @ z
+
+    fx = f(x)
+    for _ in range(max_iter):
+        grad = H @ x - g
+        eps = 1e-9
+        act = ((x <= lo + eps) & (grad > 0)) | ((x >= hi - eps) & (grad < 0))
+        free = ~act
+        if not free.any():
+            break
+        d = np.zeros_like(x)
+        try:
+            d[free] = -sla.solve(H[np.ix_(free, free)], grad[free], assume_a="pos")
+        except (np.linalg.LinAlgError, ValueError):
+            d[free] = -grad[free]
+        step, ok = 1.0, False
+        for _ in range(30):
+            xn = np.clip(x + step * d, lo, hi)
+            fn = f(xn)
+            if fn <= fx - 1e-4 * abs(grad @ (x - xn)) or fn < fx:
+                ok = True
+                break
+            step *= 0.5
+        if not ok:
+            break
+        converged = np.max(np.abs(xn - x)) < 1e-9
+        x, fx = xn, fn
+        if converged:
+            break
+    return x
+
+
+# --------------------------------------------------------------------------- correspondences
+
+@dataclass
+class _Pairs:
+    """Two-way correspondences between the posed template X and a mesh P (mesh frame)."""
+
+    t_idx: np.ndarray  # template vertices matched to the mesh (template -> mesh)
+    t_target: np.ndarray
+    t_normal: np.ndarray  # mesh face normal at the target
+    t_w: np.ndarray
+    m_idx: np.ndarray  # (n, 3) template vertex ids of the closest template triangle (mesh -> template)
+    m_bary: np.ndarray
+    m_target: np.ndarray  # mesh vertex positions
+    m_normal: np.ndarray  # mesh vertex normal
+    m_w: np.ndarray
+    median: float
+
+
+def _pairs(X, tf, mesh: "_Surface", mesh_vn, thr, cos_min, t_bmask, m_sub=None, t_sub=None) -> _Pairs:
+    tn = vertex_normals(X, tf)
+    ti = np.arange(len(X)) if t_sub is None else t_sub
+    used = np.zeros(len(X), bool)
+    used[tf.reshape(-1)] = True
+    ti = ti[used[ti]]
+    c1 = mesh.query(X[ti])
+    n1 = mesh.face_normals[c1.triangle]
+    dot1 = np.einsum("ij,ij->i", tn[ti], n1)
+    ok1 = (c1.distance < thr) & (dot1 > cos_min) & ~c1.on_boundary
+    tsurf = _Surface(X, tf, t_bmask)
+    mi = np.arange(len(mesh.v)) if m_sub is None else m_sub
+    c2 = tsurf.query(mesh.v[mi])
+    n2 = tsurf.face_normals[c2.triangle]
+    dot2 = np.einsum("ij,ij->i", mesh_vn[mi], n2)
+    ok2 = (c2.distance < thr) & (dot2 > cos_min) & ~c2.on_boundary
+    w1 = np.clip((dot1[ok1] - cos_min) / (1 - cos_min), 0.05, 1.0)
+    w2 = np.clip((dot2[ok2] - cos_min) / (1 - cos_min), 0.05, 1.0)
+    # equal say for both directions, normalised by count
+    w1 = w1 / max(ok1.sum(), 1)
+    w2 = w2 / max(ok2.sum(), 1)
+    dd = np.concatenate([c1.distance[ok1], c2.distance[ok2]])
+    return _Pairs(ti[ok1], c1.point[ok1], n1[ok1], w1, tf[c2.triangle[ok2]], c2.bary[ok2], mesh.v[mi][ok2],
+                  mesh_vn[mi][ok2], w2, float(np.median(dd)) if len(dd) else np.inf)
+
+
+def _pair_points(pr: _Pairs, X: np.ndarray):
+    """(template points, mesh points, weights) of all pairs at template positions X."""
+    src = np.concatenate([X[pr.t_idx], np.einsum("nk,nkd->nd", pr.m_bary, X[pr.m_idx])])
+    dst = np.concatenate([pr.t_target, pr.m_target])
+    return src, dst, np.concatenate([pr.t_w, pr.m_w])
+
+
+def _subsample(n: int, m: int | None, seed: int = 0) -> np.ndarray | None:
+    if m is None or n <= m:
+        return None
+    return np.sort(np.random.default_rng(seed).choice(n, m, replace=False))
+
+
+# --------------------------------------------------------------------------- neutral fit
+
+@dataclass
+class NeutralFit:
+    """Result of :func:`fit_neutral` (all positions in the input mesh's frame and units).
+
+    scale, rotation (3,3), translation (3,): the similarity mapping rig space into the mesh
+    frame (``x_mesh = scale * rotation @ x_rig + translation``).
+    identity (100,), expression (53,) in [0, 1]: rig coefficients.
+    model_vertices (Vt, 3): the rig at those coefficients, mapped into the mesh frame.
+    vertices (Vt, 3): the fitted template after non-rigid refinement (on the mesh surface).
+    faces (Ft, 3): the template's triangles.
+    triangle (V,), bary (V, 3), distance (V,): for every input vertex the closest fitted
+    template triangle, its barycentric coordinates and the distance (see mesh_to_template).
+    residual: median distance (mesh units) of accepted correspondences after refinement.
+    """
+
+    scale: float
+    rotation: np.ndarray
+    translation: np.ndarray
+    identity: np.ndarray
+    expression: np.ndarray
+    model_vertices: np.ndarray
+    vertices: np.ndarray
+    faces: np.ndarray
+    triangle: np.ndarray
+    bary: np.ndarray
+    distance: np.ndarray
+    residual: float = float("nan")
+    info: dict = field(default_factory=dict)
+
+    def to_mesh_frame(self, rig_vectors: np.ndarray) -> np.ndarray:
+        """Rig-space displacement vectors (..., 3) -> mesh frame (scale and rotation only)."""
+        return self.scale * np.asarray(rig_vectors) @ self.rotation.T
+
+    def transfer(self, per_template: np.ndarray) -> np.ndarray:
+        """Per-template-vertex quantities (..., Vt, C) carried to the input vertices (..., V, C)
+        by barycentric interpolation on the closest fitted-template triangle."""
+        a = np.asarray(per_template)
+        idx = self.faces[self.triangle]  # (V, 3)
+        return np.einsum("vk,...vkc->...vc", self.bary, a[..., idx, :])
+
+
+def _initial_translations(P: np.ndarray, rig) -> list[np.ndarray]:
+    cands = [np.zeros(3)]
+    d = P.mean(axis=0) - rig.neutral.mean(axis=0)
+    if np.linalg.norm(d) > 0.5:
+        cands.append(d)
+    # face-only meshes: match the front (nose tip region) of both
+    front_m = P[np.argmax(P[:, 2])]
+    front_t = rig.neutral[np.argmax(rig.neutral[:, 2])]
+    d2 = front_m - front_t
+    if all(np.linalg.norm(d2 - c) > 0.5 for c in cands):
+        cands.append(d2)
+    return cands
+
+
+def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, landmarks=None, *,
+                expression: bool = True, refine: bool = True, lam_identity: float = 5e-5,
+                lam_expression: float = 1e-2, max_dist: float = 3.0, normal_cos: float = 0.5,
+                max_points: int | None = 3000, refine_steps=(30.0, 10.0, 3.0, 1.0, 0.3),
+                landmark_weight: float = 0.1) -> NeutralFit:
+    """Fit the ICT rig (template ``rig``) to a neutral face mesh in the canonical ICT frame.
+
+    vertices (V, 3) float64 cm, faces (F, 3). ``landmarks``: optional (68, 3) mesh-frame
+    positions of the Multi-PIE points :data:`nfrtool.ict.LANDMARKS_68` (NaN rows ignored)
+    or (68,) mesh vertex indices (-1 ignored). ``n_iter``: ICP iterations of the
+    coefficient fit. ``expression``: also fit the 53 expression weights in [0, 1] with a
+    ridge prior (neutral scans are rarely perfectly neutral). ``lam_identity``,
+    ``lam_expression``: ridge weights (cm^2 per unit weight^2, relative to the mean
+    squared residual). ``max_dist``: initial rejection distance (cm), shrinking with the
+    fit. ``refine``: run the non-rigid refinement with Laplacian stiffness ``refine_steps``.
+    """
+    P, F = _check_mesh(vertices, faces)
+    mesh = _Surface(P, F)
+    mesh_vn = vertex_normals(P, F)
+    tf = rig.faces
+    t_bmask = _boundary_edge_mask(tf)
+    model = _Model(rig, True, expression)
+    K = model.B.shape[0]
+    c = np.zeros(K)
+    is_id = model.kinds == "id"
+    lo = np.where(is_id, -np.inf, 0.0)
+    hi = np.where(is_id, np.inf, 1.0)
+    reg = np.where(is_id, lam_identity, lam_expression)
+    m_sub = _subsample(len(P), max_points, 1)
+    t_sub = _subsample(len(rig.neutral), max_points, 2)
+
+    lm_t, lm_p = None, None
+    if landmarks is not None:
+        lm = np.asarray(landmarks)
+        rows = _landmark_rows(rig)
+        if lm.ndim == 1:
+            lmi = lm.astype(np.int64)
+            good = (lmi >= 0) & (rows >= 0)
+            lm_t, lm_p = rows[good], P[lmi[good]]
+        else:
+            lm = lm.astype(np.float64)
+            good = np.all(np.isfinite(lm), axis=1) & (rows >= 0)
+            lm_t, lm_p = rows[good], lm[good]
+
+    # --- rigid initialisation: a few similarity-ICP runs from candidate translations
+    best = None
+    Y = model.shape(c)
+    for t0 in _initial_translations(P, rig):
+        s, R, t = 1.0, np.eye(3), t0.copy()
+        for it in range(6):
+            X = s * Y @ R.T + t
+            thr = max_dist * (2.0 if it < 2 else 1.0)
+            pr = _pairs(X, tf, mesh, mesh_vn, thr, normal_cos if it >= 2 else 0.0, t_bmask, m_sub, t_sub)
+            src, dst, w = _pair_points(pr, X)
+            if lm_t is not None:
+                src = np.concatenate([src, X[lm_t]])
+                dst = np.concatenate([dst, lm_p])
+                w = np.concatenate([w, np.full(len(lm_t), landmark_weight / len(lm_t))])
+            if len(src) < 10:
+                break
+            ds, dR, dt = _umeyama(src, dst, w, scale=it >= 1)
+            s, R, t = ds * s, dR @ R, ds * dR @ t + dt
+        X = s * Y @ R.T + t
+        pr = _pairs(X, tf, mesh, mesh_vn, max_dist, normal_cos, t_bmask, m_sub, t_sub)
+        n_ok = len(pr.t_idx) + len(pr.m_idx)
+        score = pr.median / max(n_ok, 1) ** 0.5  # prefer many, close correspondences
+        if best is None or score < best[0]:
+            best = (score, s, R, t)
+    _, s, R, t = best
+
+    # --- alternate: correspondences, similarity, coefficients
+    thr = max_dist
+    for it in range(n_iter):
+        Y = model.shape(c)
+        X = s * Y @ R.T + t
+        pr = _pairs(X, tf, mesh, mesh_vn, thr, normal_cos, t_bmask, m_sub, t_sub)
+        thr = float(np.clip(4.0 * pr.median, 0.5, max_dist))
+        src, dst, w = _pair_points(pr, X)
+        if lm_t is not None:
+            src = np.concatenate([src, X[lm_t]])
+            dst = np.concatenate([dst, lm_p])
+            w = np.concatenate([w, np.full(len(lm_t), landmark_weight / len(lm_t))])
+        ds, dR, dt = _umeyama(src, dst, w, scale=True)
+        s, R, t = ds * s, dR @ R, ds * dR @ t + dt
+        c = _solve_coeffs(model, pr, s, R, t, c, reg, lo, hi, lm_t, lm_p, landmark_weight)
+
+    Y = model.shape(c)
+    Xm = s * Y @ R.T + t
+    X = _refine(Xm, tf, mesh, mesh_vn, t_bmask, normal_cos, refine_steps, m_sub, t_sub) if refine else Xm
+    corr = _Surface(X, tf, t_bmask).query(P)
+    pr = _pairs(X, tf, mesh, mesh_vn, 1.0, normal_cos, t_bmask, m_sub, t_sub)
+    wid = c[is_id]
+    wex = c[~is_id] if expression else np.zeros(rig.expression.shape[0])
+    return NeutralFit(float(s), R, t, wid, wex, Xm, X, tf.copy(), corr.triangle, corr.bary, corr.distance,
+                      pr.median, info={"model_median": float(np.median(_Surface(Xm, tf, t_bmask).query(P).distance))})
+
+
+def _solve_coeffs(model: _Model, pr: _Pairs, s, R, t, c, reg, lo, hi, lm_t=None, lm_p=None, lm_w=0.1,
+                  beta: float = 0.1):
+    """One regularised (bounded) least-squares update of the rig coefficients."""
+    A, b = _normal_eq(model.B, model.neutral, pr, s, R, t, beta)
+    H, g = A, b
+    if lm_t is not None and len(lm_t):
+        tgt = (lm_p - t) @ R / s
+        idx = lm_t[:, None]
+        Al, bl = _rows(model.B, model.neutral, idx, np.ones((len(lm_t), 1)), tgt, np.zeros_like(tgt),
+                       np.full(len(lm_t), lm_w / len(lm_t)), 1.0)
+        H, g = H + Al.T @ Al, g + Al.T @ bl
+    H = H + np.diag(reg)
+    return _bounded_solve(H, g, lo, hi, c)
+
+
+def _normal_eq(B, base, pr: _Pairs, s, R, t, beta=0.1):
+    """Normal equations (H, g) of the two-way correspondences, in rig space, scaled by s^2."""
+    # mesh-frame targets -> rig frame; residuals then scale by 1/s, so weight by s^2 to stay in cm
+    tt = (pr.t_target - t) @ R / s
+    tn = pr.t_normal @ R
+    mt = (pr.m_target - t) @ R / s
+    mn = pr.m_normal @ R
+    A1, b1 = _rows(B, base, pr.t_idx[:, None], np.ones((len(pr.t_idx), 1)), tt, tn, pr.t_w * s * s, beta)
+    A2, b2 = _rows(B, base, pr.m_idx, pr.m_bary, mt, mn, pr.m_w * s * s, beta)
+    A = np.concatenate([A1, A2]).astype(np.float32)
+    return (A.T @ A).astype(np.float64), np.concatenate([A1, A2]).T @ np.concatenate([b1, b2])
+
+
+def _refine(X0, tf, mesh, mesh_vn, t_bmask, normal_cos, steps, m_sub, t_sub, per_step: int = 2):
+    """Non-rigid refinement: offsets D minimising two-way closest-point distances +
+    alpha |L D|^2 + eps |D|^2, for decreasing alpha (uniform Laplacian, point-to-point)."""
+    V = len(X0)
+    L = _uniform_laplacian(tf, V)
+    LtL = (L.T @ L).tocsr()
+    D = np.zeros_like(X0)
+    thr = 1.0
+    for alpha in steps:
+        for _ in range(per_step):
+            X = X0 + D
+            pr = _pairs(X, tf, mesh, mesh_vn, thr, normal_cos, t_bmask, None, None)
+            thr = float(np.clip(5.0 * pr.median, 0.2, 1.0))
+            n1, n2 = len(pr.t_idx), len(pr.m_idx)
+            S1 = sp.csr_matrix((np.ones(n1), (np.arange(n1), pr.t_idx)), shape=(n1, V))
+            S2 = _bary_matrix(np.arange(n2), pr.m_bary, pr.m_idx, V)
+            W1, W2 = sp.diags(pr.t_w), sp.diags(pr.m_w)
+            # unit scale: data weights sum to ~2; Laplacian weighted per vertex
+            A = (S1.T @ W1 @ S1 + S2.T @ W2 @ S2) + (alpha / V) * LtL + (1e-3 / V) * sp.eye(V)
+            rhs = S1.T @ (W1 @ (pr.t_target - S1 @ X0)) + S2.T @ (W2 @ (pr.m_target - S2 @ X0))
+            D = spla.splu(A.tocsc()).solve(rhs)
+    return X0 + D
+
+
+def mesh_to_template(fit: NeutralFit, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each of vertices (V, 3) (mesh frame): (closest fitted-template triangle (V,),
+    barycentric coordinates (V, 3), distance (V,))."""
+    c = _Surface(fit.vertices, fit.faces).query(np.asarray(vertices, np.float64))
+    return c.triangle, c.bary, c.distance
+
+
+# --------------------------------------------------------------------------- blendshapes
+
+def blendshape_deltas(fit: NeutralFit, rig, vertices: np.ndarray, faces: np.ndarray, method: str = "barycentric",
+                      near: float = 0.3, far: float = 1.5, anchor: float = 0.05,
+                      expression_ids=None) -> np.ndarray:
+    """The ICT expression displacements (53, V, 3) carried onto the input mesh (mesh frame/units).
+
+    ``method``: ``"barycentric"`` copies the (scaled, rotated) template displacements at
+    each vertex's closest fitted-template point; ``"poisson"`` carries each expression's
+    per-triangle deformation Jacobians on the fitted template to the mesh's triangles and
+    Poisson-solves on the mesh; ``"blend"`` (default) is the Poisson solve softly anchored
+    to the barycentric copy (``anchor`` = anchor weight relative to the gradient term).
+    Vertices farther than ``near`` .. ``far`` (cm) from the fitted template fade to no motion.
+    """
+    P, F = _check_mesh(vertices, faces)
+    if len(P) != len(fit.triangle):
+        raise UsageError(f"the fit has {len(fit.triangle)} mesh vertices, got {len(P)}")
+    E = rig.expression if expression_ids is None else rig.expression[np.asarray(expression_ids)]
+    Et = fit.to_mesh_frame(E)  # (K, Vt, 3)
+    wv = _falloff(fit.distance, near, far)
+    bary = fit.transfer(Et) * wv[None, :, None]  # (K, V, 3)
+    if method == "barycentric":
+        return bary
+    if method not in ("poisson", "blend"):
+        raise UsageError(f"unknown method {method!r} (barycentric, poisson, blend)")
+    # template Jacobian differences (J - I) via the gradient operator: G_t @ delta
+    Xt = fit.vertices
+    Gt = gradient_operator(Xt, fit.faces)  # (3Ft, Vt)
+    K = len(Et)
+    dJt = np.stack([(Gt @ Et[k]).reshape(-1, 3, 3) for k in range(K)])  # (K, Ft, 3(axis), 3(coord))
+    # mesh triangles -> template triangles via their centroids
+    cen = P[F].mean(axis=1)
+    cc = _Surface(Xt, fit.faces).query(cen)
+    wf = _falloff(cc.distance, near, far)
+    # rotate the template face gradient into the mesh face's plane (project away the normal part)
+    G = gradient_operator(P, F)
+    nF = face_normals(P, F)
+    dJ = dJt[:, cc.triangle] * wf[None, :, None, None]  # (K, F, 3, 3): rows = spatial axis
+    Pn = np.eye(3)[None] - nF[:, :, None] * nF[:, None, :]
+    dJ = np.einsum("fab,kfbc->kfac", Pn, dJ)
+    areas = face_areas(P, F)
+    Wg = sp.diags(np.repeat(areas, 3))
+    GtW = (G.T @ Wg).tocsr()
+    Lg = (GtW @ G).tocsr()
+    V = len(P)
+    scale = areas.sum() / V  # per-vertex gradient weight scale (~cm^2)
+    mu = np.full(V, anchor * scale)
+    mu += 10.0 * scale * (1.0 - wv)  # far vertices pinned to no motion
+    if method == "poisson":
+        mu = np.maximum(mu * 1e-3, 1e-9 * scale)
+        mu[wv < 1] += 10.0 * scale * (1.0 - wv[wv < 1])
+    A = (Lg + sp.diags(mu)).tocsc()
+    lu = spla.splu(A)
+    rhs = np.stack([GtW @ dJ[k].reshape(-1, 3) + mu[:, None] * bary[k] for k in range(K)], axis=1)  # (V, K, 3)
+    out = lu.solve(rhs.reshape(V, -1)).reshape(V, K, 3)
+    out = np.moveaxis(out, 1, 0)
+    if method == "poisson":  # keep the barycentric mean translation
+        out += (bary.mean(axis=1) - out.mean(axis=1))[:, None, :]
+    return out
+
+
+# --------------------------------------------------------------------------- expressions
+
+@dataclass
+class ExpressionFit:
+    """Result of :func:`fit_expressions`.
+
+    weights (N, 53) in [0, 1]; identity (100,); scale, rotation (3,3), translation (3,)
+    as in :class:`NeutralFit` (shared by all frames); residual (N,): per-frame median
+    closest-point distance (mesh units) between the frame and the rig at its estimate.
+    """
+
+    weights: np.ndarray
+    identity: np.ndarray
+    scale: float
+    rotation: np.ndarray
+    translation: np.ndarray
+    residual: np.ndarray
+
+    def __iter__(self):  # (weights, identity, residual) unpacking
+        return iter((self.weights, self.identity, self.residual))
+
+
+def fit_expressions(frames: np.ndarray, faces: np.ndarray, rig, neutral_fit: NeutralFit | None = None, *,
+                    n_outer: int = 3, n_inner: int = 3, max_id_frames: int = 12, lam_identity: float = 2e-4,
+                    lam_expression: float = 1e-5, max_points: int | None = 4000, normal_cos: float = 0.5,
+                    fit_identity: bool = True, init_lam_expression: float = 1e-2,
+                    lam_sparse: float = 0.0) -> ExpressionFit:
+    """Inverse rig: frames (N, V, 3) of one topology (faces (F, 3)), canonical frame, cm.
+
+    No neutral is needed: identity (100,) and the similarity pose are shared by all frames
+    and estimated jointly with the per-frame expression weights (bounded to [0, 1]) on up
+    to ``max_id_frames`` evenly spaced frames (one bounded least-squares problem with
+    block-arrow normal equations); every frame then gets its own weights with the
+    identity fixed. Correspondences are two-way closest points against the rig evaluated
+    at the current estimate of each frame. ``neutral_fit`` (optional) gives the identity
+    and pose to start from (and, with ``fit_identity=False``, keeps them).
+    Returns an :class:`ExpressionFit` (unpacks as ``weights, identity, residual``).
+    """
+    Fr = np.asarray(frames, np.float64)
+    if Fr.ndim == 2:
+        Fr = Fr[None]
+    faces = np.asarray(faces, np.int64)
+    N = len(Fr)
+    for i in (0, N - 1):
+        _check_mesh(Fr[i], faces, f"frame {i}")
+    tf = rig.faces
+    t_bmask = _boundary_edge_mask(tf)
+    Kid, Kex = rig.identity.shape[0], rig.expression.shape[0]
+    Bid, Bex = rig.identity, rig.expression
+    Ball = np.concatenate([Bid, Bex])
+    if neutral_fit is None:
+        nf = fit_neutral(Fr.mean(axis=0), faces, rig, n_iter=10, refine=False, lam_expression=init_lam_expression,
+                         max_points=max_points, normal_cos=normal_cos)
+    else:
+        nf = neutral_fit
+    s, R, t = nf.scale, nf.rotation, nf.translation
+    wid = nf.identity.copy()
+    W = np.tile(nf.expression, (N, 1))
+    sub = np.unique(np.linspace(0, N - 1, min(N, max_id_frames)).round().astype(int))
+    m_sub = _subsample(Fr.shape[1], max_points, 1)
+    t_sub = _subsample(len(rig.neutral), max_points, 2)
+    vn_cache: dict[int, np.ndarray] = {}
+
+    def frame_pairs(i, thr):
+        X = s * (rig.neutral + np.tensordot(wid, Bid, 1) + np.tensordot(W[i], Bex, 1)) @ R.T + t
+        mesh = _Surface(Fr[i], faces)
+        if i not in vn_cache:
+            vn_cache[i] = vertex_normals(Fr[i], faces)
+        return _pairs(X, tf, mesh, vn_cache[i], thr, normal_cos, t_bmask, m_sub, t_sub), X
+
+    thr = {i: 1.5 for i in range(N)}
+    lo_ex, hi_ex = np.zeros(Kex), np.ones(Kex)
+    # --- joint identity + expressions (+ pose) on the subset
+    if fit_identity:
+        for _ in range(n_outer):
+            ns = len(sub)
+            nv = Kid + ns * Kex
+            H = np.zeros((nv, nv))
+            g = np.zeros(nv)
+            prs = []
+            srcs, dsts, ws = [], [], []
+            for i in sub:
+                pr, X = frame_pairs(i, thr[i])
+                thr[i] = float(np.clip(4 * pr.median, 0.3, 1.5))
+                a, b, w = _pair_points(pr, X)
+                prs.append(pr), srcs.append(a), dsts.append(b), ws.append(w)
+            # shared pose first (from all subset pairs), then the coefficients under it
+            ds, dR, dt = _umeyama(np.concatenate(srcs), np.concatenate(dsts), np.concatenate(ws), scale=True)
+            s, R, t = ds * s, dR @ R, ds * dR @ t + dt
+            for j, pr in enumerate(prs):
+                Hj, gj = _normal_eq(Ball, rig.neutral, pr, s, R, t)
+                sl = slice(Kid + j * Kex, Kid + (j + 1) * Kex)
+                H[:Kid, :Kid] += Hj[:Kid, :Kid]
+                H[:Kid, sl] += Hj[:Kid, Kid:]
+                H[sl, :Kid] += Hj[Kid:, :Kid]
+                H[sl, sl] += Hj[Kid:, Kid:]
+                g[:Kid] += gj[:Kid]
+                g[sl] += gj[Kid:] - lam_sparse
+            H[:Kid, :Kid] += ns * lam_identity * np.eye(Kid)
+            H[Kid:, Kid:] += lam_expression * np.eye(ns * Kex)
+            lo = np.concatenate([np.full(Kid, -np.inf), np.zeros(ns * Kex)])
+            hi = np.concatenate([np.full(Kid, np.inf), np.ones(ns * Kex)])
+            x = _bounded_solve(H, g, lo, hi)
+            wid = x[:Kid]
+            W[sub] = x[Kid:].reshape(ns, Kex)
+    # --- per-frame expressions, identity fixed
+    base = rig.neutral + np.tensordot(wid, Bid, 1)
+    resid = np.zeros(N)
+    order = list(range(N))
+    for it in range(n_inner):
+        for i in order:
+            pr, X = frame_pairs(i, thr[i])
+            thr[i] = float(np.clip(4 * pr.median, 0.3, 1.5))
+            H, g = _normal_eq(Bex, base, pr, s, R, t)
+            H = H + lam_expression * np.eye(Kex)
+            W[i] = _bounded_solve(H, g - lam_sparse, lo_ex, hi_ex)
+            if it == n_inner - 1:
+                pr2, _ = frame_pairs(i, thr[i])
+                resid[i] = pr2.median
+    return ExpressionFit(W, wid, float(s), R, t, resid)
+
+
+# --------------------------------------------------------------------------- retargeting
+
+def retarget_with_rig(src_frames: np.ndarray, src_faces: np.ndarray, tgt_vertices: np.ndarray,
+                      tgt_faces: np.ndarray, rig, *, method: str = "barycentric", return_details: bool = False,
+                      **kw):
+    """Linear-rig retargeting: (N, Vs, 3) source frames -> (N, Vt, 3) target frames.
+
+    Source expression weights from :func:`fit_expressions`; target rig from
+    :func:`fit_neutral` + :func:`blendshape_deltas`; output = target + weights @ deltas.
+    Both meshes in the canonical ICT frame (cm). ``return_details`` also returns
+    (ExpressionFit, NeutralFit, deltas).
+    """
+    ef = fit_expressions(src_frames, src_faces, rig, **kw)
+    tv, tfc = _check_mesh(tgt_vertices, tgt_faces, "target")
+    nf = fit_neutral(tv, tfc, rig)
+    D = blendshape_deltas(nf, rig, tv, tfc, method=method)
+    out = tv[None] + np.tensordot(ef.weights, D, axes=1)
+    return (out, ef, nf, D) if return_details else out

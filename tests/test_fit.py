@@ -1,0 +1,126 @@
+"""Classical ICT rig fitting (nfrtool.fit) on the ICT rig's own output, re-triangulated."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nfrtool import fit as F
+from nfrtool.ict import REGIONS, load_rig, make_template
+
+
+@pytest.fixture(scope="module")
+def rigs(facekit_dir):
+    full = load_rig(facekit_dir, progress=False)
+    low = full.restrict(make_template(full, "low"))
+    high = full.restrict(make_template(full, "high"))
+    return full, low, high
+
+
+def _resample(high, n_faces: int, seed: int = 0):
+    """A new triangulation of the high template (quadric decimation) and its barycentric
+    embedding, so any rig pose can be carried onto it exactly."""
+    pymeshlab = pytest.importorskip("pymeshlab")
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(high.neutral, high.faces))
+    ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(n_faces), preserveboundary=True,
+                                                preservenormal=True)
+    m = ms.current_mesh()
+    v, f = m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64)
+    c = F.closest_points(high.neutral, high.faces, v)
+    return f, high.faces[c.triangle], c.bary
+
+
+def _apply(posed, idx, bary):
+    return np.einsum("nk,...nkd->...nd", bary, posed[..., idx, :])
+
+
+def _identity(seed: int, sigma: float = 0.8) -> np.ndarray:
+    return np.random.default_rng(seed).standard_normal(100) * sigma
+
+
+def test_closest_points_exact():
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    f = np.array([[0, 1, 2]])
+    c = F.closest_points(v, f, np.array([[0.2, 0.2, 1.0], [2.0, -1.0, 0.0]]))
+    assert np.allclose(c.point, [[0.2, 0.2, 0], [1, 0, 0]])
+    assert np.allclose(c.distance, [1.0, np.sqrt(2)])
+    assert c.on_boundary.tolist() == [False, True]
+
+
+def test_fit_neutral_recovers_identity(rigs):
+    full, low, high = rigs
+    wid = _identity(1)
+    f, idx, bary = _resample(high, 9000, 0)
+    P = _apply(high.evaluate(wid), idx, bary)
+    P = P + np.array([0.3, -0.4, 0.2])  # a small offset the similarity has to find
+    nf = F.fit_neutral(P, f, low)
+    gt = low.evaluate(wid) + np.array([0.3, -0.4, 0.2])
+    face = low.vertex_ids < REGIONS["face"][1]
+    err_mm = 10 * np.linalg.norm(nf.model_vertices - gt, axis=1)
+    assert err_mm[face].mean() < 1.5, err_mm[face].mean()
+    assert abs(nf.scale - 1) < 0.02
+    # the refined template lies on the surface and every input vertex finds it
+    assert 10 * np.median(F.closest_points(P, f, nf.vertices).distance) < 0.1
+    assert 10 * np.median(nf.distance) < 0.1
+    assert nf.triangle.shape == (len(P),) and np.allclose(nf.bary.sum(1), 1)
+    # transfer of a per-template quantity (positions) reproduces the input
+    assert 10 * np.median(np.linalg.norm(nf.transfer(nf.vertices) - P, axis=1)) < 0.1
+
+
+def test_blendshape_deltas_on_template_itself(rigs):
+    full, low, high = rigs
+    nf = F.fit_neutral(low.neutral, low.faces, low, n_iter=6)
+    D = F.blendshape_deltas(nf, low, low.neutral, low.faces)
+    assert D.shape == low.expression.shape
+    rel = np.abs(D - low.expression).sum() / np.abs(low.expression).sum()
+    assert rel < 0.1, rel
+    Db = F.blendshape_deltas(nf, low, low.neutral, low.faces, method="blend")
+    relb = np.linalg.norm(Db - low.expression, axis=-1).sum() / np.linalg.norm(low.expression, axis=-1).sum()
+    assert relb < 0.35, relb
+
+
+@pytest.fixture(scope="module")
+def sequence(rigs):
+    """6 frames of an ICT identity with known sparse weights, on a foreign triangulation."""
+    full, low, high = rigs
+    rng = np.random.default_rng(5)
+    W = np.zeros((6, 53))
+    for i in range(6):
+        on = rng.choice(53, 5, replace=False)
+        W[i, on] = rng.uniform(0.2, 1.0, 5)
+    wid = _identity(2)
+    f, idx, bary = _resample(high, 8000, 1)
+    frames = _apply(high.evaluate(np.tile(wid, (6, 1)), W), idx, bary)
+    return frames, f, W, wid
+
+
+def test_fit_expressions_recovers_weights(rigs, sequence):
+    full, low, high = rigs
+    frames, f, W, wid = sequence
+    ef = F.fit_expressions(frames, f, low)
+    weights, identity, residual = ef
+    assert weights.shape == (6, 53) and weights.min() >= 0 and weights.max() <= 1
+    # without a neutral, identity and a constant expression offset trade off against each
+    # other (the weights are not unique); what must hold is that the rig at the estimate
+    # explains every frame, and that the weights beat guessing the mean
+    mae = np.abs(weights - W).mean()
+    assert mae < 0.25, mae
+    assert 10 * residual.max() < 0.4
+    est = low.evaluate(np.tile(identity, (len(W), 1)), weights)
+    gt = low.evaluate(np.tile(wid, (len(W), 1)), W)
+    moved = 10 * np.linalg.norm((gt - gt.mean(1, keepdims=True)) - (est - est.mean(1, keepdims=True)), axis=-1)
+    assert np.median(moved) < 2.0
+
+
+def test_retarget_between_identities(rigs, sequence):
+    full, low, high = rigs
+    frames, f, W, _ = sequence
+    wid_b = _identity(3)
+    f2, idx2, bary2 = _resample(high, 11000, 2)
+    tgt = _apply(high.evaluate(wid_b), idx2, bary2)
+    gt = _apply(high.evaluate(np.tile(wid_b, (len(W), 1)), W), idx2, bary2)
+    out = F.retarget_with_rig(frames, f, tgt, f2, low)
+    assert out.shape == gt.shape
+    err = np.linalg.norm(out - gt, axis=-1).mean()
+    nothing = np.linalg.norm(tgt[None] - gt, axis=-1).mean()
+    assert err < 0.9 * nothing, (err, nothing)
