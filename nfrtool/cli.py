@@ -1,7 +1,7 @@
 """The ``nfrtool`` command line: a thin layer over the library functions.
 
-Errors in the data (:class:`~nfrtool.errors.NfrError`) print one line and exit 1;
-usage errors exit 2; ``--verbose`` shows the traceback.
+Errors in the data (:class:`~nfrtool.errors.NfrError`) print one line
+``error: <file>: <problem>`` and exit 1; usage errors exit 2; ``--verbose`` shows the traceback.
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import click
 import numpy as np
 
 from . import __version__, progress
-from .errors import NfrError, UsageError
+from .errors import NfrError, UsageError, click_error
 
 
 class NfrGroup(click.Group):
@@ -23,16 +23,24 @@ class NfrGroup(click.Group):
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
-        except UsageError as exc:
-            if progress.VERBOSITY >= 2:
-                traceback.print_exc()
-            raise click.UsageError(str(exc)) from None
+        except (click.exceptions.Exit, click.exceptions.Abort):
+            raise
+        except click.BadParameter as exc:  # e.g. a --option file that does not exist: one line too
+            if isinstance(exc, click.MissingParameter):
+                raise
+            raise click_error(UsageError(exc.format_message())) from None
+        except click.ClickException:
+            raise
         except NfrError as exc:
             if progress.VERBOSITY >= 2:
                 traceback.print_exc()
-            raise click.ClickException(str(exc)) from None
+            raise click_error(exc) from None
+        except OSError as exc:  # unreadable/unwritable paths, full disks: name the file, no traceback
+            if progress.VERBOSITY >= 2:
+                traceback.print_exc()
+            raise click_error(exc) from None
         except MemoryError:
-            raise click.ClickException("out of memory (try smaller batches or fewer frames)") from None
+            raise click_error(NfrError("out of memory (try smaller batches or fewer frames)")) from None
 
     def list_commands(self, ctx):  # keep the order of registration, not alphabetical
         return list(self.commands)

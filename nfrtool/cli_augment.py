@@ -19,11 +19,13 @@ def augment_cmd(input_mesh, expressions, out_dir, count, seed):
     """Write COUNT augmented copies of INPUT_MESH (and of same-topology EXPRESSIONS, with the
     same cut and affine) as OUTDIR/<name>_augNNN.obj plus a params JSON."""
     from .augment import augment_many
-    from .io import read_mesh, read_sequence, write_mesh
+    from .aus import _atomic_text
+    from .io import check_surface, read_mesh, read_sequence, write_mesh
 
     try:
         paths = [Path(input_mesh)] + [Path(e) for e in expressions]
         first, frames = read_sequence(paths) if len(paths) > 1 else (read_mesh(paths[0]), None)
+        check_surface(first)
         shapes = frames if frames is not None else first.vertices[None]
         augs = augment_many(shapes, first.faces, count, seed=seed)
         out = Path(out_dir)
@@ -32,7 +34,7 @@ def augment_cmd(input_mesh, expressions, out_dir, count, seed):
             for p, v in zip(paths, a.shapes):
                 write_mesh(out / f"{p.stem}_aug{i:03d}.obj", vertices=v, faces=a.faces)
             meta.append(a.params | {"n_vertices": int(len(a.kept_vertices)), "n_faces": int(len(a.kept_faces))})
-        (out / f"{paths[0].stem}_augment.json").write_text(json.dumps(meta, indent=1))
+        _atomic_text(out / f"{paths[0].stem}_augment.json", json.dumps(meta, indent=1))
     except NfrError as exc:
         click.echo(f"error: {exc}", err=True)
         raise SystemExit(1)

@@ -41,6 +41,11 @@ def ict_cmd(facekit, arkit, out, template, seed, paper_sizes, random_ids, random
             sizes[k] = v
     if not arkit:
         progress.info("no --arkit CSV given: ICT-Real-AU is skipped")
+    from .aus import read_livelink
+    from .cli_retarget import read_table
+
+    for a in arkit:  # a bad recording fails here, before the dataset folder is started
+        read_table(read_livelink, a)
     m = build_dataset(facekit, out, list(arkit), template=template, seed=seed, cache_dir=cache_dir, **sizes)
     progress.info(f"wrote {out}: {m['counts']['total']} samples "
                   + json.dumps(m["counts"]["by_split"]))

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import click
 
-from .errors import NfrError, UsageError
+from .errors import NfrError, UsageError, click_error  # noqa: F401
 
 
 class _ErrorGroup(click.Group):
@@ -12,10 +12,14 @@ class _ErrorGroup(click.Group):
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
-        except UsageError as exc:
-            raise click.UsageError(str(exc)) from None
         except NfrError as exc:
-            raise click.ClickException(str(exc)) from None
+            from . import progress
+
+            if progress.VERBOSITY >= 2:
+                import traceback
+
+                traceback.print_exc()
+            raise click_error(exc) from None
 
 
 facekit_option = click.option(

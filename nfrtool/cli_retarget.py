@@ -7,7 +7,28 @@ import click
 import numpy as np
 
 from . import progress
-from .errors import UsageError
+from .errors import NfrError, UsageError
+
+
+def read_table(reader, path):
+    """Weights (N, 53) and frame labels read by ``reader`` (read_weights / read_livelink), checked.
+
+    Binary or non-finite content is an :class:`NfrError` naming the file (never a traceback),
+    found before anything is written.
+    """
+    import csv
+
+    try:
+        w, names = reader(path)
+    except (UnicodeDecodeError, csv.Error):
+        raise NfrError("not a text CSV/JSON weights file (binary data?)", path) from None
+    w = np.asarray(w, dtype=np.float64)
+    if len(w) == 0:
+        raise NfrError("no frames", path)
+    bad = ~np.all(np.isfinite(w), axis=1)
+    if bad.any():
+        raise NfrError(f"frame {int(np.argmax(bad))} ({names[int(np.argmax(bad))]}): non-finite weight (NaN/inf)", path)
+    return w, names
 
 
 def _common(f):
@@ -91,7 +112,7 @@ def rig_cmd(tgt, assignments, weights, out, skip_existing, method, model, faceki
     if weights and assignments:
         raise UsageError("give --set or --weights, not both")
     if weights:
-        w, names = read_weights(weights)
+        w, names = read_table(read_weights, weights)
         names = [n if n and "/" not in n and ":" not in n else f"frame_{i:05d}" for i, n in enumerate(names)]
     elif assignments:
         w, names = parse_assignments(assignments)[None], ["frame"]
@@ -116,7 +137,7 @@ def animate_cmd(tgt, arkit, out, every, start, end, skip_existing, method, model
     from .aus import read_livelink
     from .retarget import rig_frames
 
-    w, _ = read_livelink(arkit)
+    w, _ = read_table(read_livelink, arkit)
     sel = np.arange(len(w))[start:end:max(1, every)]
     if len(sel) == 0:
         raise UsageError(f"--start/--end/--every select no frames (recording has {len(w)})")

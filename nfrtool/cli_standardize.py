@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from .errors import NfrError, UsageError
-from .io import output_paths, read_mesh, resolve_inputs, write_mesh
+from .io import check_surface, output_paths, read_mesh, resolve_inputs, write_mesh
 from .progress import info, progress_bar
 
 
@@ -46,7 +46,7 @@ def standardize_cmd(inputs, out_dir, units, up, front, cut_mask, no_cut, max_fac
     reports, images, labels, failed = [], [], [], 0
     for p, o in progress_bar(list(zip(paths, outs)), desc="standardize", disable=len(paths) < 2):
         try:
-            mesh = read_mesh(p)
+            mesh = check_surface(read_mesh(p))
             out, rep = standardize_mesh(mesh, tpl, units=units, up=up, front=front,
                                         cut="none" if no_cut else "auto", cut_mask=cut_mask, max_faces=max_faces)
             write_mesh(o, out)
@@ -64,9 +64,10 @@ def standardize_cmd(inputs, out_dir, units, up, front, cut_mask, no_cut, max_fac
             images.append(renderer.render(v, mesh.faces)[0])
             images.append(renderer.render(out.vertices, out.faces)[0])
             labels += [f"{p.stem[:18]} before", "after"]
-    if json_path:
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(reports if len(reports) != 1 else reports[0], indent=1))
+    if json_path and reports:  # nothing standardized: no report file either
+        from .aus import _atomic_text
+
+        _atomic_text(Path(json_path), json.dumps(reports if len(reports) != 1 else reports[0], indent=1))
     if renderer is not None and images:
         from .render import contact_sheet, save_png
 

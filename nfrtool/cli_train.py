@@ -1,21 +1,56 @@
 """``nfrtool train`` / ``nfrtool eval`` / ``nfrtool info``: thin layers over train/evaluate/model."""
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import shutil
+from pathlib import Path
 
 import click
 
 from .cli_ict import _ErrorGroup  # noqa: F401  (same error handling style as the other stages)
-from .errors import NfrError, UsageError
+from .errors import NfrError, UsageError, click_error  # noqa: F401
+
+
+@contextlib.contextmanager
+def _no_leftovers_on_error(folder: str | Path):
+    """On an :class:`NfrError` remove what this run added to ``folder`` (the folder too if it is new).
+
+    Nothing is removed once a checkpoint (``*.pt``) was written: a failure late in a long run
+    keeps what ``--resume`` needs.
+    """
+    folder = Path(folder)
+    top = folder  # the highest folder this run creates (None when ``folder`` exists)
+    while not top.parent.exists():
+        top = top.parent
+    if folder.exists():
+        top = None
+    before = set(os.listdir(folder)) if folder.is_dir() else set()
+    try:
+        yield
+    except NfrError:
+        if folder.is_dir():
+            new = [folder / n for n in set(os.listdir(folder)) - before]
+            if not any(p.suffix == ".pt" or (p.is_dir() and any(p.rglob("*.pt"))) for p in new):
+                for p in new:
+                    shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+                if top is not None:
+                    shutil.rmtree(top, ignore_errors=True)
+        raise
 
 
 def _run(fn):
     try:
         return fn()
-    except UsageError as exc:
-        raise click.UsageError(str(exc)) from None
     except NfrError as exc:
-        raise click.ClickException(str(exc)) from None
+        from . import progress
+
+        if progress.VERBOSITY >= 2:
+            import traceback
+
+            traceback.print_exc()
+        raise click_error(exc) from None
 
 
 @click.command("train")
@@ -39,21 +74,32 @@ def _run(fn):
 @click.option("--seed", type=int, default=None)
 @click.option("--device", default=None, help="cpu, cuda, cuda:1 (default: CUDA if available).")
 @click.option("--threads", type=int, default=None, help="torch CPU threads.")
+@click.option("--augment", type=float, default=None,
+              help="Probability that a batch is augmented (shift, scale, masks, holes); e.g. 0.5.")
+@click.option("--ddp", is_flag=True, default=None,
+              help="Data-parallel: implied under `torchrun --nproc_per_node N -m nfrtool.cli train ...`.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Write the summary here.")
 def train_cmd(preset, facekit, arkit, data, scans, out, config_file, resume, steps, stage2_steps, batch_size,
-              lr, seed, device, threads, json_path):
+              lr, seed, device, threads, augment, ddp, json_path):
     """Train NFR (stage 1 on ICT data, optional stage 2 with scan sequences)."""
     from . import progress
     from .train import TrainConfig, load_config_file, train
 
     def go():
+        from .aus import read_livelink
+        from .cli_retarget import read_table
+
+        for a in arkit:  # a bad recording fails before anything is built
+            read_table(read_livelink, a)
         opts = load_config_file(config_file) if config_file else {}
         p = opts.pop("preset", preset)
         cli = dict(facekit=facekit, arkit=list(arkit) or None, data=list(data) or None, scans=list(scans) or None,
                    out=out, resume=resume or None, steps=steps, stage2_steps=stage2_steps, batch_size=batch_size,
-                   lr=lr, seed=seed, device=device, threads=threads, progress=progress.VERBOSITY > 0)
+                   lr=lr, seed=seed, device=device, threads=threads, augment=augment, ddp=ddp or None,
+                   progress=progress.VERBOSITY > 0)
         opts.update({k: v for k, v in cli.items() if v is not None})
-        s = train(TrainConfig.from_preset(p, **opts))
+        with _no_leftovers_on_error(opts.get("out", out)):
+            s = train(TrainConfig.from_preset(p, **opts))
         progress.info(f"trained {s['steps']} steps in {s['time_s']:.0f} s; loss {s['first_loss']:.4g} -> "
                       f"{s['last_loss']:.4g}; model {s['model']}")
         if json_path:

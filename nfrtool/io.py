@@ -218,6 +218,28 @@ def read_mesh(path: str | Path, check: bool = True) -> Mesh:
     return mesh
 
 
+#: largest share of non-manifold edges (shared by 3+ triangles) a mesh may have and still count as a surface
+MAX_NON_MANIFOLD = 0.05
+
+
+def check_surface(mesh: Mesh, max_non_manifold: float = MAX_NON_MANIFOLD) -> Mesh:
+    """Raise :class:`MeshError` unless ``mesh`` is (mostly) a 2-manifold surface; returns it.
+
+    Commands that need a surface (Laplacian operators, standardization, augmentation) call
+    this; a few non-manifold edges, as scans have, pass. Reading alone (``check``, ``render``) does not.
+    """
+    from .geometry import edges_with_counts
+
+    if mesh.n_faces == 0:
+        raise MeshError("no faces (a point cloud, not a mesh)", mesh.path)
+    _, counts = edges_with_counts(np.asarray(mesh.faces))
+    bad = int(np.sum(counts > 2))
+    if bad > max_non_manifold * len(counts):
+        raise MeshError(f"not a surface: {bad} of {len(counts)} edges are shared by 3 or more triangles "
+                        f"(non-manifold); repair the mesh first", mesh.path)
+    return mesh
+
+
 def read_vertices(path: str | Path) -> np.ndarray:
     """Only the (V, 3) float64 vertex positions of a mesh file (fast path for rigs)."""
     path = Path(path)
@@ -384,6 +406,21 @@ def guess_units(vertices: np.ndarray) -> str:
     if not math.isfinite(extent) or extent <= 0:
         raise NfrError("cannot guess units of a mesh with zero extent")
     return min(UNIT_TO_CM, key=lambda u: abs(math.log(extent * UNIT_TO_CM[u] / 25.0)))
+
+
+#: plausible extent (cm) of a face/head mesh after unit conversion
+FACE_EXTENT_CM = (5.0, 100.0)
+
+
+def check_face_size(vertices_cm: np.ndarray, units: str, path: str | Path | None = None) -> float:
+    """Largest extent (cm) of a mesh converted with ``units``; :class:`MeshError` when no face is that size."""
+    v = np.asarray(vertices_cm, dtype=np.float64)
+    extent = float(np.max(v.max(axis=0) - v.min(axis=0))) if len(v) else 0.0
+    lo, hi = FACE_EXTENT_CM
+    if not (lo <= extent <= hi):
+        raise MeshError(f"{extent:.4g} cm across when read in {units}: wrong units? (a face is 15-35 cm; "
+                        f"use --units mm|cm|m)", path)
+    return extent
 
 
 def units_scale(units: str, vertices: np.ndarray) -> tuple[float, str]:

@@ -25,7 +25,8 @@ import numpy as np
 
 from .aus import AU_NAMES, N_AU
 from .errors import NfrError, UsageError
-from .io import Mesh, UNIT_TO_CM, output_paths, read_mesh, read_sequence, resolve_inputs, units_scale, write_mesh
+from .io import (Mesh, UNIT_TO_CM, check_face_size, check_surface, output_paths, read_mesh, read_sequence,
+                 resolve_inputs, units_scale, write_mesh)
 from .progress import info, progress_bar
 
 PACKAGE_MODEL = Path(__file__).parent / "assets" / "nfr-default.pt"
@@ -83,12 +84,14 @@ class Prepared:
 
 def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: str | Path | None = None) -> Prepared:
     """Move a user mesh into the canonical frame (see module docstring)."""
+    check_surface(mesh)
     if not standardize:
         k, unit = units_scale(units, mesh.vertices)
         M = np.eye(4)
         M[:3, :3] *= k
         M[:3, 3] = -k * mesh.vertices.mean(axis=0)
         v = mesh.vertices @ M[:3, :3].T + M[:3, 3]
+        check_face_size(v, unit, mesh.path)
         return Prepared(mesh, v, mesh.faces, np.arange(mesh.n_vertices), M, {"units": unit, "standardized": False})
     from .standardize import ict_template, standardize_mesh
 

@@ -95,6 +95,9 @@ class TrainConfig:
     device: str | None = None
     threads: int | None = None
     model: dict = field(default_factory=dict)  #: ModelConfig overrides of the preset
+    augment: float = 0.0  #: probability that a stage-1/2 ICT batch is augmented (shift, scale, masks, holes)
+    augment_pool: int = 4  #: distinct augmentations per subject (each prepared once, then reused)
+    ddp: bool = False  #: data-parallel over torchrun processes (also on when WORLD_SIZE > 1)
     lambda_v: float = 10.0
     lambda_g: float = 1.0
     lambda_n: float = 1.0
@@ -194,16 +197,30 @@ class _Data:
                 self._images[key] = img
         return img
 
-    def ict_batch(self, items: list) -> dict:
-        """Frames of one identity -> tensors (all items share the dataset and identity)."""
+    def ict_batch(self, items: list, aug: int | None = None) -> dict:
+        """Frames of one identity -> tensors (all items share the dataset and identity).
+
+        ``aug``: index of the subject's augmentation (see :class:`nfrtool.augment.Augmenter`),
+        applied identically to the neutral and every frame (same faces kept, same affine), so
+        encoders, decoder and targets all see the augmented surface.
+        """
         di = items[0][0]
         ds = self.datasets[di]
         gidx = np.array([g for _, g in items])
         local = np.searchsorted(ds.indices, gidx)  # ds.indices is sorted (np.arange)
         b = ds.batch(local)
         ident = int(ds._shared["samples"]["identity_index"][gidx[0]])
-        src = self.source((di, ident), b["neutral"][0], ds.faces)
-        batch = self._frames(src, b["expression"], [("ict", di, int(g)) for g in gidx])
+        neutral, expression, faces = b["neutral"][0], b["expression"], ds.faces
+        key = (di, ident)
+        if aug is not None:
+            from .augment import Augmenter
+
+            a = Augmenter(self.cfg.seed + 7919 * (di + 1) + ident)(
+                np.concatenate([neutral[None], expression]), faces, index=int(aug))
+            neutral, expression, faces = a.shapes[0], a.shapes[1:], a.faces
+            key = (di, ident, "aug", int(aug))
+        src = self.source(key, neutral, faces)
+        batch = self._frames(src, expression, [("ict",) + key + (int(g),) for g in gidx])
         z = np.zeros((len(items), Z_E), np.float32)
         z[:, :N_AU] = b["aus"]
         batch["z_gt"] = torch.as_tensor(z, device=self.device)
@@ -340,13 +357,21 @@ def train(config: TrainConfig | dict) -> dict:
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     device = torch.device(cfg.device) if cfg.device else default_device()
-    _build_data_if_needed(cfg, out)
+    rank, world, device = _init_distributed(cfg, device)
+    main_proc = rank == 0
+    dist_on = world > 1 or cfg.ddp
+    if rank == 0:
+        _build_data_if_needed(cfg, out)
+    if world > 1:
+        torch.distributed.barrier()
+        if rank != 0:
+            _build_data_if_needed(cfg, out)
     if cfg.preset not in PRESETS:
         raise UsageError(f"unknown preset {cfg.preset!r}")
     model_cfg = ModelConfig.from_dict({**PRESETS[cfg.preset].as_dict(), **cfg.model})
 
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
+    torch.manual_seed(cfg.seed)  # identical initial weights on every rank
+    rng = np.random.default_rng(cfg.seed if rank == 0 else (cfg.seed, rank))
     data = _Data(cfg, model_cfg, device, rng)
     n_train = sum(len(g) for g in data.train_groups.values())
     steps_per_epoch = max(1, math.ceil(n_train / cfg.batch_size))
@@ -370,23 +395,32 @@ def train(config: TrainConfig | dict) -> dict:
             optimizer.load_state_dict(doc["optimizer"])
         start = int(doc["step"])
         st = doc["meta"].get("rng")
-        if st:
+        if st and rank == 0:
             rng.bit_generator.state = st
+        elif rank:
+            rng = np.random.default_rng((cfg.seed, rank, start))
         if "torch_rng" in doc.get("extra", {}):
             torch.set_rng_state(doc["extra"]["torch_rng"])
         info(f"resuming from step {start}")
     elif start == 0:
-        mean, std = data.jacobian_stats(rng)
+        mean, std = data.jacobian_stats(np.random.default_rng(cfg.seed))  # same on every rank
         model.set_jacobian_stats(mean, std)
 
-    (out / "config.json").write_text(json.dumps({"train": asdict(cfg), "model": model_cfg.as_dict()}, indent=2))
     log_path = out / "log.csv"
     new_log = not (cfg.resume and log_path.is_file() and start > 0)
     cols = ["step", "stage", "lr", "loss", "L_v", "L_g", "L_n", "L_enc", "val_mm", "elapsed_s"]
-    log_f = open(log_path, "w" if new_log else "a", newline="")
+    if main_proc:
+        (out / "config.json").write_text(json.dumps({"train": asdict(cfg), "model": model_cfg.as_dict(),
+                                                     "world_size": world}, indent=2))
+        log_f = open(log_path, "w" if new_log else "a", newline="")
+    else:
+        import io as _io
+
+        log_f = _io.StringIO()
     writer = csv.writer(log_f)
     if new_log:
         writer.writerow(cols)
+    tb = _tensorboard(out) if main_proc else None
 
     val_rng = np.random.default_rng(cfg.seed + 1)
     val_items = data.val_items
@@ -403,7 +437,8 @@ def train(config: TrainConfig | dict) -> dict:
     t0 = time.perf_counter()
     samples = 0
     model.train()
-    bar = progress_bar(range(start, total), desc="train", total=total - start, disable=not cfg.progress)
+    bar = progress_bar(range(start, total), desc="train", total=total - start,
+                       disable=not (cfg.progress and main_proc))
     last_val = float("nan")
     try:
         for step in bar:
@@ -418,10 +453,15 @@ def train(config: TrainConfig | dict) -> dict:
                 batch = data.scan_batch(si, np.sort(rng.choice(nf, size=min(cfg.batch_size, nf), replace=False)))
             else:
                 groups = data.real_groups if (stage == 2 and data.real_groups) else data.train_groups
-                batch = data.ict_batch(_sample(groups, cfg.batch_size, rng))
+                aug = None
+                if cfg.augment > 0 and rng.random() < cfg.augment:
+                    aug = int(rng.integers(max(1, cfg.augment_pool)))
+                batch = data.ict_batch(_sample(groups, cfg.batch_size, rng), aug=aug)
             res = _step_losses(model, batch, cfg, use_gt_code=step < warmup, scan=scan)
             optimizer.zero_grad(set_to_none=True)
             res["loss"].backward()
+            if dist_on:
+                _allreduce_grads(model, world)
             optimizer.step()
             loss = float(res["loss"].detach())
             if not math.isfinite(loss):
@@ -430,7 +470,7 @@ def train(config: TrainConfig | dict) -> dict:
             samples += batch["v_gt"].shape[0]
             val_mm = ""
             done = step + 1
-            if done % val_every == 0 or done == total:
+            if main_proc and (done % val_every == 0 or done == total):
                 last_val = _validate(model, data, val_items)
                 val_hist.append((done, last_val))
                 val_mm = f"{last_val:.4f}"
@@ -439,14 +479,27 @@ def train(config: TrainConfig | dict) -> dict:
                                 + [f"{float(res[k].detach()):.6g}" for k in ("L_v", "L_g", "L_n", "L_enc")]
                                 + [val_mm, f"{time.perf_counter() - t0:.2f}"])
                 log_f.flush()
+                if tb is not None:
+                    for k in ("loss", "L_v", "L_g", "L_n", "L_enc"):
+                        tb.add_scalar(f"train/{k}", float(res[k].detach()), done)
+                    if val_mm:
+                        tb.add_scalar("val/mean_mm", last_val, done)
             if hasattr(bar, "set_postfix"):
                 bar.set_postfix(loss=f"{loss:.4f}", val_mm=f"{last_val:.3f}", stage=stage)
-            if done % cfg.ckpt_every == 0 or done == total:
+            if main_proc and (done % cfg.ckpt_every == 0 or done == total):
                 save_checkpoint(ckpt_path, model, optimizer, done, meta(done),
                                 extra_tensors={"torch_rng": torch.get_rng_state()})
     finally:
         log_f.close()
+        if tb is not None:
+            tb.close()
     elapsed = time.perf_counter() - t0
+    if dist_on:
+        samples *= world
+        torch.distributed.barrier()
+        if not main_proc:
+            torch.distributed.destroy_process_group()
+            return {"rank": rank, "world_size": world, "steps": total}
     final = save_checkpoint(out / "model.pt", model, None, total, meta(total))
     k = max(1, len(losses) // 5)
     summary = {"steps": total, "start_step": start, "stage1_steps": steps, "warmup_steps": warmup,
@@ -456,9 +509,67 @@ def train(config: TrainConfig | dict) -> dict:
                "first_loss": float(np.mean(losses[:3])) if losses else None,
                "last_loss": float(np.mean(losses[-k:])) if losses else None,
                "val_mm": val_hist, "model": str(final), "checkpoint": str(ckpt_path), "log": str(log_path),
-               "n_train": n_train, "device": str(device)}
+               "n_train": n_train, "device": str(device), "world_size": world}
     if losses:
         summary["loss_ratio"] = summary["first_loss"] / max(summary["last_loss"], 1e-30)
     with atomic_path(out / "summary.json") as tmp:
         tmp.write_text(json.dumps(summary, indent=2))
+    if dist_on:
+        torch.distributed.destroy_process_group()
     return summary
+
+
+def _init_distributed(cfg: TrainConfig, device: torch.device) -> tuple[int, int, torch.device]:
+    """(rank, world size, device) — torch.distributed under ``torchrun`` (or ``cfg.ddp``).
+
+    Backend NCCL on CUDA, gloo on CPU; each rank takes GPU ``LOCAL_RANK``. Every rank starts
+    from the same weights (same seed) and draws its own batches; gradients are all-reduced
+    (averaged) every step, so the ranks stay in lock-step. Rank 0 alone validates, logs and
+    writes checkpoints.
+    """
+    import os
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if not (cfg.ddp or world > 1):
+        return 0, 1, device
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        os.environ.setdefault("MASTER_ADDR", "127.0.0.1")
+        os.environ.setdefault("MASTER_PORT", "29517")
+        os.environ.setdefault("RANK", "0")
+        os.environ.setdefault("WORLD_SIZE", "1")
+        backend = "nccl" if device.type == "cuda" else "gloo"
+        dist.init_process_group(backend=backend)
+    rank, world = dist.get_rank(), dist.get_world_size()
+    if device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)) % torch.cuda.device_count())
+        torch.cuda.set_device(device)
+    return rank, world, device
+
+
+def _allreduce_grads(model: torch.nn.Module, world: int) -> None:
+    """Average gradients over the ranks (one flat all-reduce)."""
+    import torch.distributed as dist
+
+    for p in model.parameters():  # the same flat layout on every rank
+        if p.grad is None and p.requires_grad:
+            p.grad = torch.zeros_like(p)
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    dist.all_reduce(flat)
+    flat /= world
+    i = 0
+    for g in grads:
+        n = g.numel()
+        g.copy_(flat[i:i + n].view_as(g))
+        i += n
+
+
+def _tensorboard(out: Path):
+    """A SummaryWriter under out/tb when TensorBoard is installed, else None."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except Exception:  # tensorboard not installed
+        return None
+    return SummaryWriter(str(out / "tb"))

@@ -78,3 +78,43 @@ def test_stage2_with_generated_scans(tmp_path, tiny_data):
     rows = list(csv.DictReader(open(tmp_path / "run" / "log.csv")))
     assert [r["stage"] for r in rows] == ["1", "1", "2", "2", "2", "2"]
     assert all(np.isfinite(float(r["loss"])) for r in rows)
+
+
+def test_augmented_batches_and_gloo_world_size_1(tmp_path, tiny_data, monkeypatch):
+    """The torch.distributed path (gloo, world size 1, as under `torchrun --nproc_per_node 1`)
+    with augmentation on every batch: trains, all-reduces, writes a loadable model."""
+    import torch.distributed as dist
+
+    for k, v in dict(MASTER_ADDR="127.0.0.1", MASTER_PORT="29533", RANK="0", LOCAL_RANK="0",
+                     WORLD_SIZE="1").items():
+        monkeypatch.setenv(k, v)
+    out = tmp_path / "run"
+    s = train(TrainConfig.from_preset("tiny", out=str(out), data=[str(tiny_data)], steps=8, warmup_steps=4,
+                                      threads=1, progress=False, ckpt_every=4, val_every=8, augment=1.0,
+                                      augment_pool=2, ddp=True))
+    assert not dist.is_initialized()  # cleaned up
+    assert s["world_size"] == 1 and s["steps"] == 8
+    assert np.isfinite(s["last_loss"])
+    meta = load_model(out / "model.pt").meta
+    assert meta["train"]["augment"] == 1.0 and meta["train"]["ddp"] is True
+
+
+def test_augmented_batch_is_consistent(tiny_data):
+    """An augmented batch: the neutral and every frame share the augmented faces, and the
+    ground-truth Jacobians are those between them."""
+    from nfrtool.model import ModelConfig, PRESETS
+    from nfrtool.train import _Data
+
+    cfg = TrainConfig.from_preset("tiny", data=[str(tiny_data)], augment=1.0)
+    mc = ModelConfig.from_dict({**PRESETS["tiny"].as_dict(), "use_image": False})
+    data = _Data(cfg, mc, torch.device("cpu"), np.random.default_rng(0))
+    items = next(iter(data.train_groups.values()))[:3]
+    plain = data.ict_batch(items)
+    aug = data.ict_batch(items, aug=1)
+    again = data.ict_batch(items, aug=1)
+    F0 = len(plain["src"].mesh["faces"])
+    Fa = len(aug["src"].mesh["faces"])
+    assert Fa <= F0 and aug["J_gt"].shape[:2] == (3, Fa)
+    assert aug["src"] is again["src"]  # prepared once, reused
+    assert torch.equal(aug["v_gt"], again["v_gt"])
+    assert aug["v_gt"].shape[1] == len(aug["src"].mesh["vertices"])

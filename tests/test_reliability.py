@@ -1,0 +1,460 @@
+"""Reliability: every user command on a corpus of bad inputs, and resuming killed sequence jobs.
+
+For each (command, bad input) pair the command must exit non-zero with ONE line
+``error: <file>: <problem>`` (no traceback) and leave nothing behind: no output file or
+folder, no temp file, nothing new in a pre-existing output folder.
+
+NFR commands run with ``--no-standardize`` and a tiny untrained checkpoint (plumbing only).
+Commands that need the ICT FaceKit use the ``facekit_dir`` fixture (skipped locally when the
+shared data is absent, failing under CI=true).
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from nfrtool.aus import write_livelink, write_weights
+from nfrtool.cli import cli
+from nfrtool.io import read_mesh, resolve_inputs, write_mesh
+from nfrtool.model import NFR, preset, save_checkpoint
+from nfrtool.procedural import IDENTITIES, delaunay_face, expression_offsets, grid_face, keyframed_performance
+
+# --------------------------------------------------------------------------- the corpus
+
+
+def _obj_text(v, f) -> str:
+    return "".join("v %.6f %.6f %.6f\n" % tuple(p) for p in v) + "".join("f %d %d %d\n" % tuple(t + 1) for t in f)
+
+
+def _mess(v, f) -> str:
+    """Non-manifold mess: every triangle grows a fin on an edge, half of them are doubled."""
+    apex = v[f].mean(axis=1) + [0.0, 0.0, 0.3]
+    fins = np.column_stack([f[:, 0], f[:, 1], len(v) + np.arange(len(f))])
+    return _obj_text(np.concatenate([v, apex]), np.concatenate([f, fins, f[: len(f) // 2][:, [1, 2, 0]]]))
+
+
+#: bad mesh name -> a word of the expected problem
+MESH_PROBLEMS = {
+    "missing.obj": "no such file",
+    "empty.obj": "empty file",
+    "index_out_of_range.obj": "out of range",
+    "cut_midline.obj": "truncated",
+    "nan.obj": "NaN",
+    "degenerate.obj": "zero area",
+    "nonmanifold.obj": "non-manifold",
+    "garbage.obj": "binary",
+}
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("corpus")
+    sv, sf = grid_face(IDENTITIES["ada"], n=20)
+    tv, tf = delaunay_face(IDENTITIES["bo"], n_points=500)
+    write_mesh(d / "src.obj", vertices=sv, faces=sf)
+    write_mesh(d / "tgt.obj", vertices=tv, faces=tf)
+    w = keyframed_performance(3)
+    for i in range(3):
+        pose = sv + expression_offsets(sv, w[i])
+        write_mesh(d / "seq" / f"f{i}.obj", vertices=pose, faces=sf)
+        write_mesh(d / "mismatch" / f"f{i}.obj", vertices=pose, faces=sf if i < 2 else sf[:-3])
+    good = _obj_text(sv, sf)
+    lines = good.splitlines(keepends=True)
+    nv = len(sv)
+    half = "".join(lines[: nv // 2])
+    files = {
+        "empty.obj": b"",
+        "index_out_of_range.obj": (good + f"f 1 2 {nv + 5}\n").encode(),
+        "cut_midline.obj": (half + "v 0.1 0.").encode(),  # killed writer: stops mid-line
+        "nan.obj": "".join(lines[:3] + ["v nan 0 0\n"] + lines[4:]).encode(),
+        "degenerate.obj": b"v 0 0 0\nv 1 0 0\nv 2 0 0\nv 3 0 0\nf 1 2 3\nf 2 3 4\nf 1 3 4\n",  # collinear
+        "nonmanifold.obj": _mess(sv, sf).encode(),
+        "garbage.obj": bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8)),
+        # a face 20 m across (file in mm, read as cm / m) and one 0.2 mm across
+        "huge.obj": _obj_text(tv * 100.0, tf).encode(),
+        "tiny.obj": _obj_text(tv * 0.001, tf).encode(),
+    }
+    for name, data in files.items():
+        (d / name).write_bytes(data)
+    # non-mesh inputs
+    (d / "garbage.csv").write_bytes(files["garbage.obj"])
+    (d / "empty.csv").write_bytes(b"")
+    write_weights(d / "nan_weights.csv", np.zeros((3, 53)), frames=["a", "b", "c"])
+    rows = (d / "nan_weights.csv").read_text().splitlines()
+    rows[2] = ",".join(rows[2].split(",")[:1] + ["nan"] + rows[2].split(",")[2:])
+    (d / "nan_weights.csv").write_text("\n".join(rows) + "\n")
+    write_livelink(d / "live.csv", np.zeros((3, 53)))
+    rows = (d / "live.csv").read_text().splitlines()
+    (d / "live_cut.csv").write_text("\n".join(rows[:2]) + "\n" + rows[2][:30])
+    torch.manual_seed(0)
+    save_checkpoint(d / "tiny.pt", NFR(preset("tiny", use_image=False)), meta={"note": "untrained"})
+    blob = (d / "tiny.pt").read_bytes()
+    (d / "truncated.pt").write_bytes(blob[: len(blob) // 2])
+    (d / "garbage.pt").write_bytes(files["garbage.obj"])
+    (d / "empty.pt").write_bytes(b"")
+    (d / "emptydir").mkdir()
+    (d / "broken_dataset").mkdir()
+    (d / "broken_dataset" / "manifest.json").write_text('{"format": 1, "samp')
+    (d / "fake_facekit" / "FaceXModel").mkdir(parents=True)
+    (d / "fake_facekit" / "FaceXModel" / "generic_neutral_mesh.obj").write_bytes(b"")
+    (d / "broken.toml").write_text("[model\nwidth = ")
+    (d / "bad_scans").mkdir()
+    shutil.copy(d / "garbage.obj", d / "bad_scans" / "neutral.obj")
+    shutil.copy(d / "garbage.obj", d / "bad_scans" / "f0.obj")
+    return d
+
+
+# --------------------------------------------------------------------------- the checks
+
+
+def _snapshot(root: Path) -> dict[str, int | None]:
+    """Every path under ``root`` (hidden ones too): files with their mtime, folders with None."""
+    return {str(p.relative_to(root)): None if p.is_dir() else p.stat().st_mtime_ns for p in root.rglob("*")}
+
+
+def expect_clean_failure(args: list[str], work: Path, names: str | list[str], problem: str | None = None,
+                         code: int | None = None):
+    """Run ``nfrtool -q ARGS``: non-zero exit, one ``error:`` line naming ``names`` [and ``problem``], no traces."""
+    before = _snapshot(work)
+    r = CliRunner().invoke(cli, ["-q", *args])
+    assert r.exit_code != 0, (args, r.output)
+    assert code is None or r.exit_code == code, (args, r.exit_code, r.output)
+    assert isinstance(r.exception, SystemExit), (args, repr(r.exception), r.output)
+    assert "Traceback" not in r.output
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert len(lines) == 1, (args, r.output)
+    assert lines[0].startswith("error: "), lines[0]
+    for n in [names] if isinstance(names, str) else names:
+        assert n in lines[0], (n, lines[0])
+    if problem:
+        assert problem.lower() in lines[0].lower(), (problem, lines[0])
+    after = _snapshot(work)
+    assert after == before, f"left behind: {sorted(set(after) - set(before))}"
+    return lines[0]
+
+
+@pytest.fixture(params=["fresh", "existing"])
+def work(tmp_path, request) -> Path:
+    """Output area: ``out`` does not exist (fresh) or exists with a file in it (existing)."""
+    w = tmp_path / "work"
+    w.mkdir()
+    if request.param == "existing":
+        (w / "out").mkdir()
+        (w / "out" / "keep.txt").write_text("mine")
+    return w
+
+
+def _nfr(corpus: Path) -> list[str]:
+    return ["--model", str(corpus / "tiny.pt"), "--no-standardize"]
+
+
+# --------------------------------------------------------------------------- bad meshes, every command
+
+MESH_COMMANDS = {
+    # command name -> args given (bad mesh, corpus, out)
+    "transfer-posed": lambda b, c, o: ["transfer", str(c / "src.obj"), b, str(c / "src.obj"), "-o", o],
+    "transfer-neutral": lambda b, c, o: ["transfer", b, str(c / "seq"), str(c / "src.obj"), "-o", o],
+    "transfer-target": lambda b, c, o: ["transfer", str(c / "src.obj"), str(c / "seq"), b, "-o", o],
+    "render": lambda b, c, o: ["render", b, "-o", o + ".png"],
+    "render-compare": lambda b, c, o: ["render", str(c / "src.obj"), "--compare", b, "-o", o + ".png"],
+    "check": lambda b, c, o: ["check", b, "--json", o + ".json"],
+    "retarget-source": lambda b, c, o: ["retarget", b, str(c / "tgt.obj"), "-o", o, *_nfr(c)],
+    "retarget-target": lambda b, c, o: ["retarget", str(c / "seq"), b, "-o", o, "--codes", o + ".csv", *_nfr(c)],
+    "encode": lambda b, c, o: ["encode", b, "-o", o + ".csv", *_nfr(c)],
+    "rig": lambda b, c, o: ["rig", b, "--set", "jawOpen=1", "-o", o + ".obj", *_nfr(c)],
+    "rig-weights": lambda b, c, o: ["rig", b, "--weights", str(c / "weights.csv"), "-o", o, *_nfr(c)],
+    "animate": lambda b, c, o: ["animate", b, "--arkit", str(c / "live.csv"), "-o", o, *_nfr(c)],
+    "blendshapes": lambda b, c, o: ["blendshapes", b, "-o", o, *_nfr(c)],
+    "augment": lambda b, c, o: ["augment", b, "-o", o, "-n", "2"],
+    "augment-expression": lambda b, c, o: ["augment", str(c / "src.obj"), b, "-o", o, "-n", "2"],
+}
+
+#: (command, bad mesh) pairs that fail for another reason than the mesh's own problem
+OTHER_PROBLEM = {
+    # a non-manifold mess is still a valid mesh to draw or to check; transfer sees its topology first
+    ("transfer-posed", "nonmanifold.obj"): "topology",
+    ("transfer-neutral", "nonmanifold.obj"): "topology",
+    ("transfer-target", "nonmanifold.obj"): "topology",
+    ("render-compare", "nonmanifold.obj"): "topology",
+    ("augment-expression", "nonmanifold.obj"): "topology",
+}
+#: pairs where the bad mesh is accepted on purpose (see test_nonmanifold_is_fine_where_no_surface_is_needed)
+ACCEPTED = {("render", "nonmanifold.obj"), ("check", "nonmanifold.obj")}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _weights_file(corpus):
+    write_weights(corpus / "weights.csv", np.zeros((2, 53)), frames=["a", "b"])
+
+
+@pytest.mark.parametrize("bad", list(MESH_PROBLEMS))
+@pytest.mark.parametrize("command", list(MESH_COMMANDS))
+def test_bad_mesh(command, bad, corpus, work):
+    if (command, bad) in ACCEPTED:
+        pytest.skip("accepted on purpose")
+    args = MESH_COMMANDS[command](str(corpus / bad), corpus, str(work / "out" / "result"))
+    problem = OTHER_PROBLEM.get((command, bad), MESH_PROBLEMS[bad])
+    expect_clean_failure(args, work, bad, problem)
+
+
+def test_nonmanifold_is_fine_where_no_surface_is_needed(corpus, tmp_path):
+    """``check`` reports a non-manifold mess and ``render`` draws it; neither needs a 2-manifold."""
+    r = CliRunner().invoke(cli, ["-q", "check", str(corpus / "nonmanifold.obj")])
+    assert r.exit_code == 0 and "non manifold edges" in r.output
+    r = CliRunner().invoke(cli, ["-q", "render", str(corpus / "nonmanifold.obj"), "-o", str(tmp_path / "m.png")])
+    assert r.exit_code == 0 and (tmp_path / "m.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("command", ["standardize", "standardize-json"])
+@pytest.mark.parametrize("bad", list(MESH_PROBLEMS))
+def test_bad_mesh_standardize(command, bad, corpus, work, facekit_dir):
+    args = ["standardize", str(corpus / bad), "-o", str(work / "out"), "--facekit", str(facekit_dir)]
+    if command == "standardize-json":
+        args += ["--json", str(work / "out" / "r.json")]
+    expect_clean_failure(args, work, bad, MESH_PROBLEMS[bad])
+
+
+# --------------------------------------------------------------------------- sequences with mismatched topology
+
+SEQUENCE_COMMANDS = {
+    "transfer": lambda s, c, o: ["transfer", str(c / "src.obj"), s, str(c / "src.obj"), "-o", o],
+    "render-gif": lambda s, c, o: ["render", s, "-o", o + ".gif"],
+    "retarget": lambda s, c, o: ["retarget", s, str(c / "tgt.obj"), "-o", o, "--codes", o + ".csv", *_nfr(c)],
+    "augment": lambda s, c, o: ["augment", str(Path(s) / "f0.obj"), str(Path(s) / "f1.obj"), str(Path(s) / "f2.obj"),
+                                "-o", o],
+}
+
+
+@pytest.mark.parametrize("command", list(SEQUENCE_COMMANDS))
+def test_sequence_with_mismatched_topology(command, corpus, work):
+    args = SEQUENCE_COMMANDS[command](str(corpus / "mismatch"), corpus, str(work / "out" / "result"))
+    expect_clean_failure(args, work, "f2.obj", "topology")
+
+
+def test_sequence_with_one_bad_frame_writes_nothing(corpus, work):
+    seq = work.parent / "seq"
+    shutil.copytree(corpus / "seq", seq)
+    shutil.copy(corpus / "nan.obj", seq / "f1.obj")
+    expect_clean_failure(["retarget", str(seq), str(corpus / "tgt.obj"), "-o", str(work / "out"), *_nfr(corpus)],
+                         work, "f1.obj", "NaN")
+
+
+# --------------------------------------------------------------------------- wrong units
+
+
+@pytest.mark.parametrize("mesh,units", [("tgt.obj", "m"), ("tgt.obj", "mm"), ("huge.obj", "auto"),
+                                        ("huge.obj", "cm"), ("tiny.obj", "auto")])
+@pytest.mark.parametrize("command", ["retarget", "encode", "rig", "blendshapes"])
+def test_wrong_units(command, mesh, units, corpus, work):
+    c, o = corpus, str(work / "out")
+    m = str(c / mesh)
+    args = {"retarget": ["retarget", m, str(c / "tgt.obj"), "-o", o],
+            "encode": ["encode", m, "-o", o + ".csv"],
+            "rig": ["rig", m, "--set", "jawOpen=1", "-o", o + ".obj"],
+            "blendshapes": ["blendshapes", m, "-o", o]}[command]
+    expect_clean_failure([*args, *_nfr(c), "--units", units], work, mesh, "wrong units")
+
+
+# --------------------------------------------------------------------------- weights, recordings, models, folders
+
+def _cases(c: Path, o: str, tgt: str) -> dict[str, tuple[list[str], str, str]]:
+    """name -> (args, file the error must name, problem word)."""
+    nfr = _nfr(c)
+    model = lambda p: ["--model", str(c / p), "--no-standardize"]  # noqa: E731
+    return {
+        "rig-weights-garbage": (["rig", tgt, "--weights", str(c / "garbage.csv"), "-o", o, *nfr], "garbage.csv", "binary"),
+        "rig-weights-empty": (["rig", tgt, "--weights", str(c / "empty.csv"), "-o", o, *nfr], "empty.csv", "empty"),
+        "rig-weights-nan": (["rig", tgt, "--weights", str(c / "nan_weights.csv"), "-o", o, *nfr], "nan_weights.csv",
+                            "non-finite"),
+        "rig-weights-missing": (["rig", tgt, "--weights", str(c / "none.csv"), "-o", o, *nfr], "none.csv", "not exist"),
+        "animate-garbage": (["animate", tgt, "--arkit", str(c / "garbage.csv"), "-o", o, *nfr], "garbage.csv", "binary"),
+        "animate-empty": (["animate", tgt, "--arkit", str(c / "empty.csv"), "-o", o, *nfr], "empty.csv", "no frames"),
+        "animate-cut": (["animate", tgt, "--arkit", str(c / "live_cut.csv"), "-o", o, *nfr], "live_cut.csv", "line 3"),
+        "animate-missing": (["animate", tgt, "--arkit", str(c / "none.csv"), "-o", o, *nfr], "none.csv", "not exist"),
+        "animate-not-livelink": (["animate", tgt, "--arkit", str(c / "src.obj"), "-o", o, *nfr], "src.obj",
+                                 "Live Link"),
+        "retarget-model-garbage": (["retarget", str(c / "seq"), tgt, "-o", o, *model("garbage.pt")], "garbage.pt",
+                                   "checkpoint"),
+        "retarget-model-truncated": (["retarget", str(c / "seq"), tgt, "-o", o, *model("truncated.pt")],
+                                     "truncated.pt", "checkpoint"),
+        "encode-model-empty": (["encode", str(c / "seq"), "-o", o + ".csv", *model("empty.pt")], "empty.pt",
+                               "checkpoint"),
+        "rig-model-missing": (["rig", tgt, "--set", "jawOpen=1", "-o", o + ".obj", *model("none.pt")], "none.pt",
+                              "not exist"),
+        "blendshapes-model-truncated": (["blendshapes", tgt, "-o", o, *model("truncated.pt")], "truncated.pt",
+                                        "checkpoint"),
+        "animate-model-garbage": (["animate", tgt, "--arkit", str(c / "live.csv"), "-o", o, *model("garbage.pt")],
+                                  "garbage.pt", "checkpoint"),
+        "info-garbage": (["info", str(c / "garbage.pt"), "--json", o + ".json"], "garbage.pt", "checkpoint"),
+        "info-empty": (["info", str(c / "empty.pt")], "empty.pt", "checkpoint"),
+        "info-truncated": (["info", str(c / "truncated.pt"), "--json", o + ".json"], "truncated.pt", "checkpoint"),
+        "info-mesh": (["info", str(c / "src.obj")], "src.obj", "checkpoint"),
+        "eval-model-garbage": (["eval", "--model", str(c / "garbage.pt"), "--data", str(c / "emptydir"),
+                                "--json", o + ".json"], "garbage.pt", "checkpoint"),
+        "eval-data-empty": (["eval", "--model", str(c / "tiny.pt"), "--data", str(c / "emptydir"), "--json",
+                             o + ".json"], "emptydir", "dataset"),
+        "eval-data-broken": (["eval", "--model", str(c / "tiny.pt"), "--data", str(c / "broken_dataset"),
+                              "--json", o + ".json"], "broken_dataset", "dataset"),
+        "data-export-empty": (["data", "export", str(c / "emptydir"), "0", "-o", o + ".obj"], "emptydir", "dataset"),
+        "data-export-broken": (["data", "export", str(c / "broken_dataset"), "0", "-o", o + ".obj"], "broken_dataset",
+                               "dataset"),
+        "data-ict-empty-facekit": (["data", "ict", "--facekit", str(c / "emptydir"), "--out", o], "emptydir",
+                                   "ICT-FaceKit"),
+        "data-ict-fake-facekit": (["data", "ict", "--facekit", str(c / "fake_facekit"), "--out", o], "fake_facekit",
+                                  "ICT-FaceKit"),
+        "ict-export-empty-facekit": (["ict", "export", "--facekit", str(c / "emptydir"), "-o", o + ".obj"], "emptydir",
+                                     "ICT-FaceKit"),
+        "ict-export-fake-facekit": (["ict", "export", "--facekit", str(c / "fake_facekit"), "-o", o + ".obj"],
+                                    "fake_facekit", "ICT-FaceKit"),
+        "ict-export-missing-facekit": (["ict", "export", "--facekit", str(c / "nodir"), "-o", o + ".obj"], "nodir",
+                                       "not exist"),
+        "train-data-empty": (["train", "--data", str(c / "emptydir"), "--out", o, "--steps", "1"], "emptydir",
+                             "dataset"),
+        "train-data-broken": (["train", "--data", str(c / "broken_dataset"), "--out", o, "--steps", "1"],
+                              "broken_dataset", "dataset"),
+        "train-config-broken": (["train", "--config", str(c / "broken.toml"), "--data", str(c / "broken_dataset"),
+                                 "--out", o, "--steps", "1"], "broken.toml", "config"),
+        "train-facekit-fake": (["train", "--facekit", str(c / "fake_facekit"), "--out", o, "--steps", "1"],
+                               "fake_facekit", "ICT-FaceKit"),
+        "train-arkit-garbage": (["train", "--facekit", str(c / "fake_facekit"), "--arkit", str(c / "garbage.csv"),
+                                 "--out", o, "--steps", "1"], "garbage.csv", "binary"),
+        "transfer-correspondence-garbage": (["transfer", str(c / "src.obj"), str(c / "seq"), tgt, "-o", o,
+                                             "--correspondence", str(c / "garbage.csv")], "garbage.csv",
+                                            "correspondence"),
+    }
+
+
+CASE_NAMES = list(_cases(Path("c"), "o", "t"))
+
+
+@pytest.mark.parametrize("case", CASE_NAMES)
+def test_bad_input_files(case, corpus, work):
+    args, name, problem = _cases(corpus, str(work / "out" / "result"), str(corpus / "tgt.obj"))[case]
+    expect_clean_failure(args, work, name, problem)
+
+
+@pytest.mark.parametrize("case", ["data-ict-arkit-garbage", "train-scans-garbage", "ict-export-identity-garbage"])
+def test_bad_inputs_with_facekit(case, corpus, work, facekit_dir):
+    c, o, fk = corpus, str(work / "out"), str(facekit_dir)
+    args, name, problem = {
+        "data-ict-arkit-garbage": (["data", "ict", "--facekit", fk, "--arkit", str(c / "garbage.csv"), "--out", o],
+                                   "garbage.csv", "binary"),
+        "train-scans-garbage": (["train", "--facekit", fk, "--scans", str(c / "bad_scans"), "--out", o,
+                                 "--steps", "1"], "bad_scans", None),
+        "ict-export-identity-garbage": (["ict", "export", "--facekit", fk, "--identity-weights",
+                                         str(c / "garbage.csv"), "-o", o + ".obj"], "garbage.csv", None),
+    }[case]
+    expect_clean_failure(args, work, name, problem)
+
+
+def test_unwritable_output_is_one_line(corpus, tmp_path):
+    """An output folder that is really a file: an OSError naming the path, not a traceback."""
+    (tmp_path / "blocker").write_text("a file")
+    for args in (["retarget", str(corpus / "seq"), str(corpus / "tgt.obj"), "-o", str(tmp_path / "blocker" / "o"),
+                  *_nfr(corpus)],
+                 ["transfer", str(corpus / "src.obj"), str(corpus / "seq"), str(corpus / "src.obj"),
+                  "-o", str(tmp_path / "blocker" / "o")]):
+        expect_clean_failure(args, tmp_path, "blocker")
+
+
+def test_verbose_still_shows_the_traceback(corpus, tmp_path):
+    r = CliRunner().invoke(cli, ["--verbose", "rig", str(corpus / "nan.obj"), "--set", "jawOpen=1",
+                                 "-o", str(tmp_path / "x.obj"),
+                                 *_nfr(corpus)])
+    assert r.exit_code == 1 and "Traceback" in r.output and "error: " in r.output
+
+
+# --------------------------------------------------------------------------- resume (--skip-existing)
+
+
+@pytest.fixture(scope="module")
+def six(tmp_path_factory, corpus):
+    """A 6-frame source sequence and a weights file of 6 frames."""
+    d = tmp_path_factory.mktemp("six")
+    sv, sf = grid_face(IDENTITIES["ada"], n=20)
+    w = keyframed_performance(6)
+    for i in range(6):
+        write_mesh(d / "seq" / f"f{i}.obj", vertices=sv + expression_offsets(sv, w[i]), faces=sf)
+    write_weights(d / "w.csv", w, frames=[f"w{i}" for i in range(6)])
+    write_livelink(d / "live.csv", w)
+    return d
+
+
+def _ok(args):
+    r = CliRunner().invoke(cli, ["-q", *args])
+    assert r.exit_code == 0, r.output
+    return r
+
+
+def _resume_check(make_args, full: Path, part: Path, report: Path):
+    _ok(make_args(full))
+    names = sorted(p.name for p in full.iterdir())
+    assert len(names) == 6
+    _ok(make_args(part))
+    for n in names[::2]:  # a kill halfway: half of the frames are missing
+        (part / n).unlink()
+    old = 1_600_000_000
+    for p in part.iterdir():
+        os.utime(p, (old, old))
+    kept = {p.name: p.stat().st_mtime_ns for p in part.iterdir()}
+    _ok([*make_args(part), "--skip-existing", "--json", str(report)])
+    rep = json.loads(report.read_text())
+    assert rep["written"] == 3 and rep["skipped"] == 3
+    assert sorted(p.name for p in part.iterdir()) == names
+    for n, t in kept.items():
+        assert (part / n).stat().st_mtime_ns == t, f"{n} was rewritten"
+    for n in names:
+        assert (part / n).stat().st_mtime_ns != int(old * 1e9) or n in kept
+        np.testing.assert_allclose(read_mesh(part / n).vertices, read_mesh(full / n).vertices, atol=1e-5)
+
+
+def test_resume_retarget(six, corpus, tmp_path):
+    _resume_check(lambda o: ["retarget", str(six / "seq"), str(corpus / "tgt.obj"), "-o", str(o), *_nfr(corpus)],
+                  tmp_path / "full", tmp_path / "part", tmp_path / "r.json")
+
+
+def test_resume_rig_weights(six, corpus, tmp_path):
+    _resume_check(lambda o: ["rig", str(corpus / "tgt.obj"), "--weights", str(six / "w.csv"), "-o", str(o),
+                             *_nfr(corpus)], tmp_path / "full", tmp_path / "part", tmp_path / "r.json")
+
+
+def test_resume_animate(six, corpus, tmp_path):
+    _resume_check(lambda o: ["animate", str(corpus / "tgt.obj"), "--arkit", str(six / "live.csv"), "-o", str(o),
+                             *_nfr(corpus)], tmp_path / "full", tmp_path / "part", tmp_path / "r.json")
+
+
+def test_killed_write_leaves_no_file_skip_existing_would_accept(six, corpus, tmp_path, monkeypatch):
+    """A run killed inside a write leaves no half-written output under the output's name."""
+    import nfrtool.io as nio
+
+    out = tmp_path / "out"
+    real = nio._write_obj
+    calls = {"n": 0}
+
+    def dying_write(path, mesh):
+        calls["n"] += 1
+        if calls["n"] == 4:  # the 4th frame: half the text, then the process "dies"
+            Path(path).write_text("v 0 0 0\nv 1 0")
+            raise KeyboardInterrupt
+        real(path, mesh)
+
+    monkeypatch.setattr(nio, "_write_obj", dying_write)
+    args = ["retarget", str(six / "seq"), str(corpus / "tgt.obj"), "-o", str(out), *_nfr(corpus)]
+    r = CliRunner().invoke(cli, ["-q", *args])
+    assert r.exit_code != 0
+    assert sorted(p.name for p in out.iterdir()) == ["f0.obj", "f1.obj", "f2.obj"]  # no partial f3, no temp file
+    # a SIGKILL (no clean-up at all) leaves at most a hidden temp file beside the outputs
+    (out / ".f3.abcd.tmp.obj").write_text("v 0 0 0\nv 1 0")
+    assert [p.name for p in resolve_inputs([str(out)])] == ["f0.obj", "f1.obj", "f2.obj"]
+    monkeypatch.setattr(nio, "_write_obj", real)
+    _ok([*args, "--skip-existing", "--json", str(tmp_path / "r.json")])
+    assert json.loads((tmp_path / "r.json").read_text())["written"] == 3
+    for i in range(6):
+        assert np.all(np.isfinite(read_mesh(out / f"f{i}.obj").vertices))
