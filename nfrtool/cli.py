@@ -94,12 +94,15 @@ def cli(verbose: bool, quiet: bool) -> None:
               help="Folder for the demo's outputs.")
 @click.option("--target", type=click.Path(dir_okay=False), default=None,
               help="Your own neutral face mesh (same topology as the demo source is not needed).")
+@click.option("--model", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="NFR checkpoint (default: the packaged model).")
+@click.option("--no-model", is_flag=True, help="Deformation transfer only (skip NFR).")
 @json_option
-def demo_cmd(out_dir: str, target: str | None, json_path: str | None) -> None:
+def demo_cmd(out_dir: str, target: str | None, model: str | None, no_model: bool, json_path: str | None) -> None:
     """Run the whole chain on built-in procedural faces (no data needed)."""
     from .demo import run_demo
 
-    report = run_demo(Path(out_dir), target=Path(target) if target else None)
+    report = run_demo(Path(out_dir), target=Path(target) if target else None, model=model, use_model=not no_model)
     write_json_report(json_path, report)
     click.echo(report["summary"])
 

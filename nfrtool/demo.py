@@ -29,8 +29,15 @@ def nearest_correspondence(src_vertices: np.ndarray, tgt_vertices: np.ndarray) -
     return cKDTree(src_vertices).query(tgt_vertices)[1].astype(np.int64)
 
 
-def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36) -> dict:
-    """Run the demo chain and write into ``out_dir``; returns a JSON-able report."""
+def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36, model: str | Path | None = None,
+             use_model: bool = True) -> dict:
+    """Run the demo chain and write into ``out_dir``; returns a JSON-able report.
+
+    Always: classical deformation transfer (the baseline). When an NFR model is there
+    (``model`` or the packaged one) and ``use_model``: also NFR — the source frames are
+    encoded (AU weights + extended code, written as ``weights_nfr.csv``) and decoded on the
+    target (``retargeted_nfr/``), both scored against the procedural ground truth.
+    """
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     src_v, src_f = grid_face(IDENTITIES["ada"])
@@ -64,16 +71,21 @@ def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36) -> d
     report: dict = {"command": "demo", "frames": n_frames, "source_vertices": len(src_v),
                     "target_vertices": len(tgt_v), "method": "deformation transfer (Sumner & Popovic 2004)",
                     "transfer_seconds": round(t_transfer, 3), "outputs": str(out_dir)}
+    rows = [(frames, src_f, "source"), (out, tgt_f, "transfer")]
+    out_nfr = _nfr_stage(out_dir, frames, src_f, tgt_mesh, weights, report, model) if use_model else None
+    if out_nfr is not None:
+        rows.append((out_nfr, tgt_f, "NFR"))
     if truth_available:
         truth = np.stack([tgt_v + expression_offsets(tgt_v, w) for w in weights])
-        err_mm = 10.0 * np.linalg.norm((out - out.mean(1, keepdims=True)) - (truth - truth.mean(1, keepdims=True)), axis=-1)
+        err_mm = _err_mm(out, truth)
         still_mm = 10.0 * np.linalg.norm((truth - truth.mean(1, keepdims=True)) - (tgt_v - tgt_v.mean(0)), axis=-1)
-        report["error_mm"] = {"mean": float(err_mm.mean()), "median": float(np.median(err_mm)),
-                              "p90": float(np.percentile(err_mm, 90))}
+        report["error_mm"] = _stats(err_mm)
         report["doing_nothing_mm"] = {"mean": float(still_mm.mean())}
+        if out_nfr is not None:
+            report["nfr"]["error_mm"] = _stats(_err_mm(out_nfr, truth))
     sheet = out_dir / "contact_sheet.png"
     try:
-        _contact_sheet(sheet, src_f, frames, tgt_f, out, picks=np.linspace(0, n_frames - 1, 6).round().astype(int))
+        _contact_sheet(sheet, rows, picks=np.linspace(0, n_frames - 1, 6).round().astype(int))
         report["contact_sheet"] = str(sheet)
     except NfrError as exc:
         info(f"demo: no contact sheet ({exc})")
@@ -82,17 +94,51 @@ def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36) -> d
     dt = time.perf_counter() - t0
     err = f", error {report['error_mm']['mean']:.2f} mm (doing nothing {report['doing_nothing_mm']['mean']:.2f} mm)" \
         if truth_available else ""
+    if "nfr" in report and "error_mm" in report["nfr"]:
+        err += f"; NFR {report['nfr']['error_mm']['mean']:.2f} mm, AU error {report['nfr']['au_mae']:.3f}"
     report["summary"] = f"demo: {n_frames} frames retargeted in {dt:.1f} s{err}; outputs in {out_dir}/"
     return report
 
 
-def _contact_sheet(path: Path, src_f: np.ndarray, src_frames: np.ndarray, tgt_f: np.ndarray,
-                   tgt_frames: np.ndarray, picks: np.ndarray) -> None:
+def _err_mm(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(N, V) per-vertex distances (mm) of centred predictions to centred truth (cm)."""
+    return 10.0 * np.linalg.norm((pred - pred.mean(1, keepdims=True)) - (truth - truth.mean(1, keepdims=True)), axis=-1)
+
+
+def _stats(e: np.ndarray) -> dict:
+    return {"mean": float(e.mean()), "median": float(np.median(e)), "p90": float(np.percentile(e, 90))}
+
+
+def _nfr_stage(out_dir: Path, frames: np.ndarray, src_f: np.ndarray, tgt_mesh: Mesh, weights: np.ndarray,
+               report: dict, model) -> np.ndarray | None:
+    """Encode the source frames and decode them on the target with the NFR model, if any."""
+    from .retarget import PACKAGE_MODEL, NFRBackend
+
+    if model is None and not PACKAGE_MODEL.exists():
+        info("demo: no NFR model packaged; deformation transfer only")
+        return None
+    t1 = time.perf_counter()
+    backend = NFRBackend(model)
+    codes = backend.encode(frames, src_f)
+    tgt = backend.target(tgt_mesh.vertices, tgt_mesh.faces)
+    out = tgt.deform(codes)
+    dt = time.perf_counter() - t1
+    for i in progress_bar(range(len(out)), desc="NFR frames"):
+        write_mesh(out_dir / "retargeted_nfr" / f"frame_{i:03d}.obj", tgt_mesh.with_vertices(out[i]))
+    write_weights(out_dir / "weights_nfr.csv", np.clip(codes[:, :weights.shape[1]], 0, None),
+                  frames=[f"frame_{i:03d}" for i in range(len(out))])
+    report["nfr"] = {"model": str(backend.path), "seconds": round(dt, 3),
+                     "au_mae": float(np.abs(codes[:, :weights.shape[1]] - weights).mean())}
+    return out
+
+
+def _contact_sheet(path: Path, rows: list, picks: np.ndarray) -> None:
+    """Rows of (frames (N, V, 3), faces, label) rendered at the picked frames."""
     from .render import Renderer, contact_sheet, save_png
 
     r = Renderer(size=256)
     imgs, labels = [], []
-    for row, (frames, faces, name) in enumerate(((src_frames, src_f, "source"), (tgt_frames, tgt_f, "target"))):
+    for frames, faces, name in rows:
         for i in picks:
             rgb, _ = r.render(frames[i] - frames[i].mean(0), faces)
             imgs.append(rgb)
