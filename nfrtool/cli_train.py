@@ -112,22 +112,33 @@ def train_cmd(preset, facekit, arkit, data, scans, out, config_file, resume, ste
 
 
 @click.command("eval")
-@click.option("--model", "model_path", required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option("--model", "model_path", default=None, type=click.Path(exists=True, dir_okay=False),
+              help="Checkpoint (default: the model shipped with nfrtool).")
 @click.option("--data", required=True, type=click.Path(exists=True, file_okay=False), help="Dataset folder.")
 @click.option("--split", type=click.Choice(["train", "val", "test"]), default="test", show_default=True)
 @click.option("--dataset", type=click.Choice(["random_au", "real_au"]), default=None)
 @click.option("--max-samples", type=int, default=None)
 @click.option("--facekit", type=click.Path(exists=True, file_okay=False), default=None)
 @click.option("--no-baseline", is_flag=True, help="Skip the bounded least-squares baseline.")
+@click.option("--heatmaps", type=click.Path(dir_okay=False), default=None,
+              help="PNG sheet of per-vertex NFR error on a few test frames.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None)
-def eval_cmd(model_path, data, split, dataset, max_samples, facekit, no_baseline, json_path):
+def eval_cmd(model_path, data, split, dataset, max_samples, facekit, no_baseline, heatmaps, json_path):
     """Inverse-rigging errors (mm) of a trained model: NFR, ICT rig, bounded-LS baseline."""
     from . import progress
     from .evaluate import evaluate, write_json
 
     def go():
-        r = evaluate(model_path, data, split=split, dataset=dataset, max_samples=max_samples, facekit=facekit,
-                     baseline=not no_baseline, progress=progress.VERBOSITY > 0)
+        from .errors import UsageError
+        from .retarget import PACKAGE_MODEL
+
+        path = model_path or PACKAGE_MODEL
+        if not Path(path).exists():
+            raise UsageError(f"{path}: no model shipped in this install; pass --model")
+        r = evaluate(path, data, split=split, dataset=dataset, max_samples=max_samples, facekit=facekit,
+                     baseline=not no_baseline, progress=progress.VERBOSITY > 0, heatmaps=heatmaps)
+        if heatmaps:
+            progress.info(f"wrote {heatmaps}")
         click.echo(r["table"])
         if json_path:
             write_json(json_path, r)

@@ -100,11 +100,13 @@ def write_json(path: str | Path, doc: dict) -> Path:
 
 def evaluate(model, data: str | Path, split: str = "test", max_samples: int | None = None,
              facekit: str | Path | None = None, dataset: str | None = None, batch_size: int = 8,
-             seed: int = 0, baseline: bool = True, progress: bool = True) -> dict:
+             seed: int = 0, baseline: bool = True, progress: bool = True,
+             heatmaps: str | Path | None = None, n_heatmaps: int = 4) -> dict:
     """Evaluate a model (NFR instance or checkpoint path) on a dataset folder's split.
 
     Returns {"split", "n_frames", "results": {method: stats}, "table": markdown}.
     ``dataset``: restrict to 'random_au' or 'real_au'. ``max_samples``: evenly spaced subset.
+    ``heatmaps``: PNG sheet of the per-vertex NFR error (mm) on ``n_heatmaps`` evenly spaced frames.
     """
     import torch
 
@@ -161,6 +163,23 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
     preds[METHODS[1]], apreds[METHODS[1]] = np.concatenate(P_rig), np.concatenate(A_nfr)
     preds[METHODS[2]], apreds[METHODS[2]] = np.concatenate(P_nfr), np.concatenate(A_nfr)
     results = evaluate_predictions(gt, preds, aus, apreds)
+    if heatmaps:
+        _heatmap_sheet(heatmaps, gt, preds[METHODS[2]], ds.faces, n_heatmaps)
     title = f"Inverse rigging on {Path(data).name} ({split}{', ' + dataset if dataset else ''}, {len(gt)} frames)"
     return {"split": split, "dataset": dataset, "n_frames": int(len(gt)), "results": results,
             "table": markdown_table(results, title), "model_meta": getattr(model, "meta", {}).get("train", {})}
+
+
+def _heatmap_sheet(path: str | Path, gt: np.ndarray, pred: np.ndarray, faces: np.ndarray, n: int) -> Path:
+    """Ground-truth frames coloured by the per-vertex error (mm) of ``pred``; one row per frame."""
+    from .render import contact_sheet, heatmap_colors, preview_images, save_png
+
+    picks = np.unique(np.linspace(0, len(gt) - 1, max(1, n)).round().astype(int))
+    err = vertex_errors_mm(pred[picks], gt[picks])
+    vmax = max(float(np.percentile(err, 99)), 1e-6)
+    imgs, labels = [], []
+    for row, i in enumerate(picks):
+        col = heatmap_colors(err[row], vmax=vmax)
+        imgs += preview_images([gt[i] - gt[i].mean(0)], faces, views=("front", "side"), colors=[col])
+        labels += [f"frame {i}: mean {err[row].mean():.2f} mm", f"max {err[row].max():.2f} mm (scale 0-{vmax:.1f})"]
+    return save_png(path, contact_sheet(imgs, ncols=2, labels=labels))

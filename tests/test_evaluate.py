@@ -64,3 +64,18 @@ def test_evaluate_end_to_end(tmp_path, facekit_dir, arkit_csv):
         assert np.isfinite(r["results"][m]["mean"]) and r["results"][m]["mean"] > 0
     json.dumps(r)
     assert "Ours (NFR)" in r["table"]
+
+
+def test_heatmap_sheet(tmp_path):
+    """The error sheet: one row (front + side) per picked frame, a real PNG."""
+    from PIL import Image
+
+    from nfrtool.evaluate import _heatmap_sheet
+    from nfrtool.procedural import IDENTITIES, delaunay_face
+
+    v, f = delaunay_face(IDENTITIES["bo"])
+    gt = np.stack([v, v + 0.1])
+    pred = gt + np.array([0.05, 0, 0])
+    p = _heatmap_sheet(tmp_path / "hm.png", gt, pred, f, 2)
+    im = np.asarray(Image.open(p))
+    assert im.ndim == 3 and im.shape[0] > 2 * 200 and im.shape[1] >= 2 * 200
