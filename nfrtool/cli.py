@@ -221,26 +221,22 @@ def aus_cmd(arkit: bool) -> None:
         click.echo(f"{i:2d} {n}" + (f"\t{back.get(n, '-')}" if arkit else ""))
 
 
-def _register_optional() -> None:
-    """Commands that live in their own modules (one per stage)."""
-    import importlib
+def _register_commands() -> None:
+    """Commands that live in their own modules (one per stage); imports stay light (torch,
+    pymeshlab and pyrender load inside the commands)."""
+    from .cli_augment import augment_cmd
+    from .cli_data import data_group
+    from .cli_ict import ict_group
+    from .cli_retarget import animate_cmd, blendshapes_cmd, encode_cmd, retarget_cmd, rig_cmd
+    from .cli_standardize import standardize_cmd
+    from .cli_train import eval_cmd, info_cmd, train_cmd
 
-    for mod, attrs in (("cli_standardize", ["standardize_cmd"]), ("cli_augment", ["augment_cmd"]),
-                       ("cli_retarget", ["retarget_cmd", "encode_cmd", "rig_cmd", "animate_cmd", "blendshapes_cmd"]),
-                       ("cli_train", ["train_cmd", "eval_cmd", "info_cmd"]),
-                       ("cli_ict", ["ict_group"]), ("cli_data", ["data_group"])):
-        try:
-            m = importlib.import_module(f"nfrtool.{mod}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"nfrtool.{mod}":
-                continue
-            raise
-        for attr in attrs:
-            if hasattr(m, attr):
-                cli.add_command(getattr(m, attr))
+    for c in (standardize_cmd, augment_cmd, retarget_cmd, encode_cmd, rig_cmd, animate_cmd, blendshapes_cmd,
+              train_cmd, eval_cmd, info_cmd, ict_group, data_group):
+        cli.add_command(c)
 
 
-_register_optional()
+_register_commands()
 
 
 def main() -> None:

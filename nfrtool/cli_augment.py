@@ -16,8 +16,10 @@ from .errors import NfrError
 @click.option("-n", "--count", default=10, show_default=True, type=click.IntRange(1))
 @click.option("--seed", default=0, show_default=True, type=int)
 def augment_cmd(input_mesh, expressions, out_dir, count, seed):
-    """Write COUNT augmented copies of INPUT_MESH (and of same-topology EXPRESSIONS, with the
-    same cut and affine) as OUTDIR/<name>_augNNN.obj plus a params JSON."""
+    """Random shift/scale, facial masks and holes: COUNT augmented copies of a mesh.
+
+    Writes OUTDIR/<name>_augNNN.obj (and the same-topology EXPRESSIONS with the same cut and
+    affine) plus a params JSON."""
     from .augment import augment_many
     from .aus import _atomic_text
     from .io import check_surface, read_mesh, read_sequence, write_mesh

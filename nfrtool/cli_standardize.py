@@ -26,8 +26,10 @@ from .progress import info, progress_bar
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="write reports as JSON")
 @click.option("--sheet", type=click.Path(dir_okay=False), default=None, help="before/after contact sheet PNG")
 def standardize_cmd(inputs, out_dir, units, up, front, cut_mask, no_cut, max_faces, facekit, json_path, sheet):
-    """Standardize face meshes: repair, drop interior parts, canonical frame (cm, +z front,
-    +y up, scaled to the ICT template), cut eye and mouth openings."""
+    """Make face meshes look like the training template (repair, crop, align, cut eyes/mouth).
+
+    Repairs the mesh, drops interior and floating parts, moves it into the canonical frame
+    (cm, +z front, +y up, scaled to the ICT template) and cuts eye and mouth openings."""
     from .standardize import ict_template, standardize_mesh
 
     try:
