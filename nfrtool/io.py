@@ -124,12 +124,19 @@ def _read_obj(path: Path, vertices_only: bool = False) -> Mesh:
             raise MeshError(f"{what} {i + 1} is malformed ({r.strip()[:40]!r}; truncated file?)", path) from None
         return out
 
-    vertices = parse_rows(vlines, 3, "vertex")
-    uv = parse_rows(vtlines, 2, "texture coordinate") if vtlines else None
-    normals = parse_rows(vnlines, 3, "normal") if vnlines else None
+    def rows(lines: list[str], width: int, what: str) -> np.ndarray:
+        fast = _fast_rows(lines, width)
+        return fast if fast is not None else parse_rows(lines, width, what)
+
+    vertices = rows(vlines, 3, "vertex")
+    uv = rows(vtlines, 2, "texture coordinate") if vtlines else None
+    normals = rows(vnlines, 3, "normal") if vnlines else None
     if vertices_only:
         return Mesh(vertices, np.zeros((0, 3), np.int64), path=path)
     nv, nt, nn = len(vertices), 0 if uv is None else len(uv), 0 if normals is None else len(normals)
+    fast_faces = _fast_faces(flines, nv)
+    if fast_faces is not None:  # plain triangles "f a b c": no per-triangle Python loop
+        return Mesh(vertices, fast_faces, path=path)
     fv: list[tuple[int, int, int]] = []
     ft: list[tuple[int, int, int]] = []
     fn: list[tuple[int, int, int]] = []
@@ -171,6 +178,32 @@ def _read_obj(path: Path, vertices_only: bool = False) -> Mesh:
     face_n = np.array(fn, dtype=np.int64).reshape(-1, 3) if (has_n and normals is not None and fn) else None
     return Mesh(vertices, faces, uv if face_uv is not None else None, face_uv,
                 normals if face_n is not None else None, face_n, path=path)
+
+
+def _fast_rows(lines: list[str], width: int, dtype=np.float64) -> np.ndarray | None:
+    """Rows of exactly ``width`` numbers parsed in one go; None when a row differs (then parse slowly)."""
+    if not lines:
+        return np.zeros((0, width), dtype)
+    if any(n != width for n in map(len, map(str.split, lines))):
+        return None
+    try:
+        return np.array(" ".join(lines).split(), dtype=dtype).reshape(len(lines), width)
+    except ValueError:
+        return None
+
+
+def _fast_faces(flines: list[tuple[int, str]], nv: int) -> np.ndarray | None:
+    """(F, 3) int64 faces when every face line is a plain in-range triangle ``f a b c``; else None."""
+    bodies = [b for _, b in flines]
+    if any("/" in b for b in bodies):
+        return None
+    flat = _fast_rows(bodies, 3, np.int64)
+    if flat is None:
+        return None
+    f = np.where(flat > 0, flat - 1, nv + flat)
+    if f.size and (f.min() < 0 or f.max() >= nv or np.any(flat == 0)):
+        return None
+    return f
 
 
 def _read_trimesh(path: Path) -> Mesh:
@@ -256,19 +289,43 @@ def _fmt_rows(prefix: str, arr: np.ndarray, fmt: str) -> str:
     if len(arr) == 0:
         return ""
     line = prefix + " " + " ".join([fmt] * arr.shape[1]) + "\n"
-    return "".join(line % tuple(r) for r in arr)
+    return (line * len(arr)) % tuple(np.asarray(arr).ravel().tolist())  # one formatting call, no row loop
+
+
+#: formatted OBJ face blocks by topology: a sequence writes the same faces (and UVs) every frame
+_FACE_TEXT: dict[bytes, str] = {}
+
+
+def _obj_face_text(mesh: Mesh) -> str:
+    import hashlib
+
+    f1 = np.ascontiguousarray(mesh.faces, dtype=np.int64) + 1
+    t1 = None
+    if mesh.uv is not None and mesh.face_uv is not None:
+        t1 = np.ascontiguousarray(mesh.face_uv, dtype=np.int64) + 1
+    h = hashlib.blake2b(f1.tobytes(), digest_size=16)
+    h.update(b"|" if t1 is None else t1.tobytes())
+    key = h.digest() + len(f1).to_bytes(8, "little")
+    text = _FACE_TEXT.get(key)
+    if text is None:
+        if t1 is not None:
+            stacked = np.stack([f1, t1], axis=2).reshape(-1).tolist()
+            text = ("f %d/%d %d/%d %d/%d\n" * len(f1)) % tuple(stacked)
+        elif len(f1):
+            text = _fmt_rows("f", f1, "%d")
+        else:
+            text = ""
+        if len(_FACE_TEXT) >= 8:
+            _FACE_TEXT.pop(next(iter(_FACE_TEXT)))
+        _FACE_TEXT[key] = text
+    return text
 
 
 def _write_obj(path: Path, mesh: Mesh) -> None:
     parts = ["# written by nfrtool\n", _fmt_rows("v", mesh.vertices, "%.8g")]
-    f1 = mesh.faces + 1
     if mesh.uv is not None and mesh.face_uv is not None:
         parts.append(_fmt_rows("vt", mesh.uv, "%.8g"))
-        t1 = mesh.face_uv + 1
-        stacked = np.stack([f1, t1], axis=2).reshape(len(f1), 6)
-        parts.append("".join("f %d/%d %d/%d %d/%d\n" % tuple(r) for r in stacked))
-    elif len(f1):
-        parts.append(_fmt_rows("f", f1, "%d"))
+    parts.append(_obj_face_text(mesh))
     with open(path, "w") as fh:
         fh.write("".join(parts))
 
@@ -372,12 +429,26 @@ def read_sequence(paths: list[Path], progress: bool = False) -> tuple[Mesh, np.n
     frames = np.empty((len(paths), first.n_vertices, 3))
     frames[0] = first.vertices
     for i, p in enumerate(progress_bar(paths[1:], desc="reading", disable=not progress), start=1):
-        m = read_mesh(p)
+        m = read_mesh(p, check=False)  # the topology checks were done on the first frame
         if m.n_vertices != first.n_vertices or m.n_faces != first.n_faces or not np.array_equal(m.faces, first.faces):
+            read_mesh(p)  # a broken frame says what is broken rather than "topology differs"
             raise MeshError(f"topology differs from the first frame {paths[0].name} "
                             f"({m.n_vertices} vs {first.n_vertices} vertices, {m.n_faces} vs {first.n_faces} faces)", p)
+        _check_frame(m.vertices, first.faces, p)
         frames[i] = m.vertices
     return first, frames
+
+
+def _check_frame(vertices: np.ndarray, faces: np.ndarray, path: Path) -> None:
+    """What :func:`~nfrtool.geometry.validate_mesh` checks that depends on positions only."""
+    from .geometry import face_areas
+
+    bad = ~np.all(np.isfinite(vertices), axis=1)
+    if bad.any():
+        raise MeshError(f"{int(bad.sum())} vertices with NaN/inf coordinates (first: vertex {int(np.argmax(bad))})", path)
+    scale = float(np.max(vertices.max(0) - vertices.min(0))) or 1.0
+    if len(faces) and np.all(face_areas(vertices, faces) <= 1e-14 * scale * scale):
+        raise MeshError("every face has zero area", path)
 
 
 def output_paths(inputs: list[Path], out_dir: Path, suffix: str | None = None) -> list[Path]:

@@ -287,11 +287,15 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     tgt = read_mesh(target)
     outs = _mesh_outputs(src_paths, Path(out), _suffix(tgt))
     todo = [i for i, p in enumerate(outs) if not (skip_existing and p.exists())]
-    first, frames = read_sequence(src_paths, progress=True)
+    # resuming without --codes: read and encode only frame 0 (it fixes the standardization and the
+    # encoder's operators, as in a full run) and the missing frames; no target preparation when none is
+    need = list(range(len(src_paths))) if codes else sorted({0, *todo})
+    first, frames = read_sequence([src_paths[i] for i in need], progress=True)
     sp, src_canon = prepare_sequence(first, frames, standardize, units, facekit)
     tp = prepare(tgt, standardize, units, facekit)
-    z = backend.encode(src_canon, sp.faces, batch=batch)
-    rig = backend.target(tp.vertices, tp.faces)
+    z = np.zeros((len(src_paths), 128))
+    z[need] = backend.encode(src_canon, sp.faces, batch=batch)
+    rig = backend.target(tp.vertices, tp.faces) if todo else None
     for s in progress_bar(range(0, len(todo), batch), desc="retarget", total=(len(todo) + batch - 1) // batch):
         idx = todo[s:s + batch]
         canon = rig.deform(z[idx])

@@ -415,9 +415,15 @@ def _resume_check(make_args, full: Path, part: Path, report: Path):
         np.testing.assert_allclose(read_mesh(part / n).vertices, read_mesh(full / n).vertices, atol=1e-5)
 
 
-def test_resume_retarget(six, corpus, tmp_path):
+def test_resume_retarget(six, corpus, tmp_path, monkeypatch):
+    from nfrtool.retarget import NFRBackend
+
+    encoded = []
+    real = NFRBackend.encode
+    monkeypatch.setattr(NFRBackend, "encode", lambda self, fr, *a, **k: encoded.append(len(fr)) or real(self, fr, *a, **k))
     _resume_check(lambda o: ["retarget", str(six / "seq"), str(corpus / "tgt.obj"), "-o", str(o), *_nfr(corpus)],
                   tmp_path / "full", tmp_path / "part", tmp_path / "r.json")
+    assert encoded == [6, 6, 3]  # the resume encodes the missing frames f0, f2, f4 only
 
 
 def test_resume_rig_weights(six, corpus, tmp_path):
