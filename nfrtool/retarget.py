@@ -358,7 +358,7 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
         outs = [out / f"{n}{suffix}" for n in frame_names]
     todo = [i for i, p in enumerate(outs) if not (skip_existing and p.exists())]
     tp = prepare(tgt, standardize, units, facekit)
-    rig = backend.target(tp.vertices, tp.faces)
+    rig = backend.target(tp.vertices, tp.faces) if todo else None  # nothing missing: no target preparation
     for s in progress_bar(range(0, len(todo), batch), desc="rig", total=(len(todo) + batch - 1) // batch):
         idx = todo[s:s + batch]
         user = tp.to_user(rig.deform(weights[idx]))

@@ -411,8 +411,11 @@ def _resume_check(make_args, full: Path, part: Path, report: Path):
     for n, t in kept.items():
         assert (part / n).stat().st_mtime_ns == t, f"{n} was rewritten"
     for n in names:
-        assert (part / n).stat().st_mtime_ns != int(old * 1e9) or n in kept
         np.testing.assert_allclose(read_mesh(part / n).vertices, read_mesh(full / n).vertices, atol=1e-5)
+    done = {p.name: p.stat().st_mtime_ns for p in part.iterdir()}
+    _ok([*make_args(part), "--skip-existing", "--json", str(report)])  # complete: nothing to do
+    assert json.loads(report.read_text())["written"] == 0
+    assert {p.name: p.stat().st_mtime_ns for p in part.iterdir()} == done
 
 
 def test_resume_retarget(six, corpus, tmp_path, monkeypatch):
@@ -423,7 +426,7 @@ def test_resume_retarget(six, corpus, tmp_path, monkeypatch):
     monkeypatch.setattr(NFRBackend, "encode", lambda self, fr, *a, **k: encoded.append(len(fr)) or real(self, fr, *a, **k))
     _resume_check(lambda o: ["retarget", str(six / "seq"), str(corpus / "tgt.obj"), "-o", str(o), *_nfr(corpus)],
                   tmp_path / "full", tmp_path / "part", tmp_path / "r.json")
-    assert encoded == [6, 6, 3]  # the resume encodes the missing frames f0, f2, f4 only
+    assert encoded == [6, 6, 3, 1]  # the resume encodes the missing frames f0, f2, f4 only; a complete run f0
 
 
 def test_resume_rig_weights(six, corpus, tmp_path):
