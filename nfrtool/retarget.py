@@ -117,8 +117,6 @@ class NFRBackend:
     name = "nfr"
 
     def __init__(self, model_path: str | Path | None = None, device=None):
-        import torch
-
         from .model import load_model
 
         path = Path(model_path) if model_path else PACKAGE_MODEL
@@ -127,8 +125,7 @@ class NFRBackend:
         self.model = load_model(path, device=device).eval()
         self.path = path
         self.k = getattr(self.model.config, "k_eig", 128)
-        self._renderer = None
-        torch.set_grad_enabled(False)
+        self._renderer = None  # (no global torch.set_grad_enabled(False): it leaked into training in the same process)
 
     @property
     def renderer(self):
@@ -145,10 +142,13 @@ class NFRBackend:
 
     def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16) -> np.ndarray:
         """Expression codes (N, 128) of canonical frames (N, V, 3) sharing ``faces``."""
+        import torch
+
         mesh = self._prepare(frames[0], faces, solver=False)
         out = []
         for s in progress_bar(range(0, len(frames), batch), desc="encode", total=(len(frames) + batch - 1) // batch):
-            z = self.model.encode_expression_mesh(mesh, frames[s:s + batch], renderer=self.renderer)
+            with torch.no_grad():
+                z = self.model.encode_expression_mesh(mesh, frames[s:s + batch], renderer=self.renderer)
             out.append(z.detach().cpu().numpy().astype(np.float64))
         return np.concatenate(out)
 

@@ -439,6 +439,14 @@ def test_resume_animate(six, corpus, tmp_path):
                              *_nfr(corpus)], tmp_path / "full", tmp_path / "part", tmp_path / "r.json")
 
 
+def test_commands_leave_torch_grad_mode_alone(six, corpus, tmp_path):
+    """Running NFR commands in-process (library use, test suites) must not switch autograd off for good."""
+    assert torch.is_grad_enabled()
+    _ok(["retarget", str(six / "seq"), str(corpus / "tgt.obj"), "-o", str(tmp_path / "o"), *_nfr(corpus)])
+    _ok(["encode", str(six / "seq"), "-o", str(tmp_path / "w.csv"), *_nfr(corpus)])
+    assert torch.is_grad_enabled()
+
+
 def test_killed_write_leaves_no_file_skip_existing_would_accept(six, corpus, tmp_path, monkeypatch):
     """A run killed inside a write leaves no half-written output under the output's name."""
     import nfrtool.io as nio
