@@ -78,6 +78,30 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
             tmp_path.unlink()
 
 
+_TEMP_NAME = re.compile(r"^\.(?P<stem>.+)\.[a-z0-9_]{8}\.tmp(?P<suffix>\.[^.]*)?$")
+
+
+def remove_stale_temps(paths: list[Path]) -> int:
+    """Delete the temp files :func:`atomic_path` left beside these outputs when a run was killed.
+
+    Only a SIGKILL (or a power cut) leaves them: hidden ``.<stem>.XXXXXXXX.tmp<suffix>`` files,
+    never read as inputs. Call it for outputs about to be (re)written; returns how many went.
+    """
+    wanted: dict[Path, set[str]] = {}
+    for p in paths:
+        wanted.setdefault(Path(p).parent, set()).add(Path(p).name)
+    n = 0
+    for folder, names in wanted.items():
+        if not folder.is_dir():
+            continue
+        for q in folder.iterdir():
+            m = _TEMP_NAME.match(q.name)
+            if m and f"{m['stem']}{m['suffix'] or ''}" in names and q.is_file():
+                q.unlink(missing_ok=True)
+                n += 1
+    return n
+
+
 # --------------------------------------------------------------------------- reading
 
 def _fan(poly: list[int]) -> list[tuple[int, int, int]]:

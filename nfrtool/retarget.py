@@ -26,7 +26,7 @@ import numpy as np
 from .aus import AU_NAMES, N_AU
 from .errors import NfrError, UsageError
 from .io import (Mesh, UNIT_TO_CM, check_face_size, check_surface, output_paths, read_mesh, read_sequence,
-                 resolve_inputs, units_scale, write_mesh)
+                 remove_stale_temps, resolve_inputs, units_scale, write_mesh)
 from .progress import info, progress_bar
 
 PACKAGE_MODEL = Path(__file__).parent / "assets" / "nfr-default.pt"
@@ -287,6 +287,7 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     tgt = read_mesh(target)
     outs = _mesh_outputs(src_paths, Path(out), _suffix(tgt))
     todo = [i for i, p in enumerate(outs) if not (skip_existing and p.exists())]
+    remove_stale_temps([outs[i] for i in todo])  # what a killed run left half-written
     # resuming without --codes: read and encode only frame 0 (it fixes the standardization and the
     # encoder's operators, as in a full run) and the missing frames; no target preparation when none is
     need = list(range(len(src_paths))) if codes else sorted({0, *todo})
@@ -357,6 +358,7 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
     else:
         outs = [out / f"{n}{suffix}" for n in frame_names]
     todo = [i for i, p in enumerate(outs) if not (skip_existing and p.exists())]
+    remove_stale_temps([outs[i] for i in todo])  # what a killed run left half-written
     tp = prepare(tgt, standardize, units, facekit)
     rig = backend.target(tp.vertices, tp.faces) if todo else None  # nothing missing: no target preparation
     for s in progress_bar(range(0, len(todo), batch), desc="rig", total=(len(todo) + batch - 1) // batch):

@@ -468,10 +468,50 @@ def test_killed_write_leaves_no_file_skip_existing_would_accept(six, corpus, tmp
     assert r.exit_code != 0
     assert sorted(p.name for p in out.iterdir()) == ["f0.obj", "f1.obj", "f2.obj"]  # no partial f3, no temp file
     # a SIGKILL (no clean-up at all) leaves at most a hidden temp file beside the outputs
-    (out / ".f3.abcd.tmp.obj").write_text("v 0 0 0\nv 1 0")
+    (out / ".f3.abcd1234.tmp.obj").write_text("v 0 0 0\nv 1 0")
     assert [p.name for p in resolve_inputs([str(out)])] == ["f0.obj", "f1.obj", "f2.obj"]
     monkeypatch.setattr(nio, "_write_obj", real)
     _ok([*args, "--skip-existing", "--json", str(tmp_path / "r.json")])
     assert json.loads((tmp_path / "r.json").read_text())["written"] == 3
+    assert not (out / ".f3.abcd1234.tmp.obj").exists()  # the resume removed the stale temp file
     for i in range(6):
         assert np.all(np.isfinite(read_mesh(out / f"f{i}.obj").vertices))
+
+
+def test_sigkill_halfway_then_resume(corpus, tmp_path):
+    """A real ``kill -9`` of ``nfrtool retarget`` mid-sequence: what is left is complete, the resume fills the rest."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    sv, sf = grid_face(IDENTITIES["ada"], n=20)
+    w = keyframed_performance(40)
+    for i in range(40):
+        write_mesh(tmp_path / "seq" / f"f{i:02d}.obj", vertices=sv + expression_offsets(sv, w[i]), faces=sf)
+    args = ["retarget", str(tmp_path / "seq"), str(corpus / "tgt.obj"), "--batch", "1", *_nfr(corpus)]
+    out = tmp_path / "killed"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "nfrtool.cli", "-q", *args, "-o", str(out)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 50
+    while proc.poll() is None and time.monotonic() < deadline:
+        if out.is_dir() and len(list(out.glob("*.obj"))) >= 8:
+            break
+        time.sleep(0.002)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    left = [p.name for p in resolve_inputs([str(out)])]  # what a later step would read: no hidden temp file
+    assert 0 < len(left) < 40, f"not killed halfway ({len(left)} of 40 written)"
+    hidden = [p.name for p in out.iterdir() if p.name.startswith(".")]
+    assert all(".tmp" in n for n in hidden), hidden  # at most the temp file being written at the kill
+    for n in left:
+        m = read_mesh(out / n)  # complete, parseable, right topology
+        assert m.n_faces == read_mesh(corpus / "tgt.obj").n_faces
+    _ok([*args, "-o", str(out), "--skip-existing", "--json", str(tmp_path / "r.json")])
+    assert json.loads((tmp_path / "r.json").read_text())["written"] == 40 - len(left)
+    assert sorted(p.name for p in out.iterdir()) == [f"f{i:02d}.obj" for i in range(40)]  # stale temp removed
+    _ok([*args, "-o", str(tmp_path / "full")])
+    for i in range(40):
+        np.testing.assert_allclose(read_mesh(out / f"f{i:02d}.obj").vertices,
+                                   read_mesh(tmp_path / "full" / f"f{i:02d}.obj").vertices, atol=1e-5)
