@@ -194,11 +194,8 @@ def _weights_file(corpus):
     write_weights(corpus / "weights.csv", np.zeros((2, 53)), frames=["a", "b"])
 
 
-@pytest.mark.parametrize("bad", list(MESH_PROBLEMS))
-@pytest.mark.parametrize("command", list(MESH_COMMANDS))
+@pytest.mark.parametrize("command,bad", [(c, b) for c in MESH_COMMANDS for b in MESH_PROBLEMS if (c, b) not in ACCEPTED])
 def test_bad_mesh(command, bad, corpus, work):
-    if (command, bad) in ACCEPTED:
-        pytest.skip("accepted on purpose")
     args = MESH_COMMANDS[command](str(corpus / bad), corpus, str(work / "out" / "result"))
     problem = OTHER_PROBLEM.get((command, bad), MESH_PROBLEMS[bad])
     expect_clean_failure(args, work, bad, problem)
