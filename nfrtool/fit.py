@@ -409,7 +409,7 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
                 expression: bool = True, refine: bool = True, lam_identity: float = 5e-5,
                 lam_expression: float = 1e-2, max_dist: float = 3.0, normal_cos: float = 0.5,
                 max_points: int | None = 3000, refine_steps=(30.0, 10.0, 3.0, 1.0, 0.3),
-                landmark_weight: float = 0.1) -> NeutralFit:
+                landmark_weight: float = 0.1, joint_pose: bool = True) -> NeutralFit:
     """Fit the ICT rig (template ``rig``) to a neutral face mesh in the canonical ICT frame.
 
     vertices (V, 3) float64 cm, faces (F, 3). ``landmarks``: optional (68, 3) mesh-frame
@@ -420,6 +420,9 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
     ``lam_expression``: ridge weights (cm^2 per unit weight^2, relative to the mean
     squared residual). ``max_dist``: initial rejection distance (cm), shrinking with the
     fit. ``refine``: run the non-rigid refinement with Laplacian stiffness ``refine_steps``.
+    ``joint_pose``: solve the similarity (linearised: rotation, translation, log-scale)
+    together with the coefficients in every iteration instead of only alternating with
+    Umeyama (scale and the size-like identity modes otherwise trade off slowly: ~1 mm bias).
     """
     P, F = _check_mesh(vertices, faces)
     mesh = _Surface(P, F)
@@ -489,7 +492,8 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
             w = np.concatenate([w, np.full(len(lm_t), landmark_weight / len(lm_t))])
         ds, dR, dt = _umeyama(src, dst, w, scale=True)
         s, R, t = ds * s, dR @ R, ds * dR @ t + dt
-        c = _solve_coeffs(model, pr, s, R, t, c, reg, lo, hi, lm_t, lm_p, landmark_weight)
+        c, s, R, t = _solve_coeffs(model, pr, s, R, t, c, reg, lo, hi, lm_t, lm_p, landmark_weight,
+                                   pose=joint_pose)
 
     Y = model.shape(c)
     Xm = s * Y @ R.T + t
@@ -502,19 +506,57 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
                       pr.median, info={"model_median": float(np.median(_Surface(Xm, tf, t_bmask).query(P).distance))})
 
 
+def _pose_basis(Y: np.ndarray, c0: np.ndarray) -> np.ndarray:
+    """(7, Vt, 3) first-order effect on rig-space points Y (Vt, 3) of a small similarity about
+    c0 (3,): rotation vector (3, radians), translation (3, cm), log-scale (1)."""
+    d = Y - c0
+    z = np.zeros(len(Y))
+    rot = [np.stack([z, -d[:, 2], d[:, 1]], 1), np.stack([d[:, 2], z, -d[:, 0]], 1),
+           np.stack([-d[:, 1], d[:, 0], z], 1)]  # e_k x d
+    tr = [np.broadcast_to(np.eye(3)[k], Y.shape) for k in range(3)]
+    return np.stack(rot + tr + [d])
+
+
+def _apply_pose_step(s, R, t, p, c0):
+    """Compose the similarity (s, R, t) with the small rig-space step p (7,) of :func:`_pose_basis`."""
+    from scipy.spatial.transform import Rotation
+
+    Rw = Rotation.from_rotvec(p[:3]).as_matrix()
+    k = float(np.exp(p[6]))
+    # x_rig -> k Rw (x_rig - c0) + c0 + tau, then the old similarity
+    return s * k, R @ Rw, t + s * R @ (c0 + p[3:6] - k * Rw @ c0)
+
+
 def _solve_coeffs(model: _Model, pr: _Pairs, s, R, t, c, reg, lo, hi, lm_t=None, lm_p=None, lm_w=0.1,
-                  beta: float = 0.1):
-    """One regularised (bounded) least-squares update of the rig coefficients."""
-    A, b = _normal_eq(model.B, model.neutral, pr, s, R, t, beta)
+                  beta: float = 0.1, pose: bool = False):
+    """One regularised (bounded) least-squares update of the rig coefficients c (K,).
+
+    With ``pose`` the similarity is linearised and solved jointly (Gauss-Newton step);
+    returns (c, s, R, t)."""
+    B = model.B
+    if pose:
+        Y = model.shape(c)
+        c0 = Y.mean(axis=0)
+        B = np.concatenate([B, _pose_basis(Y, c0)])
+        reg = np.concatenate([reg, np.full(7, 1e-9)])
+        lo = np.concatenate([lo, np.full(7, -np.inf)])
+        hi = np.concatenate([hi, np.full(7, np.inf)])
+        c = np.concatenate([c, np.zeros(7)])
+    base = model.neutral
+    A, b = _normal_eq(B, base, pr, s, R, t, beta)
     H, g = A, b
     if lm_t is not None and len(lm_t):
         tgt = (lm_p - t) @ R / s
         idx = lm_t[:, None]
-        Al, bl = _rows(model.B, model.neutral, idx, np.ones((len(lm_t), 1)), tgt, np.zeros_like(tgt),
+        Al, bl = _rows(B, base, idx, np.ones((len(lm_t), 1)), tgt, np.zeros_like(tgt),
                        np.full(len(lm_t), lm_w / len(lm_t)), 1.0)
         H, g = H + Al.T @ Al, g + Al.T @ bl
     H = H + np.diag(reg)
-    return _bounded_solve(H, g, lo, hi, c)
+    x = _bounded_solve(H, g, lo, hi, c)
+    if not pose:
+        return x, s, R, t
+    s, R, t = _apply_pose_step(s, R, t, x[-7:], c0)
+    return x[:-7], s, R, t
 
 
 def _normal_eq(B, base, pr: _Pairs, s, R, t, beta=0.1):
@@ -630,7 +672,8 @@ class ExpressionFit:
 
     weights (N, 53) in [0, 1]; identity (100,); scale, rotation (3,3), translation (3,)
     as in :class:`NeutralFit` (shared by all frames); residual (N,): per-frame median
-    closest-point distance (mesh units) between the frame and the rig at its estimate.
+    distance (mesh units, cm) between the frame's vertices and their tracked points on the
+    rig at its estimate (closest-point distance with ``tracked=False``).
     """
 
     weights: np.ndarray
@@ -644,20 +687,218 @@ class ExpressionFit:
         return iter((self.weights, self.identity, self.residual))
 
 
+def _vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V,) barycentric vertex areas (a third of the adjacent triangles' areas), units^2."""
+    a = face_areas(vertices, faces)
+    return np.bincount(faces.reshape(-1), np.repeat(a / 3.0, 3), minlength=len(vertices))
+
+
+def _embed_trajectories(traj: np.ndarray, X: np.ndarray, tf: np.ndarray, t_bmask: np.ndarray, k: int = 8):
+    """Material correspondence of mesh vertices on the template, shared by all frames.
+
+    traj (Ns, V, 3): mesh vertex positions in Ns frames; X (Ns, Vt, 3): the posed template
+    in the same frames (same frame/units). For every mesh vertex the template triangle and
+    barycentric coordinates whose point follows the vertex best, i.e. the closest point
+    in the stacked 3*Ns-dimensional trajectory space (the point-triangle test only needs
+    dot products). Returns a :class:`Correspondence` whose ``distance`` is the RMS over
+    frames (units) and whose ``point`` is unused (stacked coordinates).
+    """
+    ns = len(traj)
+    T = np.ascontiguousarray(np.transpose(X, (1, 0, 2)).reshape(X.shape[1], 3 * ns))
+    Q = np.ascontiguousarray(np.transpose(traj, (1, 0, 2)).reshape(traj.shape[1], 3 * ns))
+    c = _Surface(T, tf, t_bmask).query(Q, k=k)
+    c.distance = c.distance / np.sqrt(ns)
+    return c
+
+
+def _interp(B: np.ndarray, idx: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """Barycentric interpolation of per-vertex fields B (K, Vt, 3) at points (idx (v, 3) vertex
+    ids, bary (v, 3)): (K, v, 3)."""
+    out = B[:, idx[:, 0]] * bary[None, :, 0, None]
+    out += B[:, idx[:, 1]] * bary[None, :, 1, None]
+    out += B[:, idx[:, 2]] * bary[None, :, 2, None]
+    return out
+
+
+def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, *, fit_identity: bool,
+                 fit_pose: bool, sub: np.ndarray, n_iter: int, lam_identity: float, lam_expression: float,
+                 lam_sparse: float, max_points: int | None, robust: float, min_sigma: float,
+                 slide: bool = True):
+    """Inverse rig with vertex-consistent correspondences (see :func:`fit_expressions`).
+
+    Fr (N, V, 3) frames sharing one topology (mesh frame/units); s, R, t, wid (100,),
+    W (N, 53): the starting estimate. Each iteration: (1) the shared embedding of the mesh
+    vertices on the template (:func:`_embed_trajectories` over the frames ``sub``); (2) one
+    bounded Gauss-Newton step for [similarity (7, linearised) if ``fit_pose``, identity (100)
+    if ``fit_identity``, weights of the frames ``sub`` (53 each)] on the squared distances
+    between each vertex and its embedded template point in every frame. The data rows of
+    identity/expression are the same for every frame (fixed embedding), so their Gram
+    matrix is built once per iteration. With ``slide`` the step is variable-projected: the
+    Hessian accounts for every embedding sliding along its template triangle with the
+    step (removes the zig-zag between embedding and coefficients). Data term: area-weighted
+    squared distances in cm (mesh units), Cauchy-reweighted per vertex by its RMS residual
+    over frames (scale ``robust`` x median, at least ``min_sigma`` cm). The last iteration
+    also solves every frame's weights with the embedding, identity and pose fixed.
+    Returns (s, R, t, wid, W, residual (N,) median tracked distance).
+    """
+    N, V = Fr.shape[:2]
+    tf = rig.faces
+    t_bmask = _boundary_edge_mask(tf)
+    Kid, Kex = rig.identity.shape[0], rig.expression.shape[0]
+    Ball = np.concatenate([rig.identity, rig.expression])  # (K, Vt, 3)
+    vi = np.arange(V) if max_points is None or V <= max_points else _subsample(V, max_points, 1)
+    area = _vertex_areas(Fr[0], faces)[vi]
+    area = area / max(area.sum(), 1e-300)
+    P = Fr[:, vi]  # (N, v, 3)
+    nvx = len(vi)
+    W = W.copy()
+    ns = len(sub)
+    lo_ex, hi_ex = np.zeros(Kex), np.ones(Kex)
+    npo = 7 if (fit_pose and fit_identity) else 0
+    nid = Kid if fit_identity else 0
+    I0, W0 = npo, npo + nid
+    nv = W0 + ns * Kex
+    emb = None
+
+    def model(Wrows):
+        return rig.neutral[None] + np.tensordot(wid, rig.identity, 1)[None] + np.tensordot(Wrows, rig.expression, 1)
+
+    for it in range(n_iter):
+        Ysub = model(W[sub])  # (ns, Vt, 3) rig frame
+        emb = _embed_trajectories(P[sub], s * Ysub @ R.T + t, tf, t_bmask)
+        r = emb.distance
+        sigma = max(robust * float(np.median(r)), min_sigma)
+        wv = area / (1.0 + (r / sigma) ** 2)
+        wv = wv / max(wv.sum(), 1e-300)
+        idx = tf[emb.triangle]
+        sw = s * np.sqrt(wv)  # residuals in mesh units, weighted
+        J = np.transpose(_interp(Ball, idx, emb.bary), (1, 2, 0))  # (v, 3, K) rig frame
+        base = np.einsum("vk,vkd->vd", emb.bary, rig.neutral[idx])
+        Jw = J * sw[:, None, None]
+        Hfull = Jw.reshape(-1, J.shape[2]).T @ Jw.reshape(-1, J.shape[2])
+        G = (P - t) @ R / s - base[None]  # (N, v, 3): rig-frame targets minus the neutral
+        gall = (G * (sw * sw)[None, :, None]).reshape(N, -1) @ J.reshape(-1, J.shape[2])  # (N, K)
+        Hie, Hee = Hfull[:Kid, Kid:], Hfull[Kid:, Kid:] + lam_expression * np.eye(Kex)
+        # --- joint system over [pose | identity | W_sub]
+        H = np.zeros((nv, nv))
+        g = np.zeros(nv)
+        x0 = np.concatenate([np.zeros(npo), wid[:nid], W[sub].reshape(-1)])
+        for j, i in enumerate(sub):
+            sl = slice(W0 + j * Kex, W0 + (j + 1) * Kex)
+            H[sl, sl] = Hee
+            g[sl] = gall[i, Kid:] - lam_sparse
+            if fit_identity:
+                H[I0:W0, sl] = Hie
+                H[sl, I0:W0] = Hie.T
+            else:
+                g[sl] -= Hie.T @ wid
+        if fit_identity:
+            H[I0:W0, I0:W0] = ns * (Hfull[:Kid, :Kid] + lam_identity * np.eye(Kid))
+            g[I0:W0] = gall[sub, :Kid].sum(0)
+        Jp = []
+        if npo:  # linearised shared similarity about the mean model (Gauss-Newton)
+            c0 = Ysub.mean(axis=(0, 1))
+            for j, i in enumerate(sub):
+                Jpj = np.transpose(_interp(_pose_basis(Ysub[j], c0), idx, emb.bary), (1, 2, 0))  # (v, 3, 7)
+                Jp.append(Jpj)
+                Jpw = (Jpj * sw[:, None, None]).reshape(-1, 7)
+                Hp = Jpw.T @ (np.concatenate([Jpj, J], 2) * sw[:, None, None]).reshape(len(Jpw), -1)  # (7, 7+K)
+                H[:7, :7] += Hp[:, :7]
+                H[:7, I0:W0] += Hp[:, 7:7 + Kid]
+                sl = slice(W0 + j * Kex, W0 + (j + 1) * Kex)
+                H[:7, sl] = Hp[:, 7 + Kid:]
+                g[:7] += (G[i] * sw[:, None]).reshape(-1) @ Jpw
+            H[7:, :7] = H[:7, 7:].T
+            H[:7, :7] += 1e-9 * np.eye(7)
+        if slide:
+            # variable projection: every embedding may slide (2 dof) with the step
+            Tt = []
+            for j in range(ns):
+                Yi = Ysub[j][idx]  # (v, 3, 3) triangle corners
+                Tt.append(np.stack([Yi[:, 1] - Yi[:, 0], Yi[:, 2] - Yi[:, 0]], 2) * sw[:, None, None])  # (v, 3, 2)
+            M = sum(np.matmul(np.transpose(T, (0, 2, 1)), T) for T in Tt)
+            M = M + 1e-9 * np.trace(M, axis1=1, axis2=2).mean() * np.eye(2)
+            lam_, vec = np.linalg.eigh(M)
+            L = vec / np.sqrt(np.maximum(lam_, 1e-300))[:, None, :]  # L L^T = M^-1
+            TL = [np.matmul(T, L) for T in Tt]  # (v, 3, 2)
+            E = np.zeros((nv, 2 * nvx))
+            Jex = J[:, :, Kid:]
+            u = np.zeros((nvx, 2))
+            for j, i in enumerate(sub):
+                E[W0 + j * Kex:W0 + (j + 1) * Kex] = np.matmul(np.transpose(Jex * sw[:, None, None], (0, 2, 1)),
+                                                               TL[j]).transpose(1, 0, 2).reshape(Kex, -1)
+                r0 = (G[i] - np.einsum("vdk,k->vd", J, np.concatenate([wid, W[i]]))) * sw[:, None]
+                u += np.einsum("vdk,vd->vk", TL[j], r0)
+                if npo:
+                    E[:7] += np.matmul(np.transpose(Jp[j] * sw[:, None, None], (0, 2, 1)),
+                                       TL[j]).transpose(1, 0, 2).reshape(7, -1)
+            if fit_identity:
+                E[I0:W0] = np.matmul(np.transpose(J[:, :, :Kid] * sw[:, None, None], (0, 2, 1)),
+                                     sum(TL)).transpose(1, 0, 2).reshape(Kid, -1)
+            EE = E @ E.T
+            g = g - EE @ x0 - E @ u.reshape(-1)
+            H = H - EE
+            H = H + 1e-10 * np.eye(nv)
+        lo = np.concatenate([np.full(W0, -np.inf), np.zeros(ns * Kex)])
+        hi = np.concatenate([np.full(W0, np.inf), np.ones(ns * Kex)])
+        x = _bounded_solve(H, g, lo, hi, x0)
+        if fit_identity:
+            wid = x[I0:W0]
+        W[sub] = x[W0:].reshape(ns, Kex)
+        if npo:
+            s, R, t = _apply_pose_step(s, R, t, x[:7], c0)
+    # every frame's weights with embedding, identity and pose fixed
+    Ysub = model(W[sub])
+    emb = _embed_trajectories(P[sub], s * Ysub @ R.T + t, tf, t_bmask)
+    r = emb.distance
+    sigma = max(robust * float(np.median(r)), min_sigma)
+    wv = area / (1.0 + (r / sigma) ** 2)
+    wv = wv / max(wv.sum(), 1e-300)
+    idx = tf[emb.triangle]
+    sw = s * np.sqrt(wv)
+    J = np.transpose(_interp(Ball, idx, emb.bary), (1, 2, 0))
+    base = np.einsum("vk,vkd->vd", emb.bary, rig.neutral[idx])
+    Jw = (J * sw[:, None, None]).reshape(-1, J.shape[2])
+    Hfull = Jw.T @ Jw
+    G = (P - t) @ R / s - base[None]
+    gall = (G * (sw * sw)[None, :, None]).reshape(N, -1) @ J.reshape(-1, J.shape[2])
+    Hie, Hee = Hfull[:Kid, Kid:], Hfull[Kid:, Kid:] + lam_expression * np.eye(Kex)
+    ge = gall[:, Kid:] - (Hie.T @ wid)[None] - lam_sparse
+    for i in range(N):
+        W[i] = _bounded_solve(Hee, ge[i], lo_ex, hi_ex, W[i])
+    # per-frame residual: median distance of each vertex to its tracked template point
+    Xe = s * np.einsum("vk,nvkd->nvd", emb.bary, model(W)[:, idx]) @ R.T + t
+    d = np.linalg.norm(Xe - P, axis=-1)
+    return s, R, t, wid, W, np.median(d, axis=1)
+
+
 def fit_expressions(frames: np.ndarray, faces: np.ndarray, rig, neutral_fit: NeutralFit | None = None, *,
-                    n_outer: int = 3, n_inner: int = 3, max_id_frames: int = 12, lam_identity: float = 2e-4,
+                    n_outer: int = 3, n_inner: int = 3, max_id_frames: int = 12, lam_identity: float = 1e-6,
                     lam_expression: float = 1e-5, max_points: int | None = 4000, normal_cos: float = 0.5,
                     fit_identity: bool = True, init_lam_expression: float = 1e-2,
-                    lam_sparse: float = 0.0) -> ExpressionFit:
-    """Inverse rig: frames (N, V, 3) of one topology (faces (F, 3)), canonical frame, cm.
+                    lam_sparse: float = 0.0, tracked: bool = True, n_track: int = 6, warmup_outer: int = 0,
+                    warmup_inner: int = 3, robust: float = 3.0, min_sigma: float = 0.1) -> ExpressionFit:
+    """Inverse rig: frames (N, V, 3) float cm of one topology (faces (F, 3)), canonical frame.
 
     No neutral is needed: identity (100,) and the similarity pose are shared by all frames
     and estimated jointly with the per-frame expression weights (bounded to [0, 1]) on up
-    to ``max_id_frames`` evenly spaced frames (one bounded least-squares problem with
-    block-arrow normal equations); every frame then gets its own weights with the
-    identity fixed. Correspondences are two-way closest points against the rig evaluated
-    at the current estimate of each frame. ``neutral_fit`` (optional) gives the identity
-    and pose to start from (and, with ``fit_identity=False``, keeps them).
+    to ``max_id_frames`` evenly spaced frames; every frame then gets its own weights with
+    the identity fixed. Start: :func:`fit_neutral` on the mean frame (or ``neutral_fit``),
+    then ``warmup_inner`` rounds of per-frame two-way closest-point fits.
+
+    ``tracked`` (default): the frames' vertices are material points, so every mesh vertex
+    gets one embedding on the template shared by all frames (closest point of its
+    trajectory to the template's trajectories), and the rig is fitted to those tracked
+    pairs by ``n_track`` variable-projected Gauss-Newton steps (pose linearised, embedding
+    sliding accounted for; see :func:`_fit_tracked`). Plain closest points cannot see
+    motion along the surface, which biased the weights. ``lam_identity``,
+    ``lam_expression``: ridge weights relative to the area-weighted mean squared residual
+    (cm^2) per frame; ``robust``/``min_sigma`` (cm): Cauchy scale of the per-vertex
+    reweighting. ``tracked=False``: the old closest-point fit (``n_outer``/``n_inner``
+    rounds). ``neutral_fit`` (optional) gives the identity and pose to start from (and,
+    with ``fit_identity=False``, keeps them). ``residual`` (N,): median distance (cm) of
+    each frame's vertices to their tracked template points (closest-point distance when
+    not tracked).
     Returns an :class:`ExpressionFit` (unpacks as ``weights, identity, residual``).
     """
     Fr = np.asarray(frames, np.float64)
@@ -694,6 +935,8 @@ def fit_expressions(frames: np.ndarray, faces: np.ndarray, rig, neutral_fit: Neu
 
     thr = {i: 1.5 for i in range(N)}
     lo_ex, hi_ex = np.zeros(Kex), np.ones(Kex)
+    if tracked:
+        n_outer, n_inner = warmup_outer, warmup_inner
     # --- joint identity + expressions (+ pose) on the subset
     if fit_identity:
         for _ in range(n_outer):
@@ -738,9 +981,14 @@ def fit_expressions(frames: np.ndarray, faces: np.ndarray, rig, neutral_fit: Neu
             H, g = _normal_eq(Bex, base, pr, s, R, t)
             H = H + lam_expression * np.eye(Kex)
             W[i] = _bounded_solve(H, g - lam_sparse, lo_ex, hi_ex)
-            if it == n_inner - 1:
+            if it == n_inner - 1 and not tracked:
                 pr2, _ = frame_pairs(i, thr[i])
                 resid[i] = pr2.median
+    if tracked:
+        s, R, t, wid, W, resid = _fit_tracked(
+            Fr, faces, rig, s, R, t, wid, W, fit_identity=fit_identity, fit_pose=fit_identity, sub=sub,
+            n_iter=n_track, lam_identity=lam_identity, lam_expression=lam_expression, lam_sparse=lam_sparse,
+            max_points=max_points, robust=robust, min_sigma=min_sigma)
     return ExpressionFit(W, wid, float(s), R, t, resid)
 
 

@@ -57,8 +57,8 @@ def test_fit_neutral_recovers_identity(rigs):
     gt = low.evaluate(wid) + np.array([0.3, -0.4, 0.2])
     face = low.vertex_ids < REGIONS["face"][1]
     err_mm = 10 * np.linalg.norm(nf.model_vertices - gt, axis=1)
-    assert err_mm[face].mean() < 1.5, err_mm[face].mean()
-    assert abs(nf.scale - 1) < 0.02
+    assert err_mm[face].mean() < 0.5, err_mm[face].mean()  # ~0.32
+    assert abs(nf.scale - 1) < 0.01
     # the refined template lies on the surface and every input vertex finds it
     assert 10 * np.median(F.closest_points(P, f, nf.vertices).distance) < 0.1
     assert 10 * np.median(nf.distance) < 0.1
@@ -100,16 +100,24 @@ def test_fit_expressions_recovers_weights(rigs, sequence):
     ef = F.fit_expressions(frames, f, low)
     weights, identity, residual = ef
     assert weights.shape == (6, 53) and weights.min() >= 0 and weights.max() <= 1
-    # without a neutral, identity and a constant expression offset trade off against each
-    # other (the weights are not unique); what must hold is that the rig at the estimate
-    # explains every frame, and that the weights beat guessing the mean
+    # no neutral given: identity, pose and weights from the frames alone (vertex-tracked)
     mae = np.abs(weights - W).mean()
-    assert mae < 0.25, mae
-    assert 10 * residual.max() < 0.4
+    assert mae < 0.04, mae  # ~0.014
+    assert 10 * residual.max() < 0.2  # ~0.11 mm (low template vs high-resolution data)
     est = low.evaluate(np.tile(identity, (len(W), 1)), weights)
     gt = low.evaluate(np.tile(wid, (len(W), 1)), W)
     moved = 10 * np.linalg.norm((gt - gt.mean(1, keepdims=True)) - (est - est.mean(1, keepdims=True)), axis=-1)
-    assert np.median(moved) < 2.0
+    assert np.median(moved) < 0.6  # ~0.25 mm
+
+
+def test_fit_expressions_with_known_neutral(rigs, sequence):
+    full, low, high = rigs
+    frames, f, W, wid = sequence
+    f0, idx, bary = _resample(high, 8000, 1)
+    nf = F.fit_neutral(_apply(high.evaluate(wid), idx, bary), f0, low)
+    ef = F.fit_expressions(frames, f, low, neutral_fit=nf, fit_identity=False)
+    mae = np.abs(ef.weights - W).mean()
+    assert mae < 0.04, mae  # ~0.017
 
 
 def test_retarget_between_identities(rigs, sequence):
@@ -123,4 +131,4 @@ def test_retarget_between_identities(rigs, sequence):
     assert out.shape == gt.shape
     err = np.linalg.norm(out - gt, axis=-1).mean()
     nothing = np.linalg.norm(tgt[None] - gt, axis=-1).mean()
-    assert err < 0.9 * nothing, (err, nothing)
+    assert err < 0.2 * nothing, (err, nothing)  # ~0.07
