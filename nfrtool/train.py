@@ -352,6 +352,7 @@ def _build_data_if_needed(cfg: TrainConfig, out: Path) -> None:
 def train(config: TrainConfig | dict) -> dict:
     """Train (or resume) a model; returns a summary dict (also written to ``out/summary.json``)."""
     cfg = _resolve(config)
+    torch.set_grad_enabled(True)  # whatever a caller in the same process left behind
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     if cfg.threads:
