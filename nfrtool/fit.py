@@ -723,7 +723,7 @@ def _interp(B: np.ndarray, idx: np.ndarray, bary: np.ndarray) -> np.ndarray:
 def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, *, fit_identity: bool,
                  fit_pose: bool, sub: np.ndarray, n_iter: int, lam_identity: float, lam_expression: float,
                  lam_sparse: float, max_points: int | None, robust: float, min_sigma: float,
-                 slide: bool = True):
+                 slide: bool = True, lam_relative: float = 3e-4):
     """Inverse rig with vertex-consistent correspondences (see :func:`fit_expressions`).
 
     Fr (N, V, 3) frames sharing one topology (mesh frame/units); s, R, t, wid (100,),
@@ -737,7 +737,10 @@ def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, *, fit
     Hessian accounts for every embedding sliding along its template triangle with the
     step (removes the zig-zag between embedding and coefficients). Data term: area-weighted
     squared distances in cm (mesh units), Cauchy-reweighted per vertex by its RMS residual
-    over frames (scale ``robust`` x median, at least ``min_sigma`` cm). The last iteration
+    over frames (scale ``robust`` x median, at least ``min_sigma`` cm). The expression ridge
+    is ``min(lam_expression, lam_relative * weighted mean squared residual)``: a fixed ridge
+    biases the weights of exact data (~0.05 per weight at 1e-5), while noisy data still
+    gets the full one. The last iteration
     also solves every frame's weights with the embedding, identity and pose fixed.
     Returns (s, R, t, wid, W, residual (N,) median tracked distance).
     """
@@ -778,7 +781,8 @@ def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, *, fit
         Hfull = Jw.reshape(-1, J.shape[2]).T @ Jw.reshape(-1, J.shape[2])
         G = (P - t) @ R / s - base[None]  # (N, v, 3): rig-frame targets minus the neutral
         gall = (G * (sw * sw)[None, :, None]).reshape(N, -1) @ J.reshape(-1, J.shape[2])  # (N, K)
-        Hie, Hee = Hfull[:Kid, Kid:], Hfull[Kid:, Kid:] + lam_expression * np.eye(Kex)
+        lam_ex = min(lam_expression, lam_relative * float(wv @ (r * r)))
+        Hie, Hee = Hfull[:Kid, Kid:], Hfull[Kid:, Kid:] + lam_ex * np.eye(Kex)
         # --- joint system over [pose | identity | W_sub]
         H = np.zeros((nv, nv))
         g = np.zeros(nv)
@@ -862,7 +866,8 @@ def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, *, fit
     Hfull = Jw.T @ Jw
     G = (P - t) @ R / s - base[None]
     gall = (G * (sw * sw)[None, :, None]).reshape(N, -1) @ J.reshape(-1, J.shape[2])
-    Hie, Hee = Hfull[:Kid, Kid:], Hfull[Kid:, Kid:] + lam_expression * np.eye(Kex)
+    lam_ex = min(lam_expression, lam_relative * float(wv @ (r * r)))
+    Hie, Hee = Hfull[:Kid, Kid:], Hfull[Kid:, Kid:] + lam_ex * np.eye(Kex)
     ge = gall[:, Kid:] - (Hie.T @ wid)[None] - lam_sparse
     for i in range(N):
         W[i] = _bounded_solve(Hee, ge[i], lo_ex, hi_ex, W[i])
