@@ -28,6 +28,7 @@ __all__ = ["vertex_errors_mm", "error_stats", "bounded_ls_inverse_rig", "evaluat
            "markdown_table", "evaluate", "METHODS", "write_json"]
 
 METHODS = ("Seol (bounded LS, true rig)", "Ours (ICT rig)", "Ours (NFR)")
+NEUTRAL = "Neutral (doing nothing)"  #: the reference row: the identity's neutral as the prediction
 CM_TO_MM = 10.0
 
 
@@ -134,7 +135,7 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
         renderer = Renderer(model.config.image_size)
     rig = ds.rig
     basis = rig.expression
-    gts, P_nfr, P_rig, P_ls, A_true, A_nfr, A_ls = [], [], [], [], [], [], []
+    gts, P_nfr, P_rig, P_ls, A_true, A_nfr, A_ls, P_0 = [], [], [], [], [], [], [], []
     groups = [local[ident == k] for k in np.unique(ident)]
     chunks = [g[s:s + batch_size] for g in groups for s in range(0, len(g), batch_size)]
     for idx in progress_bar(chunks, desc="eval", disable=not progress):
@@ -147,6 +148,7 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
             X = mesh["solver"].torch_solve(model.decode(mesh["tri"], z, z_i, c_i)).cpu().numpy()
         zf = z[:, :N_AU].cpu().numpy().astype(np.float64)
         gts.append(b["expression"])
+        P_0.append(np.broadcast_to(b["neutral"], b["expression"].shape))
         A_true.append(b["aus"])
         P_nfr.append(X)
         A_nfr.append(zf)
@@ -157,7 +159,7 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
             P_ls.append(rig.evaluate(b["identity"], w))
     gt = np.concatenate(gts)
     aus = np.concatenate(A_true)
-    preds, apreds = {}, {}
+    preds, apreds = {NEUTRAL: np.concatenate(P_0)}, {NEUTRAL: np.zeros_like(aus)}
     if baseline:
         preds[METHODS[0]], apreds[METHODS[0]] = np.concatenate(P_ls), np.concatenate(A_ls)
     preds[METHODS[1]], apreds[METHODS[1]] = np.concatenate(P_rig), np.concatenate(A_nfr)

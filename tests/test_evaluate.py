@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from nfrtool.evaluate import (METHODS, bounded_ls_inverse_rig, error_stats, evaluate, evaluate_predictions,
+from nfrtool.evaluate import (METHODS, NEUTRAL, bounded_ls_inverse_rig, error_stats, evaluate, evaluate_predictions,
                               markdown_table, vertex_errors_mm)
 
 torch.set_num_threads(1)
@@ -58,7 +58,7 @@ def test_evaluate_end_to_end(tmp_path, facekit_dir, arkit_csv):
     torch.manual_seed(0)
     save_checkpoint(tmp_path / "m.pt", NFR(preset("tiny", use_image=False, k_eig=16)))
     r = evaluate(tmp_path / "m.pt", tmp_path / "d", split="test", max_samples=3, progress=False)
-    assert r["n_frames"] == 3 and list(r["results"]) == list(METHODS)
+    assert r["n_frames"] == 3 and list(r["results"]) == [NEUTRAL, *METHODS]
     assert r["results"][METHODS[0]]["mean"] < 1e-4 and r["results"][METHODS[0]]["au_mae"] < 1e-6
     for m in METHODS[1:]:
         assert np.isfinite(r["results"][m]["mean"]) and r["results"][m]["mean"] > 0
