@@ -95,6 +95,7 @@ class TrainConfig:
     device: str | None = None
     threads: int | None = None
     model: dict = field(default_factory=dict)  #: ModelConfig overrides of the preset
+    clip_grad: float | None = 1.0  #: clip the global gradient norm (None: off); tames rare L_g spikes
     augment: float = 0.0  #: probability that a stage-1/2 ICT batch is augmented (shift, scale, masks, holes)
     augment_pool: int = 4  #: distinct augmentations per subject (each prepared once, then reused)
     ddp: bool = False  #: data-parallel over torchrun processes (also on when WORLD_SIZE > 1)
@@ -463,6 +464,8 @@ def train(config: TrainConfig | dict) -> dict:
             res["loss"].backward()
             if dist_on:
                 _allreduce_grads(model, world)
+            if cfg.clip_grad:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), float(cfg.clip_grad))
             optimizer.step()
             loss = float(res["loss"].detach())
             if not math.isfinite(loss):
