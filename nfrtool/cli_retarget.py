@@ -35,7 +35,8 @@ def _common(f):
     """Options shared by every model-driven command."""
     opts = [
         click.option("--method", type=click.Choice(["auto", "nfr", "rig"]), default="auto", show_default=True,
-                     help="nfr: the neural model; rig: classical ICT rig fitting; auto: nfr when a model exists."),
+                     help="nfr: the neural model; rig: ICT rig fitting (needs the ICT FaceKit); auto: the best "
+                          "measured that is available (rig when the FaceKit is found, else nfr; --model means nfr)."),
         click.option("--model", type=click.Path(dir_okay=False, exists=True), default=None,
                      help="NFR checkpoint (default: the model shipped with nfrtool)."),
         click.option("--facekit", type=click.Path(file_okay=False, exists=True), default=None,

@@ -246,13 +246,37 @@ class RigTarget:
         return self.deltas.copy()
 
 
-def make_backend(method: str = "auto", model: str | Path | None = None, facekit=None):
-    """``auto``: NFR when a model exists (``--model`` or the packaged one), else the ICT rig fit."""
-    if method == "nfr" or (method == "auto" and (model or PACKAGE_MODEL.exists())):
+#: what ``--method auto`` runs for each command, best measured first (README, "Measured quality"):
+#: the ICT-rig fit when the ICT FaceKit is at hand, else the packaged NFR model.
+AUTO_ORDER: dict[str, tuple[str, ...]] = {
+    "retarget": ("rig", "nfr"), "encode": ("rig", "nfr"), "rig": ("rig", "nfr"), "animate": ("rig", "nfr"),
+    "blendshapes": ("rig", "nfr"),
+}
+
+
+def make_backend(method: str = "auto", model: str | Path | None = None, facekit=None, command: str | None = None):
+    """The back end for ``method``: ``nfr``, ``rig`` or ``auto``.
+
+    ``auto``: an explicit ``model`` means NFR; otherwise the first available of
+    :data:`AUTO_ORDER` [``command``] (the rig needs the ICT FaceKit, NFR the packaged model).
+    """
+    if method == "nfr":
         return NFRBackend(model)
-    if method in ("rig", "auto"):
+    if method == "rig":
         return RigBackend(facekit)
-    raise UsageError(f"unknown method {method!r} (use auto, nfr or rig)")
+    if method != "auto":
+        raise UsageError(f"unknown method {method!r} (use auto, nfr or rig)")
+    if model:
+        return NFRBackend(model)
+    for m in AUTO_ORDER.get(command or "", ("nfr", "rig")):
+        if m == "nfr" and PACKAGE_MODEL.exists():
+            return NFRBackend(None)
+        if m == "rig":
+            try:
+                return RigBackend(facekit)
+            except UsageError:
+                continue
+    raise UsageError("no back end available: pass --model, or point --facekit / $NFRTOOL_FACEKIT at the ICT FaceKit")
 
 
 # --------------------------------------------------------------------------- commands as functions
@@ -282,7 +306,7 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     from .aus import write_weights
 
     t0 = time.perf_counter()
-    backend = make_backend(method, model, facekit)
+    backend = make_backend(method, model, facekit, command="retarget")
     src_paths = resolve_inputs(sources)
     tgt = read_mesh(target)
     outs = _mesh_outputs(src_paths, Path(out), _suffix(tgt))
@@ -318,7 +342,7 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
     """Inverse rig: the 53 named weights (and with ``extended`` the 75 learned extras) per mesh."""
     from .aus import write_livelink, write_weights
 
-    backend = make_backend(method, model, facekit)
+    backend = make_backend(method, model, facekit, command="encode")
     paths = resolve_inputs(meshes)
     try:
         first, frames = read_sequence(paths, progress=True)
@@ -347,7 +371,7 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
                units: str = "auto", skip_existing: bool = False, batch: int = 16) -> dict:
     """Deform a neutral target by AU weights (N, 53) and write one mesh per frame."""
     t0 = time.perf_counter()
-    backend = make_backend(method, model, facekit)
+    backend = make_backend(method, model, facekit, command="rig")
     tgt = read_mesh(target)
     out = Path(out)
     suffix = _suffix(tgt)
@@ -376,7 +400,7 @@ def blendshapes(target: str | Path, out: str | Path, method: str = "auto", model
                 standardize: bool = True, units: str = "auto", glb: bool = True) -> dict:
     """The 53 ARKit-named blendshapes of a neutral face: one OBJ per shape + neutral.obj (+ .glb)."""
     t0 = time.perf_counter()
-    backend = make_backend(method, model, facekit)
+    backend = make_backend(method, model, facekit, command="blendshapes")
     tgt = read_mesh(target)
     out = Path(out)
     if out.suffix:

@@ -134,3 +134,17 @@ def test_missing_model_is_a_usage_error(tmp_path, faces_dir):
     r = CliRunner().invoke(cli, ["retarget", str(faces_dir / "src"), str(faces_dir / "tgt.obj"), "-o",
                                  str(tmp_path / "o"), "--model", str(tmp_path / "none.pt")])
     assert r.exit_code == 2
+
+
+def test_auto_method_policy(tiny_model, tmp_path, monkeypatch):
+    """auto: an explicit model means NFR; without model and FaceKit there is a clear error."""
+    import nfrtool.retarget as R
+    from nfrtool.errors import UsageError
+
+    assert isinstance(R.make_backend("auto", tiny_model, command="retarget"), R.NFRBackend)
+    monkeypatch.setattr(R, "PACKAGE_MODEL", tmp_path / "missing.pt")
+    monkeypatch.setattr(R, "RigBackend", lambda facekit=None: (_ for _ in ()).throw(UsageError("no FaceKit")))
+    with pytest.raises(UsageError, match="no back end"):
+        R.make_backend("auto", None, command="retarget")
+    with pytest.raises(UsageError, match="unknown method"):
+        R.make_backend("magic")
