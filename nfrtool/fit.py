@@ -723,7 +723,7 @@ def _interp(B: np.ndarray, idx: np.ndarray, bary: np.ndarray) -> np.ndarray:
 def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, *, fit_identity: bool,
                  fit_pose: bool, sub: np.ndarray, n_iter: int, lam_identity: float, lam_expression: float,
                  lam_sparse: float, max_points: int | None, robust: float, min_sigma: float,
-                 slide: bool = True, lam_relative: float = 3e-4):
+                 slide: bool = True, lam_relative: float = 3e-4, sparse_relative: float = 0.0):
     """Inverse rig with vertex-consistent correspondences (see :func:`fit_expressions`).
 
     Fr (N, V, 3) frames sharing one topology (mesh frame/units); s, R, t, wid (100,),
@@ -737,10 +737,13 @@ def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, *, fit
     Hessian accounts for every embedding sliding along its template triangle with the
     step (removes the zig-zag between embedding and coefficients). Data term: area-weighted
     squared distances in cm (mesh units), Cauchy-reweighted per vertex by its RMS residual
-    over frames (scale ``robust`` x median, at least ``min_sigma`` cm). The expression ridge
-    is ``min(lam_expression, lam_relative * weighted mean squared residual)``: a fixed ridge
-    biases the weights of exact data (~0.05 per weight at 1e-5), while noisy data still
-    gets the full one. The last iteration
+    over frames (scale ``robust`` x median, at least ``min_sigma`` cm). Priors scale with the
+    weighted mean squared residual msr (cm^2), as a MAP estimate with noise variance ~msr
+    would: expression ridge ``min(lam_expression, lam_relative * msr)`` and L1 weight
+    ``lam_sparse + sparse_relative * msr``. Exact data thus gets (almost) no bias (a fixed
+    1e-5 ridge cost ~0.05 per weight on the cross-topology benchmark), while data the rig
+    cannot explain (other faces, noise) prefers sparse weights over a constant offset that
+    mimics the identity. The last iteration
     also solves every frame's weights with the embedding, identity and pose fixed.
     Returns (s, R, t, wid, W, residual (N,) median tracked distance).
     """
@@ -781,7 +784,9 @@ def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, *, fit
         Hfull = Jw.reshape(-1, J.shape[2]).T @ Jw.reshape(-1, J.shape[2])
         G = (P - t) @ R / s - base[None]  # (N, v, 3): rig-frame targets minus the neutral
         gall = (G * (sw * sw)[None, :, None]).reshape(N, -1) @ J.reshape(-1, J.shape[2])  # (N, K)
-        lam_ex = min(lam_expression, lam_relative * float(wv @ (r * r)))
+        msr = float(wv @ (r * r))
+        lam_ex = min(lam_expression, lam_relative * msr)
+        lam_sp = lam_sparse + sparse_relative * msr
         Hie, Hee = Hfull[:Kid, Kid:], Hfull[Kid:, Kid:] + lam_ex * np.eye(Kex)
         # --- joint system over [pose | identity | W_sub]
         H = np.zeros((nv, nv))
@@ -790,7 +795,7 @@ def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, *, fit
         for j, i in enumerate(sub):
             sl = slice(W0 + j * Kex, W0 + (j + 1) * Kex)
             H[sl, sl] = Hee
-            g[sl] = gall[i, Kid:] - lam_sparse
+            g[sl] = gall[i, Kid:] - lam_sp
             if fit_identity:
                 H[I0:W0, sl] = Hie
                 H[sl, I0:W0] = Hie.T
@@ -866,9 +871,11 @@ def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, *, fit
     Hfull = Jw.T @ Jw
     G = (P - t) @ R / s - base[None]
     gall = (G * (sw * sw)[None, :, None]).reshape(N, -1) @ J.reshape(-1, J.shape[2])
-    lam_ex = min(lam_expression, lam_relative * float(wv @ (r * r)))
+    msr = float(wv @ (r * r))
+    lam_ex = min(lam_expression, lam_relative * msr)
+    lam_sp = lam_sparse + sparse_relative * msr
     Hie, Hee = Hfull[:Kid, Kid:], Hfull[Kid:, Kid:] + lam_ex * np.eye(Kex)
-    ge = gall[:, Kid:] - (Hie.T @ wid)[None] - lam_sparse
+    ge = gall[:, Kid:] - (Hie.T @ wid)[None] - lam_sp
     for i in range(N):
         W[i] = _bounded_solve(Hee, ge[i], lo_ex, hi_ex, W[i])
     # per-frame residual: median distance of each vertex to its tracked template point
@@ -882,7 +889,8 @@ def fit_expressions(frames: np.ndarray, faces: np.ndarray, rig, neutral_fit: Neu
                     lam_expression: float = 1e-5, max_points: int | None = 4000, normal_cos: float = 0.5,
                     fit_identity: bool = True, init_lam_expression: float = 1e-2,
                     lam_sparse: float = 0.0, tracked: bool = True, n_track: int = 6, warmup_outer: int = 0,
-                    warmup_inner: int = 3, robust: float = 3.0, min_sigma: float = 0.1) -> ExpressionFit:
+                    warmup_inner: int = 3, robust: float = 3.0, min_sigma: float = 0.1,
+                    sparse_relative: float = 2e-2) -> ExpressionFit:
     """Inverse rig: frames (N, V, 3) float cm of one topology (faces (F, 3)), canonical frame.
 
     No neutral is needed: identity (100,) and the similarity pose are shared by all frames
@@ -898,8 +906,9 @@ def fit_expressions(frames: np.ndarray, faces: np.ndarray, rig, neutral_fit: Neu
     sliding accounted for; see :func:`_fit_tracked`). Plain closest points cannot see
     motion along the surface, which biased the weights. ``lam_identity``,
     ``lam_expression``: ridge weights relative to the area-weighted mean squared residual
-    (cm^2) per frame; ``robust``/``min_sigma`` (cm): Cauchy scale of the per-vertex
-    reweighting. ``tracked=False``: the old closest-point fit (``n_outer``/``n_inner``
+    (cm^2) per frame; ``sparse_relative``: L1 weight per unit mean squared residual (cm^2),
+    so it only acts where the rig does not explain the frames; ``robust``/``min_sigma``
+    (cm): Cauchy scale of the per-vertex reweighting. ``tracked=False``: the old closest-point fit (``n_outer``/``n_inner``
     rounds). ``neutral_fit`` (optional) gives the identity and pose to start from (and,
     with ``fit_identity=False``, keeps them). ``residual`` (N,): median distance (cm) of
     each frame's vertices to their tracked template points (closest-point distance when
@@ -993,7 +1002,7 @@ def fit_expressions(frames: np.ndarray, faces: np.ndarray, rig, neutral_fit: Neu
         s, R, t, wid, W, resid = _fit_tracked(
             Fr, faces, rig, s, R, t, wid, W, fit_identity=fit_identity, fit_pose=fit_identity, sub=sub,
             n_iter=n_track, lam_identity=lam_identity, lam_expression=lam_expression, lam_sparse=lam_sparse,
-            max_points=max_points, robust=robust, min_sigma=min_sigma)
+            max_points=max_points, robust=robust, min_sigma=min_sigma, sparse_relative=sparse_relative)
     return ExpressionFit(W, wid, float(s), R, t, resid)
 
 
