@@ -6,14 +6,18 @@ produces). ``rig`` is an :class:`nfrtool.ict.ICTRig`, normally restricted to a t
 (``rig.restrict(make_template(rig, 'high' | 'low'))``); the full rig works too but is slow.
 
 * :func:`fit_neutral` -- similarity transform + identity (+ a little expression) by
-  two-way closest-point ICP and regularised linear least squares, then a non-rigid
+  two-way closest-point ICP and regularised linear least squares (similarity linearised
+  and solved with the coefficients), then a non-rigid
   refinement of the template onto the mesh (Laplacian-smooth offsets, decreasing
   stiffness), and the mesh -> fitted-template correspondence.
 * :func:`blendshape_deltas` -- the 53 ICT expression displacements carried onto the mesh
   (deformation-gradient Poisson solve softly anchored to barycentric copying, with a
   distance falloff so far-away parts stay still).
 * :func:`fit_expressions` -- inverse rig on a sequence of meshes of any topology, no
-  neutral given: shared identity and pose, per-frame expression weights in [0, 1].
+  neutral given: shared identity and pose, per-frame expression weights in [0, 1]. The
+  frames' vertices are treated as material points: one embedding per vertex on the
+  template, shared by all frames, fitted with the rig by variable-projected Gauss-Newton
+  (closest points alone cannot see motion along the surface).
 * :func:`retarget_with_rig` -- linear-rig retargeting between two meshes of any topology.
 
 Model: the fitted template in the mesh's frame is
@@ -418,7 +422,9 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
     coefficient fit. ``expression``: also fit the 53 expression weights in [0, 1] with a
     ridge prior (neutral scans are rarely perfectly neutral). ``lam_identity``,
     ``lam_expression``: ridge weights (cm^2 per unit weight^2, relative to the mean
-    squared residual). ``max_dist``: initial rejection distance (cm), shrinking with the
+    squared residual); the default identity ridge leaves ~0.3 mm mean error on the rig's
+    own output re-triangulated (1e-6 gives ~0.07 mm but was slightly worse on a foreign
+    face's auto-rig). ``max_dist``: initial rejection distance (cm), shrinking with the
     fit. ``refine``: run the non-rigid refinement with Laplacian stiffness ``refine_steps``.
     ``joint_pose``: solve the similarity (linearised: rotation, translation, log-scale)
     together with the coefficients in every iteration instead of only alternating with
