@@ -148,12 +148,18 @@ def animate_cmd(tgt, arkit, out, every, start, end, skip_existing, method, model
 
 @click.command("blendshapes")
 @click.argument("tgt")
-@click.option("-o", "--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
+@click.option("-o", "--out", default=None, type=click.Path(file_okay=False),
+              help="Output folder (default: ./<TGT name>_blendshapes).")
 @click.option("--no-glb", is_flag=True, help="Skip the .glb with named morph targets.")
 @_common
 def blendshapes_cmd(tgt, out, no_glb, method, model, facekit, no_std, units, json_path):
     """Export the 53 ARKit-named blendshapes of a neutral face (OBJs + .glb)."""
+    from pathlib import Path
+
     from .retarget import blendshapes
+
+    if out is None:
+        out = f"{Path(tgt).stem}_blendshapes"
 
     _done(blendshapes(tgt, out, method=method, model=model, facekit=facekit, standardize=not no_std,
                       units=units, glb=not no_glb), json_path)

@@ -148,3 +148,9 @@ def test_auto_method_policy(tiny_model, tmp_path, monkeypatch):
         R.make_backend("auto", None, command="retarget")
     with pytest.raises(UsageError, match="unknown method"):
         R.make_backend("magic")
+
+
+def test_blendshapes_default_output_folder(tmp_path, tiny_model, faces_dir, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    _run(["blendshapes", str(faces_dir / "tgt.obj"), "--model", str(tiny_model), "--no-standardize", "--no-glb"])
+    assert len(list((tmp_path / "tgt_blendshapes").glob("*.obj"))) == 54
