@@ -777,8 +777,25 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
         rep.warnings.append(f"implausible size after standardization ({ext:.1f} cm)")
     if err > 1.0:
         rep.warnings.append(f"poor fit to the template (median {err:.2f} cm): check --up/--front")
-    out = Mesh(x, f, path=mesh.path, meta={"standardize": rep})
+    uv, fuv = carried_uvs(mesh, F0, rep)
+    out = Mesh(x, f, uv=uv, face_uv=fuv, path=mesh.path, meta={"standardize": rep})
     return out, rep
+
+
+def carried_uvs(mesh: Mesh, faces_in: np.ndarray, rep: StandardizeReport) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The input's texture coordinates on the standardized faces: (uv (T, 2), face_uv (F', 3)) or (None, None).
+
+    Each kept face takes its input face's UV corners, matched corner by corner through
+    ``kept_vertices`` (repair may have re-oriented a face).
+    """
+    if mesh.uv is None or mesh.face_uv is None or len(rep.kept_faces) == 0:
+        return None, None
+    fid = np.asarray(rep.kept_faces, np.int64)
+    src = np.asarray(faces_in, np.int64)[fid]  # (F', 3) input vertex ids
+    want = np.asarray(rep.kept_vertices, np.int64)[np.asarray(rep.faces, np.int64)]  # (F', 3)
+    eq = src[:, None, :] == want[:, :, None]  # (F', corner out, corner in)
+    pos = np.where(eq.any(axis=2), np.argmax(eq, axis=2), np.arange(3)[None, :])
+    return np.asarray(mesh.uv), np.take_along_axis(np.asarray(mesh.face_uv, np.int64)[fid], pos, axis=1)
 
 
 def _component_filter_small_hidden(v, f, ao) -> np.ndarray:
@@ -861,5 +878,7 @@ def standardize_sequence(meshes: Sequence[Mesh] | np.ndarray, faces: np.ndarray 
     _, rep = standardize_mesh(ref, **kw)
     out_v = rep.apply(frames)
     paths = [None] * len(frames) if isinstance(meshes, np.ndarray) else [m.path for m in meshes]
-    outs = [Mesh(out_v[i], rep.faces.copy(), path=paths[i], meta={"standardize": rep}) for i in range(len(frames))]
+    uv, fuv = carried_uvs(ref if ref.uv is not None else first, first.faces, rep)
+    outs = [Mesh(out_v[i], rep.faces.copy(), uv=uv, face_uv=fuv, path=paths[i], meta={"standardize": rep})
+            for i in range(len(frames))]
     return outs, rep

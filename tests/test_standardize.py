@@ -138,3 +138,18 @@ def test_cli(wild_dir, tmp_path, facekit_dir):
     assert len(err) == 1 and "error:" in err[0] and "out of range" in err[0]
     assert json.loads((tmp_path / "r.json").read_text())["n_cut_loops"] == 3
     assert not list(out.glob(".*tmp*"))
+
+
+def test_uvs_are_carried(ict_mesh, ict_result, tmp_path):
+    """Standardized faces keep their input texture coordinates, corner by corner."""
+    out, rep = ict_result
+    assert ict_mesh.uv is not None and out.uv is not None and out.face_uv.shape == out.faces.shape
+    fid = rep.kept_faces
+    src_v, src_t = ict_mesh.faces[fid], ict_mesh.face_uv[fid]
+    want = rep.kept_vertices[out.faces]
+    for k in range(3):
+        col = np.argmax(src_v == want[:, k:k + 1], axis=1)
+        np.testing.assert_array_equal(out.face_uv[:, k], src_t[np.arange(len(fid)), col])
+    write_mesh(tmp_path / "std.obj", out)
+    back = read_mesh(tmp_path / "std.obj")
+    np.testing.assert_allclose(back.uv[back.face_uv], out.uv[out.face_uv], atol=1e-6)
