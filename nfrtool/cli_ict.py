@@ -23,8 +23,8 @@ class _ErrorGroup(click.Group):
 
 
 facekit_option = click.option(
-    "--facekit", required=True, type=click.Path(exists=True, file_okay=False),
-    help="ICT-FaceKit repository root (or its FaceXModel/ folder).")
+    "--facekit", required=True, type=click.Path(exists=True, file_okay=False), envvar="NFRTOOL_FACEKIT",
+    help="ICT-FaceKit repository root (or its FaceXModel/ folder); default $NFRTOOL_FACEKIT.")
 cache_option = click.option(
     "--cache-dir", type=click.Path(file_okay=False), default=None,
     help="Cache root for parsed rig arrays (default $NFRTOOL_CACHE or ~/.cache/nfrtool).")

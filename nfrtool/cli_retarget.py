@@ -117,6 +117,10 @@ def rig_cmd(tgt, assignments, weights, out, skip_existing, method, model, faceki
         names = [n if n and "/" not in n and ":" not in n else f"frame_{i:05d}" for i, n in enumerate(names)]
     elif assignments:
         w, names = parse_assignments(assignments)[None], ["frame"]
+        if (w < 0).any() or (w > 1).any():
+            from .progress import warn
+
+            warn("weights outside [0, 1] extrapolate the rig: expect exaggerated shapes")
     else:
         raise UsageError("give --set NAME=VALUE or --weights FILE")
     _done(rig_frames(tgt, w, out, names, method=method, model=model, facekit=facekit, standardize=not no_std,
@@ -128,7 +132,7 @@ def rig_cmd(tgt, assignments, weights, out, skip_existing, method, model, faceki
 @click.option("--arkit", required=True, type=click.Path(dir_okay=False, exists=True),
               help="Live Link Face / ARKit CSV recording.")
 @click.option("-o", "--out", required=True, type=click.Path(file_okay=False), help="Output folder of frames.")
-@click.option("--every", type=int, default=1, show_default=True, help="Use every N-th frame.")
+@click.option("--every", type=click.IntRange(min=1), default=1, show_default=True, help="Use every N-th frame.")
 @click.option("--start", type=int, default=0, show_default=True, help="First frame.")
 @click.option("--end", type=int, default=None, help="Stop before this frame.")
 @click.option("--skip-existing", is_flag=True, help="Leave outputs that exist (resume a killed job).")

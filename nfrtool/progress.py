@@ -27,3 +27,8 @@ def info(msg: str) -> None:
 def debug(msg: str) -> None:
     if VERBOSITY >= 2:
         print(msg, file=sys.stderr)
+
+
+def warn(msg: str) -> None:
+    """A one-line warning on stderr (shown even with --quiet)."""
+    print(f"warning: {msg}", file=sys.stderr)

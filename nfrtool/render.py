@@ -473,11 +473,11 @@ def save_animation(path: str | Path, images: Sequence[np.ndarray], fps: float = 
     frames = [_to_uint8(im) for im in images]
     with atomic_path(path) as tmp:
         if path.suffix.lower() == ".gif":
-            imageio.mimsave(tmp, frames, duration=1.0 / fps, loop=0)
+            imageio.mimsave(tmp, frames, duration=1000.0 / fps, loop=0)  # Pillow plugin: milliseconds per frame
         else:
             try:
                 imageio.mimsave(tmp, frames, fps=fps)
             except Exception as err:
-                raise NfrError(f"cannot write {path.suffix} video ({err}); install imageio-ffmpeg or use .gif",
-                               path) from None
+                raise NfrError(f"cannot write {path.suffix} video: `pip install imageio-ffmpeg`, or use .gif "
+                               f"({type(err).__name__})", path) from None
     return path

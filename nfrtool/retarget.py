@@ -59,7 +59,11 @@ class Prepared:
     def to_user(self, canonical: np.ndarray) -> np.ndarray:
         """Canonical frames (…, V', 3) -> full user-topology frames (…, V, 3).
 
-        Vertices not kept follow the displacement of the nearest kept vertex.
+        Vertices not kept (parts standardization set aside: eyeballs, teeth, lashes…) follow
+        the kept surface: each connected set-aside part of 4+ vertices moves *rigidly*, by
+        the rotation + translation that best fits the displacements of its vertices' nearest
+        kept vertices (so an eyeball turns and shifts with the lids but is never crushed);
+        loose vertices take their nearest kept vertex's displacement.
         """
         c = np.asarray(canonical, np.float64)
         A = self.matrix[:3, :3]
@@ -67,19 +71,52 @@ class Prepared:
         out = np.broadcast_to(self.user.vertices, (*c.shape[:-2], *self.user.vertices.shape)).copy()
         out[..., self.kept, :] = back
         if len(self.kept) < self.user.n_vertices:
-            rest_idx, near = self._nearest()
+            rest_idx, near, parts = self._nearest()
             disp = back[..., near, :] - self.user.vertices[self.kept[near]]
             out[..., rest_idx, :] = self.user.vertices[rest_idx] + disp
+            for part in parts:  # indices into rest_idx
+                out[..., rest_idx[part], :] = _rigid_follow(self.user.vertices[rest_idx[part]], disp[..., part, :])
         return out
 
     def _nearest(self):
         if self._follow is None:
+            from scipy.sparse.csgraph import connected_components
             from scipy.spatial import cKDTree
 
-            rest = np.setdiff1d(np.arange(self.user.n_vertices), self.kept)
+            n = self.user.n_vertices
+            rest = np.setdiff1d(np.arange(n), self.kept)
             _, near = cKDTree(self.user.vertices[self.kept]).query(self.user.vertices[rest])
-            self._follow = (rest, near)
+            # connected set-aside parts (edges of faces whose corners are all set aside)
+            local = np.full(n, -1, np.int64)
+            local[rest] = np.arange(len(rest))
+            f = np.asarray(self.user.faces, np.int64)
+            f = local[f[(local[f] >= 0).all(axis=1)]]
+            parts: list[np.ndarray] = []
+            if len(f):
+                import scipy.sparse as sp
+
+                e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+                g = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(rest), len(rest)))
+                _, lab = connected_components(g, directed=False)
+                order = np.argsort(lab, kind="stable")
+                cuts = np.flatnonzero(np.diff(lab[order])) + 1
+                parts = [p for p in np.split(order, cuts) if len(p) >= 4]
+            self._follow = (rest, near, parts)
         return self._follow
+
+
+def _rigid_follow(rest: np.ndarray, disp: np.ndarray) -> np.ndarray:
+    """Rest points (P, 3) moved by the rigid motion closest to displacements (…, P, 3) (Kabsch)."""
+    target = rest + disp
+    c0 = rest.mean(axis=0)
+    c1 = target.mean(axis=-2, keepdims=True)
+    H = np.einsum("pi,...pj->...ij", rest - c0, target - c1)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.einsum("...ij,...jk->...ik", U, Vt)))
+    D = np.broadcast_to(np.eye(3), H.shape).copy()
+    D[..., 2, 2] = d
+    R = np.einsum("...ji,...jk,...kl->...il", Vt, D, np.swapaxes(U, -1, -2))  # (…, 3, 3)
+    return np.einsum("...ij,pj->...pi", R, rest - c0) + c1
 
 
 def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: str | Path | None = None) -> Prepared:
@@ -97,6 +134,11 @@ def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: 
 
     tpl = ict_template(facekit)
     std, rep = standardize_mesh(mesh, template=tpl, units=units)
+    if rep.warnings:
+        from .progress import warn
+
+        for w in rep.warnings:
+            warn(f"{mesh.path or 'mesh'}: standardization: {w}")
     return Prepared(mesh, std.vertices, std.faces, np.asarray(rep.kept_vertices, np.int64), rep.M,
                     {"standardized": True, **rep.as_dict()})
 
@@ -343,6 +385,8 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
     from .aus import write_livelink, write_weights
 
     backend = make_backend(method, model, facekit, command="encode")
+    if extended and backend.name != "nfr":
+        raise UsageError("--extended: the 75 learned entries exist only for --method nfr")
     paths = resolve_inputs(meshes)
     try:
         first, frames = read_sequence(paths, progress=True)

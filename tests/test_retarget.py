@@ -154,3 +154,22 @@ def test_blendshapes_default_output_folder(tmp_path, tiny_model, faces_dir, monk
     monkeypatch.chdir(tmp_path)
     _run(["blendshapes", str(faces_dir / "tgt.obj"), "--model", str(tiny_model), "--no-standardize", "--no-glb"])
     assert len(list((tmp_path / "tgt_blendshapes").glob("*.obj"))) == 54
+
+
+def test_set_aside_parts_move_rigidly():
+    """A set-aside part with faces (an 'eyeball') moves rigidly even when the kept surface
+    next to it deforms non-rigidly (a 'lid' sliding over half of it)."""
+    from nfrtool.procedural import grid_face
+
+    v, f = grid_face(n=12)
+    # a closed tetrahedron-ish part behind the surface
+    ball = np.array([[0, 0, -1.0], [0.5, 0, -1.5], [-0.5, 0, -1.5], [0, 0.5, -1.5], [0, -0.5, -1.5]])
+    bf = np.array([[0, 1, 3], [0, 3, 2], [0, 2, 4], [0, 4, 1], [1, 4, 2], [1, 2, 3]]) + len(v)
+    user = Mesh(np.concatenate([v, ball]), np.concatenate([f, bf]))
+    p = Prepared(user, v.copy(), f, np.arange(len(v)), np.eye(4))
+    moved = v.copy()
+    moved[v[:, 1] > 0] += [0, -0.4, 0]  # the upper half slides down
+    out = p.to_user(moved[None])[0][len(v):]
+    d = np.linalg.norm(out[:, None] - out[None], axis=-1)
+    d0 = np.linalg.norm(ball[:, None] - ball[None], axis=-1)
+    np.testing.assert_allclose(d, d0, atol=1e-9)  # distances preserved: rigid
