@@ -67,8 +67,11 @@ def _done(report: dict, json_path: str | None) -> None:
 @click.option("--codes", type=click.Path(dir_okay=False), default=None, help="Write the AU weights found per frame (CSV/JSON).")
 @click.option("--skip-existing", is_flag=True, help="Leave outputs that exist (resume a killed job).")
 @click.option("--batch", type=int, default=16, show_default=True, help="Frames per batch.")
+@click.option("--source-neutral", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="The source subject's neutral (same topology as SRC): more reliable for single frames.")
 @_common
-def retarget_cmd(src, tgt, out, codes, skip_existing, batch, method, model, facekit, no_std, units, json_path):
+def retarget_cmd(src, tgt, out, codes, skip_existing, batch, source_neutral, method, model, facekit, no_std, units,
+                 json_path):
     """Transfer the expression of SRC (mesh or sequence) onto the neutral TGT.
 
     SRC: files, folders, globs, list files or `-` (paths on stdin); any topology.
@@ -77,7 +80,8 @@ def retarget_cmd(src, tgt, out, codes, skip_existing, batch, method, model, face
     from .retarget import retarget
 
     _done(retarget(list(src), tgt, out, method=method, model=model, facekit=facekit, standardize=not no_std,
-                   units=units, codes=codes, skip_existing=skip_existing, batch=batch), json_path)
+                   units=units, codes=codes, skip_existing=skip_existing, batch=batch,
+                   source_neutral=source_neutral), json_path)
 
 
 @click.command("encode")
@@ -87,13 +91,19 @@ def retarget_cmd(src, tgt, out, codes, skip_existing, batch, method, model, face
 @click.option("--format", "fmt", type=click.Choice(["csv", "livelink"]), default="csv", show_default=True,
               help="livelink: an Unreal Live Link Face CSV with ARKit names.")
 @click.option("--fps", type=float, default=30.0, show_default=True, help="Frame rate for Live Link timecodes.")
+@click.option("--neutral", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="The subject's neutral mesh (same topology): weights relative to it (best for few meshes).")
 @_common
-def encode_cmd(meshes, out, extended, fmt, fps, method, model, facekit, no_std, units, json_path):
-    """Inverse rig: the 53 named blendshape weights of each mesh."""
+def encode_cmd(meshes, out, extended, fmt, fps, neutral, method, model, facekit, no_std, units, json_path):
+    """Inverse rig: the 53 named blendshape weights of each mesh.
+
+    Meshes of one topology are read as one subject (identity shared by all); without
+    --neutral a single mesh's identity and expression can trade off, so give the neutral
+    when you have it."""
     from .retarget import encode
 
     _done(encode(list(meshes), out, method=method, model=model, facekit=facekit, standardize=not no_std,
-                 units=units, extended=extended, fmt=fmt, fps=fps), json_path)
+                 units=units, extended=extended, fmt=fmt, fps=fps, neutral=neutral), json_path)
 
 
 @click.command("rig")

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .aus import AU_NAMES, N_AU
-from .errors import NfrError, UsageError
+from .errors import MeshError, NfrError, UsageError
 from .io import (Mesh, UNIT_TO_CM, check_face_size, check_surface, output_paths, read_mesh, read_sequence,
                  remove_stale_temps, resolve_inputs, units_scale, write_mesh)
 from .progress import info, progress_bar
@@ -182,8 +182,11 @@ class NFRBackend:
 
         return prepare_mesh(vertices, faces, renderer=self.renderer, k=self.k, device=self.model.device, solver=solver)
 
-    def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16) -> np.ndarray:
-        """Expression codes (N, 128) of canonical frames (N, V, 3) sharing ``faces``."""
+    def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16, neutral=None) -> np.ndarray:
+        """Expression codes (N, 128) of canonical frames (N, V, 3) sharing ``faces``.
+
+        ``neutral`` is accepted for symmetry with the rig back end and not needed: NFR's
+        expression encoder reads each frame on its own."""
         import torch
 
         mesh = self._prepare(frames[0], faces, solver=False)
@@ -262,10 +265,18 @@ class RigBackend:
             raise UsageError("--method rig needs the ICT FaceKit: pass --facekit DIR or set NFRTOOL_FACEKIT")
         self.rig = full.restrict(make_template(full, "high"))
 
-    def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16) -> np.ndarray:
-        from .fit import fit_expressions
+    def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16,
+               neutral: np.ndarray | None = None) -> np.ndarray:
+        """Codes (N, 128) (53 weights, zeros after) of canonical frames (N, V, 3). With the
+        subject's ``neutral`` (V, 3) identity and pose come from it (far more reliable for one
+        or a few frames); without, they are estimated jointly from all frames (one subject)."""
+        from .fit import fit_expressions, fit_neutral
 
-        weights = fit_expressions(frames, faces, self.rig).weights
+        if neutral is not None:
+            nf = fit_neutral(np.asarray(neutral, np.float64), faces, self.rig)
+            weights = fit_expressions(frames, faces, self.rig, neutral_fit=nf, fit_identity=False).weights
+        else:
+            weights = fit_expressions(frames, faces, self.rig).weights
         return np.concatenate([weights, np.zeros((len(weights), 128 - N_AU))], axis=1)
 
     def target(self, vertices: np.ndarray, faces: np.ndarray) -> "RigTarget":
@@ -338,8 +349,12 @@ def _suffix(m: Mesh) -> str:
 
 def retarget(sources: list[str], target: str | Path, out: str | Path, method: str = "auto",
              model=None, facekit=None, standardize: bool = True, units: str = "auto",
-             codes: str | Path | None = None, skip_existing: bool = False, batch: int = 16) -> dict:
+             codes: str | Path | None = None, skip_existing: bool = False, batch: int = 16,
+             source_neutral: str | Path | None = None) -> dict:
     """Transfer the expression of each source frame onto the neutral ``target``.
+
+    ``source_neutral``: the source subject's neutral (same topology as the frames); the rig
+    back end then reads the expressions relative to it (recommended for single frames).
 
     Writes meshes in the target's topology (full vertex order, UVs) to ``out`` (a file
     for one frame, else a folder mirroring the source names); ``codes`` writes the AU
@@ -361,7 +376,7 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     sp, src_canon = prepare_sequence(first, frames, standardize, units, facekit)
     tp = prepare(tgt, standardize, units, facekit)
     z = np.zeros((len(src_paths), 128))
-    z[need] = backend.encode(src_canon, sp.faces, batch=batch)
+    z[need] = backend.encode(src_canon, sp.faces, batch=batch, neutral=_neutral_canon(source_neutral, first, sp))
     rig = backend.target(tp.vertices, tp.faces) if todo else None
     for s in progress_bar(range(0, len(todo), batch), desc="retarget", total=(len(todo) + batch - 1) // batch):
         idx = todo[s:s + batch]
@@ -378,10 +393,24 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
             "summary": f"retargeted {len(todo)} frame(s) onto {Path(target).name} with {backend.name} in {dt:.1f} s"}
 
 
+def _neutral_canon(path: str | Path | None, first: Mesh, prepared: Prepared) -> np.ndarray | None:
+    """The subject's neutral mesh (same topology as ``first``) in ``prepared``'s canonical frame."""
+    if path is None:
+        return None
+    m = read_mesh(path)
+    if m.n_vertices != first.n_vertices or not np.array_equal(m.faces, first.faces):
+        raise MeshError(f"neutral topology ({m.n_vertices} vertices) differs from the frames' "
+                        f"({first.n_vertices})", path)
+    return prepared.to_canonical(m.vertices)
+
+
 def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None, facekit=None,
            standardize: bool = True, units: str = "auto", extended: bool = False, fmt: str = "csv",
-           fps: float = 30.0) -> dict:
-    """Inverse rig: the 53 named weights (and with ``extended`` the 75 learned extras) per mesh."""
+           fps: float = 30.0, neutral: str | Path | None = None) -> dict:
+    """Inverse rig: the 53 named weights (and with ``extended`` the 75 learned extras) per mesh.
+
+    ``neutral``: the subject's neutral mesh (same topology): expressions are read relative to it.
+    """
     from .aus import write_livelink, write_weights
 
     backend = make_backend(method, model, facekit, command="encode")
@@ -399,7 +428,7 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
     z = np.zeros((len(paths), 128))
     for idx, m, fr in groups:
         p, canon = prepare_sequence(m, fr, standardize, units, facekit)
-        z[idx] = backend.encode(canon, p.faces)
+        z[idx] = backend.encode(canon, p.faces, neutral=_neutral_canon(neutral, m, p))
     names = [p.stem for p in paths]
     if fmt == "livelink":
         write_livelink(out, z[:, :N_AU], fps=fps)

@@ -173,3 +173,17 @@ def test_set_aside_parts_move_rigidly():
     d = np.linalg.norm(out[:, None] - out[None], axis=-1)
     d0 = np.linalg.norm(ball[:, None] - ball[None], axis=-1)
     np.testing.assert_allclose(d, d0, atol=1e-9)  # distances preserved: rigid
+
+
+def test_neutral_options(tmp_path, tiny_model, faces_dir):
+    """--neutral / --source-neutral are read in the frames' canonical frame; a neutral of
+    another topology is a one-line error naming it."""
+    src = sorted((faces_dir / "src").glob("*.obj"))
+    _run(["encode", str(src[1]), "--neutral", str(src[0]), "-o", str(tmp_path / "w.csv"), "--model", str(tiny_model),
+          "--no-standardize"])
+    assert read_weights(tmp_path / "w.csv")[0].shape == (1, 53)
+    r = CliRunner().invoke(cli, ["--quiet", "retarget", str(src[1]), str(faces_dir / "tgt.obj"), "-o",
+                                 str(tmp_path / "o.obj"), "--source-neutral", str(faces_dir / "tgt.obj"),
+                                 "--model", str(tiny_model), "--no-standardize"])
+    assert r.exit_code == 1 and "tgt.obj" in r.output and "topology" in r.output
+    assert not (tmp_path / "o.obj").exists()
