@@ -44,9 +44,23 @@ def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36, mode
     if target is None:
         tgt_v, tgt_f = delaunay_face(IDENTITIES["bo"])
         tgt_mesh = Mesh(tgt_v, tgt_f)
+        out_mesh = tgt_mesh
+
+        def to_user(x):
+            return x
         truth_available = True
     else:
-        tgt_mesh = read_mesh(target)
+        from .io import units_scale
+
+        user_mesh = read_mesh(target)
+        k, unit = units_scale("auto", user_mesh.vertices)
+        centre = user_mesh.vertices.mean(axis=0)
+        info(f"demo: {target.name} read as {unit} (guessed from its size)")
+        tgt_mesh = user_mesh.with_vertices((user_mesh.vertices - centre) * k)  # cm, centred
+        out_mesh = user_mesh  # outputs go back to the user's frame and units
+
+        def to_user(x):
+            return x / k + centre
         tgt_v, tgt_f = tgt_mesh.vertices, tgt_mesh.faces
         truth_available = False
     weights = keyframed_performance(n_frames)
@@ -55,7 +69,7 @@ def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36, mode
     info(f"demo: source {len(src_v)} vertices (grid), target {len(tgt_v)} vertices "
          f"({'Delaunay' if target is None else target.name}), {n_frames} frames")
     write_mesh(out_dir / "source_neutral.obj", vertices=src_v, faces=src_f)
-    write_mesh(out_dir / "target_neutral.obj", tgt_mesh)
+    write_mesh(out_dir / "target_neutral.obj", out_mesh)
     for i in progress_bar(range(n_frames), desc="source frames"):
         write_mesh(out_dir / "source" / f"frame_{i:03d}.obj", vertices=frames[i], faces=src_f)
     write_weights(out_dir / "weights.csv", weights, frames=[f"frame_{i:03d}" for i in range(n_frames)])
@@ -66,13 +80,14 @@ def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36, mode
     out = deformation_transfer(src_v, src_f, frames, tgt_v, tgt_f, correspondence=corr, solver=solver)
     t_transfer = time.perf_counter() - t1
     for i in progress_bar(range(n_frames), desc="retargeted frames"):
-        write_mesh(out_dir / "retargeted" / f"frame_{i:03d}.obj", tgt_mesh.with_vertices(out[i]))
+        write_mesh(out_dir / "retargeted" / f"frame_{i:03d}.obj", out_mesh.with_vertices(to_user(out[i])))
 
     report: dict = {"command": "demo", "frames": n_frames, "source_vertices": len(src_v),
                     "target_vertices": len(tgt_v), "method": "deformation transfer (Sumner & Popovic 2004)",
                     "transfer_seconds": round(t_transfer, 3), "outputs": str(out_dir)}
     rows = [(frames, src_f, "source"), (out, tgt_f, "transfer")]
-    out_nfr = _nfr_stage(out_dir, frames, src_f, tgt_mesh, weights, report, model) if use_model else None
+    out_nfr = _nfr_stage(out_dir, frames, src_f, tgt_mesh, weights, report, model, out_mesh, to_user) \
+        if use_model else None
     if out_nfr is not None:
         rows.append((out_nfr, tgt_f, "NFR"))
     if truth_available:
@@ -110,7 +125,7 @@ def _stats(e: np.ndarray) -> dict:
 
 
 def _nfr_stage(out_dir: Path, frames: np.ndarray, src_f: np.ndarray, tgt_mesh: Mesh, weights: np.ndarray,
-               report: dict, model) -> np.ndarray | None:
+               report: dict, model, out_mesh: Mesh, to_user) -> np.ndarray | None:
     """Encode the source frames and decode them on the target with the NFR model, if any."""
     from .retarget import PACKAGE_MODEL, NFRBackend
 
@@ -124,7 +139,7 @@ def _nfr_stage(out_dir: Path, frames: np.ndarray, src_f: np.ndarray, tgt_mesh: M
     out = tgt.deform(codes)
     dt = time.perf_counter() - t1
     for i in progress_bar(range(len(out)), desc="NFR frames"):
-        write_mesh(out_dir / "retargeted_nfr" / f"frame_{i:03d}.obj", tgt_mesh.with_vertices(out[i]))
+        write_mesh(out_dir / "retargeted_nfr" / f"frame_{i:03d}.obj", out_mesh.with_vertices(to_user(out[i])))
     write_weights(out_dir / "weights_nfr.csv", np.clip(codes[:, :weights.shape[1]], 0, None),
                   frames=[f"frame_{i:03d}" for i in range(len(out))])
     report["nfr"] = {"model": str(backend.path), "seconds": round(dt, 3),

@@ -134,6 +134,10 @@ def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: 
 
     tpl = ict_template(facekit)
     std, rep = standardize_mesh(mesh, template=tpl, units=units)
+    from .progress import info
+
+    info(f"{Path(mesh.path).name if mesh.path else 'mesh'}: standardized (units {rep.units}"
+         f"{' guessed' if units == 'auto' else ''}, {len(rep.kept_vertices)}/{mesh.n_vertices} vertices kept)")
     if rep.warnings:
         from .progress import warn
 
@@ -272,6 +276,9 @@ class RigBackend:
         or a few frames); without, they are estimated jointly from all frames (one subject)."""
         from .fit import fit_expressions, fit_neutral
 
+        from .progress import info
+
+        info(f"fitting the ICT rig to {len(frames)} frame(s) (inverse rig)")
         if neutral is not None:
             nf = fit_neutral(np.asarray(neutral, np.float64), faces, self.rig)
             weights = fit_expressions(frames, faces, self.rig, neutral_fit=nf, fit_identity=False).weights
@@ -287,7 +294,10 @@ class RigTarget:
     def __init__(self, backend: RigBackend, vertices: np.ndarray, faces: np.ndarray):
         from .fit import blendshape_deltas, fit_neutral
 
+        from .progress import info
+
         self.vertices = np.asarray(vertices, np.float64)
+        info(f"fitting the ICT rig to the target ({len(self.vertices)} vertices)")
         fit = fit_neutral(self.vertices, faces, backend.rig)
         self.deltas = blendshape_deltas(fit, backend.rig, self.vertices, faces)  # (53, V, 3)
 
