@@ -154,6 +154,12 @@ def test_demo_runs(tmp_path):
     assert rep["error_mm"]["mean"] < 0.5 * rep["doing_nothing_mm"]["mean"]
     assert (tmp_path / "demo" / "weights.csv").exists()
     assert len(list((tmp_path / "demo" / "retargeted").iterdir())) == rep["frames"]
+    from nfrtool.retarget import PACKAGE_MODEL
+
+    if PACKAGE_MODEL.exists():  # the packaged model runs too and is scored
+        assert len(list((tmp_path / "demo" / "retargeted_nfr").iterdir())) == rep["frames"]
+        assert rep["nfr"]["error_mm"]["mean"] > 0 and 0 <= rep["nfr"]["au_mae"] < 1
+        assert (tmp_path / "demo" / "weights_nfr.csv").exists()
 
 
 def test_render_command(tmp_path):
