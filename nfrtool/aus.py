@@ -120,8 +120,17 @@ def parse_assignments(items: list[str] | tuple[str, ...]) -> np.ndarray:
         except ValueError:
             raise UsageError(f"--set {item!r}: {value!r} is not a number") from None
         targets = [lookup[name.strip().lower()]] if name.strip().lower() in lookup else arkit_to_ict_names(name.strip())
+        if not targets and name.strip().lower() == "tongueout":
+            from .progress import warn
+
+            warn("--set tongueOut: ICT FaceKit has no tongue shape; ignored")
+            continue
         if not targets:
-            raise UsageError(f"--set {item!r}: unknown blendshape {name!r} (see `nfrtool aus`)")
+            import difflib
+
+            close = difflib.get_close_matches(name.strip().lower(), list(lookup), n=1, cutoff=0.7)
+            hint = f"; did you mean {lookup[close[0]]}?" if close else ""
+            raise UsageError(f"--set {item!r}: unknown blendshape {name!r} (see `nfrtool aus`){hint}")
         for t in targets:
             w[AU_INDEX[t]] = val
     return w

@@ -89,3 +89,16 @@ def test_bad_weights_file(tmp_path):
     (tmp_path / "bad.csv").write_text("frame,jawOpen\n0,abc\n")
     with pytest.raises(NfrError, match="bad.csv.*line 2"):
         read_weights(tmp_path / "bad.csv")
+
+
+def test_set_suggestions_and_tongue_out(capsys):
+    import pytest
+
+    from nfrtool.aus import AU_INDEX, parse_assignments
+    from nfrtool.errors import UsageError
+
+    with pytest.raises(UsageError, match="did you mean jawOpen"):
+        parse_assignments(["jawOpn=1"])
+    w = parse_assignments(["TongueOut=1", "jawOpen=0.5"])  # ARKit's TongueOut has no ICT shape
+    assert w.sum() == 0.5 and w[AU_INDEX["jawOpen"]] == 0.5
+    assert "tongue" in capsys.readouterr().err
