@@ -479,35 +479,21 @@ class _Fitter:
         return s, R, t
 
 
-def _align(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, units_auto: bool,
-           up: np.ndarray | None, front: np.ndarray | None) -> tuple[float, np.ndarray, np.ndarray, float]:
-    """Similarity (s, R, t) mapping user-frame (cm-converted) points onto the template."""
-    x = v * k_units
-    pts = _sample_surface(x, f, 6000, seed=0)
-    c0 = pts.mean(axis=0)
-    fit = _Fitter(tpl, pts)
+CROP_TRIGGER = 0.5  #: median fit distance (cm) above which the crop search runs
+CROP_FRACTION = 0.55  #: the kept top part of the extent along the candidate up axis
 
-    # initial rotations
-    rots: list[np.ndarray] = []
-    if up is not None or front is not None:
-        for R in _CUBE:
-            if up is not None and not np.allclose(R @ up, [0, 1, 0]):
-                continue
-            if front is not None and not np.allclose(R @ front, [0, 0, 1]):
-                continue
-            rots.append(R)
-        if not rots:
-            raise UsageError("--up and --front must be different axes")
-    else:
-        C = np.cov((pts - c0).T)
-        _, E = np.linalg.eigh(C)
-        E = E[:, ::-1]
-        if np.linalg.det(E) < 0:
-            E[:, 2] *= -1
-        base = [np.eye(3), E.T]
-        for B in base:
-            for Q in _CUBE:
-                rots.append(Q @ B)
+
+def _coverage(tpl: StdTemplate, fit: "_Fitter", s: float, R: np.ndarray, t: np.ndarray) -> float:
+    """Trimmed mean distance (cm) from the template's face core to the whole input (pose s, R, t)."""
+    back = ((fit.core_fine - t) @ R) / s
+    d, _ = fit.tree_in.query(back)
+    d = d * s
+    return float(d[d <= np.quantile(d, 0.9)].mean())
+
+
+def _search(tpl: StdTemplate, pts: np.ndarray, fit: "_Fitter", rots: list, units_auto: bool):
+    """Staged similarity-ICP search over initial rotations and scales -> (score, s, R, t)."""
+    c0 = pts.mean(axis=0)
     # initial scales
     scales = [1.0]
     ext = float(np.max(np.ptp(pts, axis=0)))
@@ -543,6 +529,58 @@ def _align(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, units
         sc = fit.score(s, R, t, pts=pts[::3], core=fit.core_fine)
         if best is None or sc < best[0]:
             best = (sc, s, R, t)
+    return best
+
+
+def _align(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, units_auto: bool,
+           up: np.ndarray | None, front: np.ndarray | None) -> tuple[float, np.ndarray, np.ndarray, float]:
+    """Similarity (s, R, t) mapping user-frame (cm-converted) points onto the template."""
+    x = v * k_units
+    pts = _sample_surface(x, f, 6000, seed=0)
+    c0 = pts.mean(axis=0)
+    fit = _Fitter(tpl, pts)
+
+    # initial rotations
+    rots: list[np.ndarray] = []
+    if up is not None or front is not None:
+        for R in _CUBE:
+            if up is not None and not np.allclose(R @ up, [0, 1, 0]):
+                continue
+            if front is not None and not np.allclose(R @ front, [0, 0, 1]):
+                continue
+            rots.append(R)
+        if not rots:
+            raise UsageError("--up and --front must be different axes")
+    else:
+        C = np.cov((pts - c0).T)
+        _, E = np.linalg.eigh(C)
+        E = E[:, ::-1]
+        if np.linalg.det(E) < 0:
+            E[:, 2] *= -1
+        base = [np.eye(3), E.T]
+        for B in base:
+            for Q in _CUBE:
+                rots.append(Q @ B)
+    best = _search(tpl, pts, fit, rots, units_auto)
+    # closed busts: shoulders can pull the whole-mesh fit to a wrong pose. When the fit is
+    # poor, also fit the top part along each axis (head + neck) and keep whichever pose
+    # covers the template's face best on the *whole* input
+    d1, _ = tpl.tree.query(best[1] * pts @ best[2].T + best[3])
+    if float(np.median(d1)) > CROP_TRIGGER:
+        rev = _coverage(tpl, fit, *best[1:])
+        for ax in np.concatenate([np.eye(3), -np.eye(3)]):
+            proj = pts @ ax
+            keep = proj > proj.max() - CROP_FRACTION * np.ptp(proj)
+            if keep.sum() < 500 or keep.mean() > 0.9:
+                continue
+            sub = pts[keep]
+            r_up = [R for R in rots if float((R @ ax)[1]) > 0.8]
+            if not r_up:
+                continue
+            cand = _search(tpl, sub, _Fitter(tpl, sub), r_up, True)
+            cr = _coverage(tpl, fit, *cand[1:])
+            if cr < 0.8 * rev:
+                best, rev = cand, cr
     sc, s, R, t = best
     d1, _ = tpl.tree.query(s * pts @ R.T + t)
     return s, R, t, float(np.median(d1))

@@ -80,12 +80,11 @@ def test_ict_rotated_mm(ict_mesh, tpl, ict_result):
 
 @pytest.mark.parametrize("name", WILD)
 def test_wild(name, wild_dir, tpl):
-    if name == "leeperrysmith_head.obj":
-        pytest.xfail("known: the closed bust's shoulders pull the similarity fit to a too-small scale")
     m = read_mesh(wild_dir / name)
     out, rep = standardize_mesh(m, tpl)
     size = float(np.max(np.ptp(out.vertices, axis=0)))
-    assert 13 < size < 40, rep.summary()
+    bust = name == "leeperrysmith_head.obj"  # head + shoulders: found by the top-crop search
+    assert 13 < size < (60 if bust else 40), rep.summary()
     assert rep.fit_error_cm < 1.0
     tip = out.vertices[np.argmax(out.vertices[:, 2])]  # nose tip in front, near the midline
     assert abs(tip[0]) < 1.5 and -6 < tip[1] < 6, tip
