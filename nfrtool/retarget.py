@@ -60,10 +60,11 @@ class Prepared:
         """Canonical frames (…, V', 3) -> full user-topology frames (…, V, 3).
 
         Vertices not kept (parts standardization set aside: eyeballs, teeth, lashes…) follow
-        the kept surface: each connected set-aside part of 4+ vertices moves *rigidly*, by
+        the kept surface: each detached set-aside shell of 4+ vertices moves *rigidly*, by
         the rotation + translation that best fits the displacements of its vertices' nearest
         kept vertices (so an eyeball turns and shifts with the lids but is never crushed);
-        loose vertices take their nearest kept vertex's displacement.
+        other vertices (loose ones, the rims of cut openings) take their nearest kept vertex's
+        displacement.
         """
         c = np.asarray(canonical, np.float64)
         A = self.matrix[:3, :3]
@@ -89,8 +90,9 @@ class Prepared:
             # connected set-aside parts (edges of faces whose corners are all set aside)
             local = np.full(n, -1, np.int64)
             local[rest] = np.arange(len(rest))
-            f = np.asarray(self.user.faces, np.int64)
-            f = local[f[(local[f] >= 0).all(axis=1)]]
+            fu = np.asarray(self.user.faces, np.int64)
+            inside = local[fu] >= 0
+            f = local[fu[inside.all(axis=1)]]
             parts: list[np.ndarray] = []
             if len(f):
                 import scipy.sparse as sp
@@ -98,9 +100,13 @@ class Prepared:
                 e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
                 g = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(rest), len(rest)))
                 _, lab = connected_components(g, directed=False)
+                # parts sharing a triangle with the kept surface (the rims of cut eye/mouth
+                # openings) deform with it vertex by vertex; only detached shells move rigidly
+                mixed = fu[inside.any(axis=1) & ~inside.all(axis=1)]
+                attached = np.unique(lab[local[mixed[local[mixed] >= 0]]]) if len(mixed) else np.zeros(0, np.int64)
                 order = np.argsort(lab, kind="stable")
                 cuts = np.flatnonzero(np.diff(lab[order])) + 1
-                parts = [p for p in np.split(order, cuts) if len(p) >= 4]
+                parts = [p for p in np.split(order, cuts) if len(p) >= 4 and not np.isin(lab[p[0]], attached)]
             self._follow = (rest, near, parts)
         return self._follow
 

@@ -187,3 +187,18 @@ def test_neutral_options(tmp_path, tiny_model, faces_dir):
                                  "--model", str(tiny_model), "--no-standardize"])
     assert r.exit_code == 1 and "tgt.obj" in r.output and "topology" in r.output
     assert not (tmp_path / "o.obj").exists()
+
+
+def test_cut_rims_follow_vertex_by_vertex():
+    """Set-aside faces attached to the kept surface (a cut opening's rim) are not rigid."""
+    from nfrtool.procedural import grid_face
+
+    v, f = grid_face(n=12)
+    user = Mesh(v, f)
+    drop = np.flatnonzero(v[:, 1] > np.percentile(v[:, 1], 80))  # the top rows are "cut"
+    kept = np.setdiff1d(np.arange(len(v)), drop)
+    p = Prepared(user, v[kept], f[np.isin(f, kept).all(axis=1)], kept, np.eye(4))
+    moved = v[kept] + np.c_[np.zeros(len(kept)), np.zeros(len(kept)), 0.1 * v[kept, 0]]  # a shear
+    out = p.to_user(moved[None])[0]
+    _, near = p._nearest()[:2]
+    np.testing.assert_allclose(out[drop], v[drop] + (moved - v[kept])[near], atol=1e-12)
