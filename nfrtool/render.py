@@ -20,7 +20,6 @@ import ctypes.util
 import math
 import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Literal, Sequence
 
@@ -401,19 +400,10 @@ def save_png(path: str | Path, image: np.ndarray) -> Path:
         a = a[..., 0]
     if not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] in (3, 4))):
         raise NfrError(f"save_png: image must be (H,W), (H,W,3) or (H,W,4), got {a.shape}", path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            Image.fromarray(np.ascontiguousarray(a)).save(fh, format="PNG")
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    from .io import atomic_path
+
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        Image.fromarray(np.ascontiguousarray(a)).save(fh, format="PNG")
     return path
 
 
