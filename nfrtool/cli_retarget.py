@@ -168,8 +168,6 @@ def animate_cmd(tgt, arkit, out, every, start, end, skip_existing, method, model
 @_common
 def blendshapes_cmd(tgt, out, no_glb, method, model, facekit, no_std, units, json_path):
     """Export the 53 ARKit-named blendshapes of a neutral face (OBJs + .glb)."""
-    from pathlib import Path
-
     from .retarget import blendshapes
 
     if out is None:

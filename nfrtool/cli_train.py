@@ -129,7 +129,6 @@ def eval_cmd(model_path, data, split, dataset, max_samples, facekit, no_baseline
     from .evaluate import evaluate, write_json
 
     def go():
-        from .errors import UsageError
         from .retarget import PACKAGE_MODEL
 
         path = model_path or PACKAGE_MODEL

@@ -31,7 +31,6 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from scipy.optimize import lsq_linear
 from scipy.spatial import cKDTree
 
 from .errors import UsageError
@@ -775,8 +774,9 @@ def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, *, fit
     def model(Wrows):
         return rig.neutral[None] + np.tensordot(wid, rig.identity, 1)[None] + np.tensordot(Wrows, rig.expression, 1)
 
-    for it in range(n_iter):
-        Ysub = model(W[sub])  # (ns, Vt, 3) rig frame
+    def linearise(Ysub):
+        """Track the subset frames' vertices on the rig at ``Ysub`` (ns, Vt, 3) and build the
+        robustly weighted normal equations of all frames about the current pose."""
         emb = _embed_trajectories(P[sub], s * Ysub @ R.T + t, tf, t_bmask)
         r = emb.distance
         sigma = max(robust * float(np.median(r)), min_sigma)
@@ -786,14 +786,19 @@ def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, *, fit
         sw = s * np.sqrt(wv)  # residuals in mesh units, weighted
         J = np.transpose(_interp(Ball, idx, emb.bary), (1, 2, 0))  # (v, 3, K) rig frame
         base = np.einsum("vk,vkd->vd", emb.bary, rig.neutral[idx])
-        Jw = J * sw[:, None, None]
-        Hfull = Jw.reshape(-1, J.shape[2]).T @ Jw.reshape(-1, J.shape[2])
+        Jw = (J * sw[:, None, None]).reshape(-1, J.shape[2])
+        Hfull = Jw.T @ Jw
         G = (P - t) @ R / s - base[None]  # (N, v, 3): rig-frame targets minus the neutral
         gall = (G * (sw * sw)[None, :, None]).reshape(N, -1) @ J.reshape(-1, J.shape[2])  # (N, K)
         msr = float(wv @ (r * r))
         lam_ex = min(lam_expression, lam_relative * msr)
         lam_sp = lam_sparse + sparse_relative * msr
         Hie, Hee = Hfull[:Kid, Kid:], Hfull[Kid:, Kid:] + lam_ex * np.eye(Kex)
+        return emb, idx, sw, J, Hfull, G, gall, lam_sp, Hie, Hee
+
+    for it in range(n_iter):
+        Ysub = model(W[sub])  # (ns, Vt, 3) rig frame
+        emb, idx, sw, J, Hfull, G, gall, lam_sp, Hie, Hee = linearise(Ysub)
         # --- joint system over [pose | identity | W_sub]
         H = np.zeros((nv, nv))
         g = np.zeros(nv)
@@ -863,24 +868,7 @@ def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, *, fit
         if npo:
             s, R, t = _apply_pose_step(s, R, t, x[:7], c0)
     # every frame's weights with embedding, identity and pose fixed
-    Ysub = model(W[sub])
-    emb = _embed_trajectories(P[sub], s * Ysub @ R.T + t, tf, t_bmask)
-    r = emb.distance
-    sigma = max(robust * float(np.median(r)), min_sigma)
-    wv = area / (1.0 + (r / sigma) ** 2)
-    wv = wv / max(wv.sum(), 1e-300)
-    idx = tf[emb.triangle]
-    sw = s * np.sqrt(wv)
-    J = np.transpose(_interp(Ball, idx, emb.bary), (1, 2, 0))
-    base = np.einsum("vk,vkd->vd", emb.bary, rig.neutral[idx])
-    Jw = (J * sw[:, None, None]).reshape(-1, J.shape[2])
-    Hfull = Jw.T @ Jw
-    G = (P - t) @ R / s - base[None]
-    gall = (G * (sw * sw)[None, :, None]).reshape(N, -1) @ J.reshape(-1, J.shape[2])
-    msr = float(wv @ (r * r))
-    lam_ex = min(lam_expression, lam_relative * msr)
-    lam_sp = lam_sparse + sparse_relative * msr
-    Hie, Hee = Hfull[:Kid, Kid:], Hfull[Kid:, Kid:] + lam_ex * np.eye(Kex)
+    emb, idx, _, _, _, _, gall, lam_sp, Hie, Hee = linearise(model(W[sub]))
     ge = gall[:, Kid:] - (Hie.T @ wid)[None] - lam_sp
     for i in range(N):
         W[i] = _bounded_solve(Hee, ge[i], lo_ex, hi_ex, W[i])

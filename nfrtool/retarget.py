@@ -16,7 +16,6 @@ Backends (``method``):
 """
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +24,7 @@ import numpy as np
 
 from .aus import AU_NAMES, N_AU
 from .errors import MeshError, NfrError, UsageError
-from .io import (Mesh, UNIT_TO_CM, check_face_size, check_surface, output_paths, read_mesh, read_sequence,
+from .io import (Mesh, check_face_size, check_surface, output_paths, read_mesh, read_sequence,
                  remove_stale_temps, resolve_inputs, units_scale, write_mesh)
 from .progress import info, progress_bar
 
@@ -140,8 +139,6 @@ def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: 
 
     tpl = ict_template(facekit)
     std, rep = standardize_mesh(mesh, template=tpl, units=units)
-    from .progress import info
-
     info(f"{Path(mesh.path).name if mesh.path else 'mesh'}: standardized (units {rep.units}"
          f"{' guessed' if units == 'auto' else ''}, {len(rep.kept_vertices)}/{mesh.n_vertices} vertices kept)")
     if rep.warnings:
@@ -282,8 +279,6 @@ class RigBackend:
         or a few frames); without, they are estimated jointly from all frames (one subject)."""
         from .fit import fit_expressions, fit_neutral
 
-        from .progress import info
-
         info(f"fitting the ICT rig to {len(frames)} frame(s) (inverse rig)")
         if neutral is not None:
             nf = fit_neutral(np.asarray(neutral, np.float64), faces, self.rig)
@@ -299,8 +294,6 @@ class RigBackend:
 class RigTarget:
     def __init__(self, backend: RigBackend, vertices: np.ndarray, faces: np.ndarray):
         from .fit import blendshape_deltas, fit_neutral
-
-        from .progress import info
 
         self.vertices = np.asarray(vertices, np.float64)
         info(f"fitting the ICT rig to the target ({len(self.vertices)} vertices)")
