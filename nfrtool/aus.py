@@ -19,11 +19,11 @@ import csv
 import io as _io
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from .core.fs import write_json, write_text
 from .errors import NfrError, UsageError
 
 #: The 53 ICT FaceKit expression names, ICT order.
@@ -82,6 +82,83 @@ def arkit_to_ict_names(arkit: str) -> list[str]:
     return []
 
 
+#: ARKit's 52 shape names as ARKit, glTF avatars (Ready Player Me, three.js) and USD pipelines spell
+#: them (lower camel case: ``eyeBlinkLeft``, ``browInnerUp``, ``tongueOut``), Live Link order.
+ARKIT_SHAPE_NAMES: tuple[str, ...] = tuple(n[0].lower() + n[1:] for n in ARKIT_NAMES)
+
+#: the name sets ``--names`` chooses between
+NAME_SETS = ("arkit", "ict")
+
+
+def ict_to_arkit_name(ict: str) -> str:
+    """The ARKit shape name (lower camel case) an ICT name feeds: ``eyeBlink_L`` -> ``eyeBlinkLeft``,
+    ``browInnerUp_L``/``_R`` -> ``browInnerUp``."""
+    for a in ARKIT_SHAPE_NAMES:
+        if ict in arkit_to_ict_names(a):
+            return a
+    raise KeyError(ict)
+
+
+def shape_names(names: str = "ict") -> tuple[str, ...]:
+    """The blendshape names of a name set: ``ict`` (53, ICT order) or ``arkit`` (52, Live Link order)."""
+    if names == "ict":
+        return AU_NAMES
+    if names == "arkit":
+        return ARKIT_SHAPE_NAMES
+    raise UsageError(f"unknown name set {names!r} (use {' or '.join(NAME_SETS)})")
+
+
+def _arkit_matrix() -> np.ndarray:
+    """(52, 53) 0/1: which ICT shapes feed each ARKit shape (Live Link order)."""
+    m = np.zeros((len(ARKIT_NAMES), N_AU))
+    for j, a in enumerate(ARKIT_NAMES):
+        for t in arkit_to_ict_names(a):
+            m[j, AU_INDEX[t]] = 1.0
+    return m
+
+
+def shapes_for_names(deltas: np.ndarray, names: str = "ict", warn_tongue: bool = True
+                     ) -> tuple[np.ndarray, tuple[str, ...]]:
+    """ICT-order blendshape deltas (53, V, 3) renamed to a name set: ((S, V, 3), S names).
+
+    ``arkit``: 52 shapes; ``browInnerUp`` = ``browInnerUp_L`` + ``browInnerUp_R`` (and ``cheekPuff``
+    likewise): a Live Link import drives both halves with the one ARKit weight, so the merged
+    shape is their sum and ``sum_j a_j S_j`` equals ICT's ``sum_i w_i D_i`` for the weights
+    :func:`ict_to_arkit` gives whenever the halves of a pair are equal. ``tongueOut`` is an
+    empty (all-zero) shape: ICT has no tongue (a warning says so).
+    """
+    d = np.asarray(deltas, np.float64)
+    if d.shape[0] != N_AU:
+        raise ValueError(f"expected {N_AU} ICT-order shapes, got {d.shape[0]}")
+    if names == "ict":
+        return d, AU_NAMES
+    shape_names(names)
+    if warn_tongue:
+        from .progress import warn
+
+        warn("ARKit names: tongueOut is an empty shape (the ICT FaceKit has no tongue)")
+    return np.einsum("ak,k...->a...", _arkit_matrix(), d), ARKIT_SHAPE_NAMES
+
+
+def weights_for_names(weights: np.ndarray, names: str = "ict") -> np.ndarray:
+    """ICT weights (N, 53) in a name set's order: ``ict`` unchanged, ``arkit`` (N, 52) with the
+    pairs averaged and ``tongueOut`` 0 (:func:`ict_to_arkit`)."""
+    w = np.atleast_2d(np.asarray(weights, np.float64))
+    if names == "ict":
+        return w
+    shape_names(names)
+    return ict_to_arkit(w)
+
+
+def weights_from_names(weights: np.ndarray, names: str = "ict") -> np.ndarray:
+    """Inverse of :func:`weights_for_names`: (N, 52) ARKit -> (N, 53) ICT (pairs both get the weight)."""
+    w = np.atleast_2d(np.asarray(weights, np.float64))
+    if names == "ict":
+        return w
+    shape_names(names)
+    return arkit_to_ict(w, ARKIT_SHAPE_NAMES)
+
+
 def _ict_lookup() -> dict[str, str]:
     return {n.lower(): n for n in AU_NAMES}
 
@@ -136,27 +213,22 @@ def parse_assignments(items: list[str] | tuple[str, ...]) -> np.ndarray:
     return w
 
 
-def _atomic_text(path: Path, text: str) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+#: kept for callers of the old private name; the home is :func:`nfrtool.core.fs.write_text`
+_atomic_text = write_text
 
 
 def write_weights(path: str | Path, weights: np.ndarray, frames: list[str] | None = None,
-                  extra: np.ndarray | None = None) -> None:
-    """Write (N, 53) weights as CSV (``frame`` + 53 names [+ ext_0..]) or JSON (by suffix), atomically."""
+                  extra: np.ndarray | None = None, names: str = "ict") -> None:
+    """Write (N, 53) weights as CSV (``frame`` + names [+ ext_0..]) or JSON (by suffix), atomically.
+
+    ``names``: ``ict`` (53 columns) or ``arkit`` (52 lower-camel ARKit columns, pairs averaged,
+    ``tongueOut`` 0); :func:`read_weights` reads either back.
+    """
     path = Path(path)
-    w = np.atleast_2d(np.asarray(weights, dtype=np.float64))
+    w = weights_for_names(weights, names)
     frames = [str(i) for i in range(len(w))] if frames is None else [str(f) for f in frames]
-    names = list(AU_NAMES)
+    name_set = names
+    names = list(shape_names(name_set))
     cols = w
     if extra is not None:
         extra = np.atleast_2d(extra)
@@ -165,14 +237,14 @@ def write_weights(path: str | Path, weights: np.ndarray, frames: list[str] | Non
     if path.suffix.lower() == ".json":
         doc = {"names": names, "frames": [{"frame": f, "weights": dict(zip(names, map(float, row)))}
                                           for f, row in zip(frames, cols)]}
-        _atomic_text(path, json.dumps(doc, indent=1))
+        write_json(path, doc, indent=1)
         return
     buf = _io.StringIO()
     wr = csv.writer(buf)
     wr.writerow(["frame", *names])
     for f, row in zip(frames, cols):
         wr.writerow([f, *(f"{x:.6f}" for x in row)])
-    _atomic_text(path, buf.getvalue())
+    write_text(path, buf.getvalue())
 
 
 def read_weights(path: str | Path) -> tuple[np.ndarray, list[str]]:
@@ -194,6 +266,9 @@ def read_weights(path: str | Path) -> tuple[np.ndarray, list[str]]:
                 for k, v in fr["weights"].items():
                     if k.lower() in lookup:
                         w[AU_INDEX[lookup[k.lower()]]] = float(v)
+                    else:  # ARKit names (``names="arkit"``)
+                        for t in arkit_to_ict_names(k):
+                            w[AU_INDEX[t]] = float(v)
                 rows.append(w)
                 frames.append(str(fr.get("frame", len(frames))))
         except (ValueError, KeyError, TypeError) as exc:
@@ -276,4 +351,44 @@ def write_livelink(path: str | Path, weights: np.ndarray, fps: float = 30.0,
             tc = f"{h:02d}:{m:02d}:{s:02d}:{fr:02d}.000"
         wr.writerow([tc, len(ARKIT_NAMES) + len(_LIVELINK_TAIL),
                      *(f"{x:.10f}" for x in row), *(["0.0"] * len(_LIVELINK_TAIL))])
-    _atomic_text(Path(path), buf.getvalue())
+    write_text(Path(path), buf.getvalue())
+
+
+#: frame rates a recording's measured rate snaps to (when within 1 %; phones drift a little)
+STANDARD_FPS = (24.0, 25.0, 30.0, 48.0, 50.0, 60.0, 90.0, 120.0)
+
+
+def timecode_seconds(timecodes: list[str], rate: float | None = None) -> np.ndarray:
+    """Live Link timecodes ``HH:MM:SS:FF.fff`` (frame FF plus a sub-frame fraction) -> seconds (N,).
+
+    ``rate``: the timecode's frames per second (default: 60 when any FF exceeds 29, else 30,
+    as Live Link Face writes). Raises ValueError when a timecode does not parse.
+    """
+    parts = []
+    for tc in timecodes:
+        hh, mm, ss, ff = str(tc).strip().split(":")
+        parts.append((int(hh), int(mm), int(ss), float(ff)))
+    p = np.array(parts, np.float64).reshape(-1, 4)
+    if rate is None:
+        rate = 60.0 if len(p) and p[:, 3].max() >= 30 else 30.0
+    return p[:, 0] * 3600 + p[:, 1] * 60 + p[:, 2] + p[:, 3] / rate
+
+
+def recording_fps(timecodes: list[str], default: float = 30.0) -> float:
+    """The frame rate of a recording from its timecodes: frames over duration, snapped to the
+    nearest :data:`STANDARD_FPS` when within 1 % (else the measured rate, 3 decimals); ``default`` when the timecodes say nothing
+    (no timecodes, one frame, unparsable or not increasing)."""
+    try:
+        t = timecode_seconds(timecodes)
+    except ValueError:
+        return default
+    if len(t) < 2:
+        return default
+    span = t[-1] - t[0]
+    if span < -43200:  # recorded across midnight
+        span += 86400
+    if not span > 0:
+        return default
+    fps = (len(t) - 1) / span
+    best = min(STANDARD_FPS, key=lambda s: abs(s - fps))
+    return best if abs(best - fps) <= 0.01 * best else round(fps, 3)

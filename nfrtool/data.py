@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from .aus import AU_NAMES, N_AU, read_livelink
+from .core.fs import save_npz, write_json
 from .errors import MeshError, NfrError, UsageError
 from .ict import N_IDENTITY, ICTRig, Template, load_rig, make_template
 from .io import Mesh, natural_key, read_mesh, read_sequence, resolve_inputs, write_mesh
@@ -113,22 +114,6 @@ def _frame_split(n: int) -> tuple[int, int, int]:
         raise UsageError(f"need at least 3 frames for a train/val/test split, got {n}")
     k = max(1, int(round(n * 0.1)))
     return n - 2 * k, k, k
-
-
-def _atomic_write_json(path: Path, doc: dict) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, path)
-
-
-def _atomic_savez(path: Path, **arrays) -> None:
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
-    try:
-        np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def build_dataset(facekit: str | Path, out_dir: str | Path, arkit_csvs=(), template: str = "low",
@@ -229,14 +214,14 @@ def build_dataset(facekit: str | Path, out_dir: str | Path, arkit_csvs=(), templ
     split_codes = np.array([SPLITS.index(s) for s in cols["split"]], np.int8)
     ds_codes = np.array([DATASETS.index(d) for d in cols["dataset"]], np.int8)
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_savez(out / "samples.npz", identities=identity_table,
+    save_npz(out / "samples.npz", compressed=True, identities=identity_table,
                   identity_split=np.array([SPLITS.index(s) for s in id_split], np.int8),
                   identity_dataset=np.array([DATASETS.index(d) for d in id_dataset], np.int8),
                   identity_index=np.array(cols["identity_index"], np.int32), aus=aus,
                   split=split_codes, dataset=ds_codes,
                   source=np.array(cols["source"], np.int16), frame=np.array(cols["frame"], np.int32))
     extra = {} if tmpl.face_uv is None else {"face_uv": tmpl.face_uv}
-    _atomic_savez(out / "template.npz", vertex_ids=tmpl.vertex_ids, faces=tmpl.faces, **extra)
+    save_npz(out / "template.npz", compressed=True, vertex_ids=tmpl.vertex_ids, faces=tmpl.faces, **extra)
     facekit_model = rig.source
     manifest = {
         "format": _FORMAT,
@@ -260,7 +245,7 @@ def build_dataset(facekit: str | Path, out_dir: str | Path, arkit_csvs=(), templ
         "sources": sources,
         "files": {"samples": "samples.npz", "template": "template.npz"},
     }
-    _atomic_write_json(out / "manifest.json", manifest)
+    write_json(out / "manifest.json", manifest, indent=1)
     return manifest
 
 

@@ -17,7 +17,8 @@ import numpy as np
 from .aus import write_weights
 from .errors import NfrError
 from .geometry import PoissonSolver, deformation_transfer
-from .io import Mesh, atomic_path, read_mesh, write_mesh
+from .core.fs import write_json
+from .io import Mesh, read_mesh, write_mesh
 from .procedural import IDENTITIES, delaunay_face, expression_offsets, grid_face, keyframed_performance
 from .progress import info, progress_bar
 
@@ -104,8 +105,7 @@ def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36, mode
         report["contact_sheet"] = str(sheet)
     except NfrError as exc:
         info(f"demo: no contact sheet ({exc})")
-    with atomic_path(out_dir / "report.json") as tmp:
-        tmp.write_text(json.dumps(report, indent=2))
+    write_json(out_dir / "report.json", report)
     dt = time.perf_counter() - t0
     err = f", error {report['error_mm']['mean']:.2f} mm (doing nothing {report['doing_nothing_mm']['mean']:.2f} mm)" \
         if truth_available else ""

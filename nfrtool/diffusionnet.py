@@ -26,6 +26,7 @@ import scipy.sparse.linalg as spla
 import torch
 from torch import nn
 
+from nfrtool.core.fs import save_npz
 from nfrtool.errors import MeshError
 from nfrtool.geometry import vertex_normals
 
@@ -102,8 +103,10 @@ class Operators:
 
 
 def default_cache_dir() -> Path:
-    """``$NFRTOOL_CACHE/operators`` (default cache root ``~/.cache/nfrtool``)."""
-    return Path(os.environ.get("NFRTOOL_CACHE", Path.home() / ".cache" / "nfrtool")).expanduser() / "operators"
+    """``<cache root>/operators`` (:func:`nfrtool.core.paths.cache_dir`)."""
+    from .core.paths import cache_dir
+
+    return cache_dir("operators")
 
 
 def _cache_key(vertices: np.ndarray, faces: np.ndarray, k: int) -> str:
@@ -113,12 +116,6 @@ def _cache_key(vertices: np.ndarray, faces: np.ndarray, k: int) -> str:
     h.update(faces.tobytes())
     return h.hexdigest()
 
-
-def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    from .io import atomic_path
-
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
 
 
 def _csr_to_arrays(name: str, m: sp.csr_matrix) -> dict[str, np.ndarray]:
@@ -280,7 +277,7 @@ def compute_operators(vertices: np.ndarray, faces: np.ndarray, k: int = 128,
     ops = Operators(mass=mass, evals=evals, evecs=evecs, grad_x=gx, grad_y=gy, faces=F)
     if path is not None:
         try:
-            _save_npz_atomic(path, {"mass": mass, "evals": evals, "evecs": evecs, "faces": F,
+            save_npz(path, **{"mass": mass, "evals": evals, "evecs": evecs, "faces": F,
                                     **_csr_to_arrays("grad_x", gx), **_csr_to_arrays("grad_y", gy)})
         except OSError:  # read-only cache location: operators are still usable
             pass

@@ -22,7 +22,7 @@ import numpy as np
 
 from .aus import N_AU
 from .errors import UsageError
-from .io import atomic_path
+from .core.fs import write_json
 
 __all__ = ["vertex_errors_mm", "error_stats", "bounded_ls_inverse_rig", "evaluate_predictions",
            "markdown_table", "evaluate", "METHODS", "write_json"]
@@ -92,11 +92,6 @@ def markdown_table(results: dict, title: str | None = None) -> str:
         lines.append(f"| {name} | {r['mean']:.3f} ± {r['std']:.3f} | {r['median']:.3f} | {r['p90']:.3f} | {au} |")
     return "\n".join(lines)
 
-
-def write_json(path: str | Path, doc: dict) -> Path:
-    with atomic_path(Path(path)) as tmp:
-        tmp.write_text(json.dumps(doc, indent=2))
-    return Path(path)
 
 
 def evaluate(model, data: str | Path, split: str = "test", max_samples: int | None = None,

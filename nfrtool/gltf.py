@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import Mesh, atomic_path
+from .core.fs import atomic_path
+from .io import Mesh
 
 
 def write_glb(path: str | Path, mesh: Mesh, deltas: np.ndarray, names: list[str]) -> Path:

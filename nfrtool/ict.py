@@ -30,14 +30,14 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from .aus import AU_NAMES, N_AU
+from .core.fs import atomic_dir, save_npz, write_json
+from .core.paths import cache_root, find_facekit
 from .errors import MeshError, NfrError, UsageError
 from .io import Mesh, read_mesh, read_vertices, write_mesh
 from .progress import debug, info, progress_bar
@@ -88,21 +88,9 @@ _TEMPLATE_VERSION = 1
 
 # --------------------------------------------------------------------------- locating files
 
-def find_facekit(path: str | Path) -> Path:
-    """The ``FaceXModel/`` folder of an ICT-FaceKit checkout, given its root or that folder."""
-    p = Path(path).expanduser()
-    if not p.exists():
-        raise NfrError("no such folder (expected the ICT-FaceKit repository root or its FaceXModel/ folder)", p)
-    for cand in (p, p / "FaceXModel"):
-        if (cand / "generic_neutral_mesh.obj").is_file() and (cand / "vertex_indices.json").is_file():
-            return cand
-    raise NfrError("not an ICT-FaceKit folder: found no FaceXModel/generic_neutral_mesh.obj and "
-                   "vertex_indices.json (give the repository root or its FaceXModel/ folder)", p)
-
-
 def default_cache_dir() -> Path:
-    """``$NFRTOOL_CACHE`` or ``~/.cache/nfrtool``."""
-    return Path(os.environ.get("NFRTOOL_CACHE", Path.home() / ".cache" / "nfrtool"))
+    """The cache root (:func:`nfrtool.core.paths.cache_root`)."""
+    return cache_root()
 
 
 def _ict_cache(cache_dir: str | Path | None) -> Path:
@@ -248,20 +236,11 @@ _ARRAYS = ("neutral", "identity", "expression", "faces", "uv", "face_uv")
 
 
 def _write_cache_dir(dest: Path, arrays: dict[str, np.ndarray], meta: dict) -> None:
-    """Write arrays as .npy into ``dest`` atomically (temp folder + rename)."""
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=dest.parent, prefix=f".{dest.name}."))
-    try:
+    """Write arrays as .npy into ``dest`` atomically (temp folder + rename; a concurrent writer's copy wins)."""
+    with atomic_dir(dest) as tmp:
         for k, a in arrays.items():
             np.save(tmp / f"{k}.npy", a)
-        (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
-        try:
-            os.replace(tmp, dest)
-        except OSError:  # another process finished first: keep theirs
-            pass
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+        write_json(tmp / "meta.json", meta, indent=1)
 
 
 def load_rig(facekit: str | Path, cache_dir: str | Path | None | bool = None, progress: bool = True) -> ICTRig:
@@ -606,16 +585,8 @@ def make_template(rig: ICTRig, name: str = "low", cache_dir: str | Path | None |
     low = _low_template(rig, high, target_faces)
     if path is not None:
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".low.", suffix=".npz")
-            os.close(fd)
-            try:
-                extra = {} if low.face_uv is None else {"face_uv": low.face_uv}
-                np.savez(tmp, vertex_ids=low.vertex_ids, faces=low.faces, meta=json.dumps(low.meta), **extra)
-                os.replace(tmp, path)
-            finally:
-                if os.path.exists(tmp):
-                    os.unlink(tmp)
+            extra = {} if low.face_uv is None else {"face_uv": low.face_uv}
+            save_npz(path, vertex_ids=low.vertex_ids, faces=low.faces, meta=json.dumps(low.meta), **extra)
         except OSError as exc:
             info(f"warning: cannot write template cache {path} ({exc})")
     return low

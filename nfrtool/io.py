@@ -20,6 +20,7 @@ from typing import Iterator
 
 import numpy as np
 
+from .core.fs import atomic_path, remove_stale_temps  # noqa: F401  (public re-export)
 from .errors import MeshError, NfrError, UsageError
 
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
@@ -61,55 +62,7 @@ class Mesh:
 
 
 # --------------------------------------------------------------------------- atomic writes
-
-def _current_umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-_UMASK = _current_umask()
-
-
-@contextlib.contextmanager
-def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temp path beside ``path`` (same suffix); rename onto ``path`` only on success."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
-    os.close(fd)
-    os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp creates 0600; outputs get the usual permissions
-    tmp_path = Path(tmp)
-    try:
-        yield tmp_path
-        os.replace(tmp_path, path)
-    finally:
-        if tmp_path.exists():
-            tmp_path.unlink()
-
-
-_TEMP_NAME = re.compile(r"^\.(?P<stem>.+)\.[a-z0-9_]{8}\.tmp(?P<suffix>\.[^.]*)?$")
-
-
-def remove_stale_temps(paths: list[Path]) -> int:
-    """Delete the temp files :func:`atomic_path` left beside these outputs when a run was killed.
-
-    Only a SIGKILL (or a power cut) leaves them: hidden ``.<stem>.XXXXXXXX.tmp<suffix>`` files,
-    never read as inputs. Call it for outputs about to be (re)written; returns how many went.
-    """
-    wanted: dict[Path, set[str]] = {}
-    for p in paths:
-        wanted.setdefault(Path(p).parent, set()).add(Path(p).name)
-    n = 0
-    for folder, names in wanted.items():
-        if not folder.is_dir():
-            continue
-        for q in folder.iterdir():
-            m = _TEMP_NAME.match(q.name)
-            if m and f"{m['stem']}{m['suffix'] or ''}" in names and q.is_file():
-                q.unlink(missing_ok=True)
-                n += 1
-    return n
+# (their home is nfrtool.core.fs; re-exported here for the public ``nfrtool.io`` API)
 
 
 # --------------------------------------------------------------------------- reading

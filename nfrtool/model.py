@@ -34,7 +34,7 @@ from .aus import N_AU
 from .diffusionnet import DiffusionNet, Operators, compute_operators
 from .errors import NfrError, UsageError
 from .geometry import PoissonSolver, face_centroids, face_normals, vertex_normals
-from .io import atomic_path
+from .core.fs import atomic_path
 
 __all__ = ["ModelConfig", "PRESETS", "preset", "ImageEncoder", "NFR", "prepare_mesh", "mesh_features",
            "default_device", "save_checkpoint", "load_checkpoint", "load_model", "count_parameters",

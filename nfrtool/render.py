@@ -400,7 +400,7 @@ def save_png(path: str | Path, image: np.ndarray) -> Path:
         a = a[..., 0]
     if not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] in (3, 4))):
         raise NfrError(f"save_png: image must be (H,W), (H,W,3) or (H,W,4), got {a.shape}", path)
-    from .io import atomic_path
+    from .core.fs import atomic_path
 
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         Image.fromarray(np.ascontiguousarray(a)).save(fh, format="PNG")
@@ -457,7 +457,7 @@ def save_animation(path: str | Path, images: Sequence[np.ndarray], fps: float = 
     """Write frames (H,W,3) as GIF or MP4 (by suffix) with imageio, atomically."""
     import imageio.v2 as imageio
 
-    from .io import atomic_path
+    from .core.fs import atomic_path
 
     path = Path(path)
     frames = [_to_uint8(im) for im in images]

@@ -111,20 +111,6 @@ def make_std_template(vertices: np.ndarray, faces: np.ndarray, core: np.ndarray 
     return StdTemplate(name, vc, f, np.asarray(core, bool), _classify_openings(vc, f), offset)
 
 
-def _candidate_facekits() -> list[Path]:
-    cands = []
-    env = os.environ.get("NFRTOOL_FACEKIT")
-    if env:
-        cands.append(Path(env))
-    cache = Path(os.environ.get("NFRTOOL_CACHE", Path.home() / ".cache" / "nfrtool"))
-    for sub in ("test-data", "data", "."):
-        d = cache / sub
-        if d.is_dir():
-            cands.extend(sorted(d.glob("ict-*/ICT-FaceKit")))
-    cands.append(cache / "ICT-FaceKit")
-    return cands
-
-
 _TEMPLATE_CACHE: dict[str, StdTemplate] = {}
 
 
@@ -134,20 +120,12 @@ def ict_template(facekit: str | Path | None = None) -> StdTemplate:
     ``facekit``: ICT-FaceKit root or its FaceXModel folder; default ``$NFRTOOL_FACEKIT``
     or an extracted copy under the nfrtool cache.
     """
-    from .ict import find_facekit  # noqa: PLC0415
+    from .core.paths import resolve_facekit
 
-    if facekit is None:
-        for cand in _candidate_facekits():
-            try:
-                model = find_facekit(cand)
-                break
-            except NfrError:
-                continue
-        else:
-            raise UsageError("no ICT FaceKit found for the standardization template: pass --facekit "
-                             "or set NFRTOOL_FACEKIT to the ICT-FaceKit folder")
-    else:
-        model = find_facekit(facekit)
+    model = resolve_facekit(facekit)
+    if model is None:
+        raise UsageError("no ICT FaceKit found for the standardization template: pass --facekit "
+                         "or set NFRTOOL_FACEKIT to the ICT-FaceKit folder")
     key = str(model.resolve())
     if key in _TEMPLATE_CACHE:
         return _TEMPLATE_CACHE[key]

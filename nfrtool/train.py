@@ -44,7 +44,7 @@ import torch
 from .aus import N_AU
 from .errors import NfrError, UsageError
 from .geometry import JacobianOperator, vertex_normals
-from .io import atomic_path
+from .core.fs import write_json
 from .model import (NFR, PRESETS, Z_E, ModelConfig, default_device, load_checkpoint, mesh_features,
                     prepare_mesh, save_checkpoint, torch_vertex_normals)
 from .progress import info, progress_bar
@@ -412,8 +412,7 @@ def train(config: TrainConfig | dict) -> dict:
     new_log = not (cfg.resume and log_path.is_file() and start > 0)
     cols = ["step", "stage", "lr", "loss", "L_v", "L_g", "L_n", "L_enc", "val_mm", "elapsed_s"]
     if main_proc:
-        (out / "config.json").write_text(json.dumps({"train": asdict(cfg), "model": model_cfg.as_dict(),
-                                                     "world_size": world}, indent=2))
+        write_json(out / "config.json", {"train": asdict(cfg), "model": model_cfg.as_dict(), "world_size": world})
         log_f = open(log_path, "w" if new_log else "a", newline="")
     else:
         import io as _io
@@ -516,8 +515,7 @@ def train(config: TrainConfig | dict) -> dict:
                "n_train": n_train, "device": str(device), "world_size": world}
     if losses:
         summary["loss_ratio"] = summary["first_loss"] / max(summary["last_loss"], 1e-30)
-    with atomic_path(out / "summary.json") as tmp:
-        tmp.write_text(json.dumps(summary, indent=2))
+    write_json(out / "summary.json", summary)
     if dist_on:
         torch.distributed.destroy_process_group()
     return summary
