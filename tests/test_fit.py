@@ -102,12 +102,12 @@ def test_fit_expressions_recovers_weights(rigs, sequence):
     assert weights.shape == (6, 53) and weights.min() >= 0 and weights.max() <= 1
     # no neutral given: identity, pose and weights from the frames alone (vertex-tracked)
     mae = np.abs(weights - W).mean()
-    assert mae < 0.02, mae  # ~0.0034
-    assert 10 * residual.max() < 0.2  # ~0.11 mm (low template vs high-resolution data)
+    assert mae < 0.007, mae  # measured 0.0034 (02:30 UTC)
+    assert 10 * residual.max() < 0.2  # measured 0.107 mm (low template vs high-resolution data)
     est = low.evaluate(np.tile(identity, (len(W), 1)), weights)
     gt = low.evaluate(np.tile(wid, (len(W), 1)), W)
     moved = 10 * np.linalg.norm((gt - gt.mean(1, keepdims=True)) - (est - est.mean(1, keepdims=True)), axis=-1)
-    assert np.median(moved) < 0.5  # ~0.21 mm
+    assert np.median(moved) < 0.42, np.median(moved)  # measured 0.212 mm
 
 
 def test_fit_expressions_with_known_neutral(rigs, sequence):
@@ -117,7 +117,7 @@ def test_fit_expressions_with_known_neutral(rigs, sequence):
     nf = F.fit_neutral(_apply(high.evaluate(wid), idx, bary), f0, low)
     ef = F.fit_expressions(frames, f, low, neutral_fit=nf, fit_identity=False)
     mae = np.abs(ef.weights - W).mean()
-    assert mae < 0.025, mae  # ~0.0065
+    assert mae < 0.013, mae  # measured 0.0065
 
 
 def test_retarget_between_identities(rigs, sequence):
@@ -131,4 +131,5 @@ def test_retarget_between_identities(rigs, sequence):
     assert out.shape == gt.shape
     err = np.linalg.norm(out - gt, axis=-1).mean()
     nothing = np.linalg.norm(tgt[None] - gt, axis=-1).mean()
-    assert err < 0.15 * nothing, (err, nothing)  # ~0.04
+    assert 10 * err < 0.10, 10 * err  # measured 0.049 mm mean (README crosstopo: 0.031 mm)
+    assert err < 0.085 * nothing, (err, nothing)  # measured 0.042 of doing nothing (1.17 mm)
