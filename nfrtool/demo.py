@@ -127,7 +127,8 @@ def _stats(e: np.ndarray) -> dict:
 def _nfr_stage(out_dir: Path, frames: np.ndarray, src_f: np.ndarray, tgt_mesh: Mesh, weights: np.ndarray,
                report: dict, model, out_mesh: Mesh, to_user) -> np.ndarray | None:
     """Encode the source frames and decode them on the target with the NFR model, if any."""
-    from .retarget import PACKAGE_MODEL, NFRBackend
+    from .backends.nfr import NFRBackend
+    from .core.paths import PACKAGE_MODEL
 
     if model is None and not PACKAGE_MODEL.exists():
         info("demo: no NFR model packaged; deformation transfer only")

@@ -1,0 +1,165 @@
+"""Retarget back ends: one interface, one registry, one documented choice for ``--method auto``.
+
+A back end works in the canonical frame (:mod:`nfrtool.frame`: cm, +z front, +y up, eyes and
+mouth cut) and is built by :func:`make_backend`. It offers
+
+* ``encode(frames, faces, batch=16, neutral=None) -> (N, CODE_SIZE)``: expression codes of
+  frames (N, V, 3) sharing ``faces``; the first :data:`~nfrtool.aus.N_AU` entries are the 53
+  named ICT/ARKit weights;
+* ``target(vertices, faces) -> Target``: a neutral target prepared once, whose
+  ``deform(codes (N, CODE_SIZE or 53)) -> (N, V', 3)`` and ``blendshapes() -> (53, V', 3)``
+  (displacements at weight 1) work per frame.
+
+A back end that carries motion directly (``carries_motion = True``, e.g. deformation transfer
+with a dense correspondence) also offers
+``transfer(src_neutral (V, 3), src_frames (N, V, 3), src_faces, target) -> (N, V', 3)``;
+:func:`nfrtool.retarget.retarget` then uses it instead of encode + deform.
+
+Adding a back end: a module in this package with its classes, and one :class:`BackendInfo`
+line in :data:`REGISTRY` (name, factory, what it needs, a one-line help). ``--method`` choices,
+``auto`` and the docs are built from that table.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Protocol
+
+import numpy as np
+
+from ..core.paths import PACKAGE_MODEL
+from ..errors import UsageError
+
+#: length of an expression code: 53 named AU weights + 75 learned entries (paper: 128)
+CODE_SIZE = 128
+
+
+class Target(Protocol):
+    """A neutral target prepared once by a back end (canonical frame, cm)."""
+
+    def deform(self, codes: np.ndarray, batch: int = ...) -> np.ndarray:
+        """Codes (N, CODE_SIZE) or AU weights (N, 53) -> vertices (N, V, 3)."""
+
+    def blendshapes(self) -> np.ndarray:
+        """(53, V, 3) displacements of the 53 named shapes at weight 1."""
+
+
+class Backend(Protocol):
+    """What every retarget back end offers (see the module docstring)."""
+
+    name: str
+
+    def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16,
+               neutral: np.ndarray | None = None) -> np.ndarray:
+        """Codes (N, CODE_SIZE) of canonical frames (N, V, 3) sharing ``faces``."""
+
+    def target(self, vertices: np.ndarray, faces: np.ndarray) -> Target:
+        """A neutral target (V, 3), (F, 3) prepared for :meth:`Target.deform`."""
+
+
+@dataclass(frozen=True)
+class BackendInfo:
+    """One line of the registry.
+
+    ``factory(model=..., facekit=...)`` builds the back end (raises UsageError when what it
+    needs is missing); ``available(model, facekit)`` says cheaply whether it could.
+    """
+
+    name: str
+    factory: Callable[..., Backend]
+    available: Callable[[str | Path | None, str | Path | None], bool]
+    needs: str
+    help: str
+
+
+def _nfr(model=None, facekit=None, device=None):
+    from .nfr import NFRBackend
+
+    return NFRBackend(model, device=device)
+
+
+def _rig(model=None, facekit=None, device=None):
+    from .rig import RigBackend
+
+    return RigBackend(facekit)
+
+
+def _has_model(model, facekit) -> bool:
+    return Path(model).is_file() if model else PACKAGE_MODEL.exists()
+
+
+def _has_facekit(model, facekit) -> bool:
+    from ..core.paths import resolve_facekit
+    from ..errors import NfrError
+
+    try:
+        return resolve_facekit(facekit) is not None
+    except NfrError:
+        return False
+
+
+#: every back end, by ``--method`` name
+REGISTRY: dict[str, BackendInfo] = {
+    "nfr": BackendInfo("nfr", _nfr, _has_model, "an NFR checkpoint (--model, default the packaged one)",
+                       "the neural model: DiffusionNet + CNN encoders, Jacobian decoder, Poisson solve"),
+    "rig": BackendInfo("rig", _rig, _has_facekit, "the ICT FaceKit (--facekit / $NFRTOOL_FACEKIT)",
+                       "ICT-rig fitting: inverse rig by bounded least squares, ICT's displacements carried over"),
+}
+
+
+def register(info: BackendInfo) -> None:
+    """Add (or replace) a back end in :data:`REGISTRY`."""
+    REGISTRY[info.name] = info
+
+
+#: what ``--method auto`` prefers per command, best first, with the measurement that put it there
+#: (README, "Measured quality"; re-measure when a back end changes):
+#:
+#: * retarget: rig — cross-topology ICT retarget 0.031 mm (nfr 3.19, doing nothing 3.22);
+#: * encode: rig — the same fit reads the weights (nfr's AU error 0.082 is worse than zeros, 0.054);
+#: * rig / animate / blendshapes: rig — ARKit face-mesh blendshapes median 0.688 (nfr 1.17, nothing 1.0).
+#:
+#: ``auto`` runs the first available entry; an explicit ``--model`` means nfr.
+AUTO_PREFERENCE: dict[str, tuple[str, ...]] = {
+    "retarget": ("rig", "nfr"),
+    "encode": ("rig", "nfr"),
+    "rig": ("rig", "nfr"),
+    "animate": ("rig", "nfr"),
+    "blendshapes": ("rig", "nfr"),
+}
+_DEFAULT_PREFERENCE = ("rig", "nfr")
+
+
+def method_names() -> tuple[str, ...]:
+    """``("auto", <every registered back end>)``: the choices of ``--method``."""
+    return ("auto", *REGISTRY)
+
+
+#: the choices of ``--method`` at import time (see :func:`method_names`)
+METHODS = method_names()
+
+
+def auto_choice(command: str | None, model=None, facekit=None) -> str | None:
+    """The back end ``--method auto`` runs for ``command`` given what is available (None: none)."""
+    if model:
+        return "nfr"
+    for name in AUTO_PREFERENCE.get(command or "", _DEFAULT_PREFERENCE):
+        info = REGISTRY.get(name)
+        if info is not None and info.available(model, facekit):
+            return name
+    return None
+
+
+def make_backend(method: str = "auto", model: str | Path | None = None, facekit=None,
+                 command: str | None = None, device=None) -> Backend:
+    """The back end for ``method`` (a :data:`REGISTRY` name or ``auto``, see :data:`AUTO_PREFERENCE`)."""
+    if method == "auto":
+        name = auto_choice(command, model, facekit)
+        if name is None:
+            raise UsageError("no back end available: pass --model, or point --facekit / $NFRTOOL_FACEKIT "
+                             "at the ICT FaceKit")
+    elif method in REGISTRY:
+        name = method
+    else:
+        raise UsageError(f"unknown method {method!r} (use {', '.join(method_names())})")
+    return REGISTRY[name].factory(model=model, facekit=facekit, device=device)

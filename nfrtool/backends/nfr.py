@@ -1,0 +1,108 @@
+"""The ``nfr`` back end: the Neural Face Rigging network on canonical-frame meshes.
+
+Expression encoder (DiffusionNet + image CNN) -> code (N, CODE_SIZE); identity encoder + per-triangle
+Jacobian decoder + Poisson solve on a prepared target.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..aus import N_AU
+from ..core.paths import PACKAGE_MODEL
+from ..errors import UsageError
+from ..progress import progress_bar
+from . import CODE_SIZE
+
+
+class NFRBackend:
+    """The NFR network on canonical-frame meshes (cm)."""
+
+    name = "nfr"
+
+    def __init__(self, model_path: str | Path | None = None, device=None):
+        from ..model import load_model
+
+        path = Path(model_path) if model_path else PACKAGE_MODEL
+        if not path.exists():
+            raise UsageError(f"{path}: no NFR model (train one with `nfrtool train`, pass --model, or use --method rig)")
+        self.model = load_model(path, device=device).eval()
+        self.path = path
+        self.k = getattr(self.model.config, "k_eig", 128)
+        self._renderer = None  # (no global torch.set_grad_enabled(False): it leaked into training in the same process)
+
+    @property
+    def renderer(self):
+        if self._renderer is None and self.model.cnn is not None:
+            from ..render import Renderer
+
+            self._renderer = Renderer(size=self.model.config.image_size)
+        return self._renderer
+
+    def _prepare(self, vertices, faces, solver=True):
+        from ..model import prepare_mesh
+
+        return prepare_mesh(vertices, faces, renderer=self.renderer, k=self.k, device=self.model.device, solver=solver)
+
+    def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16, neutral=None) -> np.ndarray:
+        """Expression codes (N, CODE_SIZE) of canonical frames (N, V, 3) sharing ``faces``.
+
+        ``neutral`` is accepted for symmetry with the rig back end and not needed: NFR's
+        expression encoder reads each frame on its own."""
+        import torch
+
+        mesh = self._prepare(frames[0], faces, solver=False)
+        out = []
+        for s in progress_bar(range(0, len(frames), batch), desc="encode", total=(len(frames) + batch - 1) // batch):
+            with torch.no_grad():
+                z = self.model.encode_expression_mesh(mesh, frames[s:s + batch], renderer=self.renderer)
+            out.append(z.detach().cpu().numpy().astype(np.float64))
+        return np.concatenate(out)
+
+    def target(self, vertices: np.ndarray, faces: np.ndarray) -> "NFRTarget":
+        return NFRTarget(self, vertices, faces)
+
+
+class NFRTarget:
+    """A neutral target prepared once (operators, image, identity code, Poisson factor)."""
+
+    def __init__(self, backend: NFRBackend, vertices: np.ndarray, faces: np.ndarray):
+        import torch
+
+        self.backend = backend
+        self.vertices = np.asarray(vertices, np.float64)
+        self.mesh = backend._prepare(self.vertices, faces)
+        m = backend.model
+        with torch.no_grad():
+            self.z_i, self.c_i = m.identity_code(self.mesh["vfeat"], self.mesh["ops"], self.mesh.get("image"))
+        self._zero = None
+
+    def _decode(self, z: np.ndarray) -> np.ndarray:
+        import torch
+
+        m = self.backend.model
+        zt = torch.as_tensor(np.asarray(z, np.float32), device=m.device)
+        with torch.no_grad():
+            J = m.decode(self.mesh["tri"], zt, self.z_i, self.c_i)
+        return self.mesh["solver"].solve(J.detach().cpu().double().numpy())
+
+    def deform(self, codes: np.ndarray, batch: int = 32) -> np.ndarray:
+        """Codes (N, CODE_SIZE) or AU weights (N, 53) -> canonical vertices (N, V, 3).
+
+        Neutral-anchored: output = target + decode(z) - decode(0), so the decoder's
+        residual at the neutral face does not leak into the result.
+        """
+        z = np.atleast_2d(np.asarray(codes, np.float64))
+        if z.shape[1] == N_AU:
+            z = np.concatenate([z, np.zeros((len(z), CODE_SIZE - N_AU))], axis=1)
+        if self._zero is None:
+            self._zero = self._decode(np.zeros((1, z.shape[1])))[0]
+        out = np.empty((len(z), *self.vertices.shape))
+        for s in range(0, len(z), batch):
+            out[s:s + batch] = self.vertices + (self._decode(z[s:s + batch]) - self._zero)
+        return out
+
+    def blendshapes(self) -> np.ndarray:
+        """(53, V, 3) displacements of the 53 named shapes at weight 1."""
+        return self.deform(np.eye(N_AU)) - self.vertices

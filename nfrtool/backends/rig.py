@@ -1,0 +1,73 @@
+"""The ``rig`` back end: classical ICT FaceKit rig fitting (no network).
+
+Inverse rig by the vertex-tracked fit of :mod:`nfrtool.fit` (53 weights, zeros after); targets get
+ICT's 53 expression displacements carried over through the fitted correspondence.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..aus import N_AU
+from ..core.paths import facekit_candidates
+from ..errors import NfrError, UsageError
+from ..progress import info
+from . import CODE_SIZE
+
+
+class RigBackend:
+    """Classical ICT rig fitting (no network)."""
+
+    name = "rig"
+
+    def __init__(self, facekit: str | Path | None = None):
+        from ..ict import load_rig, make_template
+
+        cands = facekit_candidates(facekit)
+        for c in cands:
+            try:
+                full = load_rig(c)
+                break
+            except NfrError:
+                continue
+        else:
+            raise UsageError("--method rig needs the ICT FaceKit: pass --facekit DIR or set NFRTOOL_FACEKIT")
+        self.rig = full.restrict(make_template(full, "high"))
+
+    def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16,
+               neutral: np.ndarray | None = None) -> np.ndarray:
+        """Codes (N, CODE_SIZE) (53 weights, zeros after) of canonical frames (N, V, 3). With the
+        subject's ``neutral`` (V, 3) identity and pose come from it (far more reliable for one
+        or a few frames); without, they are estimated jointly from all frames (one subject)."""
+        from ..fit import fit_expressions, fit_neutral
+
+        info(f"fitting the ICT rig to {len(frames)} frame(s) (inverse rig)")
+        if neutral is not None:
+            nf = fit_neutral(np.asarray(neutral, np.float64), faces, self.rig)
+            weights = fit_expressions(frames, faces, self.rig, neutral_fit=nf, fit_identity=False).weights
+        else:
+            weights = fit_expressions(frames, faces, self.rig).weights
+        return np.concatenate([weights, np.zeros((len(weights), CODE_SIZE - N_AU))], axis=1)
+
+    def target(self, vertices: np.ndarray, faces: np.ndarray) -> "RigTarget":
+        return RigTarget(self, vertices, faces)
+
+
+class RigTarget:
+    """A neutral target fitted once: its (53, V, 3) blendshape displacements."""
+
+    def __init__(self, backend: RigBackend, vertices: np.ndarray, faces: np.ndarray):
+        from ..fit import blendshape_deltas, fit_neutral
+
+        self.vertices = np.asarray(vertices, np.float64)
+        info(f"fitting the ICT rig to the target ({len(self.vertices)} vertices)")
+        fit = fit_neutral(self.vertices, faces, backend.rig)
+        self.deltas = blendshape_deltas(fit, backend.rig, self.vertices, faces)  # (53, V, 3)
+
+    def deform(self, codes: np.ndarray, batch: int = 0) -> np.ndarray:
+        w = np.atleast_2d(np.asarray(codes, np.float64))[:, :N_AU]
+        return self.vertices + np.einsum("nk,kvd->nvd", w, self.deltas)
+
+    def blendshapes(self) -> np.ndarray:
+        return self.deltas.copy()
