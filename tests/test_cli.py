@@ -112,10 +112,18 @@ def test_transfer_end_to_end(tmp_path):
     assert outs == [f"p{i}.obj" for i in range(6)]
     rep = json.loads((tmp_path / "r.json").read_text())
     assert rep["frames"] == 6 and rep["written"] == 6
-    # frame 0 of the performance is ~neutral: output ~ target neutral
-    out0 = read_mesh(tmp_path / "out" / "p0.obj").vertices
-    truth0 = tv + expression_offsets(tv, w[0])
-    assert np.abs(out0 - truth0).max() < 0.05
+    # every frame against the performance played on the target identity (cm)
+    err, nothing = [], []
+    for i in range(6):
+        out = read_mesh(tmp_path / "out" / f"p{i}.obj").vertices
+        truth = tv + expression_offsets(tv, w[i])
+        err.append(np.linalg.norm(out - truth, axis=1).mean())
+        nothing.append(np.linalg.norm(tv - truth, axis=1).mean())
+    err, nothing = np.array(err), np.array(nothing)
+    still = nothing == 0  # frames 0 and 5 are neutral: the output is the target itself
+    assert still.sum() == 2 and err[still].max() < 1e-5, err  # measured 4e-8
+    assert np.all(err[~still] < 0.9 * nothing[~still]), (err, nothing)  # measured ratios 0.68, 0.43, 0.052, 0.051
+    assert err.sum() < 0.13 * nothing.sum(), (err, nothing)  # measured 0.067 of doing nothing (0.048 / 0.71 cm)
     # resume: nothing rewritten
     r = CliRunner().invoke(cli, ["transfer", str(tmp_path / "src.obj"), str(tmp_path / "posed"),
                                  str(tmp_path / "tgt.obj"), "-o", str(tmp_path / "out"), "--skip-existing",

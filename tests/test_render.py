@@ -14,11 +14,11 @@ from nfrtool.render import (BOX_SIZE, CAMERA_DISTANCE, Renderer, contact_sheet, 
 
 
 @pytest.fixture(scope="module")
-def renderer():
+def renderer(skip_or_fail):
     try:
         r = Renderer(size=128)
-    except NfrError as err:  # no GL platform on this machine
-        pytest.skip(str(err))
+    except NfrError as err:  # no GL platform on this machine: skip, but never under CI=true
+        skip_or_fail(f"no OpenGL: {err}")
     yield r
     r.close()
 
@@ -46,6 +46,7 @@ def test_import_does_not_touch_opengl():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
+@pytest.mark.gl
 def test_render_sphere(renderer):
     V, F = _sphere()
     rgb, depth = renderer.render(V, F)
@@ -62,6 +63,7 @@ def test_render_sphere(renderer):
     np.testing.assert_allclose(rgb[..., 0], rgb[..., 1])  # grey
 
 
+@pytest.mark.gl
 def test_deterministic(renderer):
     V, F = _sphere()
     a = renderer.render(V, F)
@@ -70,6 +72,7 @@ def test_deterministic(renderer):
     np.testing.assert_array_equal(a[1], b[1])
 
 
+@pytest.mark.gl
 def test_nearer_surface_has_smaller_depth(renderer):
     V1, F1 = _sphere(3.0, (-6.0, 0.0, 8.0))  # nearer to the camera (camera on +z)
     V2, F2 = _sphere(3.0, (6.0, 0.0, -8.0))
@@ -82,6 +85,7 @@ def test_nearer_surface_has_smaller_depth(renderer):
     assert abs(left[left > 0].min() - (CAMERA_DISTANCE - 11.0)) < 0.3
 
 
+@pytest.mark.gl
 def test_canonical_box_fits(renderer):
     box = trimesh.creation.box(extents=[BOX_SIZE] * 3)
     _, depth = renderer.render(box.vertices, box.faces)
@@ -90,6 +94,7 @@ def test_canonical_box_fits(renderer):
     assert fg.mean() > 0.8
 
 
+@pytest.mark.gl
 def test_front_vs_side(renderer):
     V, F = _sphere(6.0)
     V = V * np.array([0.6, 1.0, 1.4])  # deeper than wide: the two views differ
@@ -100,6 +105,7 @@ def test_front_vs_side(renderer):
         renderer.render(V, F, view="top")
 
 
+@pytest.mark.gl
 def test_vertex_colors(renderer):
     V, F = _sphere()
     color = np.zeros_like(V)
@@ -110,6 +116,7 @@ def test_vertex_colors(renderer):
     assert rgb[inside][:, 0].max() > 0.9 and rgb[inside][:, 1:].max() == 0.0
 
 
+@pytest.mark.gl
 def test_features_and_batch(renderer):
     V, F = _sphere()
     feat = renderer.render_features(V, F)
@@ -135,7 +142,9 @@ def test_heatmap_colors():
     np.testing.assert_allclose(c[0], heatmap_colors([0.0], vmax=2.0)[0])  # clipped below
     np.testing.assert_allclose(c[-1], heatmap_colors([2.0], vmax=2.0)[0])  # clipped above
     auto = heatmap_colors(np.array([0.0, 5.0, np.nan]))
-    np.testing.assert_allclose(auto[1], c[-1]) and np.testing.assert_allclose(auto[2], 0.5)
+    np.testing.assert_allclose(auto[1], c[-1])  # vmax defaults to the largest finite value
+    np.testing.assert_allclose(auto[2], 0.5)  # NaN is grey
+    np.testing.assert_allclose(auto[0], c[25])  # 0 is the bottom of the scale
 
 
 def test_contact_sheet_and_png(tmp_path):

@@ -200,5 +200,7 @@ def test_cut_rims_follow_vertex_by_vertex():
     p = Prepared(user, v[kept], f[np.isin(f, kept).all(axis=1)], kept, np.eye(4))
     moved = v[kept] + np.c_[np.zeros(len(kept)), np.zeros(len(kept)), 0.1 * v[kept, 0]]  # a shear
     out = p.to_user(moved[None])[0]
-    _, near = p._nearest()[:2]
-    np.testing.assert_allclose(out[drop], v[drop] + (moved - v[kept])[near], atol=1e-12)
+    # expected, computed here by brute force: each dropped vertex takes the shear of its nearest kept one
+    near = np.argmin(np.linalg.norm(v[drop][:, None] - v[kept][None], axis=-1), axis=1)
+    np.testing.assert_allclose(out[drop], v[drop] + np.c_[0 * near, 0 * near, 0.1 * v[kept][near, 0]], atol=1e-12)
+    assert np.ptp(out[drop][:, 2] - v[drop][:, 2]) > 0.05  # not one rigid shift: the rim sheared too
