@@ -1,0 +1,257 @@
+"""glTF export: normals, UVs (seams), material/texture, sparse targets, animation, ARKit names.
+
+Every written file goes through the Khronos glTF validator when Node and the npm package
+``gltf-validator`` are installed (``npm install -g gltf-validator``), else through pygltflib and
+trimesh; a Blender round trip runs when Blender is installed.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from nfrtool.aus import (ARKIT_SHAPE_NAMES, AU_INDEX, AU_NAMES, N_AU, arkit_to_ict, ict_to_arkit, ict_to_arkit_name,
+                         read_weights, shapes_for_names, weights_for_names, weights_from_names, write_weights)
+from nfrtool.geometry import vertex_normals
+from nfrtool.gltf import gltf_layout, read_glb, read_glb_targets, write_glb, write_rig_file
+from nfrtool.io import Mesh, read_mesh, write_mesh
+from nfrtool.procedural import IDENTITIES, expression_offsets, grid_face
+
+_VALIDATE_JS = """
+const fs = require('fs');
+const v = require('gltf-validator');
+v.validateBytes(new Uint8Array(fs.readFileSync(process.argv[2])), {maxIssues: 200})
+  .then(r => console.log(JSON.stringify(r))).catch(e => { console.error(String(e)); process.exit(2); });
+"""
+
+
+def _validator_root() -> str | None:
+    """The global node_modules folder holding gltf-validator, or None."""
+    if not shutil.which("node") or not shutil.which("npm"):
+        return None
+    root = subprocess.run(["npm", "root", "-g"], capture_output=True, text=True).stdout.strip()
+    return root if root and os.path.isdir(os.path.join(root, "gltf-validator")) else None
+
+
+def validate(path, tmp_path) -> dict:
+    """Khronos validator report (errors and warnings must be 0), or pygltflib/trimesh checks."""
+    root = _validator_root()
+    if root is None:
+        import pygltflib
+        import trimesh
+
+        doc = pygltflib.GLTF2().load(str(path))
+        blob = doc.binary_blob()
+        for bv in doc.bufferViews:
+            assert bv.byteOffset + bv.byteLength <= len(blob)
+        for a in doc.accessors:
+            assert (a.bufferView is not None) or (a.sparse is not None)
+        assert len(trimesh.load(path).geometry) == 1
+        return {"issues": {"numErrors": 0, "numWarnings": 0, "messages": []}, "validator": "pygltflib"}
+    script = tmp_path / "validate.js"
+    script.write_text(_VALIDATE_JS)
+    r = subprocess.run(["node", str(script), str(path)], capture_output=True, text=True,
+                       env={**os.environ, "NODE_PATH": root}, timeout=120)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    issues = rep["issues"]
+    bad = [m for m in issues["messages"] if m["severity"] <= 1]
+    assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, bad
+    return rep
+
+
+def _face(n=24, seam=True):
+    """A procedural face with UVs; with ``seam`` the right half's triangles use a second UV set."""
+    v, f = grid_face(IDENTITIES["ada"], n=n)
+    uv = (v[:, :2] - v[:, :2].min(0)) / np.ptp(v[:, :2], axis=0)
+    if not seam:
+        return Mesh(v, f, uv, f.copy())
+    fu = f.copy()
+    right = v[f].mean(axis=1)[:, 0] > 0
+    fu[right] += len(uv)
+    return Mesh(v, f, np.concatenate([uv, uv * 0.5 + 0.5]), fu)
+
+
+def _deltas(v):
+    """The 53 procedural shapes, made local (moves under 1 % of a shape's largest are dropped)."""
+    d = np.stack([expression_offsets(v, np.eye(N_AU)[i]) for i in range(N_AU)])
+    size = np.linalg.norm(d, axis=2, keepdims=True)
+    return np.where(size > 0.01 * size.max(axis=1, keepdims=True), d, 0.0)
+
+
+def test_layout_splits_seams_and_keeps_input_order():
+    m = _face()
+    lay = gltf_layout(m)
+    V = m.n_vertices
+    assert np.array_equal(lay.src[:V], np.arange(V)) and len(lay.src) > V  # seam copies appended
+    # every face corner sees its own OBJ position and UV (v flipped for glTF's top-left origin)
+    np.testing.assert_array_equal(lay.src[lay.faces], m.faces)
+    np.testing.assert_allclose(lay.uv[lay.faces][..., 0], m.uv[m.face_uv][..., 0])
+    np.testing.assert_allclose(lay.uv[lay.faces][..., 1], 1 - m.uv[m.face_uv][..., 1])
+    # no seam: no split
+    assert len(gltf_layout(_face(seam=False)).src) == V
+
+
+def test_glb_roundtrip_normals_sparse_animation(tmp_path):
+    m = _face()
+    d = _deltas(m.vertices)
+    rng = np.random.default_rng(0)
+    anim = rng.uniform(0, 1, (25, N_AU))
+    p = write_glb(tmp_path / "face.glb", m, d, list(AU_NAMES), animation=anim, fps=30.0, unit_m=0.01)
+    rep = validate(p, tmp_path)
+    c = read_glb(p)
+    V = m.n_vertices
+    assert c.n_input == V and c.names == list(AU_NAMES)
+    np.testing.assert_allclose(c.vertices[:V], m.vertices, atol=1e-5)
+    np.testing.assert_allclose(c.deltas[:, :V], d, atol=4e-6)  # float32; moves under 1e-7 x extent stored as 0
+    np.testing.assert_allclose(c.deltas[:, V:], d[:, gltf_layout(m).split_from], atol=4e-6)
+    # smooth shading: unit per-vertex normals = area-weighted vertex normals of the input topology
+    n0 = vertex_normals(m.vertices, m.faces)
+    np.testing.assert_allclose(c.normals[:V], n0, atol=1e-6)
+    j = AU_INDEX["jawOpen"]
+    nj = vertex_normals(m.vertices + d[j], m.faces)
+    assert np.abs(c.normal_deltas[j, :V] - (nj - n0)).max() < 2e-5
+    # sparse accessors for the local shapes: fewer stored values than a dense file
+    acc = c.doc["accessors"]
+    blink = acc[c.doc["meshes"][0]["primitives"][0]["targets"][AU_INDEX["eyeBlink_L"]]["POSITION"]]
+    moved = int((np.linalg.norm(d[AU_INDEX["eyeBlink_L"]][gltf_layout(m).src], axis=1) > 0).sum())
+    assert blink["sparse"]["count"] == moved < 0.3 * V
+    dense_bytes = N_AU * 2 * len(c.vertices) * 12
+    assert p.stat().st_size < 0.6 * dense_bytes
+    # the animation: one weight per target per frame at 30 fps, node scaled to metres
+    np.testing.assert_allclose(c.times, np.arange(25) / 30.0, atol=1e-6)
+    np.testing.assert_allclose(c.animation, anim, atol=1e-6)
+    assert c.doc["nodes"][0]["scale"] == [0.01] * 3
+    assert c.uv is not None and c.doc["materials"][0]["pbrMetallicRoughness"]["metallicFactor"] == 0.0
+    assert rep["issues"]["numErrors"] == 0
+    # the old reader gives input-order arrays
+    v2, d2, names = read_glb_targets(p)
+    assert v2.shape == m.vertices.shape and d2.shape == d.shape and names == list(AU_NAMES)
+
+
+def test_texture_from_mtl(tmp_path):
+    import imageio.v3 as iio
+
+    m = _face(seam=False)
+    img = (np.indices((16, 16)).sum(0) % 2 * 255).astype(np.uint8)
+    iio.imwrite(tmp_path / "skin.png", np.stack([img] * 3, axis=-1))
+    (tmp_path / "face.mtl").write_text("newmtl skin\nKd 1 1 1\nmap_Kd -bm 1.0 skin.png\n")
+    write_mesh(tmp_path / "plain.obj", m)
+    text = (tmp_path / "plain.obj").read_text()
+    (tmp_path / "face.obj").write_text("mtllib face.mtl\nusemtl skin\n" + text)
+    mesh = read_mesh(tmp_path / "face.obj")
+    p = write_glb(tmp_path / "tex.glb", mesh, np.zeros((1, *m.vertices.shape)), ["none"])
+    validate(p, tmp_path)
+    doc = read_glb(p).doc
+    assert doc["images"][0]["mimeType"] == "image/png"
+    assert doc["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"] == {"index": 0}
+    # no .mtl: a plain material, no image
+    p2 = write_glb(tmp_path / "plain.glb", read_mesh(tmp_path / "plain.obj"), np.zeros((1, *m.vertices.shape)), ["x"])
+    assert "images" not in read_glb(p2).doc
+
+
+def test_arkit_names_roundtrip(capsys):
+    assert len(ARKIT_SHAPE_NAMES) == 52 and ARKIT_SHAPE_NAMES[0] == "eyeBlinkLeft"
+    assert {"browInnerUp", "cheekPuff", "tongueOut", "jawOpen", "mouthSmileLeft"} <= set(ARKIT_SHAPE_NAMES)
+    assert ict_to_arkit_name("eyeBlink_L") == "eyeBlinkLeft" and ict_to_arkit_name("cheekPuff_R") == "cheekPuff"
+    assert sorted({ict_to_arkit_name(n) for n in AU_NAMES}) == sorted(set(ARKIT_SHAPE_NAMES) - {"tongueOut"})
+    rng = np.random.default_rng(1)
+    w = rng.uniform(0, 1, (6, N_AU))
+    for a, b in (("browInnerUp_L", "browInnerUp_R"), ("cheekPuff_L", "cheekPuff_R")):
+        w[:, AU_INDEX[b]] = w[:, AU_INDEX[a]]  # what a Live Link import gives
+    arkit = weights_for_names(w, "arkit")
+    np.testing.assert_allclose(arkit, ict_to_arkit(w))
+    np.testing.assert_allclose(weights_from_names(arkit, "arkit"), w)  # round trip (pairs equal)
+    np.testing.assert_allclose(arkit_to_ict(arkit, ARKIT_SHAPE_NAMES), w)
+    # merged shapes evaluate like the ICT pairs under those weights; tongueOut is empty, with a warning
+    d = rng.normal(size=(N_AU, 30, 3))
+    s, names = shapes_for_names(d, "arkit")
+    assert "tongue" in capsys.readouterr().err
+    assert s.shape == (52, 30, 3) and not s[names.index("tongueOut")].any()
+    np.testing.assert_allclose(np.einsum("na,avk->nvk", arkit, s), np.einsum("na,avk->nvk", w, d), atol=1e-12)
+    np.testing.assert_allclose(s[names.index("browInnerUp")], d[AU_INDEX["browInnerUp_L"]] + d[AU_INDEX["browInnerUp_R"]])
+    assert shapes_for_names(d, "ict")[1] == AU_NAMES
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".json"])
+def test_weights_file_with_arkit_names(tmp_path, suffix):
+    w = np.random.default_rng(2).uniform(0, 1, (4, N_AU))
+    w[:, AU_INDEX["cheekPuff_R"]] = w[:, AU_INDEX["cheekPuff_L"]]
+    w[:, AU_INDEX["browInnerUp_R"]] = w[:, AU_INDEX["browInnerUp_L"]]
+    write_weights(tmp_path / f"w{suffix}", w, names="arkit")
+    if suffix == ".csv":
+        header = (tmp_path / "w.csv").read_text().splitlines()[0].split(",")
+        assert header == ["frame", *ARKIT_SHAPE_NAMES]
+    back, _ = read_weights(tmp_path / f"w{suffix}")
+    np.testing.assert_allclose(back, w, atol=1e-6)
+
+
+def test_rig_file_arkit_pose(tmp_path):
+    m = _face(seam=False)
+    d = _deltas(m.vertices)
+    w = np.zeros(N_AU)
+    w[AU_INDEX["jawOpen"]] = 0.7
+    w[AU_INDEX["browInnerUp_L"]] = w[AU_INDEX["browInnerUp_R"]] = 0.4
+    p = write_rig_file(tmp_path / "posed.glb", m, d, names="arkit", weights=w)
+    validate(p, tmp_path)
+    c = read_glb(p)
+    assert c.names == list(ARKIT_SHAPE_NAMES)
+    assert c.weights[c.names.index("jawOpen")] == pytest.approx(0.7)
+    np.testing.assert_allclose(np.einsum("s,svk->vk", c.weights, c.deltas), np.einsum("s,svk->vk", w, d), atol=1e-5)
+
+
+def _blender_check_script():
+    from nfrtool.fbx import NUMPY_SHIM
+
+    return NUMPY_SHIM + r"""
+import sys, json
+import bpy
+src, out = sys.argv[sys.argv.index("--") + 1:][:2]
+bpy.ops.wm.read_factory_settings(use_empty=True)
+(bpy.ops.import_scene.fbx if src.endswith(".fbx") else bpy.ops.import_scene.gltf)(filepath=src)
+ob = next(o for o in bpy.context.scene.objects if o.type == "MESH")
+me = ob.data
+keys = me.shape_keys.key_blocks
+arr = {}
+for k in keys:
+    a = np.zeros(len(me.vertices) * 3)
+    k.data.foreach_get("co", a)
+    arr[k.name] = a.reshape(-1, 3)
+np.savez(out, **arr)
+json.dump({"smooth": all(p.use_smooth for p in me.polygons), "uv": [u.name for u in me.uv_layers],
+           "keys": [k.name for k in keys], "scale": list(ob.scale),
+           "animated": bool(me.shape_keys.animation_data and me.shape_keys.animation_data.action)},
+          open(out + ".json", "w"))
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("blender") is None, reason="Blender not installed (apt-get install blender)")
+def test_blender_imports_arkit_shape_keys(tmp_path):
+    """Blender's glTF importer: ARKit-named shape keys equal to the shapes, smooth, with UVs; FBX keeps them."""
+    from nfrtool.fbx import run_blender
+
+    m = _face()
+    d = _deltas(m.vertices)
+    anim = np.random.default_rng(3).uniform(0, 1, (12, N_AU))
+    glb = write_rig_file(tmp_path / "face.glb", m, d, names="arkit", animation=anim, fps=30.0, unit_m=0.01)
+    shapes, names = shapes_for_names(d, "arkit", warn_tongue=False)
+    run_blender(_blender_check_script(), [str(glb), str(tmp_path / "k.npz")])
+    info = json.loads((tmp_path / "k.npz.json").read_text())
+    keys = np.load(tmp_path / "k.npz")
+    assert info["keys"] == ["Basis", *ARKIT_SHAPE_NAMES] and info["smooth"] and info["uv"] and info["animated"]
+    assert info["scale"] == pytest.approx([0.01] * 3)
+    V = m.n_vertices
+    to_gltf = lambda a: np.stack([a[:, 0], a[:, 2], -a[:, 1]], axis=1)  # Blender Z-up -> glTF Y-up  # noqa: E731
+    basis = to_gltf(keys["Basis"])[:V]
+    np.testing.assert_allclose(basis, m.vertices, atol=1e-5)
+    for name in ("jawOpen", "eyeBlinkLeft", "browInnerUp", "tongueOut"):
+        np.testing.assert_allclose(to_gltf(keys[name])[:V] - basis, shapes[names.index(name)], atol=2e-5)
+    fbx = write_rig_file(tmp_path / "face.fbx", m, d, names="arkit", animation=anim, fps=30.0)
+    run_blender(_blender_check_script(), [str(fbx), str(tmp_path / "f.npz")])
+    info = json.loads((tmp_path / "f.npz.json").read_text())
+    assert info["keys"] == ["Basis", *ARKIT_SHAPE_NAMES] and info["animated"] and info["uv"]
