@@ -138,9 +138,8 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
         mesh = prepare_mesh(b["neutral"][0], ds.faces, renderer=renderer, k=model.config.k_eig,
                             device=model.device)
         with torch.no_grad():
-            z_i, c_i = model.identity_code(mesh["vfeat"], mesh["ops"], mesh["image"])
             z = model.encode_expression_mesh(mesh, b["expression"], renderer)
-            X = mesh["solver"].torch_solve(model.decode(mesh["tri"], z, z_i, c_i)).cpu().numpy()
+            X = model.reconstruct(mesh, z).cpu().numpy()
         zf = z[:, :N_AU].cpu().numpy().astype(np.float64)
         gts.append(b["expression"])
         P_0.append(np.broadcast_to(b["neutral"], b["expression"].shape))

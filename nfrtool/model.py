@@ -36,7 +36,7 @@ from .errors import NfrError, UsageError
 from .geometry import PoissonSolver, face_centroids, face_normals, vertex_normals
 from .core.fs import atomic_path
 
-__all__ = ["ModelConfig", "PRESETS", "preset", "ImageEncoder", "NFR", "prepare_mesh", "mesh_features",
+__all__ = ["ModelConfig", "PRESETS", "preset", "ImageEncoder", "NFR", "PreparedMesh", "prepare_mesh", "mesh_features",
            "default_device", "save_checkpoint", "load_checkpoint", "load_model", "count_parameters",
            "flops_per_frame", "Z_E", "Z_I", "C_IMG", "torch_vertex_normals"]
 
@@ -219,11 +219,31 @@ class NFR(nn.Module):
         J = n * self.jac_std + self.jac_mean
         return J.reshape(*J.shape[:-1], 3, 3)
 
-    def forward(self, mesh: dict, z_e: torch.Tensor) -> torch.Tensor:
+    def identity(self, mesh: "PreparedMesh") -> tuple[torch.Tensor, torch.Tensor]:
+        """(z_i (1,100), c_i (1,128)) of a prepared neutral mesh."""
+        return self.identity_code(mesh.vfeat, mesh.ops, mesh.image)
+
+    def reconstruct(self, mesh: "PreparedMesh", z_e: torch.Tensor, identity=None, *,
+                    return_normalised: bool = False, differentiable: bool = True):
+        """THE forward pass (training, validation, evaluation and the back end all use it).
+
+        Codes z_e (B,128) -> per-triangle Jacobians -> Poisson solve on ``mesh`` -> vertices
+        (B,V,3), zero mean, cm. ``identity``: (z_i, c_i) when already computed (else from ``mesh``).
+        ``differentiable=False`` solves in float64 numpy (no autograd) and returns an array;
+        ``return_normalised`` also returns the normalised Jacobians (B,F,9) (the L_g loss target).
+        """
+        z_i, c_i = identity if identity is not None else self.identity(mesh)
+        Jn = self.decode_normalised(mesh.tri, z_e, z_i, c_i)
+        J = (Jn * self.jac_std + self.jac_mean).reshape(*Jn.shape[:-1], 3, 3)
+        if differentiable:
+            X = mesh.solver.torch_solve(J)
+        else:
+            X = mesh.solver.solve(J.detach().cpu().double().numpy())
+        return (X, Jn) if return_normalised else X
+
+    def forward(self, mesh: "PreparedMesh", z_e: torch.Tensor) -> torch.Tensor:
         """Deform a prepared mesh (see :func:`prepare_mesh`) with codes z_e (B,128) -> vertices (B,V,3)."""
-        z_i, c_i = self.identity_code(mesh["vfeat"], mesh["ops"], mesh.get("image"))
-        J = self.decode(mesh["tri"], z_e, z_i, c_i)
-        return mesh["solver"].torch_solve(J)
+        return self.reconstruct(mesh, z_e)
 
     def encode_expression_mesh(self, mesh: dict, vertices, renderer=None) -> torch.Tensor:
         """z_e (B,128) of expression frames (B,V,3) sharing ``mesh``'s topology (uses its operators)."""
@@ -231,11 +251,11 @@ class NFR(nn.Module):
         if V.ndim == 2:
             V = V[None]
         V = V - V.mean(axis=1, keepdims=True)
-        vf = torch.as_tensor(np.stack([mesh_features(v, mesh["faces"])[0] for v in V]), device=self.device)
+        vf = torch.as_tensor(np.stack([mesh_features(v, mesh.faces)[0] for v in V]), device=self.device)
         img = None
         if self.cnn is not None and renderer is not None:
-            img = torch.as_tensor(renderer.render_batch(list(V), mesh["faces"]), device=self.device)
-        return self.expression_code(vf, mesh["ops"], img)
+            img = torch.as_tensor(renderer.render_batch(list(V), mesh.faces), device=self.device)
+        return self.expression_code(vf, mesh.ops, img)
 
 
 def torch_vertex_normals(V: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
@@ -266,15 +286,44 @@ def mesh_features(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
     return vf, tf
 
 
+@dataclass
+class PreparedMesh:
+    """Everything a mesh needs once (reuse it for a whole sequence), from :func:`prepare_mesh`.
+
+    vertices (V,3) float64 centred, cm; offset (3,) the subtracted mean; faces (F,3) int64;
+    ops: DiffusionNet operators (torch, on the model's device); vfeat (V,6) / tri (F,6) float32
+    tensors [position, normal]; image (C,H,W) tensor or None; solver: :class:`PoissonSolver` or
+    None; faces_t (F,3) int64 tensor. ``mesh["key"]`` still works (the old dict interface).
+    """
+
+    vertices: np.ndarray
+    offset: np.ndarray
+    faces: np.ndarray
+    ops: Operators
+    vfeat: torch.Tensor
+    tri: torch.Tensor
+    image: torch.Tensor | None
+    solver: PoissonSolver | None
+    faces_t: torch.Tensor
+
+    def __getitem__(self, key: str):
+        return getattr(self, key)
+
+    def __setitem__(self, key: str, value) -> None:
+        setattr(self, key, value)
+
+    def get(self, key: str, default=None):
+        return getattr(self, key, default)
+
+
 def prepare_mesh(vertices: np.ndarray, faces: np.ndarray, renderer=None, k: int = 128,
                  device: str | torch.device | None = None, cache_dir=None, center: bool = True,
-                 solver: bool = True) -> dict:
-    """Everything a mesh needs once (reuse it for a whole sequence).
+                 solver: bool = True) -> PreparedMesh:
+    """Prepare a mesh once for the network (see :class:`PreparedMesh`).
 
-    Returns dict(vertices (V,3) float64 centred, offset (3,) the subtracted mean, faces,
-    ops (torch Operators on ``device``), vfeat (V,6) / tri (F,6) float32 tensors,
-    image (C,H,W) tensor or None (when ``renderer`` is None), solver (:class:`PoissonSolver`),
-    faces_t (F,3) int64 tensor).
+    ``renderer``: renders the CNN's input image (None: no image); ``k``: eigenpairs of the
+    DiffusionNet operators; ``center``: subtract the vertex mean; ``solver``: factorise the
+    Poisson system (not needed to encode).
     """
     V = np.asarray(vertices, np.float64)
     F = np.asarray(faces, np.int64)
@@ -288,10 +337,8 @@ def prepare_mesh(vertices: np.ndarray, faces: np.ndarray, renderer=None, k: int 
     image = None
     if renderer is not None:
         image = torch.as_tensor(renderer.render_features(V, F), device=device)
-    return {"vertices": V, "offset": offset, "faces": F, "ops": ops,
-            "vfeat": torch.as_tensor(vf, device=device), "tri": torch.as_tensor(tf, device=device),
-            "image": image, "solver": PoissonSolver(V, F) if solver else None,
-            "faces_t": torch.as_tensor(F, device=device)}
+    return PreparedMesh(V, offset, F, ops, torch.as_tensor(vf, device=device), torch.as_tensor(tf, device=device),
+                        image, PoissonSolver(V, F) if solver else None, torch.as_tensor(F, device=device))
 
 
 # --------------------------------------------------------------------------- checkpoints
@@ -322,6 +369,27 @@ def save_checkpoint(path: str | Path, model: NFR, optimizer: torch.optim.Optimiz
     return path
 
 
+def _checkpoint_problem(path: Path, exc: Exception) -> str:
+    """Why ``torch.load(path, weights_only=True)`` refused a file, in one line (never PyTorch's advice)."""
+    import pickle
+    import re
+    import zipfile
+
+    if path.stat().st_size == 0:
+        return "empty file, not an nfrtool checkpoint"
+    with open(path, "rb") as fh:
+        head = fh.read(4)
+    torch_file = zipfile.is_zipfile(path) or head == b"\x80\x02\x8a\x0a"  # zip archive or legacy torch pickle
+    if isinstance(exc, pickle.UnpicklingError) and torch_file:
+        what = re.search(r"GLOBAL ([\w.]+)", str(exc))
+        return ("checkpoint holds Python objects beyond tensors and plain data"
+                + (f" ({what.group(1)})" if what else "") + "; nfrtool refuses to load arbitrary objects")
+    if isinstance(exc, pickle.UnpicklingError):
+        return "not an nfrtool checkpoint (not a PyTorch file)"
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return f"not a readable nfrtool checkpoint (truncated or damaged: {first})"
+
+
 def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
     """The checkpoint dict with ``config`` as :class:`ModelConfig` and ``meta`` as a dict."""
     path = Path(path)
@@ -330,12 +398,16 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
     try:
         doc = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:
-        raise NfrError(f"not a readable nfrtool checkpoint ({exc})", path) from None
+        raise NfrError(_checkpoint_problem(path, exc), path) from None
     if not isinstance(doc, dict) or doc.get("kind") != "nfrtool-nfr":
         raise NfrError("not an nfrtool NFR checkpoint", path)
     doc = dict(doc)
-    doc["config"] = ModelConfig.from_dict(json.loads(doc["config"]))
-    doc["meta"] = json.loads(doc["meta"])
+    try:
+        doc["config"] = ModelConfig.from_dict(json.loads(doc["config"]))
+        doc["meta"] = json.loads(doc["meta"])
+        doc["model"], doc["step"] = dict(doc["model"]), int(doc.get("step", 0))
+    except (KeyError, ValueError, TypeError, UsageError) as exc:
+        raise NfrError(f"damaged nfrtool checkpoint (config, meta or weights unreadable: {exc})", path) from None
     return doc
 
 
@@ -343,7 +415,11 @@ def load_model(path: str | Path, device: str | torch.device | None = None) -> NF
     """NFR network from a checkpoint (eval mode, on ``device`` or the default device)."""
     doc = load_checkpoint(path)
     model = NFR(doc["config"])
-    model.load_state_dict(doc["model"])
+    try:
+        model.load_state_dict(doc["model"])
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise NfrError(f"damaged nfrtool checkpoint (weights do not fit its config: {first})", path) from None
     model.meta = doc["meta"]
     model.step = doc["step"]
     return model.to(device if device is not None else default_device()).eval()

@@ -125,9 +125,34 @@ def load_config_file(path: str | Path) -> dict:
     import tomllib
 
     try:
-        return tomllib.loads(Path(path).read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise UsageError(f"{path}: cannot read training config ({exc})") from None
+        text = Path(path).read_bytes().decode("utf-8")
+        doc = tomllib.loads(text)
+    except UnicodeDecodeError:
+        raise NfrError("not a TOML training config (binary data?)", path) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise NfrError(f"broken TOML training config ({exc})", path) from None
+    _check_config_types(doc, {f.name: f.type for f in fields(TrainConfig)} | {"preset": "str"}, path, "")
+    if doc.get("preset", "tiny") not in TRAIN_PRESETS:
+        raise NfrError(f"training config: unknown preset {doc['preset']!r} (use {', '.join(TRAIN_PRESETS)})", path)
+    _check_config_types(doc.get("model", {}), {f.name: f.type for f in fields(ModelConfig)}, path, "model.")
+    return doc
+
+
+def _check_config_types(doc: dict, types: dict[str, str], path, prefix: str) -> None:
+    """:class:`NfrError` naming ``path`` for a key not in ``types`` or a value of the wrong kind."""
+    unknown = sorted(set(doc) - set(types))
+    if unknown:
+        raise NfrError(f"training config: unknown key(s) {', '.join(prefix + k for k in unknown)} "
+                       f"(known: {', '.join(sorted(types))})", path)
+    kinds = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,), "list": (list,), "dict": (dict,)}
+    for k, v in doc.items():
+        names = [t.strip() for t in str(types[k]).split("|")]
+        if v is None:
+            continue
+        ok = [kinds[n] for n in names if n in kinds]
+        if ok and not any(isinstance(v, t) and not (isinstance(v, bool) and bool not in t) for t in ok):
+            raise NfrError(f"training config: {prefix}{k} = {v!r} is not {' or '.join(n for n in names if n != 'None')}",
+                           path)
 
 
 def range_penalty(z: torch.Tensor) -> torch.Tensor:
@@ -145,7 +170,7 @@ class _Source:
         self.key = key
         self.mesh = prepare_mesh(neutral, faces, renderer=renderer, k=model_cfg.k_eig, device=device,
                                  cache_dir=cache_dir)
-        self.jop = JacobianOperator(self.mesh["vertices"], self.mesh["faces"])
+        self.jop = JacobianOperator(self.mesh.vertices, self.mesh.faces)
 
 
 class _Data:
@@ -236,7 +261,7 @@ class _Data:
         return self._frames(src, frames[frame_ids], [("scan", si, int(f)) for f in frame_ids])
 
     def _frames(self, src: _Source, expression: np.ndarray, keys: list) -> dict:
-        faces = src.mesh["faces"]
+        faces = src.mesh.faces
         E = expression - expression.mean(axis=1, keepdims=True)
         vf = np.stack([mesh_features(e, faces)[0] for e in E])
         out = {"src": src, "v_gt": torch.as_tensor(E, dtype=torch.float32, device=self.device),
@@ -277,15 +302,12 @@ def _sample(groups: dict, batch_size: int, rng) -> list:
 def _step_losses(model: NFR, batch: dict, cfg: TrainConfig, use_gt_code: bool, scan: bool) -> dict:
     src: _Source = batch["src"]
     mesh = src.mesh
-    z_i, c_i = model.identity_code(mesh["vfeat"], mesh["ops"], mesh["image"])
-    z_pred = model.expression_code(batch["vfeat"], mesh["ops"], batch["image"])
+    z_pred = model.expression_code(batch["vfeat"], mesh.ops, batch["image"])
     z_dec = batch["z_gt"] if use_gt_code and not scan else z_pred
-    Jn = model.decode_normalised(mesh["tri"], z_dec, z_i, c_i)
-    J = (Jn * model.jac_std + model.jac_mean).reshape(*Jn.shape[:-1], 3, 3)
-    X = mesh["solver"].torch_solve(J)
+    X, Jn = model.reconstruct(mesh, z_dec, return_normalised=True)
     L_v = (X - batch["v_gt"]).square().sum(-1).mean()
     L_g = (Jn - model.normalise_jacobians(batch["J_gt"])).square().mean()
-    L_n = (torch_vertex_normals(X, mesh["faces_t"]) - batch["n_gt"]).square().sum(-1).mean()
+    L_n = (torch_vertex_normals(X, mesh.faces_t) - batch["n_gt"]).square().sum(-1).mean()
     if scan:
         L_enc = range_penalty(z_pred).sum(-1).mean()
     else:
@@ -312,9 +334,8 @@ def _validate(model: NFR, data: _Data, items: list) -> float:
         for s in range(0, len(group), 8):
             b = data.ict_batch(group[s:s + 8])
             mesh = b["src"].mesh
-            z_i, c_i = model.identity_code(mesh["vfeat"], mesh["ops"], mesh["image"])
-            z = model.expression_code(b["vfeat"], mesh["ops"], b["image"])
-            X = mesh["solver"].torch_solve(model.decode(mesh["tri"], z, z_i, c_i))
+            z = model.expression_code(b["vfeat"], mesh.ops, b["image"])
+            X = model.reconstruct(mesh, z)
             errs.append((X - b["v_gt"]).norm(dim=-1).mean(dim=-1).cpu().numpy() * 10.0)
     model.train()
     return float(np.concatenate(errs).mean())

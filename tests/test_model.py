@@ -1,6 +1,8 @@
 """NFR network: shapes, triangulation independence, gradients, checkpoints, cost model."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -62,8 +64,7 @@ def test_decoder_unnormalises_with_stored_stats(meshes):
 
 def test_gradients_reach_all_parameters(meshes):
     model = _tiny()  # with the image CNN
-    mesh = dict(meshes[1])
-    mesh["image"] = torch.rand(3, 64, 64)
+    mesh = dataclasses.replace(meshes[1], image=torch.rand(3, 64, 64))
     z_i, c_i = model.identity_code(mesh["vfeat"], mesh["ops"], mesh["image"])
     z_e = model.expression_code(mesh["vfeat"][None].repeat(2, 1, 1), mesh["ops"], torch.rand(2, 3, 64, 64))
     X = mesh["solver"].torch_solve(model.decode(mesh["tri"], z_e, z_i, c_i))
@@ -115,3 +116,19 @@ def test_presets_and_cost_model():
     expected = 2 * F * 6 * w + 2 * (d_in - 6) * w + 6 * 2 * F * w * w + 2 * F * w * 9
     assert fl["decoder"] == expected
     assert fl["per_frame"] == fl["image_cnn"] + fl["expression_encoder"] + fl["decoder"]
+
+
+def test_reconstruct_is_the_one_forward_pass(meshes):
+    """reconstruct() == decode + Poisson, differentiable or not; forward() is reconstruct()."""
+    model = _tiny()
+    mesh = meshes[0]
+    z = torch.randn(2, 128) * 0.1
+    with torch.no_grad():
+        z_i, c_i = model.identity(mesh)
+        ref = mesh.solver.torch_solve(model.decode(mesh.tri, z, z_i, c_i))
+        X, Jn = model.reconstruct(mesh, z, return_normalised=True)
+        Xn = model.reconstruct(mesh, z, (z_i, c_i), differentiable=False)
+    assert torch.allclose(X, ref, atol=1e-5)
+    assert np.allclose(Xn, ref.double().numpy(), atol=1e-4)
+    assert Jn.shape == (2, mesh.faces.shape[0], 9)
+    assert torch.allclose(model(mesh, z), X, atol=1e-6)

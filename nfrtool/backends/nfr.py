@@ -75,7 +75,7 @@ class NFRTarget:
         self.mesh = backend._prepare(self.vertices, faces)
         m = backend.model
         with torch.no_grad():
-            self.z_i, self.c_i = m.identity_code(self.mesh["vfeat"], self.mesh["ops"], self.mesh.get("image"))
+            self.identity = m.identity(self.mesh)
         self._zero = None
 
     def _decode(self, z: np.ndarray) -> np.ndarray:
@@ -84,8 +84,7 @@ class NFRTarget:
         m = self.backend.model
         zt = torch.as_tensor(np.asarray(z, np.float32), device=m.device)
         with torch.no_grad():
-            J = m.decode(self.mesh["tri"], zt, self.z_i, self.c_i)
-        return self.mesh["solver"].solve(J.detach().cpu().double().numpy())
+            return m.reconstruct(self.mesh, zt, self.identity, differentiable=False)
 
     def deform(self, codes: np.ndarray, batch: int = 32) -> np.ndarray:
         """Codes (N, CODE_SIZE) or AU weights (N, 53) -> canonical vertices (N, V, 3).
