@@ -386,11 +386,7 @@ def resolve_inputs(specs: list[str] | tuple[str, ...], stdin=None) -> list[Path]
                 raise UsageError(f"{p}: folder holds no mesh files ({', '.join(MESH_SUFFIXES)})")
             out.extend(files)
         elif p.is_file() and p.suffix.lower() in (".txt", ".lst"):
-            for line in p.read_text().splitlines():
-                line = line.strip()
-                if line and not line.startswith("#"):
-                    q = Path(line)
-                    out.append(q if q.is_absolute() else p.parent / q)
+            out.extend(_read_path_list(p))
         elif any(ch in spec for ch in "*?["):
             matches = sorted(_glob.glob(spec), key=natural_key)
             if not matches:
@@ -436,6 +432,51 @@ def _check_frame(vertices: np.ndarray, faces: np.ndarray, path: Path) -> None:
     scale = float(np.max(vertices.max(0) - vertices.min(0))) or 1.0
     if len(faces) and np.all(face_areas(vertices, faces) <= 1e-14 * scale * scale):
         raise MeshError("every face has zero area", path)
+
+
+def _read_path_list(p: Path) -> list[Path]:
+    """The mesh paths a ``.txt``/``.lst`` list names (one per line, ``#`` comments; relative to the list).
+
+    Binary content, NUL bytes or a list naming nothing is a :class:`MeshError` naming the list.
+    """
+    try:
+        text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise MeshError("not a text list of mesh paths (binary data?)", p) from None
+    if "\0" in text:
+        raise MeshError("not a text list of mesh paths (binary data?)", p)
+    lines = [ln.strip() for ln in text.splitlines()]
+    paths = [Path(ln) for ln in lines if ln and not ln.startswith("#")]
+    if not paths:
+        raise MeshError("empty list: names no mesh files", p)
+    return [q if q.is_absolute() else p.parent / q for q in paths]
+
+
+def check_writable(paths, kind: str = "any") -> None:
+    """Fail before any work when an output cannot be written: :class:`NfrError` naming the path.
+
+    ``kind``: "file", "dir" or "any" (what each path must be if it exists). The nearest existing
+    ancestor of each path must be a writable folder (folders below it are created on writing).
+    """
+    for path in paths:
+        if path is None:
+            continue
+        p = Path(path)
+        if p.exists():
+            if kind == "file" and p.is_dir():
+                raise NfrError("is a folder; expected an output file", p)
+            if kind == "dir" and not p.is_dir():
+                raise NfrError("is a file; expected an output folder", p)
+            if not os.access(p if p.is_dir() else p.parent, os.W_OK | os.X_OK):
+                raise NfrError("cannot write here (permission denied)", p)
+            continue
+        up = p.parent
+        while not up.exists() and up != up.parent:
+            up = up.parent
+        if not up.is_dir():
+            raise NfrError(f"cannot write here: {up} is a file, not a folder", p)
+        if not os.access(up, os.W_OK | os.X_OK):
+            raise NfrError(f"cannot write here: {up} is not writable (permission denied)", p)
 
 
 def output_paths(inputs: list[Path], out_dir: Path, suffix: str | None = None) -> list[Path]:

@@ -20,9 +20,18 @@ import numpy as np
 from .aus import AU_NAMES, N_AU
 from .backends import AUTO_PREFERENCE, CODE_SIZE, make_backend  # noqa: F401  (public re-export)
 from .core.paths import PACKAGE_MODEL  # noqa: F401  (public re-export)
-from .frame import CanonicalFrame, Prepared, prepare, prepare_sequence  # noqa: F401  (public re-export)
-from .io import Mesh, output_paths, read_mesh, read_sequence, remove_stale_temps, resolve_inputs, write_mesh
 from .errors import MeshError, NfrError, UsageError
+from .frame import CanonicalFrame, Prepared, prepare, prepare_sequence  # noqa: F401  (public re-export)
+from .io import (
+    Mesh,
+    check_writable,
+    output_paths,
+    read_mesh,
+    read_sequence,
+    remove_stale_temps,
+    resolve_inputs,
+    write_mesh,
+)
 from .progress import progress_bar
 
 
@@ -75,6 +84,7 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     tgt = read_mesh(target)
     outs = _mesh_outputs(src_paths, Path(out), _suffix(tgt))
     todo = [i for i, p in enumerate(outs) if not (skip_existing and p.exists())]
+    check_writable([*(outs[i] for i in todo), *([codes] if codes else [])], kind="file")  # before any write
     remove_stale_temps([outs[i] for i in todo])  # what a killed run left half-written
     # resuming without --codes: read and encode only frame 0 (it fixes the standardization and the
     # encoder's operators, as in a full run) and the missing frames; no target preparation when none is
@@ -121,6 +131,7 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
     from .aus import write_livelink, write_weights
 
     backend = make_backend(method, model, facekit, command="encode")
+    check_writable([out], kind="file")
     if extended and backend.name != "nfr":
         raise UsageError("--extended: the 75 learned entries exist only for --method nfr")
     paths = resolve_inputs(meshes)
@@ -162,6 +173,7 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
     else:
         outs = [out / f"{n}{suffix}" for n in frame_names]
     todo = [i for i, p in enumerate(outs) if not (skip_existing and p.exists())]
+    check_writable([outs[i] for i in todo], kind="file")  # before any write
     remove_stale_temps([outs[i] for i in todo])  # what a killed run left half-written
     tp = prepare(tgt, standardize, units, facekit)
     rig = backend.target(tp.vertices, tp.faces) if todo else None  # nothing missing: no target preparation
@@ -185,6 +197,7 @@ def blendshapes(target: str | Path, out: str | Path, method: str = "auto", model
     out = Path(out)
     if out.suffix:
         raise UsageError(f"{out}: blendshapes are written into a folder")
+    check_writable([out], kind="dir")
     tp = prepare(tgt, standardize, units, facekit)
     deltas = backend.target(tp.vertices, tp.faces).blendshapes()
     shapes = tp.to_user(tp.vertices[None] + deltas)  # (53, V, 3) user frame

@@ -668,19 +668,25 @@ def _load_cut_mask(cut_mask) -> np.ndarray:
     if isinstance(cut_mask, (str, Path)):
         p = Path(cut_mask)
         try:
-            text = p.read_text()
+            text = p.read_bytes().decode("utf-8")
         except OSError as exc:
-            raise UsageError(f"{p}: cannot read cut mask ({exc.strerror})") from None
+            raise NfrError(f"cannot read cut mask ({exc.strerror})", p) from None
+        except UnicodeDecodeError:
+            raise NfrError("not a text cut mask (binary data?)", p) from None
         try:
             if p.suffix.lower() == ".json":
                 data = json.loads(text)
                 if isinstance(data, dict):
                     data = data.get("vertices", data.get("indices", []))
-                return np.asarray(data, np.int64).reshape(-1)
-            toks = text.replace(",", " ").split()
-            return np.asarray([int(t) for t in toks if not t.startswith("#")], np.int64)
-        except (ValueError, TypeError):
-            raise UsageError(f"{p}: cut mask must list integer vertex indices") from None
+                idx = np.asarray(data, np.int64).reshape(-1)
+            else:
+                lines = [ln.split("#", 1)[0] for ln in text.splitlines()]
+                idx = np.asarray([int(t) for ln in lines for t in ln.replace(",", " ").split()], np.int64)
+        except (ValueError, TypeError, OverflowError):
+            raise NfrError("cut mask must list integer vertex indices", p) from None
+        if len(idx) == 0:
+            raise NfrError("empty cut mask: lists no vertex indices", p)
+        return idx
     return np.asarray(cut_mask, np.int64).reshape(-1)
 
 
@@ -761,6 +767,8 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
     if cut_mask is not None:
         idx = _load_cut_mask(cut_mask)
         if len(idx) and (idx.min() < 0 or idx.max() >= len(V0)):
+            if isinstance(cut_mask, (str, Path)):  # a file's content: bad data naming the file
+                raise NfrError(f"cut mask index out of range (0..{len(V0) - 1})", cut_mask)
             raise UsageError(f"cut mask index out of range (0..{len(V0) - 1})")
         drop_v = np.isin(vid, idx)
         rm = np.any(drop_v[f], axis=1)

@@ -54,7 +54,7 @@ def test_pair_consistency(pair):
 
 
 def test_cli(tmp_path, facekit_dir, pair):
-    from nfrtool.cli_augment import augment_cmd
+    from nfrtool.cli.standardize import augment_cmd
     from nfrtool.io import write_mesh
 
     n, e, f = pair

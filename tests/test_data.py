@@ -121,7 +121,7 @@ def test_export_obj_and_cli(ds, built, tmp_path, facekit_dir):
     m = read_mesh(p)
     assert m.n_faces == ds.template.n_faces
     assert np.abs(m.vertices - ds[5]["expression"]).max() < 1e-5
-    from nfrtool.cli_data import data_group
+    from nfrtool.cli.data import data_group
 
     res = CliRunner().invoke(data_group, ["export", str(built[0]), "7", "--neutral", "-o", str(tmp_path / "n.obj"),
                                           "--facekit", str(facekit_dir)])
@@ -132,7 +132,7 @@ def test_export_obj_and_cli(ds, built, tmp_path, facekit_dir):
 
 
 def test_data_cli_build(tmp_path, facekit_dir, arkit_csv):
-    from nfrtool.cli_data import data_group
+    from nfrtool.cli.data import data_group
 
     out = tmp_path / "d"
     res = CliRunner().invoke(data_group, ["ict", "--facekit", str(facekit_dir), "--arkit", str(arkit_csv),

@@ -138,7 +138,7 @@ def test_restricted_rig_is_sliced_full_rig(rig, low):
 
 
 def test_export_cli(facekit_dir, tmp_path, rig, low):
-    from nfrtool.cli_ict import ict_group
+    from nfrtool.cli.ict import ict_group
 
     out = tmp_path / "a.obj"
     res = CliRunner().invoke(ict_group, ["export", "--facekit", str(facekit_dir), "--template", "low",

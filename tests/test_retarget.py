@@ -130,10 +130,11 @@ def test_blendshapes_obj_and_glb(tmp_path, tiny_model, faces_dir):
     assert len(scene.geometry) == 1
 
 
-def test_missing_model_is_a_usage_error(tmp_path, faces_dir):
+def test_missing_model_is_bad_data(tmp_path, faces_dir):
+    """A --model file that does not exist is bad data (exit 1, naming the file), not a usage error."""
     r = CliRunner().invoke(cli, ["retarget", str(faces_dir / "src"), str(faces_dir / "tgt.obj"), "-o",
                                  str(tmp_path / "o"), "--model", str(tmp_path / "none.pt")])
-    assert r.exit_code == 2
+    assert r.exit_code == 1 and "none.pt: no such file" in r.output
 
 
 def test_auto_method_policy(tiny_model, tmp_path, monkeypatch):

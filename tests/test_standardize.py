@@ -121,7 +121,7 @@ def test_max_faces_keeps_mapping(wild_dir, tpl):
 
 
 def test_cli(wild_dir, tmp_path, facekit_dir):
-    from nfrtool.cli_standardize import standardize_cmd
+    from nfrtool.cli.standardize import standardize_cmd
 
     bad = tmp_path / "in" / "broken.obj"
     bad.parent.mkdir()
@@ -135,7 +135,9 @@ def test_cli(wild_dir, tmp_path, facekit_dir):
     assert (out / "arkit.obj").exists() and not (out / "broken.obj").exists()
     err = [ln for ln in r.output.splitlines() if "broken.obj" in ln]
     assert len(err) == 1 and "error:" in err[0] and "out of range" in err[0]
-    assert json.loads((tmp_path / "r.json").read_text())["n_cut_loops"] == 3
+    rep = json.loads((tmp_path / "r.json").read_text())  # several inputs: what was written, what failed
+    assert [w["input"] for w in rep["written"]] == [str(good)] and [f["input"] for f in rep["failed"]] == [str(bad)]
+    assert rep["reports"][0]["n_cut_loops"] == 3
     assert not list(out.glob(".*tmp*"))
 
 

@@ -1,0 +1,131 @@
+"""CLI: retarget, encode, rig, animate, blendshapes (thin wrappers over :mod:`nfrtool.retarget`)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+import numpy as np
+
+from ..errors import UsageError
+from .base import command, done, read_table
+from .options import InputPath, OutputPath, arkit_option, job_options, out_option
+
+
+def _job(no_std: bool, method, model, facekit, units) -> dict:
+    """The keyword arguments every job function takes, from the shared options."""
+    return dict(method=method, model=model, facekit=facekit, standardize=not no_std, units=units)
+
+
+@command("retarget")
+@click.argument("src", nargs=-1, required=True)
+@click.argument("tgt", nargs=1)
+@out_option("Output mesh (one frame) or folder.")
+@click.option("--codes", type=OutputPath("file"), default=None,
+              help="Write the AU weights found per frame (CSV/JSON).")
+@click.option("--skip-existing", is_flag=True, help="Leave outputs that exist (resume a killed job).")
+@click.option("--batch", type=click.IntRange(min=1), default=16, show_default=True, help="Frames per batch.")
+@click.option("--source-neutral", type=InputPath("file"), default=None,
+              help="The source subject's neutral (same topology as SRC): more reliable for single frames.")
+@job_options
+def retarget_cmd(src, tgt, out, codes, skip_existing, batch, source_neutral, method, model, facekit, no_std, units,
+                 json_path):
+    """Transfer the expression of SRC (mesh or sequence) onto the neutral TGT.
+
+    SRC: files, folders, globs, list files or `-` (paths on stdin); any topology.
+    Output is in TGT's topology, frame and units.
+    """
+    from ..retarget import retarget
+
+    done(retarget(list(src), tgt, out, codes=codes, skip_existing=skip_existing, batch=batch,
+                  source_neutral=source_neutral, **_job(no_std, method, model, facekit, units)), json_path)
+
+
+@command("encode")
+@click.argument("meshes", nargs=-1, required=True)
+@out_option("Weights file (.csv or .json).", kind="file")
+@click.option("--extended", is_flag=True, help="Also write the 75 learned extra entries (ext_0..ext_74).")
+@click.option("--format", "fmt", type=click.Choice(["csv", "livelink"]), default="csv", show_default=True,
+              help="livelink: an Unreal Live Link Face CSV with ARKit names.")
+@click.option("--fps", type=float, default=30.0, show_default=True, help="Frame rate for Live Link timecodes.")
+@click.option("--neutral", type=InputPath("file"), default=None,
+              help="The subject's neutral mesh (same topology): weights relative to it (best for few meshes).")
+@job_options
+def encode_cmd(meshes, out, extended, fmt, fps, neutral, method, model, facekit, no_std, units, json_path):
+    """Inverse rig: the 53 named blendshape weights of each mesh.
+
+    Meshes of one topology are read as one subject (identity shared by all); without
+    --neutral a single mesh's identity and expression can trade off, so give the neutral
+    when you have it."""
+    from ..retarget import encode
+
+    done(encode(list(meshes), out, extended=extended, fmt=fmt, fps=fps, neutral=neutral,
+                **_job(no_std, method, model, facekit, units)), json_path)
+
+
+@command("rig")
+@click.argument("tgt")
+@click.option("--set", "assignments", multiple=True, metavar="NAME=VALUE",
+              help="A blendshape weight, e.g. --set jawOpen=0.8 (repeatable; ICT or ARKit names).")
+@click.option("--weights", type=InputPath("file"), default=None,
+              help="Per-frame weights (CSV/JSON/Live Link CSV): writes one mesh per frame.")
+@out_option("Output mesh, or folder for --weights.")
+@click.option("--skip-existing", is_flag=True, help="Leave outputs that exist (resume a killed job).")
+@job_options
+def rig_cmd(tgt, assignments, weights, out, skip_existing, method, model, facekit, no_std, units, json_path):
+    """Pose a neutral face by blendshape weights (edit or animate any mesh)."""
+    from ..aus import parse_assignments, read_weights
+    from ..retarget import rig_frames
+
+    if weights and assignments:
+        raise UsageError("give --set or --weights, not both")
+    if weights:
+        w, names = read_table(read_weights, weights)
+        names = [n if n and "/" not in n and ":" not in n else f"frame_{i:05d}" for i, n in enumerate(names)]
+    elif assignments:
+        w, names = parse_assignments(assignments)[None], ["frame"]
+        if (w < 0).any() or (w > 1).any():
+            from ..progress import warn
+
+            warn("weights outside [0, 1] extrapolate the rig: expect exaggerated shapes")
+    else:
+        raise UsageError("give --set NAME=VALUE or --weights FILE")
+    done(rig_frames(tgt, w, out, names, skip_existing=skip_existing, **_job(no_std, method, model, facekit, units)),
+         json_path)
+
+
+@command("animate")
+@click.argument("tgt")
+@arkit_option(required=True)
+@out_option("Output folder of frames.", kind="dir")
+@click.option("--every", type=click.IntRange(min=1), default=1, show_default=True, help="Use every N-th frame.")
+@click.option("--start", type=int, default=0, show_default=True, help="First frame.")
+@click.option("--end", type=int, default=None, help="Stop before this frame.")
+@click.option("--skip-existing", is_flag=True, help="Leave outputs that exist (resume a killed job).")
+@job_options
+def animate_cmd(tgt, arkit, out, every, start, end, skip_existing, method, model, facekit, no_std, units, json_path):
+    """Drive a neutral face from a Live Link Face / ARKit recording."""
+    from ..aus import read_livelink
+    from ..retarget import rig_frames
+
+    w, _ = read_table(read_livelink, arkit)
+    sel = np.arange(len(w))[start:end:every]
+    if len(sel) == 0:
+        raise UsageError(f"--start/--end/--every select no frames (recording has {len(w)})")
+    done(rig_frames(tgt, w[sel], out, [f"frame_{i:05d}" for i in sel], skip_existing=skip_existing,
+                    **_job(no_std, method, model, facekit, units)), json_path)
+
+
+@command("blendshapes")
+@click.argument("tgt")
+@out_option("Output folder (default: ./<TGT name>_blendshapes).", kind="dir", required=False)
+@click.option("--no-glb", is_flag=True, help="Skip the .glb with named morph targets.")
+@job_options
+def blendshapes_cmd(tgt, out, no_glb, method, model, facekit, no_std, units, json_path):
+    """Export the 53 ARKit-named blendshapes of a neutral face (OBJs + .glb)."""
+    from ..io import check_writable
+    from ..retarget import blendshapes
+
+    if out is None:
+        out = f"{Path(tgt).stem}_blendshapes"
+        check_writable([out], kind="dir")
+    done(blendshapes(tgt, out, glb=not no_glb, **_job(no_std, method, model, facekit, units)), json_path)

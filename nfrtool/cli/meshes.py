@@ -1,0 +1,142 @@
+"""CLI: demo, transfer, render, check, aus (meshes in, meshes or pictures out)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+import numpy as np
+
+from .. import progress
+from ..errors import NfrError, UsageError
+from .base import command, done, write_json_report
+from .options import InputPath, json_option, model_option, out_option
+
+
+@command("demo")
+@out_option("Folder for the demo's outputs.", kind="dir", required=False, default="nfr-demo", show_default=True,
+            dest="out_dir")
+@click.option("--target", type=InputPath("file"), default=None,
+              help="Your own neutral face mesh (same topology as the demo source is not needed).")
+@model_option()
+@click.option("--no-model", is_flag=True, help="Deformation transfer only (skip NFR).")
+@json_option
+def demo_cmd(out_dir: str, target: str | None, model: str | None, no_model: bool, json_path: str | None) -> None:
+    """Run the whole chain on built-in procedural faces (no data needed)."""
+    from ..demo import run_demo
+
+    report = run_demo(Path(out_dir), target=Path(target) if target else None, model=model, use_model=not no_model)
+    write_json_report(json_path, report)
+    click.echo(report["summary"])
+
+
+@command("transfer")
+@click.argument("meshes", nargs=-1, required=True)
+@out_option("Output mesh file (one posed source) or folder (several).")
+@click.option("--correspondence", type=InputPath("file"), default=None,
+              help="Text/NPY file: one source vertex index per target vertex (for different topologies).")
+@click.option("--skip-existing", is_flag=True, help="Leave outputs that already exist (resume a killed job).")
+@json_option
+def transfer_cmd(meshes: tuple[str, ...], out: str, correspondence: str | None, skip_existing: bool,
+                 json_path: str | None) -> None:
+    """Classical deformation transfer (Sumner & Popovic 2004).
+
+    MESHES = SRC_NEUTRAL SRC_POSED... TGT_NEUTRAL. SRC_POSED may be files, folders, globs,
+    list files or `-` (paths on stdin). Source and target share topology unless
+    --correspondence is given.
+    """
+    from ..transfer import transfer_files
+
+    if len(meshes) < 3:
+        raise UsageError("transfer needs SRC_NEUTRAL SRC_POSED... TGT_NEUTRAL (at least 3 arguments)")
+    done(transfer_files(meshes[0], list(meshes[1:-1]), meshes[-1], Path(out), correspondence=correspondence,
+                        skip_existing=skip_existing), json_path)
+
+
+@command("render")
+@click.argument("meshes", nargs=-1, required=True)
+@out_option("Output .png (previews / contact sheet / heatmap) or .gif/.mp4 (animation).", kind="file")
+@click.option("--view", type=click.Choice(["front", "side", "both"]), default="both", show_default=True)
+@click.option("--compare", type=InputPath("file"), default=None,
+              help="Heatmap of the per-vertex distance from this mesh (same topology) to MESH.")
+@click.option("--vmax", type=float, default=None, help="Heatmap colour scale maximum (mesh units).")
+@click.option("--cols", type=int, default=None, help="Columns of the contact sheet.")
+@click.option("--fps", type=float, default=24.0, show_default=True, help="Animation frame rate.")
+@click.option("--size", type=int, default=256, show_default=True, help="Pixels per image.")
+@click.option("--every", type=click.IntRange(min=1), default=1, show_default=True, help="Use every N-th mesh only.")
+def render_cmd(meshes, out, view, compare, vmax, cols, fps, size, every) -> None:
+    """Shaded previews, distance heatmaps, contact sheets and GIF/MP4 of meshes."""
+    from ..io import read_mesh, read_sequence, resolve_inputs
+    from ..render import contact_sheet, distance_heatmap, preview_images, save_animation, save_png
+
+    out_p = Path(out)
+    if out_p.suffix.lower() not in (".png", ".gif", ".mp4"):
+        raise UsageError(f"{out}: output must be .png, .gif or .mp4")
+    paths = resolve_inputs(meshes)[::every]
+    if compare:
+        if len(paths) != 1:
+            raise UsageError("--compare takes exactly one MESH")
+        a, b = read_mesh(compare), read_mesh(paths[0])
+        if a.n_vertices != b.n_vertices:
+            raise NfrError(f"--compare needs the same topology ({a.n_vertices} vs {b.n_vertices} vertices)", compare)
+        img, d = distance_heatmap(a.vertices, b.vertices, b.faces, size=size, vmax=vmax)
+        save_png(out_p, img)
+        progress.info(f"wrote {out_p}: distance mean {d.mean():.4g}, max {d.max():.4g} (mesh units)")
+        return
+    views = ("front", "side") if view == "both" else (view,)
+    try:
+        first, frames = read_sequence(paths)
+        groups = [(frames, first.faces, [p.stem for p in paths])]
+    except NfrError:
+        if out_p.suffix.lower() != ".png":
+            raise
+        groups = []  # unrelated meshes: one preview each
+        for p in paths:
+            m = read_mesh(p)
+            groups.append(([m.vertices], m.faces, [p.stem]))
+    images, labels = [], []
+    for frames_, faces_, names in progress.progress_bar(groups, desc="render"):
+        images += preview_images(list(frames_), faces_, views=views, size=size)
+        labels += [f"{n} {v}" if len(views) > 1 else n for n in names for v in views]
+    if out_p.suffix.lower() == ".png":
+        ncols = cols or (len(views) if len(images) <= 2 else min(len(images), 6 if len(views) == 1 else 2 * 3))
+        save_png(out_p, contact_sheet(images, ncols=ncols, labels=labels))
+    else:
+        per = len(views)
+        merged = [np.concatenate(images[i:i + per], axis=1) for i in range(0, len(images), per)]
+        save_animation(out_p, merged, fps=fps)
+    progress.info(f"wrote {out_p} ({len(images)} images)")
+
+
+@command("check")
+@click.argument("meshes", nargs=-1, required=True)
+@json_option
+def check_cmd(meshes: tuple[str, ...], json_path: str | None) -> None:
+    """Validate meshes and report problems (NaNs, degenerate faces, non-manifold edges...)."""
+    from ..io import read_mesh, resolve_inputs
+
+    rows = []
+    for p in resolve_inputs(meshes):
+        m = read_mesh(p)
+        rep = m.meta["validation"]
+        rows.append({"file": str(p), **rep.as_dict()})
+        warn = "; ".join(rep.warnings) or "ok"
+        click.echo(f"{p}: {m.n_vertices} vertices, {m.n_faces} triangles, {rep.components} components, "
+                   f"{rep.boundary_edges} boundary edges: {warn}")
+    write_json_report(json_path, {"meshes": rows})
+
+
+@command("aus")
+@click.option("--arkit", is_flag=True, help="Show the ARKit / Live Link Face name for each.")
+def aus_cmd(arkit: bool) -> None:
+    """List the 53 blendshape (AU) names of the expression code, in order."""
+    from ..aus import ARKIT_NAMES, AU_NAMES, arkit_to_ict_names
+
+    back = {}
+    for a in ARKIT_NAMES:
+        for n in arkit_to_ict_names(a):
+            back[n] = a
+    for i, n in enumerate(AU_NAMES):
+        click.echo(f"{i:2d} {n}" + (f"\t{back.get(n, '-')}" if arkit else ""))
+
+
+__all__ = ["demo_cmd", "transfer_cmd", "render_cmd", "check_cmd", "aus_cmd"]

@@ -1,0 +1,142 @@
+"""CLI: train, eval, info (thin layers over :mod:`nfrtool.train`, :mod:`nfrtool.evaluate`, :mod:`nfrtool.model`)."""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+from pathlib import Path
+
+import click
+
+from .. import progress
+from ..errors import NfrError, UsageError
+from .base import command, read_table, write_json_report
+from .options import InputPath, OutputPath, arkit_option, facekit_option, json_option, model_option, out_option
+
+
+@contextlib.contextmanager
+def _no_leftovers_on_error(folder: str | Path):
+    """On bad data (an :class:`NfrError` or ``OSError``) remove what this run added to ``folder``
+    (the folder too if it is new).
+
+    Nothing is removed once a checkpoint (``*.pt``) was written: a failure late in a long run
+    keeps what ``--resume`` needs.
+    """
+    folder = Path(folder)
+    top = folder  # the highest folder this run creates (None when ``folder`` exists)
+    while not top.parent.exists():
+        top = top.parent
+    if folder.exists():
+        top = None
+    before = set(os.listdir(folder)) if folder.is_dir() else set()
+    try:
+        yield
+    except (NfrError, OSError):
+        if folder.is_dir():
+            new = [folder / n for n in set(os.listdir(folder)) - before]
+            if not any(p.suffix == ".pt" or (p.is_dir() and any(p.rglob("*.pt"))) for p in new):
+                for p in new:
+                    shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+                if top is not None:
+                    shutil.rmtree(top, ignore_errors=True)
+        raise
+
+
+@command("train")
+@click.option("--preset", type=click.Choice(["tiny", "small", "paper"]), default="tiny", show_default=True)
+@facekit_option()
+@arkit_option(multiple=True, help="Live Link Face CSV for ICT-Real-AU (one file per flag; repeat the flag for more).")
+@click.option("--data", "data", multiple=True, type=InputPath("dir"),
+              help="Existing dataset folder from `nfrtool data ict` (repeatable).")
+@click.option("--scans", multiple=True, type=InputPath("dir"), help="Scan sequence folder for stage 2 (repeatable).")
+@out_option("Run folder (checkpoints, config, logs).", kind="dir")
+@click.option("--config", "config_file", type=InputPath("file"), default=None,
+              help="TOML file with training options ([model] table for network sizes).")
+@click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.pt.")
+@click.option("--steps", type=click.IntRange(min=0), default=None, help="Stage-1 steps (overrides the preset).")
+@click.option("--stage2-steps", type=click.IntRange(min=0), default=None, help="Stage-2 steps (needs --scans).")
+@click.option("--batch-size", type=click.IntRange(min=1), default=None)
+@click.option("--lr", type=float, default=None)
+@click.option("--seed", type=int, default=None)
+@click.option("--device", default=None, help="cpu, cuda, cuda:1 (default: CUDA if available).")
+@click.option("--threads", type=click.IntRange(min=1), default=None, help="torch CPU threads.")
+@click.option("--augment", type=click.FloatRange(0, 1), default=None,
+              help="Probability that a batch is augmented (shift, scale, masks, holes); e.g. 0.5.")
+@click.option("--ddp", is_flag=True, default=None,
+              help="Data-parallel: implied under `torchrun --nproc_per_node N -m nfrtool.cli train ...`.")
+@json_option
+def train_cmd(preset, facekit, arkit, data, scans, out, config_file, resume, steps, stage2_steps, batch_size,
+              lr, seed, device, threads, augment, ddp, json_path):
+    """Train NFR (stage 1 on ICT data, optional stage 2 with scan sequences)."""
+    from ..aus import read_livelink
+    from ..train import TrainConfig, load_config_file, train
+
+    for a in arkit:  # a bad recording fails before anything is built
+        read_table(read_livelink, a)
+    opts = load_config_file(config_file) if config_file else {}
+    p = opts.pop("preset", preset)
+    given = dict(facekit=facekit, arkit=list(arkit) or None, data=list(data) or None, scans=list(scans) or None,
+                 out=out, resume=resume or None, steps=steps, stage2_steps=stage2_steps, batch_size=batch_size,
+                 lr=lr, seed=seed, device=device, threads=threads, augment=augment, ddp=ddp or None,
+                 progress=progress.VERBOSITY > 0)
+    opts.update({k: v for k, v in given.items() if v is not None})
+    with _no_leftovers_on_error(opts.get("out", out)):
+        s = train(TrainConfig.from_preset(p, **opts))
+    progress.info(f"trained {s['steps']} steps in {s['time_s']:.0f} s; loss {s['first_loss']:.4g} -> "
+                  f"{s['last_loss']:.4g}; model {s['model']}")
+    write_json_report(json_path, s)
+
+
+@command("eval")
+@model_option("Checkpoint (default: the model shipped with nfrtool).", dest="model_path")
+@click.option("--data", required=True, type=InputPath("dir"), help="Dataset folder.")
+@click.option("--split", type=click.Choice(["train", "val", "test"]), default="test", show_default=True)
+@click.option("--dataset", type=click.Choice(["random_au", "real_au"]), default=None)
+@click.option("--max-samples", type=click.IntRange(min=1), default=None)
+@facekit_option()
+@click.option("--no-baseline", is_flag=True, help="Skip the bounded least-squares baseline.")
+@click.option("--heatmaps", type=OutputPath("file"), default=None,
+              help="PNG sheet of per-vertex NFR error on a few test frames.")
+@json_option
+def eval_cmd(model_path, data, split, dataset, max_samples, facekit, no_baseline, heatmaps, json_path):
+    """Inverse-rigging errors (mm) of a trained model: NFR, ICT rig, bounded-LS baseline."""
+    from ..core.paths import PACKAGE_MODEL
+    from ..evaluate import evaluate
+
+    path = model_path or PACKAGE_MODEL
+    if not Path(path).exists():
+        raise UsageError(f"{path}: no model shipped in this install; pass --model")
+    r = evaluate(path, data, split=split, dataset=dataset, max_samples=max_samples, facekit=facekit,
+                 baseline=not no_baseline, progress=progress.VERBOSITY > 0, heatmaps=heatmaps)
+    if heatmaps:
+        progress.info(f"wrote {heatmaps}")
+    click.echo(r["table"])
+    write_json_report(json_path, r)
+
+
+@command("info")
+@click.argument("model_path", type=InputPath("file"))
+@click.option("--faces", "n_faces", type=click.IntRange(min=1), default=7007, show_default=True,
+              help="Triangle count for the FLOPs estimate.")
+@json_option
+def info_cmd(model_path, n_faces, json_path):
+    """Parameter counts, FLOPs per frame and training metadata of a checkpoint."""
+    from ..model import count_parameters, flops_per_frame, load_checkpoint, load_model
+
+    doc = load_checkpoint(model_path)
+    model = load_model(model_path, device="cpu")
+    params = count_parameters(model)
+    flops = flops_per_frame(model, n_faces)
+    report = {"config": doc["config"].as_dict(), "step": doc["step"], "parameters": params,
+              "flops_per_frame": flops, "faces": n_faces, "meta": doc["meta"]}
+    click.echo(f"model {model_path} (step {doc['step']})")
+    click.echo("parameters: " + ", ".join(f"{k} {v:,}" for k, v in params.items()))
+    click.echo(f"FLOPs per frame at {n_faces} triangles: " + ", ".join(f"{k} {v / 1e9:.3f} G"
+                                                                       for k, v in flops.items()))
+    click.echo("config: " + json.dumps(doc["config"].as_dict()))
+    t = doc["meta"].get("train", {})
+    if t:
+        click.echo(f"trained: preset {t.get('preset')}, lr {t.get('lr')}, batch {t.get('batch_size')}, "
+                   f"seed {t.get('seed')}, data {doc['meta'].get('data')}, created {doc['meta'].get('created')}")
+    write_json_report(json_path, report)
