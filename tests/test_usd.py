@@ -1,0 +1,56 @@
+"""USD export: UsdSkel BlendShapes read back and evaluated by pxr match the shapes; UVs, animation."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pxr", reason="usd-core not installed (pip install 'nfrtool[usd]')")
+
+from nfrtool.aus import ARKIT_SHAPE_NAMES, AU_INDEX, AU_NAMES, N_AU, shapes_for_names  # noqa: E402
+from nfrtool.gltf import write_rig_file  # noqa: E402
+from nfrtool.io import Mesh  # noqa: E402
+from nfrtool.procedural import IDENTITIES, expression_offsets, grid_face  # noqa: E402
+from nfrtool.usd import read_usd, write_usd  # noqa: E402
+
+
+def _face():
+    v, f = grid_face(IDENTITIES["bo"], n=22)
+    uv = (v[:, :2] - v[:, :2].min(0)) / np.ptp(v[:, :2], axis=0)
+    fu = f.copy()
+    fu[v[f].mean(axis=1)[:, 0] > 0] += len(uv)  # a seam: USD keeps face-varying UVs as they are
+    d = np.stack([expression_offsets(v, np.eye(N_AU)[i]) for i in range(N_AU)])
+    return Mesh(v, f, np.concatenate([uv, uv * 0.5]), fu), d
+
+
+@pytest.mark.parametrize("suffix", [".usda", ".usdc"])
+def test_usd_blendshapes_evaluate_like_the_shapes(tmp_path, suffix):
+    m, d = _face()
+    p = write_usd(tmp_path / f"face{suffix}", m, d, list(AU_NAMES), unit_m=0.01)
+    c = read_usd(p)
+    assert c.names == list(AU_NAMES) and c.up_axis == "Y" and c.meters_per_unit == pytest.approx(0.01)
+    np.testing.assert_allclose(c.points, m.vertices, atol=1e-5)
+    np.testing.assert_array_equal(c.faces, m.faces)
+    # each shape, evaluated by UsdSkel at weight 1, is the shape (float32 in the file)
+    np.testing.assert_allclose(c.points + c.deltas, m.vertices + d, atol=1e-5)
+    np.testing.assert_allclose(c.uv, m.uv, atol=1e-7)
+    np.testing.assert_array_equal(c.face_uv, m.face_uv)
+    assert c.animation is None and not c.weights.any()
+
+
+def test_usd_arkit_animation_at_recording_rate(tmp_path, capsys):
+    m, d = _face()
+    anim = np.random.default_rng(0).uniform(0, 1, (20, N_AU))
+    p = write_rig_file(tmp_path / "take.usda", m, d, names="arkit", animation=anim, fps=60.0)
+    assert "tongue" in capsys.readouterr().err
+    c = read_usd(p)
+    shapes, names = shapes_for_names(d, "arkit", warn_tongue=False)
+    assert c.names == list(ARKIT_SHAPE_NAMES) and c.fps == 60.0
+    np.testing.assert_allclose(c.points + c.deltas, m.vertices + shapes, atol=1e-5)
+    assert not c.deltas[names.index("tongueOut")].any()
+    assert c.animation.shape == (20, 52)
+    jaw = AU_INDEX["jawOpen"]
+    np.testing.assert_allclose(c.animation[:, names.index("jawOpen")], anim[:, jaw], atol=1e-6)
+    brow = (anim[:, AU_INDEX["browInnerUp_L"]] + anim[:, AU_INDEX["browInnerUp_R"]]) / 2
+    np.testing.assert_allclose(c.animation[:, names.index("browInnerUp")], brow, atol=1e-6)
+    text = p.read_text()
+    assert "def SkelAnimation" in text and "def BlendShape \"jawOpen\"" in text and "timeCodesPerSecond = 60" in text
