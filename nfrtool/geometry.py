@@ -108,6 +108,39 @@ def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
     return loops
 
 
+
+@dataclass
+class EdgeStretch:
+    """Edge stretch of posed shapes against their rest mesh (see :func:`edge_stretch`).
+
+    ratio (…, E) posed / rest length of every edge (``edges`` (E, 2), each once);
+    count (…,) int: edges longer than ``threshold`` x their rest length; worst (…,): the
+    largest ratio.
+    """
+
+    edges: np.ndarray
+    ratio: np.ndarray
+    count: np.ndarray
+    worst: np.ndarray
+    threshold: float
+
+
+def edge_stretch(rest: np.ndarray, posed: np.ndarray, faces: np.ndarray, threshold: float = 3.0) -> EdgeStretch:
+    """How much posed shapes stretch the mesh's edges (the "spike" check of blendshapes/retargets).
+
+    rest (V, 3), posed (V, 3) or (N, V, 3) same topology and units, faces (F, 3). Every
+    undirected edge is counted once; edges of zero rest length are ignored (ratio 1).
+    Returns an :class:`EdgeStretch` (count and worst per posed shape).
+    """
+    r = np.asarray(rest, np.float64)
+    x = np.asarray(posed, np.float64)
+    e, _ = edges_with_counts(np.asarray(faces, np.int64))
+    l0 = np.linalg.norm(r[e[:, 0]] - r[e[:, 1]], axis=-1)
+    l1 = np.linalg.norm(x[..., e[:, 0], :] - x[..., e[:, 1], :], axis=-1)
+    ok = l0 > _EPS
+    ratio = np.where(ok, l1 / np.where(ok, l0, 1.0), 1.0)
+    return EdgeStretch(e, ratio, (ratio > threshold).sum(axis=-1), ratio.max(axis=-1, initial=0.0), float(threshold))
+
 # --------------------------------------------------------------------------- validation
 
 @dataclass
