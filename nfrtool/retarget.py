@@ -22,6 +22,7 @@ from .backends import AUTO_PREFERENCE, CODE_SIZE, make_backend  # noqa: F401  (p
 from .core.paths import PACKAGE_MODEL  # noqa: F401  (public re-export)
 from .errors import MeshError, NfrError, UsageError
 from .frame import CanonicalFrame, Prepared, prepare, prepare_sequence  # noqa: F401  (public re-export)
+from .gltf import is_rig_file
 from .io import (
     Mesh,
     check_writable,
@@ -32,7 +33,7 @@ from .io import (
     resolve_inputs,
     write_mesh,
 )
-from .progress import progress_bar
+from .progress import info, progress_bar
 
 
 def __getattr__(name: str):
@@ -66,15 +67,21 @@ def _suffix(m: Mesh) -> str:
 def retarget(sources: list[str], target: str | Path, out: str | Path, method: str = "auto",
              model=None, facekit=None, standardize: bool = True, units: str = "auto",
              codes: str | Path | None = None, skip_existing: bool = False, batch: int = 16,
-             source_neutral: str | Path | None = None) -> dict:
+             source_neutral: str | Path | None = None, names: str | None = None, fps: float = 30.0) -> dict:
     """Transfer the expression of each source frame onto the neutral ``target``.
 
     ``source_neutral``: the source subject's neutral (same topology as the frames); the rig
-    back end then reads the expressions relative to it (recommended for single frames).
+    back end then reads the expressions relative to it (recommended for single frames); a back
+    end that carries motion (``transfer``) transfers each frame's deformation relative to it
+    (without it, the neutral is estimated from all frames).
 
     Writes meshes in the target's topology (full vertex order, UVs) to ``out`` (a file
     for one frame, else a folder mirroring the source names); ``codes`` writes the AU
     weights found per frame (CSV/JSON by suffix).
+
+    ``out`` a ``.glb`` / ``.usda`` / ``.usdc`` / ``.fbx``: one animated file instead — the target's
+    53 blendshapes (named ``names``: ``arkit`` by default, or ``ict``) driven by the weights found,
+    one key per source frame at ``fps``.
     """
     from .aus import write_weights
 
@@ -82,27 +89,55 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     backend = make_backend(method, model, facekit, command="retarget")
     src_paths = resolve_inputs(sources)
     tgt = read_mesh(target)
+    if is_rig_file(out):
+        check_writable([out, *([codes] if codes else [])], kind="file")
+        first, frames = read_sequence(src_paths, progress=True)
+        sp, src_canon = prepare_sequence(first, frames, standardize, units, facekit)
+        tp = prepare(tgt, standardize, units, facekit)
+        z = backend.encode(src_canon, sp.faces, batch=batch, neutral=_neutral_canon(source_neutral, first, sp))
+        rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces), backend.name, names=names,
+                         animation=z[:, :N_AU], fps=fps)
+        if codes:
+            write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=names or "ict")
+        dt = time.perf_counter() - t0
+        return {"command": "retarget", "method": backend.name, "frames": len(src_paths), "written": 1,
+                "skipped": 0, "target": str(target), "seconds": round(dt, 3), **rep,
+                "source_standardization": sp.report, "target_standardization": tp.report,
+                "summary": f"retargeted {len(src_paths)} frame(s) onto {Path(target).name} as one animated "
+                           f"{Path(out).suffix[1:]} ({rep['fps']:g} fps) with {backend.name} in {dt:.1f} s"}
     outs = _mesh_outputs(src_paths, Path(out), _suffix(tgt))
     todo = [i for i, p in enumerate(outs) if not (skip_existing and p.exists())]
     check_writable([*(outs[i] for i in todo), *([codes] if codes else [])], kind="file")  # before any write
     remove_stale_temps([outs[i] for i in todo])  # what a killed run left half-written
     # resuming without --codes: read and encode only frame 0 (it fixes the standardization and the
     # encoder's operators, as in a full run) and the missing frames; no target preparation when none is
-    need = list(range(len(src_paths))) if codes else sorted({0, *todo})
+    # (a back end that carries motion and must estimate the source neutral reads every frame, so a
+    # resumed run estimates the same neutral)
+    carries = bool(getattr(backend, "carries_motion", False))
+    every = codes or (carries and source_neutral is None and todo)
+    need = list(range(len(src_paths))) if every else sorted({0, *todo})
     first, frames = read_sequence([src_paths[i] for i in need], progress=True)
     sp, src_canon = prepare_sequence(first, frames, standardize, units, facekit)
     tp = prepare(tgt, standardize, units, facekit)
+    neutral = _neutral_canon(source_neutral, first, sp)
     z = np.zeros((len(src_paths), CODE_SIZE))
-    z[need] = backend.encode(src_canon, sp.faces, batch=batch, neutral=_neutral_canon(source_neutral, first, sp))
+    if codes or not carries:
+        z[need] = backend.encode(src_canon, sp.faces, batch=batch, neutral=neutral)
     rig = backend.target(tp.vertices, tp.faces) if todo else None
+    pos = {i: k for k, i in enumerate(need)}
+    if carries and todo and neutral is None:
+        neutral = backend.estimate_neutral(src_canon, sp.faces)
     for s in progress_bar(range(0, len(todo), batch), desc="retarget", total=(len(todo) + batch - 1) // batch):
         idx = todo[s:s + batch]
-        canon = rig.deform(z[idx])
+        if carries:
+            canon = backend.transfer(neutral, src_canon[[pos[i] for i in idx]], sp.faces, rig, progress=False)
+        else:
+            canon = rig.deform(z[idx])
         user = tp.to_user(canon)
         for k, i in enumerate(idx):
             write_mesh(outs[i], tgt.with_vertices(user[k]))
     if codes:
-        write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths])
+        write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=names or "ict")
     dt = time.perf_counter() - t0
     return {"command": "retarget", "method": backend.name, "frames": len(src_paths), "written": len(todo),
             "skipped": len(outs) - len(todo), "target": str(target), "seconds": round(dt, 3),
@@ -123,10 +158,11 @@ def _neutral_canon(path: str | Path | None, first: Mesh, prepared: CanonicalFram
 
 def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None, facekit=None,
            standardize: bool = True, units: str = "auto", extended: bool = False, fmt: str = "csv",
-           fps: float = 30.0, neutral: str | Path | None = None) -> dict:
+           fps: float = 30.0, neutral: str | Path | None = None, names: str | None = None) -> dict:
     """Inverse rig: the 53 named weights (and with ``extended`` the 75 learned extras) per mesh.
 
     ``neutral``: the subject's neutral mesh (same topology): expressions are read relative to it.
+    ``names``: CSV/JSON columns ``ict`` (53, default) or ``arkit`` (52; Live Link files are always ARKit).
     """
     from .aus import write_livelink, write_weights
 
@@ -147,11 +183,11 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
     for idx, m, fr in groups:
         p, canon = prepare_sequence(m, fr, standardize, units, facekit)
         z[idx] = backend.encode(canon, p.faces, neutral=_neutral_canon(neutral, m, p))
-    names = [p.stem for p in paths]
     if fmt == "livelink":
         write_livelink(out, z[:, :N_AU], fps=fps)
     else:
-        write_weights(out, z[:, :N_AU], frames=names, extra=z[:, N_AU:] if extended else None)
+        write_weights(out, z[:, :N_AU], frames=[p.stem for p in paths], extra=z[:, N_AU:] if extended else None,
+                      names=names or "ict")
     top = [AU_NAMES[j] for j in np.argsort(-z[:, :N_AU].mean(0))[:3]]
     return {"command": "encode", "method": backend.name, "meshes": len(paths), "output": str(out),
             "summary": f"encoded {len(paths)} mesh(es) into {out} (most active: {', '.join(top)})"}
@@ -159,12 +195,33 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
 
 def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_names: list[str],
                method: str = "auto", model=None, facekit=None, standardize: bool = True,
-               units: str = "auto", skip_existing: bool = False, batch: int = 16) -> dict:
-    """Deform a neutral target by AU weights (N, 53) and write one mesh per frame."""
+               units: str = "auto", skip_existing: bool = False, batch: int = 16,
+               names: str | None = None, fps: float = 30.0) -> dict:
+    """Deform a neutral target by AU weights (N, 53) and write one mesh per frame.
+
+    ``out`` a ``.glb`` / ``.usda`` / ``.usdc`` / ``.fbx``: one file instead — the target's 53
+    blendshapes (named ``names``: ``arkit`` by default, or ``ict``) with the weights as a pose
+    (one frame) or as an animation at ``fps`` (several).
+    """
     t0 = time.perf_counter()
     backend = make_backend(method, model, facekit, command="rig")
     tgt = read_mesh(target)
     out = Path(out)
+    if is_rig_file(out):
+        if skip_existing and out.exists():
+            return {"command": "rig", "method": backend.name, "frames": len(weights), "written": 0, "skipped": 1,
+                    "seconds": 0.0, "summary": f"{out} exists; skipped"}
+        check_writable([out], kind="file")
+        tp = prepare(tgt, standardize, units, facekit)
+        w = np.asarray(weights, np.float64)
+        one = len(w) == 1
+        rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces), backend.name, names=names,
+                         weights=w[0] if one else None, animation=None if one else w, fps=fps)
+        dt = time.perf_counter() - t0
+        what = "a posed rig" if one else f"{len(w)} frames at {fps:g} fps"
+        return {"command": "rig", "method": backend.name, "frames": len(w), "written": 1, "skipped": 0,
+                "seconds": round(dt, 3), **rep,
+                "summary": f"wrote {out} ({what}) of {Path(target).name} with {backend.name} in {dt:.1f} s"}
     suffix = _suffix(tgt)
     if len(weights) == 1 and out.suffix.lower() in (".obj", ".ply"):
         outs = [out]
@@ -189,31 +246,65 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
 
 
 def blendshapes(target: str | Path, out: str | Path, method: str = "auto", model=None, facekit=None,
-                standardize: bool = True, units: str = "auto", glb: bool = True) -> dict:
-    """The 53 ARKit-named blendshapes of a neutral face: one OBJ per shape + neutral.obj (+ .glb)."""
+                standardize: bool = True, units: str = "auto", glb: bool = True, names: str | None = None,
+                formats: tuple[str, ...] | list[str] = ("glb",)) -> dict:
+    """The blendshapes of a neutral face: one OBJ per shape + neutral.obj (+ one rig file per format).
+
+    ``names``: ``ict`` (53 shapes) or ``arkit`` (52: ``browInnerUp``/``cheekPuff`` merged, an empty
+    ``tongueOut``); by default the OBJs get ICT names and the rig files ARKit names.
+    ``formats``: rig files ``<stem>_blendshapes.<fmt>`` for ``glb``, ``usda``, ``usdc``, ``fbx`` (Blender).
+    """
+    from .aus import shapes_for_names
+
     t0 = time.perf_counter()
     backend = make_backend(method, model, facekit, command="blendshapes")
     tgt = read_mesh(target)
     out = Path(out)
     if out.suffix:
         raise UsageError(f"{out}: blendshapes are written into a folder")
+    formats = list(formats) if glb else []
+    for fmt in formats:
+        if not is_rig_file(f"x.{fmt}"):
+            raise UsageError(f"--format {fmt}: use glb, usda, usdc or fbx")
     check_writable([out], kind="dir")
     tp = prepare(tgt, standardize, units, facekit)
-    deltas = backend.target(tp.vertices, tp.faces).blendshapes()
-    shapes = tp.to_user(tp.vertices[None] + deltas)  # (53, V, 3) user frame
+    rig = backend.target(tp.vertices, tp.faces)
+    deltas = tp.to_user(tp.vertices[None] + rig.blendshapes()) - tgt.vertices  # (53, V, 3) user frame
     suffix = _suffix(tgt)
+    d_obj, obj_names = shapes_for_names(deltas, names or "ict")
     write_mesh(out / f"neutral{suffix}", tgt)
-    for j, name in enumerate(progress_bar(AU_NAMES, desc="blendshapes")):
-        write_mesh(out / f"{name}{suffix}", tgt.with_vertices(shapes[j]))
-    report = {"command": "blendshapes", "method": backend.name, "shapes": N_AU, "output": str(out)}
-    if glb:
-        from .gltf import write_glb
-
-        write_glb(out / f"{Path(target).stem}_blendshapes.glb", tgt, shapes - tgt.vertices, list(AU_NAMES))
-        report["glb"] = str(out / f"{Path(target).stem}_blendshapes.glb")
+    for j, name in enumerate(progress_bar(obj_names, desc="blendshapes")):
+        write_mesh(out / f"{name}{suffix}", tgt.with_vertices(tgt.vertices + d_obj[j]))
+    report = {"command": "blendshapes", "method": backend.name, "shapes": len(obj_names), "names": names or "ict",
+              "output": str(out)}
+    for fmt in formats:
+        rep = _write_rig(out / f"{Path(target).stem}_blendshapes.{fmt}", tgt, tp, rig, backend.name, names=names,
+                         deltas=deltas, warn_tongue=names != "arkit")
+        report.setdefault("files", []).append(rep["file"])
+        report.setdefault("glb", rep["file"]) if fmt == "glb" else None
     dt = time.perf_counter() - t0
-    report["summary"] = f"wrote 53 blendshapes of {Path(target).name} into {out}/ with {backend.name} in {dt:.1f} s"
+    report["summary"] = (f"wrote {len(obj_names)} blendshapes of {Path(target).name} into {out}/ with "
+                         f"{backend.name} in {dt:.1f} s")
     return report
+
+
+def _write_rig(out: str | Path, tgt: Mesh, tp: CanonicalFrame, rig, method: str, *, names: str | None,
+               weights: np.ndarray | None = None, animation: np.ndarray | None = None, fps: float = 30.0,
+               deltas: np.ndarray | None = None, warn_tongue: bool = True) -> dict:
+    """One rig file (:func:`nfrtool.gltf.write_rig_file`) of the target: its 53 blendshapes in the
+    user's frame, ARKit-named unless ``names`` says ``ict``, with a pose or an animation (ICT weights)."""
+    from .gltf import write_rig_file
+    from .io import UNIT_TO_CM
+
+    if deltas is None:
+        deltas = tp.to_user(tp.vertices[None] + rig.blendshapes()) - tgt.vertices
+    if method != "rig" and (weights is not None or animation is not None):
+        info(f"{Path(out).name}: the file blends the 53 {method} blendshapes linearly (the OBJ frames of "
+             f"--method {method} can differ where the model is not linear in the weights)")
+    unit = tp.report.get("units")
+    write_rig_file(out, tgt, deltas, names=names or "arkit", weights=weights, animation=animation, fps=fps,
+                   unit_m=UNIT_TO_CM[unit] / 100.0 if unit in UNIT_TO_CM else None, warn_tongue=warn_tongue)
+    return {"file": str(out), "names": names or "arkit", "fps": float(fps), "bytes": Path(out).stat().st_size}
 
 
 # --------------------------------------------------------------------------- array-level API
@@ -241,5 +332,11 @@ def retarget_arrays(source_frames: np.ndarray, source_faces: np.ndarray, target_
     sp, canon = prepare_sequence(src, frames, standardize, units, facekit)
     tp = prepare(tgt, standardize, units, facekit)
     neutral = None if source_neutral is None else sp.to_canonical(np.asarray(source_neutral, np.float64))
+    if getattr(backend, "carries_motion", False):  # codes only where a rig is at hand
+        try:
+            z = backend.encode(canon, sp.faces, batch=batch, neutral=neutral)
+        except UsageError:
+            z = np.zeros((len(canon), CODE_SIZE))
+        return tp.to_user(backend.transfer(neutral, canon, sp.faces, backend.target(tp.vertices, tp.faces))), z
     z = backend.encode(canon, sp.faces, batch=batch, neutral=neutral)
     return tp.to_user(backend.target(tp.vertices, tp.faces).deform(z)), z

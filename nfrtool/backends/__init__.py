@@ -84,6 +84,16 @@ def _rig(model=None, facekit=None, device=None):
     return RigBackend(facekit)
 
 
+def _transfer(model=None, facekit=None, device=None):
+    from .transfer import TransferBackend
+
+    return TransferBackend(facekit)
+
+
+def _always(model, facekit) -> bool:
+    return True
+
+
 def _has_model(model, facekit) -> bool:
     return Path(model).is_file() if model else PACKAGE_MODEL.exists()
 
@@ -104,6 +114,9 @@ REGISTRY: dict[str, BackendInfo] = {
                        "the neural model: DiffusionNet + CNN encoders, Jacobian decoder, Poisson solve"),
     "rig": BackendInfo("rig", _rig, _has_facekit, "the ICT FaceKit (--facekit / $NFRTOOL_FACEKIT)",
                        "ICT-rig fitting: inverse rig by bounded least squares, ICT's displacements carried over"),
+    "transfer": BackendInfo("transfer", _transfer, _always,
+                            "nothing more (the ICT FaceKit for --codes, weights -> shapes, or a missing --source-neutral)",
+                            "dense correspondence + deformation transfer: carries any motion, not only a rig's shapes"),
 }
 
 

@@ -1,0 +1,257 @@
+"""The ``transfer`` back end: dense correspondence + classical deformation transfer.
+
+Carries *any* motion (not only what a rig's 53 shapes can express): the source neutral is
+registered onto the target neutral (:mod:`nfrtool.correspond`, both meshes of any topology),
+then every source frame's per-triangle deformation gradients (relative to the source
+neutral, Sumner & Popovic 2004) are carried to the target's triangles and one Poisson
+least-squares solve per frame (factorised once, frames batched) gives the target frame.
+
+The source neutral is the one given (``retarget --source-neutral``) or estimated from the
+frames (:meth:`TransferBackend.estimate_neutral`: the ICT rig fitted jointly to the frames,
+its identity-only neutral carried to the source topology through each vertex's tracked
+template point, plus the part of the frames the rig does not explain). ``encode`` (``--codes``)
+and ``target().deform`` / ``blendshapes`` (rig / animate / blendshapes) are the ICT-rig fit's.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..correspond import DenseCorrespondence, RegistrationParams, correspond
+from ..geometry import JacobianOperator, PoissonSolver
+from ..progress import info, progress_bar
+
+__all__ = ["TransferParams", "TransferBackend", "TransferTarget", "transfer_frames", "estimate_neutral"]
+
+
+@dataclass(frozen=True)
+class TransferParams:
+    """Tunables of the transfer back end.
+
+    registration: :class:`nfrtool.correspond.RegistrationParams`; batch: frames per Poisson
+    solve; neutral_frames: at most this many frames (evenly spaced) estimate a missing source
+    neutral; rest_scale (cm), rest_power: in that estimate each vertex weighs the frames by
+    1 / (rest_scale^2 + |rig displacement there|^2)^rest_power (frames where it rests count most).
+    """
+
+    registration: RegistrationParams = field(default_factory=RegistrationParams)
+    batch: int = 32
+    neutral_frames: int = 24
+    rest_scale: float = 0.05
+    rest_power: float = 2.0
+
+
+class TransferTarget:
+    """A neutral target prepared once: vertices (V, 3) cm canonical, faces, Poisson factor.
+
+    ``deform`` / ``blendshapes`` (weights -> shapes) are the ICT-rig fit's (built on first use).
+    """
+
+    def __init__(self, backend: "TransferBackend", vertices: np.ndarray, faces: np.ndarray):
+        self.backend = backend
+        self.vertices = np.asarray(vertices, np.float64)
+        self.faces = np.asarray(faces, np.int64)
+        t = time.perf_counter()
+        self.solver = PoissonSolver(self.vertices, self.faces)
+        self.timings = {"factorize_s": time.perf_counter() - t}
+        self._rig_target = None
+        self._corr: dict[bytes, DenseCorrespondence] = {}
+
+    def _rig(self):
+        if self._rig_target is None:
+            self._rig_target = self.backend.rig_backend().target(self.vertices, self.faces)
+        return self._rig_target
+
+    def deform(self, codes: np.ndarray, batch: int = 0) -> np.ndarray:
+        return self._rig().deform(codes, batch)
+
+    def blendshapes(self) -> np.ndarray:
+        return self._rig().blendshapes()
+
+    def correspondence(self, src_neutral: np.ndarray, src_faces: np.ndarray) -> DenseCorrespondence:
+        """The source -> this target correspondence (computed once per source neutral)."""
+        import hashlib
+
+        key = hashlib.sha1(np.ascontiguousarray(src_neutral, np.float64).tobytes()
+                           + np.ascontiguousarray(src_faces, np.int64).tobytes()).digest()
+        if key not in self._corr:
+            t = time.perf_counter()
+            self._corr[key] = correspond(src_neutral, src_faces, self.vertices, self.faces,
+                                         params=self.backend.params.registration)
+            self.timings["correspondence_s"] = time.perf_counter() - t
+            c = self._corr[key]
+            info(f"dense correspondence: median distance {10 * c.info['target_distance_median']:.2f} mm "
+                 f"({time.perf_counter() - t:.1f} s)")
+        return self._corr[key]
+
+
+def transfer_frames(src_neutral: np.ndarray, src_frames: np.ndarray, src_faces: np.ndarray,
+                    corr: DenseCorrespondence, solver: PoissonSolver, tgt_vertices: np.ndarray,
+                    batch: int = 32, progress: bool = True, timings: dict | None = None) -> np.ndarray:
+    """Deformation transfer of frames (N, Vs, 3) relative to ``src_neutral`` (Vs, 3) onto the
+    target neutral ``tgt_vertices`` (Vt, 3) through ``corr``: returns (N, Vt, 3), cm.
+
+    Per frame: source Jacobians (Fs, 3, 3), conjugated by the frames' rotation, mixed onto the
+    target triangles (``corr.face_map``), one pre-factored Poisson solve; the translation is
+    the source's mean displacement at the corresponded points."""
+    sv = np.asarray(src_neutral, np.float64)
+    Fr = np.asarray(src_frames, np.float64)
+    N, Vs = len(Fr), len(sv)
+    Vt, Ft = len(tgt_vertices), corr.face_map.shape[0]
+    jop = JacobianOperator(sv, src_faces)
+    R = corr.rotation
+    fm = corr.face_map.tocsr()
+    vm_mean = np.asarray(corr.vertex_map.mean(axis=0)).reshape(-1)  # (Vs,) weights of the mean
+    out = np.empty((N, Vt, 3))
+    t_poisson = 0.0
+    rng = range(0, N, batch)
+    it = progress_bar(rng, desc="transfer", total=len(rng)) if progress else rng
+    base = np.asarray(tgt_vertices, np.float64)[solver.referenced].mean(axis=0)
+    for s in it:
+        P = Fr[s:s + batch]
+        B = len(P)
+        J = jop(P)  # (B, Fs, 3, 3)
+        J = np.einsum("ij,bfjk,lk->bfil", R, J, R)
+        Jt = fm @ np.moveaxis(J.reshape(B, -1, 9), 0, 1).reshape(J.shape[1], 9 * B)  # (Ft, 9B)
+        Jt = np.moveaxis(Jt.reshape(Ft, B, 3, 3), 1, 0)
+        t = time.perf_counter()
+        X = solver.solve(Jt)
+        t_poisson += time.perf_counter() - t
+        shift = np.einsum("v,bvd->bd", vm_mean, P - sv) @ R.T
+        out[s:s + B] = X + (base + shift)[:, None, :]
+    if timings is not None:
+        timings["poisson_s"] = timings.get("poisson_s", 0.0) + t_poisson
+    return out
+
+
+def _trajectory_embedding(frames: np.ndarray, posed: np.ndarray, tfaces: np.ndarray):
+    """Each mesh vertex's fixed template point: trajectories frames (N, V, 3) against the rig's
+    posed template (N, Vt, 3). Returns (triangle (V,), bary (V, 3)) minimising the summed squared
+    distance over the frames (nearest template vertex by trajectory, best incident triangle)."""
+    from scipy.spatial import cKDTree
+
+    N, V, _ = frames.shape
+    a = np.moveaxis(frames, 0, 1).reshape(V, 3 * N)
+    b = np.moveaxis(posed, 0, 1).reshape(-1, 3 * N)
+    _, near = cKDTree(b).query(a)
+    # incident triangles of each template vertex (padded list)
+    Ft = len(tfaces)
+    vf = sp.csr_matrix((np.ones(3 * Ft), (tfaces.reshape(-1), np.repeat(np.arange(Ft), 3))), shape=(len(b), Ft))
+    best_t = np.zeros(V, np.int64)
+    best_b = np.zeros((V, 3))
+    best_d = np.full(V, np.inf)
+    rows = vf[near]
+    counts = np.diff(rows.indptr)
+    for k in range(int(counts.max()) if len(counts) else 0):
+        has = counts > k
+        vi = np.flatnonzero(has)
+        t = rows.indices[rows.indptr[vi] + k]
+        c0, c1, c2 = (b[tfaces[t, j]] for j in range(3))
+        e1, e2, d = c1 - c0, c2 - c0, a[vi] - c0
+        # 2x2 least squares for (u, w): point = c0 + u e1 + w e2, then clamp to the triangle
+        A11, A12, A22 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
+        b1, b2 = (e1 * d).sum(1), (e2 * d).sum(1)
+        det = np.maximum(A11 * A22 - A12 ** 2, 1e-30)
+        u = np.clip((A22 * b1 - A12 * b2) / det, 0, 1)
+        w = np.clip((A11 * b2 - A12 * b1) / det, 0, 1)
+        ssum = u + w
+        over = ssum > 1
+        u[over], w[over] = u[over] / ssum[over], w[over] / ssum[over]
+        bb = np.stack([1 - u - w, u, w], 1)
+        dist = (((c0 + u[:, None] * e1 + w[:, None] * e2) - a[vi]) ** 2).sum(1)
+        m = dist < best_d[vi]
+        best_d[vi[m]], best_t[vi[m]], best_b[vi[m]] = dist[m], t[m], bb[m]
+    return best_t, best_b
+
+
+_LAST_FIT = [None]
+
+
+def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: TransferParams = TransferParams(),
+                     fit=None) -> tuple[np.ndarray, dict]:
+    """A source neutral (V, 3) from expression frames (N, V, 3) of one subject (canonical, cm).
+
+    The ICT rig is fitted jointly to (at most ``params.neutral_frames`` of) the frames (shared
+    identity and pose, per-frame weights); each vertex gets one template point (its trajectory
+    against the posed rig's), and neutral = frame - rig displacement at that point, averaged
+    over the frames with weights favouring the less expressive ones. ``fit``: an
+    :class:`nfrtool.fit.ExpressionFit` of those frames already made. Returns (neutral, info).
+    """
+    from ..fit import fit_expressions
+
+    Fr = np.asarray(frames, np.float64)
+    sub = np.unique(np.linspace(0, len(Fr) - 1, min(len(Fr), params.neutral_frames)).round().astype(int))
+    Fs = Fr[sub]
+    info(f"estimating the source neutral from {len(sub)} frame(s) (ICT rig fit; pass --source-neutral to skip)")
+    ef = fit if fit is not None else fit_expressions(Fs, faces, rig)
+    _LAST_FIT[0] = ef
+    W = np.asarray(ef.weights)
+    s, R, t = ef.scale, np.asarray(ef.rotation), np.asarray(ef.translation)
+    base = rig.neutral + np.tensordot(ef.identity, rig.identity, 1)  # (Vt, 3) rig space
+    posed = s * (base[None] + np.tensordot(W, rig.expression, 1)) @ R.T + t  # (n, Vt, 3)
+    neutral_t = s * base @ R.T + t
+    tri, bary = _trajectory_embedding(Fs, posed, rig.faces)
+    idx = rig.faces[tri]
+    disp = np.einsum("vk,nvkd->nvd", bary, posed[:, idx] - neutral_t[idx])  # (n, V, 3)
+    # per vertex, the frames where the rig says it is at rest count most
+    w = 1.0 / (params.rest_scale ** 2 + (disp ** 2).sum(-1)) ** params.rest_power  # (n, V)
+    est = np.einsum("nv,nvd->vd", w / w.sum(axis=0), Fs - disp)
+    return est, {"frames": len(sub), "weights_sum_mean": float(W.sum(axis=1).mean())}
+
+
+class TransferBackend:
+    """Dense correspondence + deformation transfer (see the module docstring)."""
+
+    name = "transfer"
+    carries_motion = True
+
+    def __init__(self, facekit: str | Path | None = None, params: TransferParams = TransferParams()):
+        self.facekit = facekit
+        self.params = params
+        self._rig_backend = None
+
+    def rig_backend(self):
+        """The ICT-rig back end (``--codes``, neutral estimation, weights -> shapes)."""
+        if self._rig_backend is None:
+            from ..errors import UsageError
+            from .rig import RigBackend
+
+            try:
+                self._rig_backend = RigBackend(self.facekit)
+            except UsageError:
+                raise UsageError("--method transfer needs the ICT FaceKit (--facekit / $NFRTOOL_FACEKIT) for "
+                                 "--codes, for weights -> shapes and to estimate a source neutral; "
+                                 "or pass --source-neutral") from None
+        return self._rig_backend
+
+    def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16,
+               neutral: np.ndarray | None = None) -> np.ndarray:
+        """The rig fit's codes (N, 128) (53 named weights, zeros after)."""
+        return self.rig_backend().encode(frames, faces, batch=batch, neutral=neutral)
+
+    def target(self, vertices: np.ndarray, faces: np.ndarray) -> TransferTarget:
+        return TransferTarget(self, vertices, faces)
+
+    def estimate_neutral(self, frames: np.ndarray, faces: np.ndarray) -> np.ndarray:
+        """See :func:`estimate_neutral` (needs the ICT FaceKit)."""
+        return estimate_neutral(frames, faces, self.rig_backend().rig, self.params)[0]
+
+    def transfer(self, src_neutral: np.ndarray | None, src_frames: np.ndarray, src_faces: np.ndarray,
+                 target: TransferTarget, progress: bool = True) -> np.ndarray:
+        """Frames (N, Vs, 3) of the source (canonical, cm) onto ``target``: (N, Vt, 3).
+
+        ``src_neutral`` (Vs, 3) or None (estimated from the frames)."""
+        if src_neutral is None:
+            t = time.perf_counter()
+            src_neutral = self.estimate_neutral(src_frames, src_faces)
+            target.timings["neutral_estimate_s"] = time.perf_counter() - t
+        corr = target.correspondence(src_neutral, src_faces)
+        t = time.perf_counter()
+        out = transfer_frames(src_neutral, src_frames, src_faces, corr, target.solver, target.vertices,
+                              batch=self.params.batch, progress=progress, timings=target.timings)
+        target.timings["transfer_s"] = target.timings.get("transfer_s", 0.0) + time.perf_counter() - t
+        return out
