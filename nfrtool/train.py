@@ -24,7 +24,7 @@ DiffusionNet operators (same topology), which avoids an eigen-decomposition per 
 
 Learning rate: ``lr`` decayed x``lr_decay`` (0.75) every ``lr_decay_every`` steps (paper:
 1e-4, every 100 epochs). The ``tiny`` preset uses lr 5e-3 (and warm-up for half its steps) so that it learns in minutes on a
-CPU. No multi-GPU (DDP/torchrun) support.
+CPU. Several processes (``torchrun``) train data-parallel: see :func:`_init_distributed`.
 
 Outputs in ``out``: ``checkpoint.pt`` (latest, atomic, every ``ckpt_every`` steps, used by
 ``resume``), ``model.pt`` (final), ``log.csv``, ``summary.json``, ``config.json``.
@@ -371,9 +371,53 @@ def _build_data_if_needed(cfg: TrainConfig, out: Path) -> None:
     cfg.data = [str(folder)]
 
 
-def train(config: TrainConfig | dict) -> dict:
-    """Train (or resume) a model; returns a summary dict (also written to ``out/summary.json``)."""
-    cfg = _resolve(config)
+@dataclass
+class _Run:
+    """Everything one training run holds (built by :func:`_setup`, then resumed, looped, finished)."""
+
+    cfg: TrainConfig
+    out: Path
+    rank: int
+    world: int
+    device: torch.device
+    model_cfg: ModelConfig
+    rng: np.random.Generator
+    data: "_Data"
+    n_train: int
+    steps: int          # stage-1 steps
+    warmup: int         # steps decoded from the true z_FACS
+    decay_every: int
+    val_every: int
+    total: int          # stage 1 + stage 2
+    model: NFR
+    optimizer: torch.optim.Optimizer
+    val_items: list
+    start: int = 0
+
+    @property
+    def main_proc(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def dist_on(self) -> bool:
+        return self.world > 1 or self.cfg.ddp
+
+    @property
+    def ckpt_path(self) -> Path:
+        return self.out / "checkpoint.pt"
+
+    def meta(self, step: int, metrics: dict | None = None) -> dict:
+        """Checkpoint metadata (JSON): config, progress, RNG state, data, and validation metrics."""
+        m = {"train": asdict(self.cfg), "step": step, "steps_total": self.total, "n_train": self.n_train,
+             "rng": self.rng.bit_generator.state, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+             "data": [str(p) for p in self.cfg.data]}
+        if metrics:
+            m["metrics"] = metrics
+        return m
+
+
+def _setup(cfg: TrainConfig) -> _Run:
+    """Output folder, threads, device and ranks, the data set (built if needed), schedule, model."""
     torch.set_grad_enabled(True)  # whatever a caller in the same process left behind
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -381,8 +425,6 @@ def train(config: TrainConfig | dict) -> dict:
         torch.set_num_threads(int(cfg.threads))
     device = torch.device(cfg.device) if cfg.device else default_device()
     rank, world, device = _init_distributed(cfg, device)
-    main_proc = rank == 0
-    dist_on = world > 1 or cfg.ddp
     if rank == 0:
         _build_data_if_needed(cfg, out)
     if world > 1:
@@ -406,34 +448,66 @@ def train(config: TrainConfig | dict) -> dict:
     total = steps + (cfg.stage2_steps if data.scans else 0)
     if cfg.stage2_steps and not data.scans:
         info("stage 2 skipped: no scan sequences given")
-
     model = NFR(model_cfg).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    start = 0
-    ckpt_path = out / "checkpoint.pt"
-    if cfg.resume and ckpt_path.is_file():
-        doc = load_checkpoint(ckpt_path)
-        model.load_state_dict(doc["model"])
+    val_items = data.val_items
+    if len(val_items) > cfg.val_samples:
+        val_rng = np.random.default_rng(cfg.seed + 1)
+        val_items = [val_items[i] for i in sorted(val_rng.choice(len(val_items), cfg.val_samples, replace=False))]
+    return _Run(cfg, out, rank, world, device, model_cfg, rng, data, n_train, steps, warmup, decay_every,
+                val_every, total, model, optimizer, val_items)
+
+
+def _resume(run: _Run) -> None:
+    """Continue from ``out/checkpoint.pt`` when asked (weights, optimizer, step, RNGs); else set the
+    Jacobian normalisation from the training data."""
+    cfg = run.cfg
+    if cfg.resume and run.ckpt_path.is_file():
+        doc = load_checkpoint(run.ckpt_path)
+        run.model.load_state_dict(doc["model"])
         if "optimizer" in doc:
-            optimizer.load_state_dict(doc["optimizer"])
-        start = int(doc["step"])
+            run.optimizer.load_state_dict(doc["optimizer"])
+        run.start = int(doc["step"])
         st = doc["meta"].get("rng")
-        if st and rank == 0:
-            rng.bit_generator.state = st
-        elif rank:
-            rng = np.random.default_rng((cfg.seed, rank, start))
+        if st and run.rank == 0:
+            run.rng.bit_generator.state = st
+        elif run.rank:
+            run.rng = np.random.default_rng((cfg.seed, run.rank, run.start))
         if "torch_rng" in doc.get("extra", {}):
             torch.set_rng_state(doc["extra"]["torch_rng"])
-        info(f"resuming from step {start}")
-    elif start == 0:
-        mean, std = data.jacobian_stats(np.random.default_rng(cfg.seed))  # same on every rank
-        model.set_jacobian_stats(mean, std)
+        info(f"resuming from step {run.start}")
+    else:
+        mean, std = run.data.jacobian_stats(np.random.default_rng(cfg.seed))  # same on every rank
+        run.model.set_jacobian_stats(mean, std)
 
-    log_path = out / "log.csv"
-    new_log = not (cfg.resume and log_path.is_file() and start > 0)
-    cols = ["step", "stage", "lr", "loss", "L_v", "L_g", "L_n", "L_enc", "val_mm", "elapsed_s"]
-    if main_proc:
-        write_json(out / "config.json", {"train": asdict(cfg), "model": model_cfg.as_dict(), "world_size": world})
+
+_LOG_COLUMNS = ["step", "stage", "lr", "loss", "L_v", "L_g", "L_n", "L_enc", "val_mm", "elapsed_s"]
+
+
+def _batch(run: _Run, step: int) -> tuple[dict, bool, int]:
+    """The batch of ``step``: (batch, is_scan, stage). Stage 2 alternates scans and ICT-Real-AU."""
+    cfg, data, rng = run.cfg, run.data, run.rng
+    stage = 1 if step < run.steps else 2
+    scan = stage == 2 and step % 2 == 0
+    if scan:
+        si = int(rng.integers(len(data.scans)))
+        nf = len(data.scans[si][3])
+        return data.scan_batch(si, np.sort(rng.choice(nf, size=min(cfg.batch_size, nf), replace=False))), True, stage
+    groups = data.real_groups if (stage == 2 and data.real_groups) else data.train_groups
+    aug = None
+    if cfg.augment > 0 and rng.random() < cfg.augment:
+        aug = int(rng.integers(max(1, cfg.augment_pool)))
+    return data.ict_batch(_sample(groups, cfg.batch_size, rng), aug=aug), False, stage
+
+
+def _loop(run: _Run) -> tuple[list[float], list[tuple[int, float]], int, float]:
+    """The optimisation loop: returns (losses, validation history, samples seen, seconds)."""
+    cfg, model, optimizer = run.cfg, run.model, run.optimizer
+    log_path = run.out / "log.csv"
+    new_log = not (cfg.resume and log_path.is_file() and run.start > 0)
+    if run.main_proc:
+        write_json(run.out / "config.json", {"train": asdict(cfg), "model": run.model_cfg.as_dict(),
+                                             "world_size": run.world})
         log_f = open(log_path, "w" if new_log else "a", newline="")
     else:
         import io as _io
@@ -441,49 +515,27 @@ def train(config: TrainConfig | dict) -> dict:
         log_f = _io.StringIO()
     writer = csv.writer(log_f)
     if new_log:
-        writer.writerow(cols)
-    tb = _tensorboard(out) if main_proc else None
-
-    val_rng = np.random.default_rng(cfg.seed + 1)
-    val_items = data.val_items
-    if len(val_items) > cfg.val_samples:
-        val_items = [val_items[i] for i in sorted(val_rng.choice(len(val_items), cfg.val_samples, replace=False))]
-
-    def meta(step):
-        return {"train": asdict(cfg), "step": step, "steps_total": total, "n_train": n_train,
-                "rng": rng.bit_generator.state, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                "data": [str(p) for p in cfg.data]}
-
+        writer.writerow(_LOG_COLUMNS)
+    tb = _tensorboard(run.out) if run.main_proc else None
     losses: list[float] = []
     val_hist: list[tuple[int, float]] = []
     t0 = time.perf_counter()
     samples = 0
     model.train()
-    bar = progress_bar(range(start, total), desc="train", total=total - start,
-                       disable=not (cfg.progress and main_proc))
+    bar = progress_bar(range(run.start, run.total), desc="train", total=run.total - run.start,
+                       disable=not (cfg.progress and run.main_proc))
     last_val = float("nan")
     try:
         for step in bar:
-            lr = cfg.lr * cfg.lr_decay ** (step // max(1, decay_every))
+            lr = cfg.lr * cfg.lr_decay ** (step // max(1, run.decay_every))
             for g in optimizer.param_groups:
                 g["lr"] = lr
-            stage = 1 if step < steps else 2
-            scan = stage == 2 and step % 2 == 0
-            if scan:
-                si = int(rng.integers(len(data.scans)))
-                nf = len(data.scans[si][3])
-                batch = data.scan_batch(si, np.sort(rng.choice(nf, size=min(cfg.batch_size, nf), replace=False)))
-            else:
-                groups = data.real_groups if (stage == 2 and data.real_groups) else data.train_groups
-                aug = None
-                if cfg.augment > 0 and rng.random() < cfg.augment:
-                    aug = int(rng.integers(max(1, cfg.augment_pool)))
-                batch = data.ict_batch(_sample(groups, cfg.batch_size, rng), aug=aug)
-            res = _step_losses(model, batch, cfg, use_gt_code=step < warmup, scan=scan)
+            batch, scan, stage = _batch(run, step)
+            res = _step_losses(model, batch, cfg, use_gt_code=step < run.warmup, scan=scan)
             optimizer.zero_grad(set_to_none=True)
             res["loss"].backward()
-            if dist_on:
-                _allreduce_grads(model, world)
+            if run.dist_on:
+                _allreduce_grads(model, run.world)
             if cfg.clip_grad:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), float(cfg.clip_grad))
             optimizer.step()
@@ -494,8 +546,8 @@ def train(config: TrainConfig | dict) -> dict:
             samples += batch["v_gt"].shape[0]
             val_mm = ""
             done = step + 1
-            if main_proc and (done % val_every == 0 or done == total):
-                last_val = _validate(model, data, val_items)
+            if run.main_proc and (done % run.val_every == 0 or done == run.total):
+                last_val = _validate(model, run.data, run.val_items)
                 val_hist.append((done, last_val))
                 val_mm = f"{last_val:.4f}"
             if done % cfg.log_every == 0 or val_mm:
@@ -510,36 +562,61 @@ def train(config: TrainConfig | dict) -> dict:
                         tb.add_scalar("val/mean_mm", last_val, done)
             if hasattr(bar, "set_postfix"):
                 bar.set_postfix(loss=f"{loss:.4f}", val_mm=f"{last_val:.3f}", stage=stage)
-            if main_proc and (done % cfg.ckpt_every == 0 or done == total):
-                save_checkpoint(ckpt_path, model, optimizer, done, meta(done),
+            if run.main_proc and (done % cfg.ckpt_every == 0 or done == run.total):
+                save_checkpoint(run.ckpt_path, model, optimizer, done, run.meta(done, _metrics(val_hist)),
                                 extra_tensors={"torch_rng": torch.get_rng_state()})
     finally:
         log_f.close()
         if tb is not None:
             tb.close()
-    elapsed = time.perf_counter() - t0
-    if dist_on:
-        samples *= world
+    return losses, val_hist, samples, time.perf_counter() - t0
+
+
+def _metrics(val_hist: list[tuple[int, float]]) -> dict:
+    """Validation metrics stored in checkpoints (what ``nfrtool info`` shows)."""
+    if not val_hist:
+        return {}
+    step, mm = val_hist[-1]
+    return {"val_mean_mm": round(float(mm), 4), "val_step": int(step),
+            "val_best_mm": round(float(min(v for _, v in val_hist)), 4)}
+
+
+def _finish(run: _Run, losses: list[float], val_hist: list, samples: int, elapsed: float) -> dict:
+    """Final model, summary.json, process group torn down; returns the summary."""
+    if run.dist_on:
+        samples *= run.world
         torch.distributed.barrier()
-        if not main_proc:
+        if not run.main_proc:
             torch.distributed.destroy_process_group()
-            return {"rank": rank, "world_size": world, "steps": total}
-    final = save_checkpoint(out / "model.pt", model, None, total, meta(total))
+            return {"rank": run.rank, "world_size": run.world, "steps": run.total}
+    final = save_checkpoint(run.out / "model.pt", run.model, None, run.total, run.meta(run.total, _metrics(val_hist)))
     k = max(1, len(losses) // 5)
-    summary = {"steps": total, "start_step": start, "stage1_steps": steps, "warmup_steps": warmup,
-               "stage2_steps": total - steps, "time_s": round(elapsed, 2),
+    summary = {"steps": run.total, "start_step": run.start, "stage1_steps": run.steps, "warmup_steps": run.warmup,
+               "stage2_steps": run.total - run.steps, "time_s": round(elapsed, 2),
                "samples_per_s": round(samples / elapsed, 3) if elapsed > 0 else None,
                # initial = mean of the first 3 steps; final = mean of the last 20 % of the steps
                "first_loss": float(np.mean(losses[:3])) if losses else None,
                "last_loss": float(np.mean(losses[-k:])) if losses else None,
-               "val_mm": val_hist, "model": str(final), "checkpoint": str(ckpt_path), "log": str(log_path),
-               "n_train": n_train, "device": str(device), "world_size": world}
+               "val_mm": val_hist, "model": str(final), "checkpoint": str(run.ckpt_path),
+               "log": str(run.out / "log.csv"), "n_train": run.n_train, "device": str(run.device),
+               "world_size": run.world}
     if losses:
         summary["loss_ratio"] = summary["first_loss"] / max(summary["last_loss"], 1e-30)
-    write_json(out / "summary.json", summary)
-    if dist_on:
+    write_json(run.out / "summary.json", summary)
+    if run.dist_on:
         torch.distributed.destroy_process_group()
     return summary
+
+
+def train(config: TrainConfig | dict) -> dict:
+    """Train (or resume) a model; returns a summary dict (also written to ``out/summary.json``).
+
+    Four steps: :func:`_setup` (device, ranks, data, schedule, model), :func:`_resume`
+    (checkpoint or Jacobian statistics), :func:`_loop`, :func:`_finish` (model.pt, summary).
+    """
+    run = _setup(_resolve(config))
+    _resume(run)
+    return _finish(run, *_loop(run))
 
 
 def _init_distributed(cfg: TrainConfig, device: torch.device) -> tuple[int, int, torch.device]:
