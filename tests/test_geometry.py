@@ -148,3 +148,21 @@ def test_boundary_loops_of_open_cylinder():
     keep = np.abs(m.face_normals[:, 2]) < 0.5  # drop the caps
     loops = boundary_loops(np.asarray(m.faces)[keep])
     assert sorted(len(l) for l in loops) == [16, 16]
+
+
+def test_similarity_transform_recovers_known_motion():
+    from scipy.spatial.transform import Rotation
+
+    from nfrtool.geometry import rigid_fit_batched, similarity_transform
+
+    rng = np.random.default_rng(3)
+    P = rng.normal(size=(50, 3))
+    R = Rotation.from_euler("xyz", [20, -35, 50], degrees=True).as_matrix()
+    Q = 1.7 * P @ R.T + np.array([1.0, -2.0, 0.5])
+    s, R2, t = similarity_transform(P, Q)
+    assert abs(s - 1.7) < 1e-9 and np.allclose(R2, R) and np.allclose(t, [1.0, -2.0, 0.5])
+    s1, _, _ = similarity_transform(P, Q, scale=False)
+    assert s1 == 1.0
+    assert similarity_transform(P, Q, scale_range=(0.5, 1.2))[0] == 1.2
+    moved = np.stack([P @ R.T + 3.0, P])
+    assert np.allclose(rigid_fit_batched(P, moved), moved, atol=1e-9)
