@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -192,7 +191,7 @@ class ICTRig:
                 out += w @ modes.reshape(modes.shape[0], -1)
         return out.reshape(-1, V, 3) if batched else out.reshape(V, 3)
 
-    def restrict(self, template: "Template") -> "ICTRig":
+    def restrict(self, template: Template) -> ICTRig:
         """This rig on a template's vertices (modes sliced; faces/UVs from the template)."""
         if self.vertex_ids is not None:
             raise UsageError("restrict() needs the full rig (this one is already restricted)")
@@ -403,32 +402,11 @@ def _repair_flips(v: np.ndarray, f: np.ndarray, ref: np.ndarray, max_iter: int =
         bad = np.nonzero(q <= 0)[0]
         if len(bad) == 0:
             break
-        emap = _edge_map(f)
-        touched: set[int] = set()
-        changed = 0
-        for ti in bad[np.argsort(q[bad], kind="stable")]:
-            if ti in touched:
-                continue
-            t = [int(x) for x in f[ti]]
-            best = None
-            for k in range(3):
-                a, b, c = t[k], t[(k + 1) % 3], t[(k + 2) % 3]
-                tj = emap.get((b, a))
-                if tj is None or tj in touched:
-                    continue
-                d = next(int(x) for x in f[tj] if x != a and x != b)
-                if d == c or (c, d) in emap or (d, c) in emap:
-                    continue
-                nf = np.array([[a, d, c], [d, b, c]])
-                nq = float(_normal_agreement(v, nf, ref).min())
-                if nq > min(q[ti], q[tj]) and (best is None or nq > best[0]):
-                    best = (nq, tj, nf)
-            if best is not None:
-                _, tj, nf = best
-                f[ti], f[tj] = nf
-                touched.update((ti, tj))
-                changed += 1
-        if changed:
+        def score(ti, tj, nf):
+            nq = float(_normal_agreement(v, nf, ref).min())
+            return nq if nq > min(q[ti], q[tj]) else None
+
+        if _flip_pass(f, bad[np.argsort(q[bad], kind="stable")], score):
             continue
         # no flip helps: collapse an interior vertex of the worst face onto a neighbour
         ti = int(bad[np.argmin(q[bad])])
@@ -457,6 +435,41 @@ def _repair_flips(v: np.ndarray, f: np.ndarray, ref: np.ndarray, max_iter: int =
     return f
 
 
+def _flip_pass(f: np.ndarray, order: np.ndarray, score) -> int:
+    """One pass of edge flips over faces ``order`` (worst first), in place on ``f`` (F, 3).
+
+    For each face not yet touched, every edge shared with an untouched neighbour ``tj`` is a
+    candidate flip giving faces ``nf`` (2, 3); ``score(ti, tj, nf)`` returns a value to maximise,
+    or None when the flip is not allowed. The best allowed flip is applied. Returns the count.
+    """
+    emap = _edge_map(f)
+    touched: set[int] = set()
+    changed = 0
+    for ti in order:
+        if ti in touched:
+            continue
+        t = [int(x) for x in f[ti]]
+        best = None
+        for k in range(3):
+            a, b, c = t[k], t[(k + 1) % 3], t[(k + 2) % 3]
+            tj = emap.get((b, a))
+            if tj is None or tj in touched:
+                continue
+            d = next(int(x) for x in f[tj] if x != a and x != b)
+            if d == c or (c, d) in emap or (d, c) in emap:
+                continue
+            nf = np.array([[a, d, c], [d, b, c]])
+            val = score(ti, tj, nf)
+            if val is not None and (best is None or val > best[0]):
+                best = (val, tj, nf)
+        if best is not None:
+            _, tj, nf = best
+            f[ti], f[tj] = nf
+            touched.update((ti, tj))
+            changed += 1
+    return changed
+
+
 def _min_angles(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     """Smallest corner angle (radians) of each face."""
     out = np.full(len(f), np.pi)
@@ -481,36 +494,16 @@ def _improve_slivers(v: np.ndarray, f: np.ndarray, ref: np.ndarray, min_angle_de
         bad = np.nonzero(ang < lim)[0]
         if len(bad) == 0:
             break
-        emap = _edge_map(f)
         n = _face_normals(v, f)
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-        touched: set[int] = set()
-        changed = 0
-        for ti in bad[np.argsort(ang[bad], kind="stable")]:
-            if ti in touched:
-                continue
-            t = [int(x) for x in f[ti]]
-            best = None
-            for k in range(3):
-                a, b, c = t[k], t[(k + 1) % 3], t[(k + 2) % 3]
-                tj = emap.get((b, a))
-                if tj is None or tj in touched or float(n[ti] @ n[tj]) < cos_dih:
-                    continue
-                d = next(int(x) for x in f[tj] if x != a and x != b)
-                if d == c or (c, d) in emap or (d, c) in emap:
-                    continue
-                nf = np.array([[a, d, c], [d, b, c]])
-                if _normal_agreement(v, nf, ref).min() <= 0.2:
-                    continue
-                na = float(_min_angles(v, nf).min())
-                if na > min(ang[ti], ang[tj]) + 1e-9 and (best is None or na > best[0]):
-                    best = (na, tj, nf)
-            if best is not None:
-                _, tj, nf = best
-                f[ti], f[tj] = nf
-                touched.update((ti, tj))
-                changed += 1
-        if not changed:
+
+        def score(ti, tj, nf):
+            if float(n[ti] @ n[tj]) < cos_dih or _normal_agreement(v, nf, ref).min() <= 0.2:
+                return None
+            na = float(_min_angles(v, nf).min())
+            return na if na > min(ang[ti], ang[tj]) + 1e-9 else None
+
+        if not _flip_pass(f, bad[np.argsort(ang[bad], kind="stable")], score):
             break
     return f
 
@@ -622,15 +615,22 @@ def parse_weight_list(text: str | Path, k: int, what: str = "identity") -> np.nd
     ``.npy`` / text file holding up to ``k`` numbers."""
     s = str(text)
     p = Path(s)
-    try:
-        if p.suffix.lower() == ".npy" and p.is_file():
-            vals = np.load(p).astype(np.float64).reshape(-1)
-        elif p.is_file():
-            vals = np.array(p.read_text().replace(",", " ").split(), dtype=np.float64)
-        else:
+    if p.is_file():  # a file's content is data: its problems name the file (exit 1)
+        try:
+            if p.suffix.lower() == ".npy":
+                vals = np.load(p, allow_pickle=False).astype(np.float64).reshape(-1)
+            else:
+                vals = np.array(p.read_bytes().decode("utf-8").replace(",", " ").split(), dtype=np.float64)
+        except (ValueError, OSError, EOFError):  # UnicodeDecodeError is a ValueError
+            raise NfrError(f"--{what}-weights: not a file of numbers (binary data or text that is not numbers)",
+                           p) from None
+        if vals.size > k:
+            raise NfrError(f"--{what}-weights: {vals.size} values, the rig has {k}", p)
+    else:
+        try:
             vals = np.array(s.replace(",", " ").split(), dtype=np.float64)
-    except ValueError:
-        raise UsageError(f"--{what}-weights {s!r}: expected numbers separated by commas") from None
+        except ValueError:
+            raise UsageError(f"--{what}-weights {s!r}: expected numbers separated by commas") from None
     if vals.size > k:
         raise UsageError(f"--{what}-weights: {vals.size} values given, the rig has {k}")
     out = np.zeros(k)
