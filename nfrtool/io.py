@@ -7,16 +7,13 @@ mesh written back keeps its UV layout. Every write is atomic (temp file + rename
 """
 from __future__ import annotations
 
-import contextlib
 import glob as _glob
 import math
 import os
 import re
 import sys
-import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -53,7 +50,7 @@ class Mesh:
     def n_faces(self) -> int:
         return int(self.faces.shape[0])
 
-    def with_vertices(self, vertices: np.ndarray) -> "Mesh":
+    def with_vertices(self, vertices: np.ndarray) -> Mesh:
         """Same topology and UVs, new positions (V, 3). Stored normals are dropped (they would be stale)."""
         v = np.asarray(vertices, dtype=np.float64)
         if v.shape != self.vertices.shape:
@@ -530,3 +527,24 @@ def units_scale(units: str, vertices: np.ndarray) -> tuple[float, str]:
     if units not in UNIT_TO_CM:
         raise UsageError(f"unknown unit {units!r} (use mm, cm, m or auto)")
     return UNIT_TO_CM[units], units
+
+
+def check_files(paths: list[str | Path]) -> list[dict]:
+    """Validate every mesh file (never stops at the first bad one).
+
+    Returns one row per file: ``{"file", "ok": True, "vertices", "faces", **validation}`` or
+    ``{"file", "ok": False, "problem"}`` for a file that cannot be read or used.
+    """
+    rows = []
+    for p in paths:
+        try:
+            m = read_mesh(p)
+        except NfrError as exc:
+            rows.append({"file": str(p), "ok": False, "problem": exc.problem})
+            continue
+        except OSError as exc:
+            rows.append({"file": str(p), "ok": False, "problem": exc.strerror or str(exc)})
+            continue
+        rep = m.meta["validation"]
+        rows.append({"file": str(p), "ok": True, "vertices": m.n_vertices, "faces": m.n_faces, **rep.as_dict()})
+    return rows

@@ -145,3 +145,15 @@ def test_guess_units(height, unit):
     assert guess_units(v) == unit
     assert units_scale("auto", v)[1] == unit
     assert units_scale("mm", v) == (0.1, "mm")
+
+
+def test_check_files_reports_every_bad_file(tmp_path):
+    from nfrtool.io import check_files
+
+    (tmp_path / "good.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    (tmp_path / "bin.obj").write_bytes(b"garbage\x00\x01")
+    (tmp_path / "range.obj").write_text("v 0 0 0\nf 1 2 3\n")
+    rows = check_files([tmp_path / "bin.obj", tmp_path / "good.obj", tmp_path / "range.obj"])
+    assert [r["ok"] for r in rows] == [False, True, False]
+    assert "binary" in rows[0]["problem"] and "out of range" in rows[2]["problem"]
+    assert rows[1]["vertices"] == 3 and rows[1]["faces"] == 1
