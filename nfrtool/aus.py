@@ -361,8 +361,9 @@ STANDARD_FPS = (24.0, 25.0, 30.0, 48.0, 50.0, 60.0, 90.0, 120.0)
 def timecode_seconds(timecodes: list[str], rate: float | None = None) -> np.ndarray:
     """Live Link timecodes ``HH:MM:SS:FF.fff`` (frame FF plus a sub-frame fraction) -> seconds (N,).
 
-    ``rate``: the timecode's frames per second (default: 60 when any FF exceeds 29, else 30,
-    as Live Link Face writes). Raises ValueError when a timecode does not parse.
+    ``rate``: the timecode's frames per second; by default read off the recording (the largest FF
+    before a second rolls over, + 1, snapped to 24/25/30/50/60), else 60 as Live Link Face writes.
+    Raises ValueError when a timecode does not parse.
     """
     parts = []
     for tc in timecodes:
@@ -370,7 +371,12 @@ def timecode_seconds(timecodes: list[str], rate: float | None = None) -> np.ndar
         parts.append((int(hh), int(mm), int(ss), float(ff)))
     p = np.array(parts, np.float64).reshape(-1, 4)
     if rate is None:
-        rate = 60.0 if len(p) and p[:, 3].max() >= 30 else 30.0
+        rate = 60.0
+        sec = p[:, 0] * 3600 + p[:, 1] * 60 + p[:, 2]
+        roll = np.flatnonzero(np.diff(sec) != 0)
+        if len(p) and p[:, 3].max() < 30 and len(roll):
+            top = float(np.floor(p[roll, 3]).max()) + 1
+            rate = min((24.0, 25.0, 30.0, 50.0, 60.0), key=lambda r: abs(r - top))
     return p[:, 0] * 3600 + p[:, 1] * 60 + p[:, 2] + p[:, 3] / rate
 
 

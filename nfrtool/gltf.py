@@ -416,12 +416,14 @@ def is_rig_file(path: str | Path) -> bool:
 
 def write_rig_file(path: str | Path, mesh: Mesh, deltas: np.ndarray, *, names: str = "arkit",
                    weights: np.ndarray | None = None, animation: np.ndarray | None = None, fps: float = 30.0,
-                   unit_m: float | None = None, texture: str | Path | None | bool = True) -> Path:
+                   unit_m: float | None = None, texture: str | Path | None | bool = True,
+                   warn_tongue: bool = True) -> Path:
     """The neutral ``mesh`` with its 53 ICT-order blendshapes ``deltas`` (53, V, 3) in one file.
 
     The format follows the suffix (:data:`RIG_SUFFIXES`); ``names`` (``arkit``|``ict``) names the
     targets (:func:`nfrtool.aus.shapes_for_names`); ``weights`` (53,) is a default pose and
-    ``animation`` (N, 53) per-frame ICT weights at ``fps``, both mapped to the chosen names.
+    ``animation`` (N, 53) per-frame ICT weights at ``fps``, both mapped to the chosen names;
+    ``warn_tongue``: say that ARKit's ``tongueOut`` is an empty shape.
     """
     from .aus import shapes_for_names, weights_for_names
     from .core.errors import UsageError
@@ -430,7 +432,7 @@ def write_rig_file(path: str | Path, mesh: Mesh, deltas: np.ndarray, *, names: s
     suffix = path.suffix.lower()
     if suffix not in RIG_SUFFIXES:
         raise UsageError(f"{path}: one-file rig outputs are {', '.join(RIG_SUFFIXES)}")
-    d, shape_names = shapes_for_names(deltas, names)
+    d, shape_names = shapes_for_names(deltas, names, warn_tongue=warn_tongue)
     w = None if weights is None else weights_for_names(np.asarray(weights)[None], names)[0]
     a = None if animation is None else weights_for_names(animation, names)
     kw = dict(weights=w, animation=a, fps=fps, unit_m=unit_m, texture=texture)

@@ -255,3 +255,131 @@ def test_blender_imports_arkit_shape_keys(tmp_path):
     run_blender(_blender_check_script(), [str(fbx), str(tmp_path / "f.npz")])
     info = json.loads((tmp_path / "f.npz.json").read_text())
     assert info["keys"] == ["Basis", *ARKIT_SHAPE_NAMES] and info["animated"] and info["uv"]
+
+
+# --------------------------------------------------------------------------- the commands (CliRunner)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """An untrained tiny NFR checkpoint (plumbing) and a procedural target + source frames."""
+    import torch
+
+    from nfrtool.model import NFR, preset, save_checkpoint
+    from nfrtool.procedural import delaunay_face, keyframed_performance
+
+    d = tmp_path_factory.mktemp("cli")
+    torch.manual_seed(0)
+    save_checkpoint(d / "tiny.pt", NFR(preset("tiny", use_image=False)), step=0, meta={"note": "plumbing"})
+    tv, tf = delaunay_face(IDENTITIES["bo"], n_points=700)
+    write_mesh(d / "tgt.obj", vertices=tv, faces=tf)
+    sv, sf = grid_face(IDENTITIES["ada"], n=24)
+    w = keyframed_performance(4)
+    for i in range(4):
+        write_mesh(d / "src" / f"f{i}.obj", vertices=sv + expression_offsets(sv, w[i]), faces=sf)
+    return d
+
+
+def _cli(*args):
+    from click.testing import CliRunner
+
+    from nfrtool.cli import cli
+
+    r = CliRunner().invoke(cli, ["--quiet", *map(str, args)])
+    assert r.exit_code == 0, r.output
+    return r
+
+
+def _opts(tiny):
+    return ["--model", tiny / "tiny.pt", "--no-standardize"]
+
+
+def test_blendshapes_names_and_formats(tiny, tmp_path):
+    out = tmp_path / "bs"
+    _cli("blendshapes", tiny / "tgt.obj", "-o", out, "--names", "arkit", "--format", "glb,usda", *_opts(tiny))
+    objs = {p.stem for p in out.glob("*.obj")}
+    assert objs == {"neutral", *ARKIT_SHAPE_NAMES}
+    neutral = read_mesh(out / "neutral.obj").vertices
+    glb, usda = out / "tgt_blendshapes.glb", out / "tgt_blendshapes.usda"
+    validate(glb, tmp_path)
+    v, d, names = read_glb_targets(glb)
+    assert names == list(ARKIT_SHAPE_NAMES)
+    for name in ("jawOpen", "browInnerUp", "eyeBlinkLeft", "tongueOut"):
+        shape = read_mesh(out / f"{name}.obj").vertices
+        np.testing.assert_allclose(v + d[names.index(name)], shape, atol=1e-5)
+    assert not d[names.index("tongueOut")].any()
+    pytest.importorskip("pxr")
+    from nfrtool.usd import read_usd
+
+    c = read_usd(usda)
+    assert c.names == list(ARKIT_SHAPE_NAMES)
+    j = names.index("jawOpen")
+    np.testing.assert_allclose(c.points + c.deltas[j], read_mesh(out / "jawOpen.obj").vertices, atol=1e-5)
+    np.testing.assert_allclose(c.points, neutral, atol=1e-5)
+    # default: ICT-named OBJs (53), ARKit-named glb
+    out2 = tmp_path / "bs2"
+    _cli("blendshapes", tiny / "tgt.obj", "-o", out2, *_opts(tiny))
+    assert len(list(out2.glob("*.obj"))) == 54 and (out2 / "eyeBlink_L.obj").exists()
+    assert read_glb_targets(out2 / "tgt_blendshapes.glb")[2] == list(ARKIT_SHAPE_NAMES)
+
+
+def test_animate_rig_retarget_write_one_file(tiny, tmp_path):
+    from nfrtool.aus import ARKIT_NAMES
+
+    # a 60 fps Live Link take of 9 frames: jaw opening
+    rows = ["Timecode,BlendShapeCount," + ",".join(ARKIT_NAMES)]
+    for i in range(9):
+        vals = ["0"] * 52
+        vals[ARKIT_NAMES.index("JawOpen")] = f"{i / 8:.3f}"
+        rows.append(f"10:00:00:{i:02d}.000,52," + ",".join(vals))
+    (tmp_path / "take.csv").write_text("\n".join(rows) + "\n")
+    _cli("animate", tiny / "tgt.obj", "--arkit", tmp_path / "take.csv", "-o", tmp_path / "take.glb", *_opts(tiny))
+    validate(tmp_path / "take.glb", tmp_path)
+    c = read_glb(tmp_path / "take.glb")
+    assert c.names == list(ARKIT_SHAPE_NAMES) and c.animation.shape == (9, 52)
+    np.testing.assert_allclose(c.times, np.arange(9) / 60.0, atol=1e-6)  # the recording's rate
+    np.testing.assert_allclose(c.animation[:, c.names.index("jawOpen")], np.arange(9) / 8, atol=1e-3)
+    _cli("animate", tiny / "tgt.obj", "--arkit", tmp_path / "take.csv", "-o", tmp_path / "half.glb", "--every", "2",
+         "--names", "ict", *_opts(tiny))
+    c = read_glb(tmp_path / "half.glb")
+    assert c.names == list(AU_NAMES) and c.animation.shape == (5, 53)
+    np.testing.assert_allclose(c.times, np.arange(5) / 30.0, atol=1e-6)
+    # rig --set: a posed rig file
+    _cli("rig", tiny / "tgt.obj", "--set", "jawOpen=0.8", "--set", "browInnerUp=0.5", "-o", tmp_path / "posed.glb",
+         *_opts(tiny))
+    c = read_glb(tmp_path / "posed.glb")
+    assert c.animation is None and c.weights[c.names.index("jawOpen")] == pytest.approx(0.8)
+    assert c.weights[c.names.index("browInnerUp")] == pytest.approx(0.5)
+    # retarget: the codes found drive one animated file
+    _cli("retarget", tiny / "src", tiny / "tgt.obj", "-o", tmp_path / "ret.glb", "--codes", tmp_path / "codes.csv",
+         "--fps", "24", *_opts(tiny))
+    c = read_glb(tmp_path / "ret.glb")
+    codes, _ = read_weights(tmp_path / "codes.csv")
+    assert c.animation.shape == (4, 52) and c.doc["animations"][0]["extras"]["fps"] == 24.0
+    np.testing.assert_allclose(c.animation, ict_to_arkit(codes), atol=1e-5)
+    # the viewer page of the take
+    _cli("view", tmp_path / "take.glb", "-o", tmp_path / "take.html")
+    assert (tmp_path / "take.html").stat().st_size > 500_000
+
+
+def test_encode_names_arkit(tiny, tmp_path):
+    _cli("encode", tiny / "src", "-o", tmp_path / "w.csv", "--names", "arkit", *_opts(tiny))
+    header = (tmp_path / "w.csv").read_text().splitlines()[0].split(",")
+    assert header == ["frame", *ARKIT_SHAPE_NAMES]
+    w, frames = read_weights(tmp_path / "w.csv")
+    assert w.shape == (4, 53) and frames == [f"f{i}" for i in range(4)]
+
+
+def test_rig_file_errors(tiny, tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    from nfrtool.cli import cli
+
+    monkeypatch.setenv("NFRTOOL_BLENDER", str(tmp_path / "no-blender"))
+    r = CliRunner().invoke(cli, ["blendshapes", str(tiny / "tgt.obj"), "-o", str(tmp_path / "b"), "--format", "fbx",
+                                 *map(str, _opts(tiny))])
+    assert r.exit_code == 2 and "Blender" in r.output and not (tmp_path / "b").exists()
+    r = CliRunner().invoke(cli, ["blendshapes", str(tiny / "tgt.obj"), "-o", str(tmp_path / "b"), "--format", "obj"])
+    assert r.exit_code == 2
+    r = CliRunner().invoke(cli, ["view", str(tiny / "tgt.obj")])
+    assert r.exit_code == 2

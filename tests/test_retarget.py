@@ -116,7 +116,8 @@ def test_encode_csv_and_livelink(tmp_path, tiny_model, faces_dir):
 
 def test_blendshapes_obj_and_glb(tmp_path, tiny_model, faces_dir):
     out = tmp_path / "bs"
-    _run(["blendshapes", str(faces_dir / "tgt.obj"), "-o", str(out), "--model", str(tiny_model), "--no-standardize"])
+    _run(["blendshapes", str(faces_dir / "tgt.obj"), "-o", str(out), "--model", str(tiny_model), "--no-standardize",
+          "--names", "ict"])  # the .glb defaults to ARKit names (tests/test_gltf.py)
     names = sorted(p.stem for p in out.glob("*.obj"))
     assert len(names) == 54 and "neutral" in names and "jawOpen" in names
     glb = next(out.glob("*.glb"))

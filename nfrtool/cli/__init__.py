@@ -34,6 +34,7 @@ def cli(verbose: bool, quiet: bool) -> None:
 
 def _register_commands() -> None:
     from .data import data_group
+    from .exchange import view_cmd
     from .ict import ict_group
     from .jobs import animate_cmd, blendshapes_cmd, encode_cmd, retarget_cmd, rig_cmd
     from .meshes import aus_cmd, check_cmd, demo_cmd, render_cmd, transfer_cmd
@@ -42,7 +43,7 @@ def _register_commands() -> None:
 
     for c in (demo_cmd, transfer_cmd, render_cmd, check_cmd, aus_cmd, standardize_cmd, augment_cmd, retarget_cmd,
               encode_cmd, rig_cmd, animate_cmd, blendshapes_cmd, train_cmd, eval_cmd, info_cmd, ict_group,
-              data_group):
+              data_group, view_cmd):
         cli.add_command(c)
 
 

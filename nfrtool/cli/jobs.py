@@ -8,6 +8,7 @@ import numpy as np
 
 from ..errors import UsageError
 from .base import command, done, read_table
+from .exchange import check_rig_output, formats_option, fps_option, names_option
 from .options import InputPath, OutputPath, arkit_option, job_options, out_option
 
 
@@ -19,16 +20,18 @@ def _job(no_std: bool, method, model, facekit, units) -> dict:
 @command("retarget")
 @click.argument("src", nargs=-1, required=True)
 @click.argument("tgt", nargs=1)
-@out_option("Output mesh (one frame) or folder.")
+@out_option("Output mesh (one frame) or folder; or one animated .glb/.usda/.usdc/.fbx.")
 @click.option("--codes", type=OutputPath("file"), default=None,
               help="Write the AU weights found per frame (CSV/JSON).")
 @click.option("--skip-existing", is_flag=True, help="Leave outputs that exist (resume a killed job).")
 @click.option("--batch", type=click.IntRange(min=1), default=16, show_default=True, help="Frames per batch.")
 @click.option("--source-neutral", type=InputPath("file"), default=None,
               help="The source subject's neutral (same topology as SRC): more reliable for single frames.")
+@names_option
+@fps_option(default=30.0)
 @job_options
-def retarget_cmd(src, tgt, out, codes, skip_existing, batch, source_neutral, method, model, facekit, no_std, units,
-                 json_path):
+def retarget_cmd(src, tgt, out, codes, skip_existing, batch, source_neutral, names, fps, method, model, facekit,
+                 no_std, units, json_path):
     """Transfer the expression of SRC (mesh or sequence) onto the neutral TGT.
 
     SRC: files, folders, globs, list files or `-` (paths on stdin); any topology.
@@ -36,8 +39,9 @@ def retarget_cmd(src, tgt, out, codes, skip_existing, batch, source_neutral, met
     """
     from ..retarget import retarget
 
+    check_rig_output(out)
     done(retarget(list(src), tgt, out, codes=codes, skip_existing=skip_existing, batch=batch,
-                  source_neutral=source_neutral, **_job(no_std, method, model, facekit, units)), json_path)
+                  source_neutral=source_neutral, names=names, fps=fps, **_job(no_std, method, model, facekit, units)), json_path)
 
 
 @command("encode")
@@ -49,8 +53,9 @@ def retarget_cmd(src, tgt, out, codes, skip_existing, batch, source_neutral, met
 @click.option("--fps", type=float, default=30.0, show_default=True, help="Frame rate for Live Link timecodes.")
 @click.option("--neutral", type=InputPath("file"), default=None,
               help="The subject's neutral mesh (same topology): weights relative to it (best for few meshes).")
+@names_option
 @job_options
-def encode_cmd(meshes, out, extended, fmt, fps, neutral, method, model, facekit, no_std, units, json_path):
+def encode_cmd(meshes, out, extended, fmt, fps, neutral, names, method, model, facekit, no_std, units, json_path):
     """Inverse rig: the 53 named blendshape weights of each mesh.
 
     Meshes of one topology are read as one subject (identity shared by all); without
@@ -58,7 +63,7 @@ def encode_cmd(meshes, out, extended, fmt, fps, neutral, method, model, facekit,
     when you have it."""
     from ..retarget import encode
 
-    done(encode(list(meshes), out, extended=extended, fmt=fmt, fps=fps, neutral=neutral,
+    done(encode(list(meshes), out, extended=extended, fmt=fmt, fps=fps, neutral=neutral, names=names,
                 **_job(no_std, method, model, facekit, units)), json_path)
 
 
@@ -68,10 +73,13 @@ def encode_cmd(meshes, out, extended, fmt, fps, neutral, method, model, facekit,
               help="A blendshape weight, e.g. --set jawOpen=0.8 (repeatable; ICT or ARKit names).")
 @click.option("--weights", type=InputPath("file"), default=None,
               help="Per-frame weights (CSV/JSON/Live Link CSV): writes one mesh per frame.")
-@out_option("Output mesh, or folder for --weights.")
+@out_option("Output mesh, or folder for --weights; or one .glb/.usda/.usdc/.fbx (the rig posed, or animated).")
 @click.option("--skip-existing", is_flag=True, help="Leave outputs that exist (resume a killed job).")
+@names_option(dest="shape_names")
+@fps_option(default=30.0)
 @job_options
-def rig_cmd(tgt, assignments, weights, out, skip_existing, method, model, facekit, no_std, units, json_path):
+def rig_cmd(tgt, assignments, weights, out, skip_existing, shape_names, fps, method, model, facekit, no_std, units,
+            json_path):
     """Pose a neutral face by blendshape weights (edit or animate any mesh)."""
     from ..aus import parse_assignments, read_weights
     from ..retarget import rig_frames
@@ -89,43 +97,55 @@ def rig_cmd(tgt, assignments, weights, out, skip_existing, method, model, faceki
             warn("weights outside [0, 1] extrapolate the rig: expect exaggerated shapes")
     else:
         raise UsageError("give --set NAME=VALUE or --weights FILE")
-    done(rig_frames(tgt, w, out, names, skip_existing=skip_existing, **_job(no_std, method, model, facekit, units)),
-         json_path)
+    check_rig_output(out)
+    done(rig_frames(tgt, w, out, names, skip_existing=skip_existing, names=shape_names, fps=fps,
+                    **_job(no_std, method, model, facekit, units)), json_path)
 
 
 @command("animate")
 @click.argument("tgt")
 @arkit_option(required=True)
-@out_option("Output folder of frames.", kind="dir")
+@out_option("Output folder of frames, or one animated .glb/.usda/.usdc/.fbx.")
 @click.option("--every", type=click.IntRange(min=1), default=1, show_default=True, help="Use every N-th frame.")
 @click.option("--start", type=int, default=0, show_default=True, help="First frame.")
 @click.option("--end", type=int, default=None, help="Stop before this frame.")
 @click.option("--skip-existing", is_flag=True, help="Leave outputs that exist (resume a killed job).")
+@names_option
+@fps_option(help="Frame rate of a one-file animation (default: the recording's, from its timecodes, / --every).")
 @job_options
-def animate_cmd(tgt, arkit, out, every, start, end, skip_existing, method, model, facekit, no_std, units, json_path):
+def animate_cmd(tgt, arkit, out, every, start, end, skip_existing, names, fps, method, model, facekit, no_std, units,
+                json_path):
     """Drive a neutral face from a Live Link Face / ARKit recording."""
     from ..aus import read_livelink
     from ..retarget import rig_frames
 
-    w, _ = read_table(read_livelink, arkit)
+    w, timecodes = read_table(read_livelink, arkit)
     sel = np.arange(len(w))[start:end:every]
     if len(sel) == 0:
         raise UsageError(f"--start/--end/--every select no frames (recording has {len(w)})")
-    done(rig_frames(tgt, w[sel], out, [f"frame_{i:05d}" for i in sel], skip_existing=skip_existing,
+    check_rig_output(out)
+    if fps is None:
+        from ..aus import recording_fps
+
+        fps = recording_fps(timecodes) / every
+    done(rig_frames(tgt, w[sel], out, [f"frame_{i:05d}" for i in sel], skip_existing=skip_existing, names=names, fps=fps,
                     **_job(no_std, method, model, facekit, units)), json_path)
 
 
 @command("blendshapes")
 @click.argument("tgt")
 @out_option("Output folder (default: ./<TGT name>_blendshapes).", kind="dir", required=False)
-@click.option("--no-glb", is_flag=True, help="Skip the .glb with named morph targets.")
+@click.option("--no-glb", is_flag=True, help="Only the OBJs: no .glb (or other --format) rig file.")
+@names_option
+@formats_option
 @job_options
-def blendshapes_cmd(tgt, out, no_glb, method, model, facekit, no_std, units, json_path):
-    """Export the 53 ARKit-named blendshapes of a neutral face (OBJs + .glb)."""
+def blendshapes_cmd(tgt, out, no_glb, names, formats, method, model, facekit, no_std, units, json_path):
+    """Export the blendshapes of a neutral face: OBJs (ICT names unless --names arkit) + a .glb with ARKit-named
+    morph targets (--format for USD/FBX too)."""
     from ..io import check_writable
     from ..retarget import blendshapes
 
     if out is None:
         out = f"{Path(tgt).stem}_blendshapes"
         check_writable([out], kind="dir")
-    done(blendshapes(tgt, out, glb=not no_glb, **_job(no_std, method, model, facekit, units)), json_path)
+    done(blendshapes(tgt, out, glb=not no_glb, names=names, formats=formats, **_job(no_std, method, model, facekit, units)), json_path)
