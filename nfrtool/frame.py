@@ -116,10 +116,12 @@ def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: 
         v = mesh.vertices @ M[:3, :3].T + M[:3, 3]
         check_face_size(v, unit, mesh.path)
         return CanonicalFrame(mesh, v, mesh.faces, np.arange(mesh.n_vertices), M, {"units": unit, "standardized": False})
-    from .standardize import ict_template, standardize_mesh
+    from .standardize import ict_template
 
     tpl = ict_template(facekit)
-    std, rep = standardize_mesh(mesh, template=tpl, units=units)
+    from .fitcache import standardize_cached
+
+    std, rep = standardize_cached(mesh, template=tpl, units=units)  # standardize_mesh, never redone
     info(f"{Path(mesh.path).name if mesh.path else 'mesh'}: standardized (units {rep.units}"
          f"{' guessed' if units == 'auto' else ''}, {len(rep.kept_vertices)}/{mesh.n_vertices} vertices kept)")
     if rep.warnings:

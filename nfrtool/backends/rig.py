@@ -58,12 +58,12 @@ class RigTarget:
     """A neutral target fitted once: its (53, V, 3) blendshape displacements."""
 
     def __init__(self, backend: RigBackend, vertices: np.ndarray, faces: np.ndarray):
-        from ..fit import blendshape_deltas, fit_neutral
+        from ..fitcache import blendshape_deltas_cached, fit_neutral_cached
 
         self.vertices = np.asarray(vertices, np.float64)
         info(f"fitting the ICT rig to the target ({len(self.vertices)} vertices)")
-        fit = fit_neutral(self.vertices, faces, backend.rig)
-        self.deltas = blendshape_deltas(fit, backend.rig, self.vertices, faces)  # (53, V, 3)
+        fit = fit_neutral_cached(self.vertices, faces, backend.rig)  # fit_neutral, never redone
+        self.deltas = blendshape_deltas_cached(fit, backend.rig, self.vertices, faces)  # (53, V, 3)
 
     def deform(self, codes: np.ndarray, batch: int = 0) -> np.ndarray:
         w = np.atleast_2d(np.asarray(codes, np.float64))[:, :N_AU]
