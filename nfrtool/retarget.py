@@ -33,7 +33,7 @@ from .io import (
     resolve_inputs,
     write_mesh,
 )
-from .progress import info, progress_bar
+from .progress import info, progress_bar, warn
 
 
 def __getattr__(name: str):
@@ -174,11 +174,13 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
     try:
         first, frames = read_sequence(paths, progress=True)
         groups = [(list(range(len(paths))), first, frames)]
-    except NfrError:
+    except NfrError as exc:
         groups = []  # unrelated meshes: one at a time
         for i, p in enumerate(paths):
-            m = read_mesh(p)
+            m = read_mesh(p)  # a broken file still fails here, naming itself
             groups.append(([i], m, m.vertices[None]))
+        warn(f"{len(paths)} meshes do not share one topology ({exc.problem}): each is standardized and fitted "
+             "as its own subject; give one subject's frames in one topology to fit them jointly")
     z = np.zeros((len(paths), CODE_SIZE))
     for idx, m, fr in groups:
         p, canon = prepare_sequence(m, fr, standardize, units, facekit)
