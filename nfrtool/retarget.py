@@ -279,9 +279,9 @@ def blendshapes(target: str | Path, out: str | Path, method: str = "auto", model
         write_mesh(out / f"{name}{suffix}", tgt.with_vertices(tgt.vertices + d_obj[j]))
     report = {"command": "blendshapes", "method": backend.name, "shapes": len(obj_names), "names": names or "ict",
               "output": str(out)}
-    for fmt in formats:
+    for k, fmt in enumerate(formats):  # (with --names arkit the OBJs already said that tongueOut is empty)
         rep = _write_rig(out / f"{Path(target).stem}_blendshapes.{fmt}", tgt, tp, rig, backend.name, names=names,
-                         deltas=deltas, warn_tongue=names != "arkit")
+                         deltas=deltas, warn_tongue=k == 0 and names != "arkit")
         report.setdefault("files", []).append(rep["file"])
         report.setdefault("glb", rep["file"]) if fmt == "glb" else None
     dt = time.perf_counter() - t0
