@@ -194,7 +194,9 @@ def _read_trimesh(path: Path) -> Mesh:
     import trimesh
 
     try:
-        tm = trimesh.load(str(path), process=False, force="mesh", skip_materials=True)
+        # PLY: never split vertices at UV seams (fix_texture) — vertex order is the user's
+        extra = {"fix_texture": False} if path.suffix.lower() == ".ply" else {}
+        tm = trimesh.load(str(path), process=False, force="mesh", skip_materials=True, **extra)
     except Exception as exc:  # trimesh raises many types on garbage
         msg = str(exc).splitlines()[0][:80] if str(exc) else type(exc).__name__
         raise MeshError(f"cannot parse {path.suffix[1:].upper()} file ({msg})", path) from None
@@ -202,11 +204,27 @@ def _read_trimesh(path: Path) -> Mesh:
     faces = np.asarray(getattr(tm, "faces", np.zeros((0, 3))), dtype=np.int64).reshape(-1, 3)
     if len(vertices) == 0:
         raise MeshError("no vertices (empty or unreadable file)", path)
+    corner = _ply_corner_uvs(tm, len(faces)) if path.suffix.lower() == ".ply" else None
+    if corner is not None:  # per-face texcoord lists (seams): one UV per triangle corner
+        return Mesh(vertices, faces, corner, np.arange(3 * len(faces), dtype=np.int64).reshape(-1, 3), path=path)
     uv = None
     vis = getattr(tm, "visual", None)
     if vis is not None and getattr(vis, "uv", None) is not None and len(vis.uv) == len(vertices):
         uv = np.asarray(vis.uv, dtype=np.float64)
     return Mesh(vertices, faces, uv, faces.copy() if uv is not None else None, path=path)
+
+
+def _ply_corner_uvs(tm, n_faces: int) -> np.ndarray | None:
+    """(3F, 2) per-corner UVs from a PLY's ``texcoord`` face lists (all triangles), else None."""
+    try:
+        tc = tm.metadata["_ply_raw"]["face"]["data"]["texcoord"]
+        tc = np.asarray(tc["f1"] if getattr(tc, "dtype", None) is not None and tc.dtype.names else tc.tolist(),
+                        dtype=np.float64)
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError):
+        return None
+    if tc.shape != (n_faces, 6) or not np.all(np.isfinite(tc)):
+        return None
+    return tc.reshape(-1, 2)
 
 
 def read_mesh(path: str | Path, check: bool = True) -> Mesh:
@@ -314,26 +332,56 @@ def _write_obj(path: Path, mesh: Mesh) -> None:
         fh.write("".join(parts))
 
 
+def _ply_uv_layout(mesh: Mesh) -> tuple[str, np.ndarray | None]:
+    """How a PLY keeps the mesh's UVs: ``("vertex", (V, 2))`` when every vertex has one UV,
+    ``("face", (F, 6))`` per-corner ``texcoord`` lists when some vertex has several (seams),
+    ``("none", None)`` without UVs."""
+    if mesh.uv is None or mesh.face_uv is None:
+        return "none", None
+    uv = np.asarray(mesh.uv, np.float64)
+    fuv = np.asarray(mesh.face_uv, np.int64)
+    f = np.asarray(mesh.faces, np.int64)
+    per_vertex = np.full((mesh.n_vertices, 2), np.nan)
+    per_vertex[f.ravel()] = uv[fuv.ravel()]
+    if np.allclose(per_vertex[f.ravel()], uv[fuv.ravel()]) and not np.isnan(per_vertex[f.ravel()]).any():
+        return "vertex", np.nan_to_num(per_vertex)
+    return "face", uv[fuv].reshape(len(f), 6)
+
+
 def _write_ply(path: Path, mesh: Mesh) -> None:
+    """Binary little-endian PLY; UVs as per-vertex ``s``/``t`` (no seams) or per-face ``texcoord``
+    lists (MeshLab / Blender convention, when a vertex has several UVs)."""
     v = np.asarray(mesh.vertices, dtype="<f4")
     f = np.asarray(mesh.faces)
+    layout, uv = _ply_uv_layout(mesh)
     header = (
         "ply\nformat binary_little_endian 1.0\ncomment written by nfrtool\n"
         f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
-        f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
+        + ("property float s\nproperty float t\n" if layout == "vertex" else "")
+        + f"element face {len(f)}\nproperty list uchar int vertex_indices\n"
+        + ("property list uchar float texcoord\n" if layout == "face" else "")
+        + "end_header\n"
     )
-    frec = np.zeros(len(f), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
+    vrec = np.zeros(len(v), dtype=[("p", "<f4", (3,))] + ([("uv", "<f4", (2,))] if layout == "vertex" else []))
+    vrec["p"] = v
+    if layout == "vertex":
+        vrec["uv"] = uv
+    frec = np.zeros(len(f), dtype=[("n", "u1"), ("idx", "<i4", (3,))]
+                    + ([("m", "u1"), ("tc", "<f4", (6,))] if layout == "face" else []))
     frec["n"] = 3
     frec["idx"] = f
+    if layout == "face":
+        frec["m"] = 6
+        frec["tc"] = uv
     with open(path, "wb") as fh:
         fh.write(header.encode("ascii"))
-        fh.write(v.tobytes())
+        fh.write(vrec.tobytes())
         fh.write(frec.tobytes())
 
 
 def write_mesh(path: str | Path, mesh: Mesh | None = None, *, vertices: np.ndarray | None = None,
                faces: np.ndarray | None = None) -> Path:
-    """Write OBJ (keeps UVs) or binary PLY by suffix, atomically. Returns the path."""
+    """Write OBJ or binary PLY by suffix (both keep UVs), atomically. Returns the path."""
     path = Path(path)
     if mesh is None:
         if vertices is None or faces is None:
