@@ -14,8 +14,20 @@ import subprocess
 import numpy as np
 import pytest
 
-from nfrtool.aus import (ARKIT_SHAPE_NAMES, AU_INDEX, AU_NAMES, N_AU, arkit_to_ict, ict_to_arkit, ict_to_arkit_name,
-                         read_weights, shapes_for_names, weights_for_names, weights_from_names, write_weights)
+from nfrtool.aus import (
+    ARKIT_SHAPE_NAMES,
+    AU_INDEX,
+    AU_NAMES,
+    N_AU,
+    arkit_to_ict,
+    ict_to_arkit,
+    ict_to_arkit_name,
+    read_weights,
+    shapes_for_names,
+    weights_for_names,
+    weights_from_names,
+    write_weights,
+)
 from nfrtool.geometry import vertex_normals
 from nfrtool.gltf import gltf_layout, read_glb, read_glb_targets, write_glb, write_rig_file
 from nfrtool.io import Mesh, read_mesh, write_mesh
