@@ -36,8 +36,9 @@ from scipy.spatial import cKDTree
 from .errors import UsageError
 from .geometry import edges_with_counts, face_areas, face_normals, gradient_operator, vertex_normals
 
-__all__ = ["NeutralFit", "ExpressionFit", "Correspondence", "closest_points", "fit_neutral",
-           "mesh_to_template", "blendshape_deltas", "fit_expressions", "retarget_with_rig"]
+__all__ = ["NeutralFit", "ExpressionFit", "Correspondence", "FitParams", "Opening", "closest_points", "fit_neutral",
+           "mesh_to_template", "blendshape_deltas", "fit_expressions", "retarget_with_rig", "find_openings",
+           "side_labels", "contour_pairs"]
 
 
 # --------------------------------------------------------------------------- closest points
@@ -116,6 +117,22 @@ class _Surface:
         e = np.linalg.norm(self.tri - np.roll(self.tri, 1, axis=1), axis=2)
         self.max_edge = float(e.max()) if len(e) else 0.0
         self._fn = None
+        self._subs: dict = {}
+        self._sub_labels = None
+
+    def without_label(self, labels: np.ndarray, bad: int):
+        """(sub-surface, triangle ids) of the triangles with no vertex labelled ``bad``
+        (boundary flags of the full mesh kept); None when every triangle qualifies or none does."""
+        if labels is not self._sub_labels:
+            self._subs, self._sub_labels = {}, labels
+        if bad not in self._subs:
+            keep = ~np.any(np.asarray(labels)[self.f] == bad, axis=1)
+            if keep.all() or not keep.any():
+                self._subs[bad] = None
+            else:
+                idx = np.flatnonzero(keep)
+                self._subs[bad] = (_Surface(self.v, self.f[idx], self.bmask[idx]), idx)
+        return self._subs[bad]
 
     @property
     def face_normals(self) -> np.ndarray:
@@ -150,6 +167,322 @@ class _Surface:
 def closest_points(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, k: int = 8) -> Correspondence:
     """Closest point on the mesh (vertices (V,3), faces (F,3)) for each of points (Q,3)."""
     return _Surface(vertices, faces).query(points, k=k)
+
+
+# --------------------------------------------------------------------------- parameters
+
+@dataclass(frozen=True)
+class FitParams:
+    """Tunables of the neutral fit's correspondence (lengths in cm unless said otherwise).
+
+    Lips and eyelids (:func:`find_openings`): an opening is a boundary loop (the mouth slit,
+    an eye), split at its two corners (extreme points along the face's left-right axis) into
+    an upper and a lower side. ``side_radius``: vertices within this fraction of the
+    opening's width (graph distance along the surface) of a side take that side's label;
+    ``corner_margin``: a vertex must be closer to its side than to the other by this
+    fraction of the width (vertices near the corners stay free). Labelled vertices only
+    correspond to triangles of the other mesh that carry no vertex of the *other* side.
+    ``match_dist``: a mesh loop matches a template opening when its centre lies within this
+    fraction of the template opening's width and its width is within ``width_ratio`` (×, ÷).
+    ``contour_weight``: weight of the rim-to-rim (arc-length) pairs in the non-rigid
+    refinement, relative to all closest-point pairs of one direction (which sum to 1).
+    ``contour_in_fit``: also use the rims as landmarks in the coefficient fit (weight
+    ``contour_landmark_weight`` as ``landmark_weight``). ``exact_rims``: openings whose rim vertices
+    take the template rim point at the same arc length (:func:`rim_correspondence`; on the
+    ARKit face mesh this removes a zig-zag of the mouth rim in mouthFunnel, but closes the
+    eyes less well in eyeBlink, hence the mouth only).
+
+    Inline numbers of the fit: ``rigid_iters`` similarity-ICP rounds per start
+    (``rigid_wide_iters`` first rounds with ``rigid_wide`` × the rejection distance and no
+    normal test); ``thr_factor``/``thr_min``: rejection distance = factor × median residual,
+    at least ``thr_min`` (coefficient fit); ``refine_thr_factor``/``refine_thr_min``/
+    ``refine_thr_max``: the same in the refinement; ``refine_eps``: small offset ridge (per
+    vertex, relative to the data); ``final_thr``: rejection distance of the reported residual.
+    """
+
+    side_radius: float = 0.35
+    corner_margin: float = 0.06
+    match_dist: float = 0.5
+    width_ratio: float = 2.0
+    contour_weight: float = 1.0
+    contour_in_fit: bool = False
+    contour_landmark_weight: float = 0.1
+    sided: bool = True
+    exact_rims: tuple[str, ...] = ("mouth",)
+    rigid_iters: int = 6
+    rigid_wide_iters: int = 2
+    rigid_wide: float = 2.0
+    thr_factor: float = 4.0
+    thr_min: float = 0.5
+    refine_thr_factor: float = 5.0
+    refine_thr_min: float = 0.2
+    refine_thr_max: float = 1.0
+    refine_eps: float = 1e-3
+    final_thr: float = 1.0
+
+
+DEFAULT_PARAMS = FitParams()
+
+
+# --------------------------------------------------------------------------- lips and eyelids
+
+#: side labels: 1/2 upper/lower lip, 3/4 upper/lower lid of the eye at +x, 5/6 at -x (0 = free)
+OPENING_LABELS = {"mouth": (1, 2), "eye_pos_x": (3, 4), "eye_neg_x": (5, 6)}
+
+
+def _conflict(label: int) -> int:
+    """The label of the other side of the same opening (0 for 0)."""
+    return 0 if label == 0 else (label + 1 if label % 2 else label - 1)
+
+
+@dataclass
+class Opening:
+    """One opening of a mesh split at its corners.
+
+    loop: (n,) boundary loop vertex ids; upper, lower: (m,) vertex ids of each side ordered
+    from the corner at -x to the corner at +x, corners included in both; width: corner
+    distance (units); labels: (upper, lower) side labels (see :data:`OPENING_LABELS`).
+    """
+
+    name: str
+    loop: np.ndarray
+    upper: np.ndarray
+    lower: np.ndarray
+    width: float
+    labels: tuple[int, int]
+
+
+def _split_loop(vertices: np.ndarray, loop: np.ndarray, ax: np.ndarray, ay: np.ndarray):
+    """Split a boundary loop at its extreme points along ``ax``: (upper, lower, width), each
+    side ordered from the -ax corner to the +ax corner (both corners included); upper is the
+    side with the larger mean coordinate along ``ay``."""
+    p = vertices[loop]
+    u = p @ ax
+    i0, i1 = int(np.argmin(u)), int(np.argmax(u))
+    n = len(loop)
+    a = loop[np.arange(i0, i0 + ((i1 - i0) % n) + 1) % n]  # i0 -> i1 forwards
+    b = loop[np.arange(i1, i1 + ((i0 - i1) % n) + 1) % n][::-1]  # i0 -> i1 backwards
+    if (vertices[a] @ ay).mean() < (vertices[b] @ ay).mean():
+        a, b = b, a
+    return a, b, float(np.linalg.norm(p[i1] - p[i0]))
+
+
+def _template_openings(X: np.ndarray, faces: np.ndarray) -> list[Opening]:
+    """Mouth and eye openings of the ICT template at positions X (rig frame: +x left-right,
+    +y up): the outer boundary (largest loop) is skipped; the mouth is the widest loop near
+    the midline, each eye the widest loop on its side above the mouth."""
+    from .geometry import boundary_loops
+
+    loops = [L for L in boundary_loops(faces) if len(L) >= 6]
+    if len(loops) < 2:
+        return []
+    ext = [float(np.ptp(X[L], axis=0).max()) for L in loops]
+    outer = int(np.argmax(ext))
+    span = ext[outer]
+    cands = [(L, X[L].mean(axis=0), float(np.ptp(X[L][:, 0]))) for i, L in enumerate(loops) if i != outer]
+    out: list[Opening] = []
+    ex, ey = np.eye(3)[0], np.eye(3)[1]
+    mid = [c for c in cands if abs(c[1][0]) < 0.1 * span]
+    mouth_y = None
+    if mid:
+        L, c, _ = max(mid, key=lambda c: c[2])
+        up, lo, w = _split_loop(X, L, ex, ey)
+        out.append(Opening("mouth", L, up, lo, w, OPENING_LABELS["mouth"]))
+        mouth_y = c[1]
+    for name, sgn in (("eye_pos_x", 1.0), ("eye_neg_x", -1.0)):
+        side = [c for c in cands if sgn * c[1][0] > 0.1 * span and (mouth_y is None or c[1][1] > mouth_y)]
+        if side:
+            L, c, _ = max(side, key=lambda c: c[2])
+            up, lo, w = _split_loop(X, L, ex, ey)
+            out.append(Opening(name, L, up, lo, w, OPENING_LABELS[name]))
+    return out
+
+
+def find_openings(vertices: np.ndarray, faces: np.ndarray, template_X: np.ndarray, template_openings,
+                  rotation: np.ndarray, params: FitParams = DEFAULT_PARAMS) -> list[Opening]:
+    """The mesh's openings matching the template's (mouth slit, eyes), in the mesh frame.
+
+    vertices (V, 3), faces (F, 3); template_X (Vt, 3): the template posed in the mesh frame;
+    template_openings: :func:`_template_openings` of the template; rotation (3, 3): rig ->
+    mesh rotation (its columns give the face's left-right and up axes in the mesh frame).
+    A template opening without a mesh loop of similar place and width (a closed mouth, a mesh
+    without eye holes) has no match and is left out.
+    """
+    from .geometry import boundary_loops
+
+    ax, ay = rotation[:, 0], rotation[:, 1]
+    loops = [L for L in boundary_loops(faces) if len(L) >= 4]
+    used: set[int] = set()
+    out: list[Opening] = []
+    for to in template_openings:
+        tc = template_X[to.loop].mean(axis=0)
+        tw = float(np.ptp(template_X[to.loop] @ ax))
+        best, best_d = None, np.inf
+        for i, L in enumerate(loops):
+            if i in used:
+                continue
+            p = vertices[L]
+            w = float(np.ptp(p @ ax))
+            d = float(np.linalg.norm(p.mean(axis=0) - tc))
+            if d < params.match_dist * tw and 1 / params.width_ratio < w / max(tw, 1e-12) < params.width_ratio \
+                    and d < best_d:
+                best, best_d = i, d
+        if best is None:
+            continue
+        used.add(best)
+        up, lo, w = _split_loop(vertices, loops[best], ax, ay)
+        out.append(Opening(to.name, loops[best], up, lo, w, to.labels))
+    return out
+
+
+def side_labels(vertices: np.ndarray, faces: np.ndarray, openings, params: FitParams = DEFAULT_PARAMS) -> np.ndarray:
+    """(V,) int8 side label of every vertex (0 = free; see :data:`OPENING_LABELS`): the side of
+    the nearest rim (graph distance along the mesh's edges) within ``side_radius`` × width,
+    when it is nearer than the other side's rim by ``corner_margin`` × width."""
+    from scipy.sparse.csgraph import dijkstra
+
+    V = len(vertices)
+    lab = np.zeros(V, np.int8)
+    if not openings:
+        return lab
+    e, _ = edges_with_counts(faces)
+    ln = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)
+    G = sp.coo_matrix((np.r_[ln, ln], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(V, V)).tocsr()
+    for o in openings:
+        r = params.side_radius * o.width
+        corners = {int(o.upper[0]), int(o.upper[-1])}
+        d = []
+        for side in (o.upper, o.lower):
+            src = np.array([i for i in side if int(i) not in corners], np.int64)
+            if len(src) == 0:
+                break
+            d.append(dijkstra(G, directed=False, indices=src, min_only=True, limit=1.5 * r))
+        if len(d) < 2:
+            continue
+        du, dl = d
+        m = params.corner_margin * o.width
+        lab[(du < r) & (du + m < dl) & (lab == 0)] = o.labels[0]
+        lab[(dl < r) & (dl + m < du) & (lab == 0)] = o.labels[1]
+    return lab
+
+
+def _polyline_at(P: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Points (n, 3) at normalised arc lengths u (n,) in [0, 1] along the polyline P (m, 3)."""
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))]
+    s = s / max(s[-1], 1e-12)
+    return np.stack([np.interp(u, s, P[:, k]) for k in range(3)], 1)
+
+
+def contour_pairs(template_X: np.ndarray, template_openings, vertices: np.ndarray, openings):
+    """Rim-to-rim pairs: every template rim vertex of a matched opening paired with the point
+    at the same normalised arc length along the same side of the mesh's rim (corner to
+    corner). Returns (template vertex ids (n,), mesh-frame targets (n, 3))."""
+    byname = {o.name: o for o in openings}
+    ti, tg = [], []
+    for to in template_openings:
+        o = byname.get(to.name)
+        if o is None:
+            continue
+        for ts, ms in ((to.upper, o.upper), (to.lower, o.lower)):
+            Tp = template_X[ts]
+            s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(Tp, axis=0), axis=1))]
+            u = s / max(s[-1], 1e-12)
+            ti.append(ts)
+            tg.append(_polyline_at(vertices[ms], u))
+    if not ti:
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    ti, tg = np.concatenate(ti), np.concatenate(tg)
+    _, first = np.unique(ti, return_index=True)  # corners appear in both sides
+    return ti[first], tg[first]
+
+
+def _arc_params(P: np.ndarray) -> np.ndarray:
+    """Normalised arc length (m,) in [0, 1] at the vertices of a polyline P (m, 3)."""
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))]
+    return s / max(s[-1], 1e-12)
+
+
+def rim_correspondence(template_X: np.ndarray, template_faces: np.ndarray, template_openings,
+                       vertices: np.ndarray, openings):
+    """Exact rim correspondence: every rim vertex of a matched mesh opening lands on the same
+    side of the template's rim at the same normalised arc length (corner to corner).
+
+    Returns (mesh vertex ids (n,), template triangle (n,), barycentric (n, 3)), the points
+    lying on the template's boundary edges.
+    """
+    tf = np.asarray(template_faces, np.int64)
+    byname = {o.name: o for o in openings}
+    e2f: dict = {}
+    v2f: dict = {}
+    vi, tri, bar = [], [], []
+    for to in template_openings:
+        o = byname.get(to.name)
+        if o is None:
+            continue
+        if not e2f:
+            for f, (a, b, c) in enumerate(tf):
+                for x, y in ((a, b), (b, c), (c, a)):
+                    e2f.setdefault((min(x, y), max(x, y)), f)
+                    v2f.setdefault(int(x), f)
+        for ts, ms in ((to.upper, o.upper), (to.lower, o.lower)):
+            ut = _arc_params(template_X[ts])
+            um = _arc_params(vertices[ms])
+            j = np.clip(np.searchsorted(ut, um, side="right") - 1, 0, len(ts) - 2)
+            lam = np.clip((um - ut[j]) / np.maximum(ut[j + 1] - ut[j], 1e-12), 0.0, 1.0)
+            for m_id, a, b, lm in zip(ms, ts[j], ts[j + 1], lam):
+                f = e2f.get((min(a, b), max(a, b)))
+                w = np.zeros(3)
+                if f is None:  # not one edge (a loop through a pinched vertex): the nearer end
+                    a = a if lm < 0.5 else b
+                    f = v2f.get(int(a))
+                    if f is None:
+                        continue
+                    w[list(tf[f]).index(a)] = 1.0
+                else:
+                    w[list(tf[f]).index(a)] += 1.0 - lm
+                    w[list(tf[f]).index(b)] += lm
+                vi.append(int(m_id)), tri.append(f), bar.append(w)
+    if not vi:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3))
+    return np.array(vi, np.int64), np.array(tri, np.int64), np.array(bar)
+
+
+def _face_labels(labels: np.ndarray | None, faces: np.ndarray) -> np.ndarray | None:
+    """(F,) side label of each face: its vertices' one non-zero label (0 when none or mixed)."""
+    if labels is None:
+        return None
+    fl = np.asarray(labels)[faces]
+    mx, mn = fl.max(axis=1), np.where(fl > 0, fl, 127).min(axis=1)
+    return np.where((mx > 0) & (mx == mn), mx, 0).astype(np.int8)
+
+
+def _query_sided(surf: "_Surface", p: np.ndarray, qlab: np.ndarray | None, slab: np.ndarray | None,
+                 k: int = 8) -> "Correspondence":
+    """Closest points on ``surf`` for points p (Q, 3) with side labels qlab (Q,): a labelled
+    point only sees triangles with no vertex of the other side (surface labels slab (V,))."""
+    if qlab is None or slab is None or not np.any(qlab):
+        return surf.query(p, k=k)
+    qlab = np.asarray(qlab)
+    free = qlab == 0
+    n = len(p)
+    out = Correspondence(np.zeros(n, np.int64), np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n), np.zeros(n, bool))
+
+    def put(mask, c, tri_map=None):
+        out.triangle[mask] = c.triangle if tri_map is None else tri_map[c.triangle]
+        out.bary[mask], out.point[mask], out.distance[mask], out.on_boundary[mask] = (
+            c.bary, c.point, c.distance, c.on_boundary)
+
+    if free.any():
+        put(free, surf.query(p[free], k=k))
+    for L in np.unique(qlab[~free]):
+        m = qlab == L
+        sub = surf.without_label(slab, _conflict(int(L)))
+        if sub is None:
+            put(m, surf.query(p[m], k=k))
+        else:
+            s, tri_map = sub
+            put(m, s.query(p[m], k=k), tri_map)
+    return out
 
 
 # --------------------------------------------------------------------------- small helpers
@@ -312,19 +645,22 @@ class _Pairs:
     median: float
 
 
-def _pairs(X, tf, mesh: "_Surface", mesh_vn, thr, cos_min, t_bmask, m_sub=None, t_sub=None) -> _Pairs:
+def _pairs(X, tf, mesh: "_Surface", mesh_vn, thr, cos_min, t_bmask, m_sub=None, t_sub=None, sides=None) -> _Pairs:
+    """Two-way closest-point pairs; ``sides`` = (template labels (Vt,), mesh labels (V,)) keeps
+    each labelled vertex on triangles of its own side (see :func:`side_labels`)."""
+    t_lab, m_lab = sides if sides is not None else (None, None)
     tn = vertex_normals(X, tf)
     ti = np.arange(len(X)) if t_sub is None else t_sub
     used = np.zeros(len(X), bool)
     used[tf.reshape(-1)] = True
     ti = ti[used[ti]]
-    c1 = mesh.query(X[ti])
+    c1 = _query_sided(mesh, X[ti], None if t_lab is None else t_lab[ti], m_lab)
     n1 = mesh.face_normals[c1.triangle]
     dot1 = np.einsum("ij,ij->i", tn[ti], n1)
     ok1 = (c1.distance < thr) & (dot1 > cos_min) & ~c1.on_boundary
     tsurf = _Surface(X, tf, t_bmask)
     mi = np.arange(len(mesh.v)) if m_sub is None else m_sub
-    c2 = tsurf.query(mesh.v[mi])
+    c2 = _query_sided(tsurf, mesh.v[mi], None if m_lab is None else m_lab[mi], t_lab)
     n2 = tsurf.face_normals[c2.triangle]
     dot2 = np.einsum("ij,ij->i", mesh_vn[mi], n2)
     ok2 = (c2.distance < thr) & (dot2 > cos_min) & ~c2.on_boundary
@@ -366,6 +702,8 @@ class NeutralFit:
     triangle (V,), bary (V, 3), distance (V,): for every input vertex the closest fitted
     template triangle, its barycentric coordinates and the distance (see mesh_to_template).
     residual: median distance (mesh units) of accepted correspondences after refinement.
+    labels (V,) int8, template_labels (Vt,) int8: lip/eyelid side labels of the mesh's and
+    the template's vertices (:func:`side_labels`; None when no opening was matched).
     """
 
     scale: float
@@ -381,6 +719,8 @@ class NeutralFit:
     distance: np.ndarray
     residual: float = float("nan")
     info: dict = field(default_factory=dict)
+    labels: np.ndarray | None = None
+    template_labels: np.ndarray | None = None
 
     def to_mesh_frame(self, rig_vectors: np.ndarray) -> np.ndarray:
         """Rig-space displacement vectors (..., 3) -> mesh frame (scale and rotation only)."""
@@ -412,7 +752,8 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
                 expression: bool = True, refine: bool = True, lam_identity: float = 5e-5,
                 lam_expression: float = 1e-2, max_dist: float = 3.0, normal_cos: float = 0.5,
                 max_points: int | None = 3000, refine_steps=(30.0, 10.0, 3.0, 1.0, 0.3),
-                landmark_weight: float = 0.1, joint_pose: bool = True) -> NeutralFit:
+                landmark_weight: float = 0.1, joint_pose: bool = True,
+                params: FitParams | None = None) -> NeutralFit:
     """Fit the ICT rig (template ``rig``) to a neutral face mesh in the canonical ICT frame.
 
     vertices (V, 3) float64 cm, faces (F, 3). ``landmarks``: optional (68, 3) mesh-frame
@@ -428,7 +769,15 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
     ``joint_pose``: solve the similarity (linearised: rotation, translation, log-scale)
     together with the coefficients in every iteration instead of only alternating with
     Umeyama (scale and the size-like identity modes otherwise trade off slowly: ~1 mm bias).
+    ``params`` (:class:`FitParams`): the correspondence's other tunables. With
+    ``params.sided`` the lips and eyelids are kept apart: the mesh's mouth slit and eye
+    openings are matched to the template's (:func:`find_openings`), each split at its corners
+    into an upper and a lower rim; vertices near a rim only correspond to the same side of
+    the other mesh, and the refinement pulls the template's rims onto the mesh's (arc length
+    along each side). The openings and labels found are in ``info`` (``openings``) and
+    :attr:`NeutralFit.labels`.
     """
+    prm = DEFAULT_PARAMS if params is None else params
     P, F = _check_mesh(vertices, faces)
     mesh = _Surface(P, F)
     mesh_vn = vertex_normals(P, F)
@@ -462,10 +811,11 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
     Y = model.shape(c)
     for t0 in _initial_translations(P, rig):
         s, R, t = 1.0, np.eye(3), t0.copy()
-        for it in range(6):
+        for it in range(prm.rigid_iters):
             X = s * Y @ R.T + t
-            thr = max_dist * (2.0 if it < 2 else 1.0)
-            pr = _pairs(X, tf, mesh, mesh_vn, thr, normal_cos if it >= 2 else 0.0, t_bmask, m_sub, t_sub)
+            wide = it < prm.rigid_wide_iters
+            thr = max_dist * (prm.rigid_wide if wide else 1.0)
+            pr = _pairs(X, tf, mesh, mesh_vn, thr, 0.0 if wide else normal_cos, t_bmask, m_sub, t_sub)
             src, dst, w = _pair_points(pr, X)
             if lm_t is not None:
                 src = np.concatenate([src, X[lm_t]])
@@ -483,32 +833,61 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
             best = (score, s, R, t)
     _, s, R, t = best
 
+    # --- lips and eyelids: the template's openings, the mesh's matching ones, side labels
+    t_open = _template_openings(rig.neutral, tf) if prm.sided else []
+    sides, m_open = None, []
+    if t_open:
+        t_lab = side_labels(rig.neutral, tf, t_open, prm)
+        m_open = find_openings(P, F, s * Y @ R.T + t, t_open, R, prm)
+        if m_open:
+            byname = {o.name for o in m_open}
+            t_lab = np.where(np.isin(t_lab, [lab for o in t_open if o.name in byname for lab in o.labels]), t_lab, 0)
+            sides = (t_lab.astype(np.int8), side_labels(P, F, m_open, prm))
+    t_use = [o for o in t_open if o.name in {m.name for m in m_open}]
+
     # --- alternate: correspondences, similarity, coefficients
     thr = max_dist
     for it in range(n_iter):
         Y = model.shape(c)
         X = s * Y @ R.T + t
-        pr = _pairs(X, tf, mesh, mesh_vn, thr, normal_cos, t_bmask, m_sub, t_sub)
-        thr = float(np.clip(4.0 * pr.median, 0.5, max_dist))
+        pr = _pairs(X, tf, mesh, mesh_vn, thr, normal_cos, t_bmask, m_sub, t_sub, sides)
+        thr = float(np.clip(prm.thr_factor * pr.median, prm.thr_min, max_dist))
+        l_t, l_p, l_w = lm_t, lm_p, landmark_weight
+        if prm.contour_in_fit and t_use:
+            ct, cp = contour_pairs(X, t_use, P, m_open)
+            l_t = ct if lm_t is None else np.concatenate([lm_t, ct])
+            l_p = cp if lm_p is None else np.concatenate([lm_p, cp])
+            l_w = landmark_weight + prm.contour_landmark_weight if lm_t is not None else prm.contour_landmark_weight
         src, dst, w = _pair_points(pr, X)
-        if lm_t is not None:
-            src = np.concatenate([src, X[lm_t]])
-            dst = np.concatenate([dst, lm_p])
-            w = np.concatenate([w, np.full(len(lm_t), landmark_weight / len(lm_t))])
+        if l_t is not None:
+            src = np.concatenate([src, X[l_t]])
+            dst = np.concatenate([dst, l_p])
+            w = np.concatenate([w, np.full(len(l_t), l_w / len(l_t))])
         ds, dR, dt = _umeyama(src, dst, w, scale=True)
         s, R, t = ds * s, dR @ R, ds * dR @ t + dt
-        c, s, R, t = _solve_coeffs(model, pr, s, R, t, c, reg, lo, hi, lm_t, lm_p, landmark_weight,
-                                   pose=joint_pose)
+        c, s, R, t = _solve_coeffs(model, pr, s, R, t, c, reg, lo, hi, l_t, l_p, l_w, pose=joint_pose)
 
     Y = model.shape(c)
     Xm = s * Y @ R.T + t
-    X = _refine(Xm, tf, mesh, mesh_vn, t_bmask, normal_cos, refine_steps, m_sub, t_sub) if refine else Xm
-    corr = _Surface(X, tf, t_bmask).query(P)
-    pr = _pairs(X, tf, mesh, mesh_vn, 1.0, normal_cos, t_bmask, m_sub, t_sub)
+    contours = (lambda X_: contour_pairs(X_, t_use, P, m_open)) if t_use and prm.contour_weight > 0 else None
+    X = _refine(Xm, tf, mesh, mesh_vn, t_bmask, normal_cos, refine_steps, m_sub, t_sub, sides=sides,
+                contours=contours, params=prm) if refine else Xm
+    tsurf = _Surface(X, tf, t_bmask)
+    corr = _query_sided(tsurf, P, None if sides is None else sides[1], None if sides is None else sides[0])
+    t_exact = [o for o in t_use if o.name in prm.exact_rims]
+    if t_exact:
+        rv, rt, rb = rim_correspondence(X, tf, t_exact, P, m_open)
+        corr.triangle[rv], corr.bary[rv] = rt, rb
+        corr.point[rv] = np.einsum("nk,nkd->nd", rb, X[tf[rt]])
+        corr.distance[rv] = np.linalg.norm(corr.point[rv] - P[rv], axis=1)
+    pr = _pairs(X, tf, mesh, mesh_vn, prm.final_thr, normal_cos, t_bmask, m_sub, t_sub, sides)
     wid = c[is_id]
     wex = c[~is_id] if expression else np.zeros(rig.expression.shape[0])
+    info = {"model_median": float(np.median(_Surface(Xm, tf, t_bmask).query(P).distance)),
+            "openings": [o.name for o in m_open]}
     return NeutralFit(float(s), R, t, wid, wex, Xm, X, tf.copy(), corr.triangle, corr.bary, corr.distance,
-                      pr.median, info={"model_median": float(np.median(_Surface(Xm, tf, t_bmask).query(P).distance))})
+                      pr.median, info=info, labels=None if sides is None else sides[1],
+                      template_labels=None if sides is None else sides[0])
 
 
 def _pose_basis(Y: np.ndarray, c0: np.ndarray) -> np.ndarray:
@@ -577,42 +956,118 @@ def _normal_eq(B, base, pr: _Pairs, s, R, t, beta=0.1):
     return (A.T @ A).astype(np.float64), np.concatenate([A1, A2]).T @ np.concatenate([b1, b2])
 
 
-def _refine(X0, tf, mesh, mesh_vn, t_bmask, normal_cos, steps, m_sub, t_sub, per_step: int = 2):
+def _refine(X0, tf, mesh, mesh_vn, t_bmask, normal_cos, steps, m_sub, t_sub, per_step: int = 2, *,
+            sides=None, contours=None, params: FitParams = DEFAULT_PARAMS):
     """Non-rigid refinement: offsets D minimising two-way closest-point distances +
-    alpha |L D|^2 + eps |D|^2, for decreasing alpha (uniform Laplacian, point-to-point)."""
+    alpha |L D|^2 + eps |D|^2, for decreasing alpha (uniform Laplacian, point-to-point).
+    ``sides``: side labels for :func:`_pairs`; ``contours``: X -> (template ids, mesh-frame
+    targets) rim-to-rim pairs with total weight ``params.contour_weight``."""
     V = len(X0)
     L = _uniform_laplacian(tf, V)
     LtL = (L.T @ L).tocsr()
     D = np.zeros_like(X0)
-    thr = 1.0
+    thr = params.refine_thr_max
     for alpha in steps:
         for _ in range(per_step):
             X = X0 + D
-            pr = _pairs(X, tf, mesh, mesh_vn, thr, normal_cos, t_bmask, None, None)
-            thr = float(np.clip(5.0 * pr.median, 0.2, 1.0))
+            pr = _pairs(X, tf, mesh, mesh_vn, thr, normal_cos, t_bmask, None, None, sides)
+            thr = float(np.clip(params.refine_thr_factor * pr.median, params.refine_thr_min, params.refine_thr_max))
             n1, n2 = len(pr.t_idx), len(pr.m_idx)
             S1 = sp.csr_matrix((np.ones(n1), (np.arange(n1), pr.t_idx)), shape=(n1, V))
             S2 = _bary_matrix(np.arange(n2), pr.m_bary, pr.m_idx, V)
             W1, W2 = sp.diags(pr.t_w), sp.diags(pr.m_w)
             # unit scale: data weights sum to ~2; Laplacian weighted per vertex
-            A = (S1.T @ W1 @ S1 + S2.T @ W2 @ S2) + (alpha / V) * LtL + (1e-3 / V) * sp.eye(V)
+            A = (S1.T @ W1 @ S1 + S2.T @ W2 @ S2) + (alpha / V) * LtL + (params.refine_eps / V) * sp.eye(V)
             rhs = S1.T @ (W1 @ (pr.t_target - S1 @ X0)) + S2.T @ (W2 @ (pr.m_target - S2 @ X0))
+            if contours is not None:
+                ct, cp = contours(X)
+                if len(ct):
+                    n3 = len(ct)
+                    S3 = sp.csr_matrix((np.ones(n3), (np.arange(n3), ct)), shape=(n3, V))
+                    W3 = sp.diags(np.full(n3, params.contour_weight / n3))
+                    A = A + S3.T @ W3 @ S3
+                    rhs = rhs + S3.T @ (W3 @ (cp - S3 @ X0))
             D = spla.splu(A.tocsc()).solve(rhs)
     return X0 + D
 
 
-def mesh_to_template(fit: NeutralFit, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def mesh_to_template(fit: NeutralFit, vertices: np.ndarray,
+                     labels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For each of vertices (V, 3) (mesh frame): (closest fitted-template triangle (V,),
-    barycentric coordinates (V, 3), distance (V,))."""
-    c = _Surface(fit.vertices, fit.faces).query(np.asarray(vertices, np.float64))
+    barycentric coordinates (V, 3), distance (V,)). ``labels`` (V,): lip/eyelid side labels
+    of the points (e.g. ``fit.labels`` for the fitted mesh's own vertices) keep each
+    labelled point on its side of the template."""
+    tl = fit.template_labels if labels is not None else None
+    c = _query_sided(_Surface(fit.vertices, fit.faces), np.asarray(vertices, np.float64), labels, tl)
     return c.triangle, c.bary, c.distance
 
 
 # --------------------------------------------------------------------------- blendshapes
 
+def relax_stretch(vertices: np.ndarray, faces: np.ndarray, deltas: np.ndarray, limit: float = 2.5,
+                  rings: int = 1, n_iter: int = 4, reference: np.ndarray | None = None,
+                  reference_factor: float = 1.5, mask: np.ndarray | None = None) -> np.ndarray:
+    """Smooth displacements where they stretch edges: deltas (K, V, 3) on the mesh (vertices
+    (V, 3), faces (F, 3)); for each shape, the vertices of edges stretched beyond ``limit`` x
+    their rest length (grown by ``rings`` rings) get the harmonic (uniform-Laplacian)
+    interpolation of the displacements around them, ``n_iter`` times. Elsewhere unchanged.
+    ``reference`` (V, 3): where each vertex sits on the source of the displacements (e.g.
+    its fitted-template point); then only edges stretched ``reference_factor`` x more than
+    the same displacements stretch the reference segment are smoothed (a blink that closes
+    the source's eye keeps its stretch; a narrow lip strip mapped onto a wide one does not).
+    ``mask`` (V,) bool: only edges with both ends in it count."""
+    from .geometry import edge_stretch
+
+    P = np.asarray(vertices, np.float64)
+    out = np.array(deltas, np.float64, copy=True)
+    V = len(P)
+    e, _ = edges_with_counts(np.asarray(faces, np.int64))
+    A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(V, V)).tocsr()
+    L = (sp.diags(np.asarray(A.sum(axis=1)).reshape(-1)) - A).tocsr()
+    for k in range(len(out)):
+        for _ in range(n_iter):
+            st = edge_stretch(P, P + out[k], faces, limit)
+            bad = st.ratio > limit
+            if mask is not None:
+                bad &= mask[e[:, 0]] & mask[e[:, 1]]
+            if reference is not None and bad.any():
+                bad &= st.ratio > reference_factor * edge_stretch(reference, reference + out[k], faces).ratio
+            if not bad.any():
+                break
+            sel = np.zeros(V, bool)
+            sel[e[bad].reshape(-1)] = True
+            for _r in range(rings):
+                sel |= (A @ sel.astype(np.float64)) > 0
+            S, R_ = np.flatnonzero(sel), np.flatnonzero(~sel)
+            if len(R_) == 0:
+                break
+            Lss = L[S][:, S].tocsc()
+            rhs = -(L[S][:, R_] @ out[k][R_])
+            try:
+                out[k][S] = spla.splu(Lss).solve(rhs)
+            except RuntimeError:  # a component without fixed vertices
+                break
+    return out
+
+
+def _lip_mask(fit: NeutralFit) -> np.ndarray | None:
+    """(V,) bool: the mesh's lip vertices (labels of the mouth's two sides); None without labels.
+    ICT's scanned lips unroll their inner surface (funnel, pucker), which stretches a mesh
+    whose inner lip strip is narrow; eyelids close by design and keep their stretch."""
+    if fit.labels is None:
+        return None
+    m = np.isin(fit.labels, OPENING_LABELS["mouth"])
+    return m if m.any() else None
+
+
+def _relax_lips(fit: NeutralFit, P, F, deltas, limit):
+    mask = _lip_mask(fit)
+    return deltas if limit is None or mask is None else relax_stretch(P, F, deltas, limit, mask=mask)
+
+
 def blendshape_deltas(fit: NeutralFit, rig, vertices: np.ndarray, faces: np.ndarray, method: str = "barycentric",
                       near: float = 0.3, far: float = 1.5, anchor: float = 0.05,
-                      expression_ids=None) -> np.ndarray:
+                      expression_ids=None, stretch_limit: float | None = 2.5) -> np.ndarray:
     """The ICT expression displacements (53, V, 3) carried onto the input mesh (mesh frame/units).
 
     ``method``: ``"barycentric"`` copies the (scaled, rotated) template displacements at
@@ -621,6 +1076,10 @@ def blendshape_deltas(fit: NeutralFit, rig, vertices: np.ndarray, faces: np.ndar
     Poisson-solves on the mesh; ``"blend"`` (default) is the Poisson solve softly anchored
     to the barycentric copy (``anchor`` = anchor weight relative to the gradient term).
     Vertices farther than ``near`` .. ``far`` (cm) from the fitted template fade to no motion.
+    ``stretch_limit``: afterwards smooth the displacements where they stretch lip edges beyond
+    this factor (:func:`relax_stretch` on the mouth's side-labelled vertices; None = off).
+    On the ARKit face mesh this takes mouthFunnel from 14 edges stretched over 3x to 3 (the
+    artist's own: 2); ICT's lips unroll their inner surface, which a narrow lip strip cannot.
     """
     P, F = _check_mesh(vertices, faces)
     if len(P) != len(fit.triangle):
@@ -629,18 +1088,18 @@ def blendshape_deltas(fit: NeutralFit, rig, vertices: np.ndarray, faces: np.ndar
     Et = fit.to_mesh_frame(E)  # (K, Vt, 3)
     wv = _falloff(fit.distance, near, far)
     bary = fit.transfer(Et) * wv[None, :, None]  # (K, V, 3)
+    Xt = fit.vertices
     if method == "barycentric":
-        return bary
+        return _relax_lips(fit, P, F, bary, stretch_limit)
     if method not in ("poisson", "blend"):
         raise UsageError(f"unknown method {method!r} (barycentric, poisson, blend)")
     # template Jacobian differences (J - I) via the gradient operator: G_t @ delta
-    Xt = fit.vertices
     Gt = gradient_operator(Xt, fit.faces)  # (3Ft, Vt)
     K = len(Et)
     dJt = np.stack([(Gt @ Et[k]).reshape(-1, 3, 3) for k in range(K)])  # (K, Ft, 3(axis), 3(coord))
     # mesh triangles -> template triangles via their centroids
     cen = P[F].mean(axis=1)
-    cc = _Surface(Xt, fit.faces).query(cen)
+    cc = _query_sided(_Surface(Xt, fit.faces), cen, _face_labels(fit.labels, F), fit.template_labels)
     wf = _falloff(cc.distance, near, far)
     # rotate the template face gradient into the mesh face's plane (project away the normal part)
     G = gradient_operator(P, F)
@@ -666,7 +1125,7 @@ def blendshape_deltas(fit: NeutralFit, rig, vertices: np.ndarray, faces: np.ndar
     out = np.moveaxis(out, 1, 0)
     if method == "poisson":  # keep the barycentric mean translation
         out += (bary.mean(axis=1) - out.mean(axis=1))[:, None, :]
-    return out
+    return _relax_lips(fit, P, F, out, stretch_limit)
 
 
 # --------------------------------------------------------------------------- expressions

@@ -1,0 +1,120 @@
+"""Lips and eyelids kept apart by the rig fit, and the edge-stretch (spike) check.
+
+Unit tests on procedural faces; the gate on the ARKit face mesh (``../shared/data/wild``) against
+its artist's own targets: in jawOpen, mouthFunnel, mouthPucker and eyeBlink no more edges stretched
+beyond 3x their rest length than 1.5 x the artist's count + 2.
+"""
+from __future__ import annotations
+
+import zipfile
+
+import numpy as np
+import pytest
+
+from nfrtool import fit as F
+from nfrtool.geometry import edge_stretch
+from nfrtool.procedural import grid_face
+
+
+def test_edge_stretch_counts_and_worst():
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], float)
+    f = np.array([[0, 1, 2], [1, 3, 2]])
+    p = v.copy()
+    p[3] = [5, 5, 0]  # edges 1-3 and 2-3 become hypot(4, 5) = 6.4 long (rest 1)
+    st = edge_stretch(v, np.stack([v, p]), f)
+    assert st.edges.shape == (5, 2)  # each undirected edge once
+    assert st.count.tolist() == [0, 2]
+    assert np.isclose(st.worst[0], 1.0) and np.isclose(st.worst[1], np.hypot(4, 5))
+    assert edge_stretch(v, p, f, threshold=6.5).count == 0
+
+
+@pytest.fixture(scope="module")
+def face():
+    v, f = grid_face(n=48)
+    return v, f
+
+
+def test_openings_split_at_corners(face):
+    v, f = face
+    tops = F._template_openings(v, f)
+    assert sorted(o.name for o in tops) == ["eye_neg_x", "eye_pos_x", "mouth"]
+    for o in tops:
+        # both sides run from the -x corner to the +x corner; the upper side lies higher
+        assert o.upper[0] == o.lower[0] and o.upper[-1] == o.lower[-1]
+        assert v[o.upper[0], 0] < v[o.upper[-1], 0]
+        assert v[o.upper[1:-1], 1].mean() > v[o.lower[1:-1], 1].mean()
+        assert len(o.upper) + len(o.lower) == len(o.loop) + 2
+    # the same mesh, moved a little, finds the same loops
+    found = F.find_openings(v + [0.1, 0.0, 0.0], f, v, tops, np.eye(3))
+    assert [o.name for o in found] == [o.name for o in tops]
+    assert all(np.array_equal(a.loop, b.loop) for a, b in zip(found, tops))
+
+
+def test_side_labels_and_sided_queries(face):
+    v, f = face
+    tops = F._template_openings(v, f)
+    lab = F.side_labels(v, f, tops)
+    mouth = next(o for o in tops if o.name == "mouth")
+    up, lo = F.OPENING_LABELS["mouth"]
+    assert (lab[mouth.upper[2:-2]] == up).all() and (lab[mouth.lower[2:-2]] == lo).all()
+    assert (lab == up).sum() > len(mouth.upper) and (lab == lo).sum() > len(mouth.lower)
+    # a point of the upper rim pushed below the slit still lands on the upper lip
+    i = mouth.upper[len(mouth.upper) // 2]
+    j = mouth.lower[len(mouth.lower) // 2]
+    q = v[j][None] + [0.0, -0.05, 0.0]
+    surf = F._Surface(v, f)
+    free = F._query_sided(surf, q, np.array([0]), lab)
+    sided = F._query_sided(surf, q, np.array([up]), lab)
+    assert (lab[f[free.triangle[0]]] == lo).any()
+    assert not (lab[f[sided.triangle[0]]] == lo).any()
+    assert np.linalg.norm(sided.point[0] - v[i]) < np.linalg.norm(sided.point[0] - v[j]) + 1.0
+    # rims onto themselves: every rim vertex lands on itself
+    rv, rt, rb = F.rim_correspondence(v, f, tops, v, tops)
+    assert len(np.unique(rv)) == sum(len(o.loop) for o in tops)  # corners come once per side
+    pts = np.einsum("nk,nkd->nd", rb, v[f[rt]])
+    assert np.abs(pts - v[rv]).max() < 1e-9
+
+
+def test_relax_stretch_only_inside_mask(face):
+    v, f = face
+    D = np.zeros((1, len(v), 3))
+    k = np.argmin(np.linalg.norm(v - v.mean(0), axis=1))
+    D[0, k] = [0, 0, 3.0]  # one spike
+    far = np.ones(len(v), bool)
+    out = F.relax_stretch(v, f, D, limit=2.5, mask=far)
+    assert edge_stretch(v, v + out[0], f).count == 0
+    none = F.relax_stretch(v, f, D, limit=2.5, mask=np.zeros(len(v), bool))
+    assert np.array_equal(none, D)
+
+
+_GATED = ("jawOpen", "mouthFunnel", "mouthPucker", "eyeBlinkLeft", "eyeBlinkRight")
+
+
+@pytest.mark.slow
+@pytest.mark.facekit
+def test_arkit_face_mesh_no_spikes(facekit_dir, wild_dir):
+    """Our rig's blendshapes on the ARKit face mesh against the artist's: no spikes."""
+    from nfrtool.aus import arkit_to_ict_names
+    from nfrtool.backends.rig import RigBackend
+    from nfrtool.frame import prepare
+    from nfrtool.io import read_mesh
+
+    neutral = wild_dir / "arkit_reference_neutral.obj"
+    targets = wild_dir / "arkit_reference_blendshapes.zip"
+    mesh = read_mesh(neutral)
+    tp = prepare(mesh, True, "auto", facekit_dir)
+    backend = RigBackend(facekit_dir)
+    deltas = backend.target(tp.vertices, tp.faces).blendshapes()
+    shapes = tp.to_user(tp.vertices[None] + deltas)
+    from nfrtool.aus import AU_NAMES
+
+    col = {n: i for i, n in enumerate(AU_NAMES)}
+    z = zipfile.ZipFile(targets)
+    nv = mesh.vertices
+    for name in _GATED:
+        txt = z.read(f"ARKit_blendshapes/{name}.obj").decode()
+        art = np.array([[float(x) for x in ln.split()[1:4]] for ln in txt.splitlines() if ln.startswith("v ")])
+        ours = nv + sum(shapes[col[n]] - nv for n in arkit_to_ict_names(name))
+        a, o = edge_stretch(nv, art, mesh.faces), edge_stretch(nv, ours, mesh.faces)
+        # measured 03:30 UTC: jawOpen 17 (artist 16), funnel 3 (2), pucker 0 (0), blinks 1, 0 (6)
+        assert o.count <= 1.5 * a.count + 2, (name, int(o.count), int(a.count), float(o.worst))
