@@ -14,12 +14,31 @@ from .progress import progress_bar
 
 def read_correspondence(path: str | Path, n_target: int, n_source: int) -> np.ndarray:
     """(n_target,) int64 source vertex per target vertex, from .npy or a text file (one index per line)."""
+    import warnings
+
     path = Path(path)
+    if path.is_file() and path.stat().st_size == 0:
+        raise NfrError("empty correspondence file", path)
     try:
-        corr = np.load(path) if path.suffix == ".npy" else np.loadtxt(path, dtype=np.int64, ndmin=1)
-    except (ValueError, OSError) as exc:
-        raise NfrError(f"not a vertex correspondence file ({exc})", path) from None
-    corr = np.asarray(corr).reshape(-1).astype(np.int64)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # loadtxt's "input contained no data": reported below
+            if path.suffix == ".npy":
+                corr = np.load(path, allow_pickle=False)  # never unpickle objects from a data file
+            else:
+                corr = np.loadtxt(path, dtype=np.int64, ndmin=1)
+        corr = np.asarray(corr).reshape(-1)
+        whole = np.issubdtype(corr.dtype, np.floating) and np.all(np.isfinite(corr)) and np.all(corr == np.rint(corr))
+        if not (np.issubdtype(corr.dtype, np.integer) or whole):
+            raise ValueError(f"entries are {corr.dtype}, not integer vertex indices")
+    except (ValueError, OSError, EOFError, UnicodeDecodeError) as exc:
+        why = "binary data" if isinstance(exc, UnicodeDecodeError) else str(exc).split(". ")[0]
+        if "pickle" in why.lower():
+            with open(path, "rb") as fh:
+                npy = fh.read(6) == b"\x93NUMPY"
+            why = ("holds pickled objects; nfrtool refuses to load arbitrary objects" if npy
+                   else "not a .npy array (garbage or another format)")
+        raise NfrError(f"not a vertex correspondence file ({why})", path) from None
+    corr = corr.astype(np.int64)
     if len(corr) != n_target:
         raise NfrError(f"{len(corr)} entries, the target has {n_target} vertices", path)
     if corr.min() < 0 or corr.max() >= n_source:

@@ -1,8 +1,9 @@
 """Reliability: every user command on a corpus of bad inputs, and resuming killed sequence jobs.
 
-For each (command, bad input) pair the command must exit non-zero with ONE line
-``error: <file>: <problem>`` (no traceback) and leave nothing behind: no output file or
-folder, no temp file, nothing new in a pre-existing output folder.
+For each (command, bad input) pair the command must exit with the documented code -- 1 for bad
+data (a missing, empty, binary, truncated or wrongly laid out file; an unwritable output), 2 for
+usage -- with ONE line ``error: <file>: <problem>`` (no traceback) and leave nothing behind: no
+output file or folder, no temp file, nothing new in a pre-existing output folder.
 
 NFR commands run with ``--no-standardize`` and a tiny untrained checkpoint (plumbing only).
 Commands that need the ICT FaceKit use the ``facekit_dir`` fixture (skipped locally when the
@@ -30,7 +31,8 @@ from nfrtool.procedural import IDENTITIES, delaunay_face, expression_offsets, gr
 
 
 def _obj_text(v, f) -> str:
-    return "".join("v %.6f %.6f %.6f\n" % tuple(p) for p in v) + "".join("f %d %d %d\n" % tuple(t + 1) for t in f)
+    return ("".join(f"v {p[0]:.6f} {p[1]:.6f} {p[2]:.6f}\n" for p in v)
+            + "".join(f"f {t[0] + 1} {t[1] + 1} {t[2] + 1}\n" for t in f))
 
 
 def _mess(v, f) -> str:
@@ -119,13 +121,13 @@ def _snapshot(root: Path) -> dict[str, int | None]:
     return {str(p.relative_to(root)): None if p.is_dir() else p.stat().st_mtime_ns for p in root.rglob("*")}
 
 
-def expect_clean_failure(args: list[str], work: Path, names: str | list[str], problem: str | None = None,
-                         code: int | None = None):
-    """Run ``nfrtool -q ARGS``: non-zero exit, one ``error:`` line naming ``names`` [and ``problem``], no traces."""
+def expect_clean_failure(args: list[str], work: Path, names: str | list[str], problem: str | None = None, *,
+                         code: int):
+    """Run ``nfrtool -q ARGS``: exit ``code``, one ``error:`` line naming ``names`` [and ``problem``], no traces."""
+    assert code in (1, 2)
     before = _snapshot(work)
     r = CliRunner().invoke(cli, ["-q", *args])
-    assert r.exit_code != 0, (args, r.output)
-    assert code is None or r.exit_code == code, (args, r.exit_code, r.output)
+    assert r.exit_code == code, (args, r.exit_code, r.output)
     assert isinstance(r.exception, SystemExit), (args, repr(r.exception), r.output)
     assert "Traceback" not in r.output
     lines = [ln for ln in r.output.splitlines() if ln.strip()]
@@ -198,7 +200,7 @@ def _weights_file(corpus):
 def test_bad_mesh(command, bad, corpus, work):
     args = MESH_COMMANDS[command](str(corpus / bad), corpus, str(work / "out" / "result"))
     problem = OTHER_PROBLEM.get((command, bad), MESH_PROBLEMS[bad])
-    expect_clean_failure(args, work, bad, problem)
+    expect_clean_failure(args, work, bad, problem, code=1)
 
 
 def test_nonmanifold_is_fine_where_no_surface_is_needed(corpus, tmp_path):
@@ -215,7 +217,7 @@ def test_bad_mesh_standardize(command, bad, corpus, work, facekit_dir):
     args = ["standardize", str(corpus / bad), "-o", str(work / "out"), "--facekit", str(facekit_dir)]
     if command == "standardize-json":
         args += ["--json", str(work / "out" / "r.json")]
-    expect_clean_failure(args, work, bad, MESH_PROBLEMS[bad])
+    expect_clean_failure(args, work, bad, MESH_PROBLEMS[bad], code=1)
 
 
 # --------------------------------------------------------------------------- sequences with mismatched topology
@@ -232,7 +234,7 @@ SEQUENCE_COMMANDS = {
 @pytest.mark.parametrize("command", list(SEQUENCE_COMMANDS))
 def test_sequence_with_mismatched_topology(command, corpus, work):
     args = SEQUENCE_COMMANDS[command](str(corpus / "mismatch"), corpus, str(work / "out" / "result"))
-    expect_clean_failure(args, work, "f2.obj", "topology")
+    expect_clean_failure(args, work, "f2.obj", "topology", code=1)
 
 
 def test_sequence_with_one_bad_frame_writes_nothing(corpus, work):
@@ -240,7 +242,7 @@ def test_sequence_with_one_bad_frame_writes_nothing(corpus, work):
     shutil.copytree(corpus / "seq", seq)
     shutil.copy(corpus / "nan.obj", seq / "f1.obj")
     expect_clean_failure(["retarget", str(seq), str(corpus / "tgt.obj"), "-o", str(work / "out"), *_nfr(corpus)],
-                         work, "f1.obj", "NaN")
+                         work, "f1.obj", "NaN", code=1)
 
 
 # --------------------------------------------------------------------------- wrong units
@@ -256,13 +258,13 @@ def test_wrong_units(command, mesh, units, corpus, work):
             "encode": ["encode", m, "-o", o + ".csv"],
             "rig": ["rig", m, "--set", "jawOpen=1", "-o", o + ".obj"],
             "blendshapes": ["blendshapes", m, "-o", o]}[command]
-    expect_clean_failure([*args, *_nfr(c), "--units", units], work, mesh, "wrong units")
+    expect_clean_failure([*args, *_nfr(c), "--units", units], work, mesh, "wrong units", code=1)
 
 
 # --------------------------------------------------------------------------- weights, recordings, models, folders
 
 def _cases(c: Path, o: str, tgt: str) -> dict[str, tuple[list[str], str, str]]:
-    """name -> (args, file the error must name, problem word)."""
+    """name -> (args, file the error must name, problem word); every case is bad data (exit 1)."""
     nfr = _nfr(c)
     model = lambda p: ["--model", str(c / p), "--no-standardize"]  # noqa: E731
     return {
@@ -270,11 +272,11 @@ def _cases(c: Path, o: str, tgt: str) -> dict[str, tuple[list[str], str, str]]:
         "rig-weights-empty": (["rig", tgt, "--weights", str(c / "empty.csv"), "-o", o, *nfr], "empty.csv", "empty"),
         "rig-weights-nan": (["rig", tgt, "--weights", str(c / "nan_weights.csv"), "-o", o, *nfr], "nan_weights.csv",
                             "non-finite"),
-        "rig-weights-missing": (["rig", tgt, "--weights", str(c / "none.csv"), "-o", o, *nfr], "none.csv", "not exist"),
+        "rig-weights-missing": (["rig", tgt, "--weights", str(c / "none.csv"), "-o", o, *nfr], "none.csv", "no such file"),
         "animate-garbage": (["animate", tgt, "--arkit", str(c / "garbage.csv"), "-o", o, *nfr], "garbage.csv", "binary"),
         "animate-empty": (["animate", tgt, "--arkit", str(c / "empty.csv"), "-o", o, *nfr], "empty.csv", "no frames"),
         "animate-cut": (["animate", tgt, "--arkit", str(c / "live_cut.csv"), "-o", o, *nfr], "live_cut.csv", "line 3"),
-        "animate-missing": (["animate", tgt, "--arkit", str(c / "none.csv"), "-o", o, *nfr], "none.csv", "not exist"),
+        "animate-missing": (["animate", tgt, "--arkit", str(c / "none.csv"), "-o", o, *nfr], "none.csv", "no such file"),
         "animate-not-livelink": (["animate", tgt, "--arkit", str(c / "src.obj"), "-o", o, *nfr], "src.obj",
                                  "Live Link"),
         "retarget-model-garbage": (["retarget", str(c / "seq"), tgt, "-o", o, *model("garbage.pt")], "garbage.pt",
@@ -284,7 +286,7 @@ def _cases(c: Path, o: str, tgt: str) -> dict[str, tuple[list[str], str, str]]:
         "encode-model-empty": (["encode", str(c / "seq"), "-o", o + ".csv", *model("empty.pt")], "empty.pt",
                                "checkpoint"),
         "rig-model-missing": (["rig", tgt, "--set", "jawOpen=1", "-o", o + ".obj", *model("none.pt")], "none.pt",
-                              "not exist"),
+                              "no such file"),
         "blendshapes-model-truncated": (["blendshapes", tgt, "-o", o, *model("truncated.pt")], "truncated.pt",
                                         "checkpoint"),
         "animate-model-garbage": (["animate", tgt, "--arkit", str(c / "live.csv"), "-o", o, *model("garbage.pt")],
@@ -302,7 +304,7 @@ def _cases(c: Path, o: str, tgt: str) -> dict[str, tuple[list[str], str, str]]:
         "data-export-empty": (["data", "export", str(c / "emptydir"), "0", "-o", o + ".obj"], "emptydir", "dataset"),
         "data-export-broken": (["data", "export", str(c / "broken_dataset"), "0", "-o", o + ".obj"], "broken_dataset",
                                "dataset"),
-        "data-ict-empty-facekit": (["data", "ict", "--facekit", str(c / "emptydir"), "--out", o], "emptydir",
+        "data-ict-empty-facekit": (["data", "ict", "--facekit", str(c / "emptydir"), "-o", o], "emptydir",
                                    "ICT-FaceKit"),
         "data-ict-fake-facekit": (["data", "ict", "--facekit", str(c / "fake_facekit"), "--out", o], "fake_facekit",
                                   "ICT-FaceKit"),
@@ -311,7 +313,7 @@ def _cases(c: Path, o: str, tgt: str) -> dict[str, tuple[list[str], str, str]]:
         "ict-export-fake-facekit": (["ict", "export", "--facekit", str(c / "fake_facekit"), "-o", o + ".obj"],
                                     "fake_facekit", "ICT-FaceKit"),
         "ict-export-missing-facekit": (["ict", "export", "--facekit", str(c / "nodir"), "-o", o + ".obj"], "nodir",
-                                       "not exist"),
+                                       "no such folder"),
         "train-data-empty": (["train", "--data", str(c / "emptydir"), "--out", o, "--steps", "1"], "emptydir",
                              "dataset"),
         "train-data-broken": (["train", "--data", str(c / "broken_dataset"), "--out", o, "--steps", "1"],
@@ -334,7 +336,7 @@ CASE_NAMES = list(_cases(Path("c"), "o", "t"))
 @pytest.mark.parametrize("case", CASE_NAMES)
 def test_bad_input_files(case, corpus, work):
     args, name, problem = _cases(corpus, str(work / "out" / "result"), str(corpus / "tgt.obj"))[case]
-    expect_clean_failure(args, work, name, problem)
+    expect_clean_failure(args, work, name, problem, code=1)
 
 
 @pytest.mark.parametrize("case", ["data-ict-arkit-garbage", "train-scans-garbage", "ict-export-identity-garbage"])
@@ -348,7 +350,7 @@ def test_bad_inputs_with_facekit(case, corpus, work, facekit_dir):
         "ict-export-identity-garbage": (["ict", "export", "--facekit", fk, "--identity-weights",
                                          str(c / "garbage.csv"), "-o", o + ".obj"], "garbage.csv", None),
     }[case]
-    expect_clean_failure(args, work, name, problem)
+    expect_clean_failure(args, work, name, problem, code=1)
 
 
 def test_unwritable_output_is_one_line(corpus, tmp_path):
@@ -358,7 +360,7 @@ def test_unwritable_output_is_one_line(corpus, tmp_path):
                   *_nfr(corpus)],
                  ["transfer", str(corpus / "src.obj"), str(corpus / "seq"), str(corpus / "src.obj"),
                   "-o", str(tmp_path / "blocker" / "o")]):
-        expect_clean_failure(args, tmp_path, "blocker")
+        expect_clean_failure(args, tmp_path, "blocker", code=1)
 
 
 def test_verbose_still_shows_the_traceback(corpus, tmp_path):
@@ -366,6 +368,252 @@ def test_verbose_still_shows_the_traceback(corpus, tmp_path):
                                  "-o", str(tmp_path / "x.obj"),
                                  *_nfr(corpus)])
     assert r.exit_code == 1 and "Traceback" in r.output and "error: " in r.output
+
+
+# --------------------------------------------------------------------------- garbage in every file-taking option
+
+
+class _Pickled:
+    """An object a checkpoint must never bring in (unpickling it would call ``print``)."""
+
+    def __reduce__(self):
+        return (print, ("unpickled!",))
+
+
+@pytest.fixture(scope="module")
+def garbage(corpus) -> Path:
+    """Binary, empty and wrongly laid out files of every kind an option or argument takes."""
+    g = corpus / "garbage"
+    g.mkdir()
+    blob = (corpus / "garbage.obj").read_bytes()
+    for suffix in ("txt", "lst", "csv", "json", "pt", "toml", "npy", "obj", "ply"):
+        (g / f"bin.{suffix}").write_bytes(blob)
+        (g / f"empty.{suffix}").write_bytes(b"")
+    (g / "columns.csv").write_text("foo,bar\n1,2\n3,4\n")  # no blendshape column
+    (g / "layout.json").write_text('{"frames": [{"weights": 3}]}')  # JSON, but not weights
+    (g / "list.json").write_text("[1, 2, 3]")
+    (g / "words.txt").write_text("hello world\n")
+    (g / "short.txt").write_text("0 1 2\n")  # a correspondence with 3 of 607 entries
+    (g / "out_of_range.txt").write_text("99999\n" * 607)
+    (g / "unknown_key.toml").write_text("stepz = 3\n")
+    (g / "wrong_type.toml").write_text('steps = "many"\n[model]\nwidth = 32.5\n')
+    torch.save({"kind": "nfrtool-nfr", "payload": _Pickled()}, g / "pickle.pt")
+    np.save(g / "objects.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    return g
+
+
+def _garbage_cases(c: Path, g: Path, o: str) -> dict[str, tuple[list[str], str, str]]:
+    """name -> (args, file the error must name, problem word): garbage in each file-taking option (exit 1)."""
+    nfr, tgt, src, seq = _nfr(c), str(c / "tgt.obj"), str(c / "src.obj"), str(c / "seq")
+    model = lambda p: ["--model", str(g / p)]  # noqa: E731
+    cases: dict[str, tuple[list[str], str, str]] = {}
+    # sequence lists (.txt/.lst) wherever meshes are taken
+    for kind, problem in (("bin", "binary"), ("empty", "empty")):
+        lst = str(g / f"{kind}.txt")
+        cases |= {
+            f"retarget-list-{kind}": (["retarget", lst, tgt, "-o", o, *nfr], f"{kind}.txt", problem),
+            f"encode-list-{kind}": (["encode", str(g / f"{kind}.lst"), "-o", o + ".csv", *nfr], f"{kind}.lst", problem),
+            f"transfer-list-{kind}": (["transfer", src, lst, src, "-o", o], f"{kind}.txt", problem),
+            f"render-list-{kind}": (["render", lst, "-o", o + ".png"], f"{kind}.txt", problem),
+            f"check-list-{kind}": (["check", lst], f"{kind}.txt", problem),
+        }
+    cases["retarget-list-names-missing"] = (["retarget", str(g / "words.txt"), tgt, "-o", o, *nfr], "hello world",
+                                            "no such file")
+    # weights (--weights) and recordings (--arkit)
+    for f, problem in (("bin.csv", "binary"), ("empty.csv", "empty"), ("columns.csv", "columns"),
+                       ("bin.json", "weights"), ("empty.json", "weights"), ("layout.json", "weights"),
+                       ("list.json", "weights")):
+        cases[f"rig-weights-{f}"] = (["rig", tgt, "--weights", str(g / f), "-o", o, *nfr], f, problem)
+    for f, problem in (("bin.csv", "binary"), ("empty.csv", "no frames"), ("columns.csv", "Live Link")):
+        cases[f"animate-arkit-{f}"] = (["animate", tgt, "--arkit", str(g / f), "-o", o, *nfr], f, problem)
+    cases["data-ict-arkit-bin"] = (["data", "ict", "--facekit", str(c / "fake_facekit"), "--arkit",
+                                    str(g / "bin.csv"), "-o", o], "bin.csv", "binary")
+    # checkpoints (--model, info MODEL)
+    for f, problem in (("bin.pt", "checkpoint"), ("empty.pt", "checkpoint"), ("pickle.pt", "refuses to load")):
+        cases |= {
+            f"retarget-model-{f}": (["retarget", seq, tgt, "-o", o, *model(f), "--no-standardize"], f, problem),
+            f"encode-model-{f}": (["encode", seq, "-o", o + ".csv", *model(f), "--no-standardize"], f, problem),
+            f"rig-model-{f}": (["rig", tgt, "--set", "jawOpen=1", "-o", o + ".obj", *model(f), "--no-standardize"],
+                               f, problem),
+            f"blendshapes-model-{f}": (["blendshapes", tgt, "-o", o, *model(f), "--no-standardize"], f, problem),
+            f"demo-model-{f}": (["demo", "-o", o, *model(f)], f, problem),
+            f"eval-model-{f}": (["eval", *model(f), "--data", str(c / "emptydir")], f, problem),
+            f"info-{f}": (["info", str(g / f)], f, problem),
+        }
+    # --correspondence
+    for f, problem in (("bin.txt", "binary"), ("empty.txt", "empty"), ("words.txt", "correspondence"),
+                       ("short.txt", "entries"), ("out_of_range.txt", "out of range"), ("bin.npy", "not a .npy"),
+                       ("empty.npy", "empty"), ("objects.npy", "refuses to load")):
+        cases[f"transfer-correspondence-{f}"] = (["transfer", src, seq, tgt, "-o", o, "--correspondence",
+                                                  str(g / f)], f, problem)
+    # single meshes given by option or argument
+    for f, problem in (("bin.obj", "binary"), ("empty.obj", "empty"), ("bin.ply", "PLY"), ("empty.ply", "empty")):
+        m = str(g / f)
+        cases |= {
+            f"retarget-target-{f}": (["retarget", seq, m, "-o", o, *nfr], f, problem),
+            f"retarget-source-neutral-{f}": (["retarget", seq, tgt, "-o", o, "--source-neutral", m, *nfr], f,
+                                             problem),
+            f"encode-neutral-{f}": (["encode", seq, "-o", o + ".csv", "--neutral", m, *nfr], f, problem),
+            f"render-compare-{f}": (["render", src, "--compare", m, "-o", o + ".png"], f, problem),
+            f"demo-target-{f}": (["demo", "-o", o, "--target", m, "--no-model"], f, problem),
+        }
+    # training config (--config)
+    for f, problem in (("bin.toml", "binary"), ("unknown_key.toml", "unknown key"), ("wrong_type.toml", "not int")):
+        cases[f"train-config-{f}"] = (["train", "--config", str(g / f), "--data", str(c / "broken_dataset"),
+                                       "-o", o, "--steps", "1"], f, problem)
+    return cases
+
+
+GARBAGE_CASES = list(_garbage_cases(Path("c"), Path("g"), "o"))
+
+
+@pytest.mark.parametrize("case", GARBAGE_CASES)
+def test_garbage_in_every_file_option(case, corpus, garbage, work):
+    args, name, problem = _garbage_cases(corpus, garbage, str(work / "out" / "result"))[case]
+    expect_clean_failure(args, work, name, problem, code=1)
+
+
+def test_pickle_checkpoint_message_gives_no_unsafe_advice(corpus, garbage, tmp_path, capfd):
+    line = expect_clean_failure(["info", str(garbage / "pickle.pt")], tmp_path, "pickle.pt", code=1)
+    assert "nfrtool refuses to load arbitrary objects" in line
+    assert "weights_only" not in line and "unpickled!" not in capfd.readouterr().out
+
+
+@pytest.mark.parametrize("case", ["cut-mask-bin", "cut-mask-empty", "cut-mask-words", "cut-mask-json", "list-bin"])
+def test_garbage_standardize(case, corpus, garbage, work, facekit_dir):
+    o, fk, src = str(work / "out"), str(facekit_dir), str(corpus / "src.obj")
+    f, problem = {"cut-mask-bin": ("bin.txt", "binary"), "cut-mask-empty": ("empty.txt", "empty"),
+                  "cut-mask-words": ("words.txt", "vertex indices"),
+                  "cut-mask-json": ("layout.json", "vertex indices"), "list-bin": ("bin.lst", "binary")}[case]
+    if case == "list-bin":
+        args = ["standardize", str(garbage / f), "-o", o, "--facekit", fk]
+    else:
+        args = ["standardize", src, "-o", o, "--facekit", fk, "--cut-mask", str(garbage / f), "--units", "cm"]
+    expect_clean_failure(args, work, f, problem, code=1)
+
+
+# --------------------------------------------------------------------------- unwritable outputs leave nothing behind
+
+
+def _unwritable_cases(c: Path, w: Path) -> dict[str, list[str]]:
+    """name -> args whose output (one of them) lies under ``w/blocker``, a plain file."""
+    nfr, tgt, src, seq = _nfr(c), str(c / "tgt.obj"), str(c / "src.obj"), str(c / "seq")
+    b, ok = str(w / "blocker"), str(w / "out")
+    return {
+        "retarget-codes": ["retarget", seq, tgt, "-o", ok, "--codes", b + "/w.csv", *nfr],
+        "retarget-out": ["retarget", seq, tgt, "-o", b + "/o", *nfr],
+        "retarget-json": ["retarget", seq, tgt, "-o", ok, "--json", b + "/r.json", *nfr],
+        "encode-out": ["encode", seq, "-o", b + "/w.csv", *nfr],
+        "rig-out": ["rig", tgt, "--set", "jawOpen=1", "-o", b + "/o.obj", *nfr],
+        "rig-weights-out": ["rig", tgt, "--weights", str(c / "weights.csv"), "-o", b + "/frames", *nfr],
+        "animate-out": ["animate", tgt, "--arkit", str(c / "live.csv"), "-o", b + "/frames", *nfr],
+        "blendshapes-out": ["blendshapes", tgt, "-o", b + "/shapes", *nfr],
+        "transfer-out": ["transfer", src, seq, src, "-o", b + "/o"],
+        "transfer-json": ["transfer", src, seq, src, "-o", ok, "--json", b + "/r.json"],
+        "render-out": ["render", src, "-o", b + "/o.png"],
+        "check-json": ["check", src, "--json", b + "/r.json"],
+        "augment-out": ["augment", src, "-o", b + "/aug", "-n", "2"],
+        "augment-output-alias": ["augment", src, "--output", b + "/aug", "-n", "2"],
+        "demo-out": ["demo", "-o", b + "/demo", "--no-model"],
+        "info-json": ["info", str(c / "tiny.pt"), "--json", b + "/r.json"],
+        "train-out": ["train", "--data", str(c / "broken_dataset"), "-o", b + "/run", "--steps", "1"],
+        "data-ict-out": ["data", "ict", "--facekit", str(c / "fake_facekit"), "-o", b + "/data"],
+        "ict-export-out": ["ict", "export", "--facekit", str(c / "fake_facekit"), "-o", b + "/x.obj"],
+        "eval-heatmaps": ["eval", "--model", str(c / "tiny.pt"), "--data", str(c / "emptydir"),
+                          "--heatmaps", b + "/h.png"],
+    }
+
+
+@pytest.mark.parametrize("case", list(_unwritable_cases(Path("c"), Path("w"))))
+def test_unwritable_output_fails_before_any_work(case, corpus, work):
+    """An output under a file (so no folder can be made there): one line naming it, exit 1, nothing written --
+    in particular ``retarget --codes`` into such a place writes no mesh."""
+    (work / "blocker").write_text("a file, not a folder")
+    expect_clean_failure(_unwritable_cases(corpus, work)[case], work, "blocker", "cannot write", code=1)
+
+
+@pytest.mark.parametrize("case", ["encode-out-is-folder", "json-is-folder", "out-folder-is-file"])
+def test_output_of_the_wrong_kind(case, corpus, work):
+    (work / "adir").mkdir()
+    (work / "afile").write_text("v 0 0 0\n")
+    seq, nfr = str(corpus / "seq"), _nfr(corpus)
+    args, name, problem = {
+        "encode-out-is-folder": (["encode", seq, "-o", str(work / "adir"), *nfr], "adir", "folder"),
+        "json-is-folder": (["check", str(corpus / "src.obj"), "--json", str(work / "adir")], "adir", "folder"),
+        "out-folder-is-file": (["animate", str(corpus / "tgt.obj"), "--arkit", str(corpus / "live.csv"),
+                                "-o", str(work / "afile"), *nfr], "afile", "is a file"),
+    }[case]
+    expect_clean_failure(args, work, name, problem, code=1)
+
+
+def test_retarget_library_checks_outputs_before_writing(corpus, tmp_path):
+    """The job function itself (not only the CLI) plans every output first: --codes under a file writes no mesh."""
+    from nfrtool.errors import NfrError
+    from nfrtool.retarget import retarget
+
+    (tmp_path / "blocker").write_text("a file")
+    with pytest.raises(NfrError, match="blocker"):
+        retarget([str(corpus / "seq")], corpus / "tgt.obj", tmp_path / "out", model=corpus / "tiny.pt",
+                 standardize=False, codes=tmp_path / "blocker" / "w.csv")
+    assert not (tmp_path / "out").exists()
+
+
+def test_standardize_some_inputs_fail(corpus, wild_dir, facekit_dir, tmp_path):
+    """Several inputs, two bad: the good one is written, exit 1, stderr and --json say exactly what was
+    written and what failed."""
+    good = wild_dir / "arkit_reference_neutral.obj"
+    out, report = tmp_path / "out", tmp_path / "r.json"
+    args = ["-q", "standardize", str(good), str(corpus / "nan.obj"), str(corpus / "garbage.obj"), "-o", str(out),
+            "--facekit", str(facekit_dir), "--json", str(report)]
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 1, r.output
+    assert "Traceback" not in r.output
+    assert sorted(p.name for p in out.iterdir()) == ["arkit_reference_neutral.obj"]
+    errors = [ln for ln in r.output.splitlines() if ln.startswith("error: ")]
+    assert len(errors) == 2 and "nan.obj" in errors[0] and "garbage.obj" in errors[1], r.output
+    summary = [ln for ln in r.output.splitlines() if ln.startswith("standardize: ")]
+    assert len(summary) == 1 and "2 of 3 inputs failed" in summary[0] and str(out / good.name) in summary[0]
+    rep = json.loads(report.read_text())
+    assert rep["inputs"] == 3
+    assert rep["written"] == [{"input": str(good), "output": str(out / good.name)}]
+    assert [f["input"] for f in rep["failed"]] == [str(corpus / "nan.obj"), str(corpus / "garbage.obj")]
+    assert "NaN" in rep["failed"][0]["error"] and "binary" in rep["failed"][1]["error"]
+    assert rep["reports"][0]["output"] == str(out / good.name) and rep["reports"][0]["n_faces_out"] > 1000
+
+
+# --------------------------------------------------------------------------- usage errors exit 2
+
+
+def _usage_cases(c: Path, o: str) -> dict[str, tuple[list[str], str]]:
+    """name -> (args, a word of the message): wrong arguments, whatever the files hold (exit 2)."""
+    nfr, tgt = _nfr(c), str(c / "tgt.obj")
+    return {
+        "rig-set-and-weights": (["rig", tgt, "--set", "jawOpen=1", "--weights", str(c / "weights.csv"), "-o", o,
+                                 *nfr], "not both"),
+        "rig-nothing-to-set": (["rig", tgt, "-o", o, *nfr], "--set"),
+        "rig-unknown-name": (["rig", tgt, "--set", "jawOpn=1", "-o", o + ".obj", *nfr], "jawOpn"),
+        "render-suffix": (["render", str(c / "src.obj"), "-o", o + ".txt"], ".png"),
+        "retarget-method": (["retarget", str(c / "seq"), tgt, "-o", o, "--method", "magic"], "magic"),
+        "animate-every-zero": (["animate", tgt, "--arkit", str(c / "live.csv"), "-o", o, "--every", "0", *nfr],
+                               "--every"),
+        "animate-no-frames": (["animate", tgt, "--arkit", str(c / "live.csv"), "-o", o, "--start", "99", *nfr],
+                              "select no frames"),
+        "transfer-too-few": (["transfer", str(c / "src.obj"), str(c / "src.obj"), "-o", o], "at least 3"),
+        "standardize-axis": (["standardize", str(c / "src.obj"), "-o", o, "--up", "+w"], "axis"),
+        "retarget-missing-out": (["retarget", str(c / "seq"), tgt, *nfr], "--out"),
+        "unknown-option": (["encode", str(c / "seq"), "-o", o + ".csv", "--bogus"], "--bogus"),
+    }
+
+
+@pytest.mark.parametrize("case", list(_usage_cases(Path("c"), "o")))
+def test_usage_errors_exit_2(case, corpus, work):
+    args, word = _usage_cases(corpus, str(work / "out" / "result"))[case]
+    before = _snapshot(work)
+    r = CliRunner().invoke(cli, ["-q", *args])
+    assert r.exit_code == 2, (args, r.exit_code, r.output)
+    assert isinstance(r.exception, SystemExit) and "Traceback" not in r.output
+    assert word.lower() in r.output.lower(), r.output
+    assert _snapshot(work) == before
 
 
 # --------------------------------------------------------------------------- resume (--skip-existing)

@@ -106,6 +106,8 @@ def read_table(reader, path) -> tuple[np.ndarray, list[str]]:
         w, names = reader(path)
     except (UnicodeDecodeError, csv.Error):
         raise NfrError("not a text CSV/JSON weights file (binary data?)", path) from None
+    except (AttributeError, TypeError, KeyError, IndexError, ValueError) as exc:  # well-formed text, wrong layout
+        raise NfrError(f"not a weights file ({type(exc).__name__}: {exc})", path) from None
     w = np.asarray(w, dtype=np.float64)
     if len(w) == 0:
         raise NfrError("no frames", path)

@@ -24,6 +24,10 @@ def demo_cmd(out_dir: str, target: str | None, model: str | None, no_model: bool
     """Run the whole chain on built-in procedural faces (no data needed)."""
     from ..demo import run_demo
 
+    if model and not no_model:  # a bad checkpoint fails before the demo writes anything
+        from ..model import load_checkpoint
+
+        load_checkpoint(model)
     report = run_demo(Path(out_dir), target=Path(target) if target else None, model=model, use_model=not no_model)
     write_json_report(json_path, report)
     click.echo(report["summary"])
@@ -111,18 +115,23 @@ def render_cmd(meshes, out, view, compare, vmax, cols, fps, size, every) -> None
 @click.argument("meshes", nargs=-1, required=True)
 @json_option
 def check_cmd(meshes: tuple[str, ...], json_path: str | None) -> None:
-    """Validate meshes and report problems (NaNs, degenerate faces, non-manifold edges...)."""
-    from ..io import read_mesh, resolve_inputs
+    """Validate meshes and report problems (NaNs, degenerate faces, non-manifold edges...).
 
-    rows = []
-    for p in resolve_inputs(meshes):
-        m = read_mesh(p)
-        rep = m.meta["validation"]
-        rows.append({"file": str(p), **rep.as_dict()})
-        warn = "; ".join(rep.warnings) or "ok"
-        click.echo(f"{p}: {m.n_vertices} vertices, {m.n_faces} triangles, {rep.components} components, "
-                   f"{rep.boundary_edges} boundary edges: {warn}")
+    Every file is checked and reported; the exit code is 1 when any could not be read or used."""
+    from ..io import check_files, resolve_inputs
+
+    rows = check_files(resolve_inputs(meshes))
+    for r in rows:
+        if not r["ok"]:
+            click.echo(f"error: {r['file']}: {r['problem']}", err=True)
+            continue
+        warn = "; ".join(r["warnings"]) or "ok"
+        click.echo(f"{r['file']}: {r['vertices']} vertices, {r['faces']} triangles, {r['components']} components, "
+                   f"{r['boundary_edges']} boundary edges: {warn}")
     write_json_report(json_path, {"meshes": rows})
+    bad = [r["file"] for r in rows if not r["ok"]]
+    if bad:
+        raise NfrError(f"{len(bad)} of {len(rows)} mesh(es) failed the check")
 
 
 @command("aus")

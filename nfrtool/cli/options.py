@@ -137,9 +137,9 @@ class AliasOption(click.Option):
 def out_option(help: str, kind: str = "any", required: bool = True, default=None, show_default: bool = False,
                dest: str = "out"):
     """``-o/--out`` (``--output`` still works, hidden): where a command writes."""
+    extra = {} if default is None else {"default": default}  # (an explicit None would satisfy required=True)
     return click.option("-o", "--out", "--output", dest, cls=AliasOption, hidden_aliases=("--output",),
-                        type=OutputPath(kind), required=required, default=default, show_default=show_default,
-                        help=help)
+                        type=OutputPath(kind), required=required, show_default=show_default, help=help, **extra)
 
 
 FACEKIT_HELP = "ICT-FaceKit folder: the repository root or its FaceXModel/ (default: $NFRTOOL_FACEKIT)."
@@ -147,8 +147,8 @@ FACEKIT_HELP = "ICT-FaceKit folder: the repository root or its FaceXModel/ (defa
 
 def facekit_option(required: bool = False):
     """``--facekit DIR`` with ``$NFRTOOL_FACEKIT`` as its default, on every command that uses the FaceKit."""
-    return click.option("--facekit", type=InputPath("dir"), required=required, default=None,
-                        envvar="NFRTOOL_FACEKIT", show_envvar=False, help=FACEKIT_HELP)
+    return click.option("--facekit", type=InputPath("dir"), required=required, envvar="NFRTOOL_FACEKIT",
+                        help=FACEKIT_HELP)
 
 
 json_option = click.option("--json", "json_path", type=OutputPath("file"), default=None,

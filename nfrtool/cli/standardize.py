@@ -32,8 +32,10 @@ def standardize_cmd(inputs, out_dir, units, front, up, cut_mask, no_cut, max_fac
     Inputs that fail are named one per line; the others are still written (exit 1), and with
     several inputs the --json report lists what was written and what failed."""
     from ..io import check_surface, output_paths, read_mesh, resolve_inputs, write_mesh
-    from ..standardize import ict_template, standardize_mesh
+    from ..standardize import _load_cut_mask, ict_template, standardize_mesh
 
+    if cut_mask:
+        _load_cut_mask(cut_mask)  # a garbage mask fails once, before any input is read or written
     paths = resolve_inputs(list(inputs), stdin=sys.stdin)
     outs = output_paths(paths, Path(out_dir))
     tpl = ict_template(facekit)

@@ -139,4 +139,7 @@ def info_cmd(model_path, n_faces, json_path):
     if t:
         click.echo(f"trained: preset {t.get('preset')}, lr {t.get('lr')}, batch {t.get('batch_size')}, "
                    f"seed {t.get('seed')}, data {doc['meta'].get('data')}, created {doc['meta'].get('created')}")
+    m = doc["meta"].get("metrics")
+    click.echo("metrics: " + (", ".join(f"{k} {v}" for k, v in m.items()) if m else
+                              "none stored (checkpoint written before nfrtool stored validation metrics)"))
     write_json_report(json_path, report)
