@@ -187,6 +187,8 @@ OTHER_PROBLEM = {
     ("render-compare", "nonmanifold.obj"): "topology",
     ("augment-expression", "nonmanifold.obj"): "topology",
 }
+#: pairs that are usage errors (exit 2): a readable target of another topology needs --correspondence
+USAGE = {("transfer-target", "nonmanifold.obj")}
 #: pairs where the bad mesh is accepted on purpose (see test_nonmanifold_is_fine_where_no_surface_is_needed)
 ACCEPTED = {("render", "nonmanifold.obj"), ("check", "nonmanifold.obj")}
 
@@ -200,7 +202,7 @@ def _weights_file(corpus):
 def test_bad_mesh(command, bad, corpus, work):
     args = MESH_COMMANDS[command](str(corpus / bad), corpus, str(work / "out" / "result"))
     problem = OTHER_PROBLEM.get((command, bad), MESH_PROBLEMS[bad])
-    expect_clean_failure(args, work, bad, problem, code=1)
+    expect_clean_failure(args, work, bad, problem, code=2 if (command, bad) in USAGE else 1)
 
 
 def test_nonmanifold_is_fine_where_no_surface_is_needed(corpus, tmp_path):

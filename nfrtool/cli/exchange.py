@@ -8,7 +8,7 @@ import click
 
 from ..errors import UsageError
 from .base import command
-from .options import InputPath, OutputPath
+from .options import InputPath, out_option
 
 #: one-file rig formats ``blendshapes --format`` writes
 RIG_FORMATS = ("glb", "usda", "usdc", "fbx")
@@ -73,8 +73,7 @@ def check_rig_output(out) -> None:
 
 @command("view")
 @click.argument("glb", type=InputPath("file"))
-@click.option("-o", "--out", type=OutputPath("file"), default=None,
-              help="HTML page to write (default: GLB with .html).")
+@out_option("HTML page to write (default: GLB with .html).", kind="file", required=False)
 @click.option("--title", default=None, help="Page title (default: the file name).")
 def view_cmd(glb, out, title):
     """Write a self-contained HTML viewer for a .glb: the mesh, a slider per blendshape, play/pause for an

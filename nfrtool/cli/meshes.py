@@ -121,6 +121,8 @@ def check_cmd(meshes: tuple[str, ...], json_path: str | None) -> None:
     from ..io import check_files, resolve_inputs
 
     rows = check_files(resolve_inputs(meshes))
+    if len(rows) == 1 and not rows[0]["ok"]:  # one mesh: one error line and no report, as every command
+        raise NfrError(rows[0]["problem"], rows[0]["file"])
     for r in rows:
         if not r["ok"]:
             click.echo(f"error: {r['file']}: {r['problem']}", err=True)
