@@ -335,6 +335,7 @@ def test_blendshapes_names_and_formats(tiny, tmp_path):
     assert read_glb_targets(out2 / "tgt_blendshapes.glb")[2] == list(ARKIT_SHAPE_NAMES)
 
 
+@pytest.mark.slow
 def test_animate_rig_retarget_write_one_file(tiny, tmp_path):
     from nfrtool.aus import ARKIT_NAMES
 
