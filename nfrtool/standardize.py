@@ -11,9 +11,15 @@ Pipeline (paper, "Data Augmentation and Standardization"; every step is reported
    largest or hidden from outside (pymeshlab's CPU ambient occlusion) are dropped:
    eyeballs, teeth, tongue, eyelashes, floating scan shells;
 4. canonical frame: units to centimetres, centring, orientation from PCA and the
-   identity frame (24 axis rotations each) refined by a symmetric similarity ICP against
-   the ICT ``high`` template (centred at its mean; face looking +z, up +y); the best fit
-   wins. ``up``/``front`` overrides fix the initial axes;
+   identity frame (24 axis rotations each) refined by a staged symmetric similarity ICP against
+   the ICT ``high`` template (centred at its mean; face looking +z, up +y), plus a top-crop
+   search for busts. Every distinct pose found is judged on the whole input by the same score:
+   how well it covers the template's face core, its median fit, and independent evidence of the
+   face — the depth relief of nose, eye sockets and mouth (front-most depth on a grid, quadratic
+   trend removed, correlated with the template's; a sphere, a box or the back of a head has
+   none). The lowest score wins; ``report.confidence`` says how clearly (relief and margin over
+   the best other orientation), below 0.5 a warning names the ``--front/--up`` fix, and a mesh
+   with no face evidence is refused (MeshError). ``up``/``front`` fix the axes;
 5. eye and mouth cut: the template's eye and mouth openings (boundary loops), nudged
    locally onto the input, are projected in the front (xy) view; input faces inside an
    opening (and, within a larger margin, faces hidden by ambient occlusion: mouth bag,
@@ -39,16 +45,65 @@ from scipy.spatial import cKDTree
 from .errors import MeshError, NfrError, UsageError
 from .geometry import boundary_loops, connected_components, face_areas, face_centroids, face_normals
 from .io import Mesh, units_scale
+from .core.progress import warn
 
 # ICT FaceKit ranges (see nfrtool.ict.REGIONS); duplicated here so the template loader
 # works without building the full rig.
 _ICT_HIGH_STOP = 11248  # Face 0..9408 + Head and Neck 9409..11247
 _ICT_NARROW_FACE_STOP = 6706  # "Narrow face area" 0..6705
 
-#: Hidden-vertex threshold on ambient occlusion normalised to [0, 1].
-AO_HIDDEN = 0.03
-#: Components with less area than this fraction of the largest are dropped.
-MIN_COMPONENT_AREA = 0.1
+
+
+@dataclass(frozen=True)
+class FaceSize:
+    """How big a face is (cm): the one table of size checks in standardization."""
+
+    typical_extent_cm: float = 24.0  #: largest extent of a face with some head
+    search_extent_cm: tuple = (12.0, 45.0)  #: outside (guessed units): the search tries rescaled starts
+    output_extent_cm: tuple = (13.0, 60.0)  #: outside after standardization: a warning
+
+
+FACE_SIZE = FaceSize()
+
+
+@dataclass(frozen=True)
+class CutParams:
+    """Tunables of the part filter and of the eye/mouth cut (template frame, cm). The cut's
+    thresholds must agree with each other: they are all here."""
+
+    opening_front_depth: float = 0.4  #: template openings: loops in the front part of the depth range...
+    opening_max_width: float = 0.5  #: ...narrower than this fraction of the template's width...
+    opening_min_loop: int = 6  #: ...with at least this many vertices
+    core_percentile: float = 60.0  #: a custom template's face core: vertices in front of this depth percentile
+    ao_hidden: float = 0.03  #: hidden-vertex threshold on ambient occlusion normalised to [0, 1]
+    ao_visible_premerge: float = 0.15  #: before merging: a vertex this visible counts as seen
+    min_component_area: float = 0.1  #: parts with less area than this fraction of the largest are dropped
+    min_visible_fraction: float = 0.5  #: parts with fewer visible vertices than this are interior
+    glued_shared_max: float = 0.9  #: small parts sharing less of their border than this are glued on
+    post_cut_min_area: float = 0.2  #: after the cut: fragments below this fraction of the largest go
+    margin: float = 0.08  #: the opening polygon grown by this fraction for the cut
+    eye_depth_cm: float = 3.5  #: how deep behind an opening's rim faces are cut
+    mouth_depth_cm: float = 4.5
+    front_window_cm: float = 4.0  #: how far in front of an opening's rim faces are cut
+    existing_grow: float = 1.5  #: an input hole whose centre lies in the opening grown this much...
+    existing_front_cm: float = 3.0  #: ...at most this far in front of the rim...
+    existing_max_size: float = 4.0  #: ...at most this many opening sizes wide, is the opening itself
+    existing_min_loop: int = 4
+    hidden_grow: float = 1.8  #: hidden faces (mouth bag, sockets) removed within this grown polygon
+    nudge_radius: float = 1.8  #: local ICP patch: opening radius times this (at least nudge_min_cm)
+    nudge_min_cm: float = 1.5
+    nudge_near: float = 2.0  #: input points within this times the patch radius
+    nudge_min_points: int = 30
+    nudge_iters: int = 15
+    nudge_quantile: float = 0.8
+    nudge_scale: tuple = (0.75, 1.3)
+    nudge_max_shift: float = 0.8  #: of the patch radius; more, or a larger rotation: keep the rigid placement
+    nudge_max_angle_deg: float = 25.0
+    loop_count_grow: float = 2.0  #: an output loop counts as a facial opening within this grown polygon
+    loop_count_depth_cm: float = 5.0
+
+
+CUT = CutParams()
 
 
 # --------------------------------------------------------------------------- template
@@ -83,7 +138,8 @@ def _classify_openings(v: np.ndarray, f: np.ndarray) -> dict[str, np.ndarray]:
     for lp in loops:
         c = v[lp].mean(axis=0)
         ext = np.ptp(v[lp], axis=0)
-        if c[2] > v[:, 2].max() - 0.4 * zr and ext[0] < 0.5 * np.ptp(v[:, 0]) and len(lp) >= 6:
+        if (c[2] > v[:, 2].max() - CUT.opening_front_depth * zr and ext[0] < CUT.opening_max_width * np.ptp(v[:, 0])
+                and len(lp) >= CUT.opening_min_loop):
             cands.append((lp, c))
     out: dict[str, np.ndarray] = {}
     if not cands:
@@ -107,7 +163,7 @@ def make_std_template(vertices: np.ndarray, faces: np.ndarray, core: np.ndarray 
     offset = v[used].mean(axis=0)
     vc = v - offset
     if core is None:
-        core = vc[:, 2] > np.percentile(vc[used, 2], 60)
+        core = vc[:, 2] > np.percentile(vc[used, 2], CUT.core_percentile)
     return StdTemplate(name, vc, f, np.asarray(core, bool), _classify_openings(vc, f), offset)
 
 
@@ -178,6 +234,9 @@ class StandardizeReport:
     n_boundary_loops: int = 0
     size_cm: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
+    pose: dict = field(default_factory=dict)
+    pose_candidates: list = field(default_factory=list)
+    confidence: float = 1.0
     kept_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     kept_faces: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
@@ -237,6 +296,18 @@ def parse_axis(spec: str | None) -> np.ndarray | None:
     a = np.zeros(3)
     a["xyz".index(s)] = sign
     return a
+
+
+def axes_rotation(front: str | None = None, up: str | None = None) -> np.ndarray:
+    """The axis rotation (3, 3) taking the input's ``front`` axis to +z and ``up`` to +y
+    ('+x', '-z', ...; either may be None: the first matching axis rotation is taken)."""
+    f, u = parse_axis(front), parse_axis(up)
+    if f is not None and u is not None and abs(float(f @ u)) > 0.5:
+        raise UsageError("--up and --front must be different axes")
+    for R in _CUBE:
+        if (u is None or np.allclose(R @ u, [0, 1, 0])) and (f is None or np.allclose(R @ f, [0, 0, 1])):
+            return R
+    raise UsageError("--up and --front must be different axes")  # unreachable for valid axes
 
 
 def _cube_rotations() -> list[np.ndarray]:
@@ -406,21 +477,79 @@ def _decimate(v: np.ndarray, f: np.ndarray, max_faces: int) -> tuple[np.ndarray,
 
 # --------------------------------------------------------------------------- alignment
 
-FWD_Q, REV_Q, REV_W = 0.85, 0.7, 1.0
-ROBUST_START, ROBUST_DECAY, ROBUST_MIN = 1e6, 1.0, 1e6  # robust weights off (measured worse)
+
+@dataclass(frozen=True)
+class AlignParams:
+    """Tunables of the pose search: a staged similarity ICP of the input onto the template from
+    many initial poses, then a choice among the distinct poses found (distances in cm)."""
+
+    n_samples: int = 6000  #: input surface samples used by the ICP
+    fwd_quantile: float = 0.85  #: ICP pairs kept, input -> template (closest fraction)
+    rev_quantile: float = 0.7  #: ICP pairs kept, template face core -> input
+    rev_weight: float = 1.0  #: weight of the reverse pairs
+    score_fwd_quantile: float = 0.9  #: trimmed-mean score, input -> template
+    score_rev_quantile: float = 0.8  #: trimmed-mean score, template core -> input
+    scale_step: float = 2.0  #: the scale may change by at most this factor per ICP step
+    core_points: int = 1500  #: template core points of the cheap stages
+    core_fine_points: int = 4000  #: template core points of the final fit and of the coverage
+    #: (input points, core points, ICP iterations, distinct poses kept) per pruning stage
+    stages: tuple = ((250, 250, 3, 12), (700, 600, 8, 4))
+    final_iters: int = 30
+    final_stride: int = 3  #: every n-th input sample in the final fit
+    distinct_angle_deg: float = 30.0  #: poses closer than this (and distinct_shift) are one pose
+    distinct_shift_cm: float = 4.0
+    distinct_scale_ratio: float = 1.25
+    coverage_quantile: float = 0.9  #: trimmed mean of the coverage (template core -> input)
+    bust_scale: float = 2.0  #: a bust spans ~2x a head: extra initial scale when units are guessed
+    scale_guess_min_ratio: float = 1.4  #: add an initial scale only if it differs by more than this
+    crop_trigger_cm: float = 0.5  #: median fit above which the top-crop search (busts) runs
+    crop_trigger_relief: float = 0.5  #: ...or face relief below which it runs
+    crop_keep: int = 2  #: distinct poses of each crop judged
+    final_keep: int = 3  #: distinct poses (besides the whole search's best) refined at the end
+    crop_fraction: float = 0.55  #: the kept top part of the extent along the candidate up axis
+    crop_min_points: int = 500
+    crop_max_kept: float = 0.9  #: skip crops that keep more than this fraction
+    crop_up_cos: float = 0.8  #: initial rotations whose up is within this cosine of the crop axis
+    neck_margin_cm: float = 1.0  #: input below the template's neck bottom by more than this is not fitted
+    fit_weight: float = 0.5  #: weight of the median fit in the score (it favours shrinking busts)
+    relief_weight: float = 2.0  #: cm of score per unit of missing face relief (1 - correlation)
+    confidence_warn: float = 0.5  #: below this confidence a warning names the --front/--up fix
+    confidence_relief: tuple = (0.3, 0.6)  #: face relief mapped to confidence 0..1
+    confidence_margin: float = 0.5  #: score margin over the best other orientation for confidence 1
+    other_pose_deg: float = 45.0  #: a candidate this far in rotation is another orientation
+    poor_fit_cm: float = 1.0  #: median fit above which a warning is given
+    #: face evidence = relief correlation - coverage / 1 cm; below this the mesh is not a face (measured:
+    #: wild heads 0.29..0.68, sphere -0.38, box -0.18, hand-like blob -0.27)
+    face_min_evidence: float = 0.0
+    face_max_fit_cm: float = 2.0  #: a median fit above this is not a face either
+
+
+@dataclass(frozen=True)
+class ReliefParams:
+    """The face's depth relief: front-most depth on an xy grid over the template's face core, with
+    a quadratic trend removed (a sphere or box has none; nose, eye sockets and mouth do)."""
+
+    cell_cm: float = 0.8
+    n_samples: int = 40000  #: input surface samples for the depth map
+    margin_cm: float = -0.5  #: grow (+) or shrink (-) the core's xy box
+    min_cells: int = 40  #: fewer filled cells: no evidence (correlation 0)
+
+
+ALIGN = AlignParams()
+RELIEF = ReliefParams()
 
 
 class _Fitter:
     """Symmetric similarity ICP of input points onto the template."""
 
-    def __init__(self, tpl: StdTemplate, pts: np.ndarray):
+    def __init__(self, tpl: StdTemplate, pts: np.ndarray, params: AlignParams = ALIGN):
         self.tpl = tpl
         self.pts = pts
+        self.p = params
         self.tree_in = cKDTree(pts)
         core = tpl.vertices[tpl.core]
-        step = max(1, len(core) // 1500)
-        self.core = core[::step]
-        self.core_fine = core[:: max(1, len(core) // 4000)]
+        self.core = core[:: max(1, len(core) // params.core_points)]
+        self.core_fine = core[:: max(1, len(core) // params.core_fine_points)]
 
     def score(self, s, R, t, pts=None, core=None) -> float:
         pts = self.pts if pts is None else pts
@@ -429,27 +558,33 @@ class _Fitter:
         back = ((core - t) @ R) / s
         d2, _ = self.tree_in.query(back)
         d2 = d2 * s
-        q1, q2 = np.quantile(d1, 0.9), np.quantile(d2, 0.8)
-        return float(d1[d1 <= q1].mean() + REV_W * d2[d2 <= q2].mean())
+        q1, q2 = np.quantile(d1, self.p.score_fwd_quantile), np.quantile(d2, self.p.score_rev_quantile)
+        return float(d1[d1 <= q1].mean() + self.p.rev_weight * d2[d2 <= q2].mean())
 
-    def icp(self, s, R, t, iters=20, pts=None, core=None, free_rot=True, it0=0):
+    def coverage(self, s, R, t) -> float:
+        """Trimmed mean distance (cm) from the template's face core to the whole input."""
+        back = ((self.core_fine - t) @ R) / s
+        d, _ = self.tree_in.query(back)
+        d = d * s
+        return float(d[d <= np.quantile(d, self.p.coverage_quantile)].mean())
+
+    def icp(self, s, R, t, iters=20, pts=None, core=None):
         pts = self.pts if pts is None else pts
         core = self.core if core is None else core
         tv = self.tpl.vertices
-        for it in range(iters):
+        p = self.p
+        for _ in range(iters):
             y = s * pts @ R.T + t
             d1, j1 = self.tpl.tree.query(y)
             back = ((core - t) @ R) / s
             d2, j2 = self.tree_in.query(back)
             d2 = d2 * s
-            m1 = d1 <= max(np.quantile(d1, FWD_Q), 1e-9)
-            m2 = d2 <= max(np.quantile(d2, REV_Q), 1e-9)
-            sig = max(ROBUST_MIN, ROBUST_START * ROBUST_DECAY ** (it + it0))
-            w1 = sig ** 2 / (sig ** 2 + d1[m1] ** 2)
-            w2 = sig ** 2 / (sig ** 2 + d2[m2] ** 2)
+            m1 = d1 <= max(np.quantile(d1, p.fwd_quantile), 1e-9)
+            m2 = d2 <= max(np.quantile(d2, p.rev_quantile), 1e-9)
             src = np.concatenate([pts[m1], self.pts[j2[m2]]])
             dst = np.concatenate([tv[j1[m1]], core[m2]])
-            s2, R2, t2 = _umeyama(src, dst, np.concatenate([w1, REV_W * w2]), scale_range=(s * 0.5, s * 2.0))
+            w = np.concatenate([np.ones(int(m1.sum())), np.full(int(m2.sum()), p.rev_weight)])
+            s2, R2, t2 = _umeyama(src, dst, w, scale_range=(s / p.scale_step, s * p.scale_step))
             conv = abs(s2 / s - 1) < 1e-5 and np.abs(R2 - R).max() < 1e-5 and np.abs(t2 - t).max() < 1e-4
             s, R, t = s2, R2, t2
             if conv:
@@ -457,68 +592,156 @@ class _Fitter:
         return s, R, t
 
 
-CROP_TRIGGER = 0.5  #: median fit distance (cm) above which the crop search runs
-CROP_FRACTION = 0.55  #: the kept top part of the extent along the candidate up axis
+def _rot_angle(R1: np.ndarray, R2: np.ndarray) -> float:
+    return math.degrees(math.acos(float(np.clip((np.trace(R1.T @ R2) - 1) / 2, -1, 1))))
 
 
-def _coverage(tpl: StdTemplate, fit: "_Fitter", s: float, R: np.ndarray, t: np.ndarray) -> float:
-    """Trimmed mean distance (cm) from the template's face core to the whole input (pose s, R, t)."""
-    back = ((fit.core_fine - t) @ R) / s
-    d, _ = fit.tree_in.query(back)
-    d = d * s
-    return float(d[d <= np.quantile(d, 0.9)].mean())
+def _distinct(res: list, n: int, params: AlignParams) -> list:
+    """The n best of (score, s, R, t) sorted by score, skipping near-duplicates of better ones."""
+    out: list = []
+    for r in sorted(res, key=lambda q: q[0]):
+        dup = any(_rot_angle(r[2], o[2]) < params.distinct_angle_deg
+                  and abs(math.log(r[1] / o[1])) < math.log(params.distinct_scale_ratio)
+                  and float(np.linalg.norm(r[3] - o[3])) < params.distinct_shift_cm for o in out)
+        if not dup:
+            out.append(r)
+        if len(out) >= n:
+            break
+    return out
 
 
-def _search(tpl: StdTemplate, pts: np.ndarray, fit: "_Fitter", rots: list, units_auto: bool):
-    """Staged similarity-ICP search over initial rotations and scales -> (score, s, R, t)."""
+def _search(tpl: StdTemplate, pts: np.ndarray, fit: _Fitter, rots: list, units_auto: bool,
+            params: AlignParams = ALIGN, sizes: FaceSize | None = None) -> list:
+    """Staged similarity-ICP search over initial rotations and scales -> distinct (score, s, R, t)
+    poses, best first (the last stage's number of them)."""
+    sizes = FACE_SIZE if sizes is None else sizes
     c0 = pts.mean(axis=0)
-    # initial scales
     scales = [1.0]
     ext = float(np.max(np.ptp(pts, axis=0)))
-    if units_auto and not 12.0 < ext < 45.0:  # implausible head size: units are a guess
-        s_ext = 24.0 / max(ext, 1e-12)
-        for k in (1.0, 2.0):  # a face or head fills the extent; a bust is ~2x a head
-            if abs(math.log(k * s_ext)) > math.log(1.4):
+    lo, hi = sizes.search_extent_cm
+    if units_auto and not lo < ext < hi:  # implausible head size: units are a guess
+        s_ext = sizes.typical_extent_cm / max(ext, 1e-12)
+        for k in (1.0, params.bust_scale):  # a face or head fills the extent; a bust is ~2x a head
+            if abs(math.log(k * s_ext)) > math.log(params.scale_guess_min_ratio):
                 scales.append(k * s_ext)
     tc_all = tpl.vertices.mean(axis=0)
     tc_core = tpl.vertices[tpl.core].mean(axis=0)
-    cands = []
-    for R in rots:
-        for s in scales:
-            for tc in (tc_all, tc_core):
-                t = tc - s * R @ c0
-                cands.append((s, R, t))
-    # staged pruning: many cheap fits, then fewer and finer ones
+    pool = [(s, R, tc - s * R @ c0) for R in rots for s in scales for tc in (tc_all, tc_core)]
     rng2 = np.random.default_rng(2)
-    stages = [(250, 250, 3, 12), (700, 600, 8, 3)]
-    pool = cands
-    for npts, ncore, iters, keep_n in stages:
+    res: list = []
+    for npts, ncore, iters, keep_n in params.stages:
         P = pts[rng2.choice(len(pts), size=min(npts, len(pts)), replace=False)]
         Cc = fit.core[:: max(1, len(fit.core) // ncore)]
         res = []
         for s, R, t in pool:
             s, R, t = fit.icp(s, R, t, iters=iters, pts=P, core=Cc)
             res.append((fit.score(s, R, t, P, Cc), s, R, t))
-        res.sort(key=lambda q: q[0])
-        pool = [(s, R, t) for _, s, R, t in res[:keep_n]]
-    best = None
-    for s, R, t in pool:
-        s, R, t = fit.icp(s, R, t, iters=30, pts=pts[::3], core=fit.core_fine, it0=5)
-        sc = fit.score(s, R, t, pts=pts[::3], core=fit.core_fine)
-        if best is None or sc < best[0]:
-            best = (sc, s, R, t)
-    return best
+        res = _distinct(res, keep_n, params)
+        pool = [(s, R, t) for _, s, R, t in res]
+    return res
+
+
+def _relief(pts: np.ndarray, box: tuple, params: ReliefParams = RELIEF) -> np.ndarray:
+    """Detrended front-most depth (cm) per xy cell of ``box`` (x0, x1, y0, y1); NaN where empty."""
+    x0, x1, y0, y1 = box
+    c = params.cell_cm
+    nx, ny = max(2, int(round((x1 - x0) / c))), max(2, int(round((y1 - y0) / c)))
+    ix = np.floor((pts[:, 0] - x0) / c).astype(np.int64)
+    iy = np.floor((pts[:, 1] - y0) / c).astype(np.int64)
+    ok = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+    D = np.full(nx * ny, -np.inf)
+    np.maximum.at(D, iy[ok] * nx + ix[ok], pts[ok, 2])
+    gx, gy = np.meshgrid(x0 + c * (np.arange(nx) + 0.5), y0 + c * (np.arange(ny) + 0.5))
+    gx, gy = gx.ravel(), gy.ravel()
+    fin = np.isfinite(D)
+    if fin.sum() < params.min_cells:
+        return np.full(nx * ny, np.nan)
+    A = np.stack([np.ones_like(gx), gx, gy, gx * gx, gy * gy, gx * gy], axis=1)
+    coef, *_ = np.linalg.lstsq(A[fin], D[fin], rcond=None)
+    out = np.full(nx * ny, np.nan)
+    out[fin] = D[fin] - A[fin] @ coef
+    return out
+
+
+def _relief_box(tpl: StdTemplate, params: ReliefParams = RELIEF) -> tuple:
+    core = tpl.vertices[tpl.core]
+    m = params.margin_cm
+    return (float(core[:, 0].min() - m), float(core[:, 0].max() + m),
+            float(core[:, 1].min() - m), float(core[:, 1].max() + m))
+
+
+def _relief_match(tpl_relief: np.ndarray, pts_canon: np.ndarray, box: tuple,
+                  params: ReliefParams = RELIEF) -> tuple[float, float]:
+    """(correlation, amplitude ratio) of the input's face relief against the template's."""
+    r = _relief(pts_canon, box, params)
+    ok = np.isfinite(r) & np.isfinite(tpl_relief)
+    if ok.sum() < params.min_cells:
+        return 0.0, 0.0
+    a = tpl_relief[ok] - tpl_relief[ok].mean()
+    b = r[ok] - r[ok].mean()
+    den = math.sqrt(float(a @ a) * float(b @ b))
+    if den <= 1e-12:
+        return 0.0, 0.0
+    return float(a @ b) / den, float(np.std(b) / max(np.std(a), 1e-12))
+
+
+@dataclass
+class _Pose:
+    s: float
+    R: np.ndarray
+    t: np.ndarray
+    fit_cm: float = 0.0  #: median distance input -> template
+    coverage_cm: float = 0.0  #: trimmed mean distance template face core -> input
+    relief: float = 0.0  #: face relief correlation with the template's
+    relief_amp: float = 0.0
+    score: float = 0.0  #: what the choice minimises
+    evidence: float = 0.0  #: relief - coverage (cm): below AlignParams.face_min_evidence, not a face
+    source: str = "whole"
+    fitter: "_Fitter | None" = None  #: the fitter (input points) that found the pose
+
+    def summary(self) -> dict:
+        fr = _axis_name(self.R.T @ np.array([0.0, 0.0, 1.0]))
+        up = _axis_name(self.R.T @ np.array([0.0, 1.0, 0.0]))
+        return {"front": fr, "up": up, "fit_cm": round(self.fit_cm, 3), "coverage_cm": round(self.coverage_cm, 3),
+                "relief": round(self.relief, 3), "score": round(self.score, 3), "search": self.source}
+
+
+def _confidence(best: _Pose, cands: list[_Pose], params: AlignParams = ALIGN) -> tuple[float, _Pose | None]:
+    """Confidence in [0, 1] that ``best`` is the face's pose, and the best other orientation.
+
+    The weaker of two pieces of evidence: the face relief found (nose, eye sockets, mouth) and
+    the score margin over the best candidate facing or pointing up elsewhere."""
+    lo, hi = params.confidence_relief
+    c_relief = float(np.clip((best.relief - lo) / (hi - lo), 0.0, 1.0))
+    others = [c for c in cands if c is not best and _rot_angle(c.R, best.R) > params.other_pose_deg]
+    if not others:
+        return c_relief, None
+    other = min(others, key=lambda c: c.score)
+    c_margin = float(np.clip((other.score - best.score) / params.confidence_margin, 0.0, 1.0))
+    return round(min(c_relief, c_margin), 3), other
+
+
+def _axis_name(v: np.ndarray) -> str:
+    """Nearest axis name ('+x', '-z', ...) of a direction in the input frame."""
+    k = int(np.argmax(np.abs(v)))
+    return ("+" if v[k] >= 0 else "-") + "xyz"[k]
 
 
 def _align(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, units_auto: bool,
-           up: np.ndarray | None, front: np.ndarray | None) -> tuple[float, np.ndarray, np.ndarray, float]:
-    """Similarity (s, R, t) mapping user-frame (cm-converted) points onto the template."""
-    x = v * k_units
-    pts = _sample_surface(x, f, 6000, seed=0)
-    c0 = pts.mean(axis=0)
-    fit = _Fitter(tpl, pts)
+           up: np.ndarray | None, front: np.ndarray | None,
+           params: AlignParams = ALIGN) -> tuple[_Pose, list[_Pose]]:
+    """Similarity (s, R, t) mapping user-frame (cm-converted) points onto the template.
 
-    # initial rotations
+    Returns the chosen pose and every distinct candidate (best first). Each candidate is scored
+    by its coverage of the template's face core, its median fit and its face relief (nose, eye
+    sockets, mouth: independent of the ICP's own objective); the lowest score wins.
+    """
+    x = v * k_units
+    pts = _sample_surface(x, f, params.n_samples, seed=0)
+    dense = _sample_surface(x, f, RELIEF.n_samples, seed=1)
+    c0 = pts.mean(axis=0)
+    fit = _Fitter(tpl, pts, params)
+
     rots: list[np.ndarray] = []
     if up is not None or front is not None:
         for R in _CUBE:
@@ -535,33 +758,64 @@ def _align(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, units
         E = E[:, ::-1]
         if np.linalg.det(E) < 0:
             E[:, 2] *= -1
-        base = [np.eye(3), E.T]
-        for B in base:
+        for B in (np.eye(3), E.T):
             for Q in _CUBE:
                 rots.append(Q @ B)
-    best = _search(tpl, pts, fit, rots, units_auto)
+    box = _relief_box(tpl)
+    tpl_relief = _relief(_sample_surface(tpl.vertices, tpl.faces, RELIEF.n_samples, seed=1), box)
+
+    y_floor = float(tpl.vertices[:, 1].min()) - params.neck_margin_cm
+
+    def judge(p: _Pose) -> _Pose:
+        """Score a pose on the whole input: coverage of the face core, median fit, face relief."""
+        s, R, t = p.s, p.R, p.t
+        y = s * pts @ R.T + t
+        head = y[:, 1] > y_floor  # shoulders below the template's neck are no part of the fit
+        p.fit_cm = float(np.median(tpl.tree.query(y[head] if head.sum() >= params.crop_min_points else y)[0]))
+        p.coverage_cm = fit.coverage(s, R, t)
+        p.relief, p.relief_amp = _relief_match(tpl_relief, s * dense @ R.T + t, box)
+        p.score = p.coverage_cm + params.fit_weight * p.fit_cm + params.relief_weight * (1.0 - p.relief)
+        p.evidence = p.relief - p.coverage_cm
+        return p
+
+    def refine(p: _Pose) -> _Pose:
+        """Final ICP on the points that found the pose (a crop stays a crop), judged again."""
+        fitter = p.fitter
+        s, R, t = fitter.icp(p.s, p.R, p.t, iters=params.final_iters, pts=fitter.pts[:: params.final_stride],
+                             core=fitter.core_fine)
+        return judge(_Pose(s, R, t, source=p.source))
+
+    def distinct(poses: list[_Pose]) -> list[_Pose]:
+        uniq: list[_Pose] = []
+        for p in sorted(poses, key=lambda q: q.score):
+            if not any(_rot_angle(p.R, o.R) < params.distinct_angle_deg
+                       and float(np.linalg.norm(p.t - o.t)) < params.distinct_shift_cm for o in uniq):
+                uniq.append(p)
+        return uniq
+
+    found = [judge(_Pose(s, R, t, source="whole", fitter=fit))
+             for _, s, R, t in _search(tpl, pts, fit, rots, units_auto, params)]
+    first = min(found, key=lambda q: q.score)
+    best = refine(first)
     # closed busts: shoulders can pull the whole-mesh fit to a wrong pose. When the fit is
-    # poor, also fit the top part along each axis (head + neck) and keep whichever pose
-    # covers the template's face best on the *whole* input
-    d1, _ = tpl.tree.query(best[1] * pts @ best[2].T + best[3])
-    if float(np.median(d1)) > CROP_TRIGGER:
-        rev = _coverage(tpl, fit, *best[1:])
+    # poor or the face relief weak, also fit the top part along each axis (head + neck)
+    if best.fit_cm > params.crop_trigger_cm or best.relief < params.crop_trigger_relief:
         for ax in np.concatenate([np.eye(3), -np.eye(3)]):
             proj = pts @ ax
-            keep = proj > proj.max() - CROP_FRACTION * np.ptp(proj)
-            if keep.sum() < 500 or keep.mean() > 0.9:
+            keep = proj > proj.max() - params.crop_fraction * np.ptp(proj)
+            if keep.sum() < params.crop_min_points or keep.mean() > params.crop_max_kept:
                 continue
-            sub = pts[keep]
-            r_up = [R for R in rots if float((R @ ax)[1]) > 0.8]
+            r_up = [R for R in rots if float((R @ ax)[1]) > params.crop_up_cos]
             if not r_up:
                 continue
-            cand = _search(tpl, sub, _Fitter(tpl, sub), r_up, True)
-            cr = _coverage(tpl, fit, *cand[1:])
-            if cr < 0.8 * rev:
-                best, rev = cand, cr
-    sc, s, R, t = best
-    d1, _ = tpl.tree.query(s * pts @ R.T + t)
-    return s, R, t, float(np.median(d1))
+            sub = _Fitter(tpl, pts[keep], params)
+            found += [judge(_Pose(s, R, t, source="top-crop " + _axis_name(ax), fitter=sub))
+                      for _, s, R, t in _search(tpl, sub.pts, sub, r_up, True, params)[: params.crop_keep]]
+    # the stage poses are judged as found; the few best distinct ones are refined and judged again
+    final = distinct([best] + [refine(p) for p in distinct(found)[: params.final_keep] if p is not first])
+    rest = [p for p in distinct(found) if all(_rot_angle(p.R, q.R) > params.distinct_angle_deg for q in final)]
+    uniq = final + rest
+    return uniq[0], uniq
 
 
 # --------------------------------------------------------------------------- cut
@@ -570,36 +824,38 @@ def _nudge_loop(tpl: StdTemplate, loop: np.ndarray, x: np.ndarray) -> np.ndarray
     """Move a template opening loop onto the (aligned) input by a local similarity ICP."""
     tv = tpl.vertices
     lc = tv[loop].mean(axis=0)
+    c = CUT
     rad = float(np.max(np.linalg.norm(tv[loop][:, :2] - lc[:2], axis=1)))
-    r = max(1.8 * rad, 1.5)
+    r = max(c.nudge_radius * rad, c.nudge_min_cm)
     patch = tv[np.linalg.norm(tv - lc, axis=1) < r]
-    near = x[np.linalg.norm(x - lc, axis=1) < 2.0 * r]
+    near = x[np.linalg.norm(x - lc, axis=1) < c.nudge_near * r]
     loop_pts = tv[loop]
-    if len(near) < 30 or len(patch) < 30:
+    if len(near) < c.nudge_min_points or len(patch) < c.nudge_min_points:
         return loop_pts
     tree = cKDTree(near)
     s, R, t = 1.0, np.eye(3), np.zeros(3)
-    for _ in range(15):
+    for _ in range(c.nudge_iters):
         y = s * patch @ R.T + t
         d, j = tree.query(y)
-        m = d <= max(np.quantile(d, 0.8), 1e-9)
-        s, R, t = _umeyama(patch[m], near[j[m]], scale_range=(0.75, 1.3))
+        m = d <= max(np.quantile(d, c.nudge_quantile), 1e-9)
+        s, R, t = _umeyama(patch[m], near[j[m]], scale_range=c.nudge_scale)
     shift = s * lc @ R.T + t - lc
     ang = math.degrees(math.acos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
-    if np.linalg.norm(shift) > 0.8 * r or ang > 25:  # implausible: keep the rigid placement
+    if np.linalg.norm(shift) > c.nudge_max_shift * r or ang > c.nudge_max_angle_deg:  # implausible: keep the rigid placement
         return loop_pts
     return s * loop_pts @ R.T + t
 
 
 def _cut_openings(x: np.ndarray, f: np.ndarray, ao: np.ndarray, tpl: StdTemplate,
-                  margin: float = 0.08) -> tuple[np.ndarray, dict]:
+                  params: CutParams = CUT) -> tuple[np.ndarray, dict]:
     """Mask of faces to remove for the eye/mouth openings, and per-opening status."""
+    c = params
     remove = np.zeros(len(f), bool)
     status = {}
     if not tpl.openings:
         return remove, status
     cen = face_centroids(x, f)
-    hidden_face = np.all(ao[f] < AO_HIDDEN, axis=1)
+    hidden_face = np.all(ao[f] < c.ao_hidden, axis=1)
     loops = boundary_loops(f)
     for name, loop in tpl.openings.items():
         lp = _nudge_loop(tpl, loop, x)
@@ -607,22 +863,22 @@ def _cut_openings(x: np.ndarray, f: np.ndarray, ao: np.ndarray, tpl: StdTemplate
         poly = lp[:, :2]
         zc = float(lp[:, 2].mean())
         size = float(np.max(np.linalg.norm(poly - c2, axis=1)))
-        depth = 3.5 if name.startswith("eye") else 4.5
+        depth = c.eye_depth_cm if name.startswith("eye") else c.mouth_depth_cm
         # an opening the input already has?
         have = False
-        big = c2 + (poly - c2) * 1.5
+        big = c2 + (poly - c2) * c.existing_grow
         for bl in loops:
             pc = x[bl].mean(axis=0)
             ext = float(np.max(np.ptp(x[bl][:, :2], axis=0)))
-            if (_points_in_polygon(pc[None, :2], big)[0] and zc - depth < pc[2] < zc + 3.0
-                    and ext < 4 * size and len(bl) >= 4):
+            if (_points_in_polygon(pc[None, :2], big)[0] and zc - depth < pc[2] < zc + c.existing_front_cm
+                    and ext < c.existing_max_size * size and len(bl) >= c.existing_min_loop):
                 have = True
                 break
-        zwin = (cen[:, 2] > zc - depth) & (cen[:, 2] < zc + 4.0)
-        inner = c2 + (poly - c2) * (1.0 + margin)
+        zwin = (cen[:, 2] > zc - depth) & (cen[:, 2] < zc + c.front_window_cm)
+        inner = c2 + (poly - c2) * (1.0 + c.margin)
         inside = zwin & _points_in_polygon(cen[:, :2], inner)
-        wide = c2 + (poly - c2) * 1.8
-        deep = (cen[:, 2] > zc - 2 * depth) & (cen[:, 2] < zc + 4.0)
+        wide = c2 + (poly - c2) * c.hidden_grow
+        deep = (cen[:, 2] > zc - 2 * depth) & (cen[:, 2] < zc + c.front_window_cm)
         hid = hidden_face & deep & _points_in_polygon(cen[:, :2], wide)
         if have:
             sel = hid
@@ -635,7 +891,7 @@ def _cut_openings(x: np.ndarray, f: np.ndarray, ao: np.ndarray, tpl: StdTemplate
 
 
 def _component_filter(v: np.ndarray, f: np.ndarray, ao: np.ndarray | None,
-                      min_area: float = MIN_COMPONENT_AREA) -> np.ndarray:
+                      min_area: float = CUT.min_component_area) -> np.ndarray:
     """Mask of faces to keep: components >= min_area * largest and not hidden."""
     if len(f) == 0:
         return np.zeros(0, bool)
@@ -646,11 +902,11 @@ def _component_filter(v: np.ndarray, f: np.ndarray, ao: np.ndarray | None,
     area = np.bincount(flab, weights=face_areas(v, f), minlength=n)
     keep_c = area >= min_area * area.max()
     if ao is not None:
-        vis = np.bincount(lab[lab >= 0], weights=(ao[lab >= 0] >= AO_HIDDEN).astype(float), minlength=n)
+        vis = np.bincount(lab[lab >= 0], weights=(ao[lab >= 0] >= CUT.ao_hidden).astype(float), minlength=n)
         cnt = np.bincount(lab[lab >= 0], minlength=n)
         frac = vis / np.maximum(cnt, 1)
         big = int(np.argmax(area))
-        keep_c &= (frac >= 0.5) | (np.arange(n) == big)
+        keep_c &= (frac >= CUT.min_visible_fraction) | (np.arange(n) == big)
     return keep_c[flab]
 
 
@@ -693,13 +949,15 @@ def _load_cut_mask(cut_mask) -> np.ndarray:
 def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str = "auto",
                      up: str | None = None, front: str | None = None, cut: str = "auto",
                      cut_mask=None, max_faces: int | None = None,
-                     facekit: str | Path | None = None) -> tuple[Mesh, StandardizeReport]:
+                     facekit: str | Path | None = None, quiet: bool = False) -> tuple[Mesh, StandardizeReport]:
     """Standardize one face mesh (see module docstring). Returns (Mesh in cm, template frame; report).
 
     units: 'mm'|'cm'|'m'|'auto'; up/front: axis overrides in the input frame ('+y', '-z', ...);
     cut: 'auto' (cut eyes/mouth) or 'none'; cut_mask: vertex indices (array or file of
     integers / JSON list) to remove instead of the automatic cut; max_faces: decimate larger
     inputs first (the output keeps original vertices only, so the mapping stays exact).
+    Warnings (uncertain pose, poor fit, odd size) go to ``report.warnings`` and, unless ``quiet``,
+    to stderr. A mesh that does not look like a face raises MeshError (unless up/front are given).
     """
     if cut not in ("auto", "none"):
         raise UsageError(f"cut must be 'auto' or 'none', not {cut!r}")
@@ -746,8 +1004,24 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
     rep.removed_components = n_before - connected_components(f, len(v))[0] + (1 if n_drop_pre else 0)
 
     # 4. alignment
-    s, R, t, err = _align(v, f, tpl, k_units, units == "auto", up_v, front_v)
+    pose, cands = _align(v, f, tpl, k_units, units == "auto", up_v, front_v)
+    s, R, t, err = pose.s, pose.R, pose.t, pose.fit_cm
     rep.scale, rep.fit_error_cm = float(s), err
+    rep.pose = pose.summary()
+    rep.pose_candidates = [c.summary() for c in cands[:4]]
+    rep.confidence, other = _confidence(pose, cands)
+    fixed = up_v is not None or front_v is not None
+    if pose.evidence < ALIGN.face_min_evidence or pose.fit_cm > ALIGN.face_max_fit_cm:
+        what = (f"no face found (nose, eye and mouth relief {pose.relief:.2f}, template face coverage "
+                f"{pose.coverage_cm:.2f} cm, fit {pose.fit_cm:.2f} cm)")
+        if not fixed:  # with the user's axes it is taken as a face, with a warning
+            raise MeshError(f"does not look like a face: {what}; if it is one, pass its --front/--up", path)
+        rep.warnings.append(f"{what}: is the mesh a face?")
+    if rep.confidence < ALIGN.confidence_warn:
+        hint = (f"check --front/--up" if fixed or other is None else
+                f"if the face is wrong, pass its axes, e.g. --front {other.summary()['front']} --up {other.summary()['up']}")
+        rep.warnings.append(f"uncertain pose (confidence {rep.confidence:.2f}): face found looking {rep.pose['front']}, "
+                            f"up {rep.pose['up']} in the input's axes; {hint}")
     rep.rotation = R.tolist()
     rep.translation = t.tolist()
     M = np.eye(4)
@@ -784,7 +1058,7 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
         keep = ~rm
         x, f, vid, fid, used = _subset(x, f, vid, fid, keep)
         ao = ao[used]
-        keep = _component_filter(x, f, None, min_area=0.2)
+        keep = _component_filter(x, f, None, min_area=CUT.post_cut_min_area)
         x, f, vid, fid, used = _subset(x, f, vid, fid, keep)
     if len(f) == 0:
         raise MeshError("nothing left after standardization (wrong --up/--front or cut mask?)", path)
@@ -797,10 +1071,13 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
     rep.n_vertices_out, rep.n_faces_out = len(x), len(f)
     rep.size_cm = np.ptp(x, axis=0).round(3).tolist()
     ext = float(np.max(np.ptp(x, axis=0)))
-    if not 13.0 < ext < 60.0:
-        rep.warnings.append(f"implausible size after standardization ({ext:.1f} cm)")
-    if err > 1.0:
+    lo, hi = FACE_SIZE.output_extent_cm
+    if not lo < ext < hi:
+        rep.warnings.append(f"implausible size after standardization ({ext:.1f} cm): check --units")
+    if err > ALIGN.poor_fit_cm:
         rep.warnings.append(f"poor fit to the template (median {err:.2f} cm): check --up/--front")
+    for w in rep.warnings if not quiet else ():
+        warn(f"{path or 'mesh'}: standardization: {w}")
     uv, fuv = carried_uvs(mesh, F0, rep)
     out = Mesh(x, f, uv=uv, face_uv=fuv, path=mesh.path, meta={"standardize": rep})
     return out, rep
@@ -831,12 +1108,12 @@ def _component_filter_small_hidden(v, f, ao) -> np.ndarray:
         return np.ones(len(f), bool)
     flab = lab[f[:, 0]]
     area = np.bincount(flab, weights=face_areas(v, f), minlength=n)
-    small = area < MIN_COMPONENT_AREA * area.max()
+    small = area < CUT.min_component_area * area.max()
     if not small.any():
         return np.ones(len(f), bool)
-    vis = np.bincount(lab[lab >= 0], weights=(ao[lab >= 0] >= 0.15).astype(float), minlength=n)
+    vis = np.bincount(lab[lab >= 0], weights=(ao[lab >= 0] >= CUT.ao_visible_premerge).astype(float), minlength=n)
     cnt = np.bincount(lab[lab >= 0], minlength=n)
-    hidden = vis / np.maximum(cnt, 1) < 0.5
+    hidden = vis / np.maximum(cnt, 1) < CUT.min_visible_fraction
     # border vertices whose position also occurs in another component
     _, inv = np.unique(np.round(v, 9), axis=0, return_inverse=True)
     inv = inv.reshape(-1)
@@ -853,7 +1130,7 @@ def _component_filter_small_hidden(v, f, ao) -> np.ndarray:
     bcnt = np.bincount(lab[border & lab_ok], minlength=n)
     bsh = np.bincount(lab[border & lab_ok], weights=multi[inv[border & lab_ok]].astype(float), minlength=n)
     shared = bsh / np.maximum(bcnt, 1)
-    glued = (bsh > 0) & (shared < 0.9)
+    glued = (bsh > 0) & (shared < CUT.glued_shared_max)
     drop = small & (hidden | glued)
     return ~drop[flab]
 
@@ -864,11 +1141,11 @@ def _count_facial_loops(x: np.ndarray, loops: list[np.ndarray], tpl: StdTemplate
     for name, lp in tpl.openings.items():
         poly = tpl.vertices[lp]
         c2 = poly[:, :2].mean(axis=0)
-        big = c2 + (poly[:, :2] - c2) * 2.0
+        big = c2 + (poly[:, :2] - c2) * CUT.loop_count_grow
         zc = poly[:, 2].mean()
         for bl in loops:
             pc = x[bl].mean(axis=0)
-            if _points_in_polygon(pc[None, :2], big)[0] and abs(pc[2] - zc) < 5.0:
+            if _points_in_polygon(pc[None, :2], big)[0] and abs(pc[2] - zc) < CUT.loop_count_depth_cm:
                 k += 1
                 break
     return k
