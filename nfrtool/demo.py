@@ -31,8 +31,10 @@ def nearest_correspondence(src_vertices: np.ndarray, tgt_vertices: np.ndarray) -
 
 
 def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36, model: str | Path | None = None,
-             use_model: bool = True) -> dict:
+             use_model: bool = True, front: str | None = None, up: str | None = None) -> dict:
     """Run the demo chain and write into ``out_dir``; returns a JSON-able report.
+
+    ``front``/``up``: the axes ``target`` looks along and points up ('+z', '-y', ...), default +z/+y.
 
     Always: classical deformation transfer (the baseline). When an NFR model is there
     (``model`` or the packaged one) and ``use_model``: also NFR — the source frames are
@@ -57,11 +59,14 @@ def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36, mode
         k, unit = units_scale("auto", user_mesh.vertices)
         centre = user_mesh.vertices.mean(axis=0)
         info(f"demo: {target.name} read as {unit} (guessed from its size)")
-        tgt_mesh = user_mesh.with_vertices((user_mesh.vertices - centre) * k)  # cm, centred
+        from .standardize import axes_rotation
+
+        R = axes_rotation(front, up)  # the user's axes -> +z front, +y up
+        tgt_mesh = user_mesh.with_vertices((user_mesh.vertices - centre) @ R.T * k)  # cm, centred
         out_mesh = user_mesh  # outputs go back to the user's frame and units
 
         def to_user(x):
-            return x / k + centre
+            return (x / k) @ R + centre
         tgt_v, tgt_f = tgt_mesh.vertices, tgt_mesh.faces
         truth_available = False
     weights = keyframed_performance(n_frames)

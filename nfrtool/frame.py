@@ -105,8 +105,10 @@ def _rigid_follow(rest: np.ndarray, disp: np.ndarray) -> np.ndarray:
     return np.einsum("...ij,pj->...pi", R, rest - c0) + c1
 
 
-def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: str | Path | None = None) -> CanonicalFrame:
-    """Move a user mesh into the canonical frame (see module docstring)."""
+def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: str | Path | None = None, *,
+            front: str | None = None, up: str | None = None) -> CanonicalFrame:
+    """Move a user mesh into the canonical frame (see module docstring). ``front``/``up``: the face's
+    axes in the mesh ('+z', '-y', ...) when standardization should not search for them."""
     check_surface(mesh)
     if not standardize:
         k, unit = units_scale(units, mesh.vertices)
@@ -121,7 +123,8 @@ def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: 
     tpl = ict_template(facekit)
     from .fitcache import standardize_cached
 
-    std, rep = standardize_cached(mesh, template=tpl, units=units)  # standardize_mesh, never redone
+    std, rep = standardize_cached(mesh, template=tpl, units=units, front=front, up=up,
+                                  quiet=True)  # standardize_mesh, never redone; warnings below
     info(f"{Path(mesh.path).name if mesh.path else 'mesh'}: standardized (units {rep.units}"
          f"{' guessed' if units == 'auto' else ''}, {len(rep.kept_vertices)}/{mesh.n_vertices} vertices kept)")
     if rep.warnings:
@@ -134,9 +137,9 @@ def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: 
 
 
 def prepare_sequence(first: Mesh, frames: np.ndarray, standardize: bool, units: str,
-                     facekit) -> tuple[CanonicalFrame, np.ndarray]:
+                     facekit, *, front: str | None = None, up: str | None = None) -> tuple[CanonicalFrame, np.ndarray]:
     """The same transform and cut for every frame: computed on the first frame."""
-    p = prepare(first, standardize, units, facekit)
+    p = prepare(first, standardize, units, facekit, front=front, up=up)
     return p, p.to_canonical(frames)
 
 

@@ -67,8 +67,12 @@ def _suffix(m: Mesh) -> str:
 def retarget(sources: list[str], target: str | Path, out: str | Path, method: str = "auto",
              model=None, facekit=None, standardize: bool = True, units: str = "auto",
              codes: str | Path | None = None, skip_existing: bool = False, batch: int = 16,
-             source_neutral: str | Path | None = None, names: str | None = None, fps: float = 30.0) -> dict:
+             source_neutral: str | Path | None = None, names: str | None = None, fps: float = 30.0,
+             front: str | None = None, up: str | None = None) -> dict:
     """Transfer the expression of each source frame onto the neutral ``target``.
+
+    ``front``/``up``: the axes the faces look along and point up in the input files ('+z', '-y', ...),
+    for source and target alike; by default standardization finds them.
 
     ``source_neutral``: the source subject's neutral (same topology as the frames); the rig
     back end then reads the expressions relative to it (recommended for single frames); a back
@@ -92,8 +96,8 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     if is_rig_file(out):
         check_writable([out, *([codes] if codes else [])], kind="file")
         first, frames = read_sequence(src_paths, progress=True)
-        sp, src_canon = prepare_sequence(first, frames, standardize, units, facekit)
-        tp = prepare(tgt, standardize, units, facekit)
+        sp, src_canon = prepare_sequence(first, frames, standardize, units, facekit, front=front, up=up)
+        tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
         z = backend.encode(src_canon, sp.faces, batch=batch, neutral=_neutral_canon(source_neutral, first, sp))
         rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces), backend.name, names=names,
                          animation=z[:, :N_AU], fps=fps)
@@ -117,8 +121,8 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     every = codes or (carries and source_neutral is None and todo)
     need = list(range(len(src_paths))) if every else sorted({0, *todo})
     first, frames = read_sequence([src_paths[i] for i in need], progress=True)
-    sp, src_canon = prepare_sequence(first, frames, standardize, units, facekit)
-    tp = prepare(tgt, standardize, units, facekit)
+    sp, src_canon = prepare_sequence(first, frames, standardize, units, facekit, front=front, up=up)
+    tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
     neutral = _neutral_canon(source_neutral, first, sp)
     z = np.zeros((len(src_paths), CODE_SIZE))
     if codes or not carries:
@@ -158,8 +162,11 @@ def _neutral_canon(path: str | Path | None, first: Mesh, prepared: CanonicalFram
 
 def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None, facekit=None,
            standardize: bool = True, units: str = "auto", extended: bool = False, fmt: str = "csv",
-           fps: float = 30.0, neutral: str | Path | None = None, names: str | None = None) -> dict:
+           fps: float = 30.0, neutral: str | Path | None = None, names: str | None = None,
+           front: str | None = None, up: str | None = None) -> dict:
     """Inverse rig: the 53 named weights (and with ``extended`` the 75 learned extras) per mesh.
+
+    ``front``/``up``: the meshes' face axes ('+z', '-y', ...); by default standardization finds them.
 
     ``neutral``: the subject's neutral mesh (same topology): expressions are read relative to it.
     ``names``: CSV/JSON columns ``ict`` (53, default) or ``arkit`` (52; Live Link files are always ARKit).
@@ -183,7 +190,7 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
              "as its own subject; give one subject's frames in one topology to fit them jointly")
     z = np.zeros((len(paths), CODE_SIZE))
     for idx, m, fr in groups:
-        p, canon = prepare_sequence(m, fr, standardize, units, facekit)
+        p, canon = prepare_sequence(m, fr, standardize, units, facekit, front=front, up=up)
         z[idx] = backend.encode(canon, p.faces, neutral=_neutral_canon(neutral, m, p))
     if fmt == "livelink":
         write_livelink(out, z[:, :N_AU], fps=fps)
@@ -198,8 +205,10 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
 def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_names: list[str],
                method: str = "auto", model=None, facekit=None, standardize: bool = True,
                units: str = "auto", skip_existing: bool = False, batch: int = 16,
-               names: str | None = None, fps: float = 30.0) -> dict:
+               names: str | None = None, fps: float = 30.0, front: str | None = None, up: str | None = None) -> dict:
     """Deform a neutral target by AU weights (N, 53) and write one mesh per frame.
+
+    ``front``/``up``: the target's face axes ('+z', '-y', ...); by default standardization finds them.
 
     ``out`` a ``.glb`` / ``.usda`` / ``.usdc`` / ``.fbx``: one file instead — the target's 53
     blendshapes (named ``names``: ``arkit`` by default, or ``ict``) with the weights as a pose
@@ -214,7 +223,7 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
             return {"command": "rig", "method": backend.name, "frames": len(weights), "written": 0, "skipped": 1,
                     "seconds": 0.0, "summary": f"{out} exists; skipped"}
         check_writable([out], kind="file")
-        tp = prepare(tgt, standardize, units, facekit)
+        tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
         w = np.asarray(weights, np.float64)
         one = len(w) == 1
         rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces), backend.name, names=names,
@@ -234,7 +243,7 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
     todo = [i for i, p in enumerate(outs) if not (skip_existing and p.exists())]
     check_writable([outs[i] for i in todo], kind="file")  # before any write
     remove_stale_temps([outs[i] for i in todo])  # what a killed run left half-written
-    tp = prepare(tgt, standardize, units, facekit)
+    tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
     rig = backend.target(tp.vertices, tp.faces) if todo else None  # nothing missing: no target preparation
     for s in progress_bar(range(0, len(todo), batch), desc="rig", total=(len(todo) + batch - 1) // batch):
         idx = todo[s:s + batch]
@@ -249,8 +258,11 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
 
 def blendshapes(target: str | Path, out: str | Path, method: str = "auto", model=None, facekit=None,
                 standardize: bool = True, units: str = "auto", glb: bool = True, names: str | None = None,
-                formats: tuple[str, ...] | list[str] = ("glb",)) -> dict:
+                formats: tuple[str, ...] | list[str] = ("glb",), front: str | None = None,
+                up: str | None = None) -> dict:
     """The blendshapes of a neutral face: one OBJ per shape + neutral.obj (+ one rig file per format).
+
+    ``front``/``up``: the target's face axes ('+z', '-y', ...); by default standardization finds them.
 
     ``names``: ``ict`` (53 shapes) or ``arkit`` (52: ``browInnerUp``/``cheekPuff`` merged, an empty
     ``tongueOut``); by default the OBJs get ICT names and the rig files ARKit names.
@@ -269,7 +281,7 @@ def blendshapes(target: str | Path, out: str | Path, method: str = "auto", model
         if not is_rig_file(f"x.{fmt}"):
             raise UsageError(f"--format {fmt}: use glb, usda, usdc or fbx")
     check_writable([out], kind="dir")
-    tp = prepare(tgt, standardize, units, facekit)
+    tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
     rig = backend.target(tp.vertices, tp.faces)
     deltas = tp.to_user(tp.vertices[None] + rig.blendshapes()) - tgt.vertices  # (53, V, 3) user frame
     suffix = _suffix(tgt)
@@ -315,15 +327,18 @@ def _write_rig(out: str | Path, tgt: Mesh, tp: CanonicalFrame, rig, method: str,
 def retarget_arrays(source_frames: np.ndarray, source_faces: np.ndarray, target_vertices: np.ndarray,
                     target_faces: np.ndarray, method: str = "auto", *, source_neutral: np.ndarray | None = None,
                     model=None, facekit=None, standardize: bool = True, units: str = "auto",
-                    batch: int = 16) -> tuple[np.ndarray, np.ndarray]:
+                    batch: int = 16, front: str | None = None, up: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Arrays in, arrays out: the expression of each source frame on the neutral target.
+
+    ``front``/``up``: the face axes of both inputs ('+z', '-y', ...); by default standardization finds them.
 
     source_frames: (N, V, 3) float, one subject, sharing ``source_faces`` (F, 3);
     target_vertices: (V', 3) float, a neutral face with ``target_faces`` (F', 3); any units
     (``units``: mm|cm|m|auto), any frame when ``standardize``; ``source_neutral``: (V, 3), the
     source subject's neutral (recommended for a few frames).
     Returns ``(frames, codes)``: (N, V', 3) float64 in the target's own frame and units, and
-    the (N, CODE_SIZE) expression codes (first 53: the named AU weights).
+    the (N, CODE_SIZE) expression codes (first 53: the named AU weights; zeros for a back end that
+    carries motion directly, ``transfer``).
     """
     frames = np.asarray(source_frames, np.float64)
     if frames.ndim == 2:
@@ -331,14 +346,11 @@ def retarget_arrays(source_frames: np.ndarray, source_faces: np.ndarray, target_
     src = Mesh(frames[0], np.asarray(source_faces, np.int64))
     tgt = Mesh(np.asarray(target_vertices, np.float64), np.asarray(target_faces, np.int64))
     backend = make_backend(method, model, facekit, command="retarget")
-    sp, canon = prepare_sequence(src, frames, standardize, units, facekit)
-    tp = prepare(tgt, standardize, units, facekit)
+    sp, canon = prepare_sequence(src, frames, standardize, units, facekit, front=front, up=up)
+    tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
     neutral = None if source_neutral is None else sp.to_canonical(np.asarray(source_neutral, np.float64))
-    if getattr(backend, "carries_motion", False):  # codes only where a rig is at hand
-        try:
-            z = backend.encode(canon, sp.faces, batch=batch, neutral=neutral)
-        except UsageError:
-            z = np.zeros((len(canon), CODE_SIZE))
+    if getattr(backend, "carries_motion", False):  # no codes (zeros): the frames' motion is carried directly
+        z = np.zeros((len(canon), CODE_SIZE))
         return tp.to_user(backend.transfer(neutral, canon, sp.faces, backend.target(tp.vertices, tp.faces))), z
     z = backend.encode(canon, sp.faces, batch=batch, neutral=neutral)
     return tp.to_user(backend.target(tp.vertices, tp.faces).deform(z)), z
