@@ -393,6 +393,7 @@ class _Run:
     optimizer: torch.optim.Optimizer
     val_items: list
     start: int = 0
+    val_prior: dict = field(default_factory=dict)  # metrics of the checkpoint resumed from
 
     @property
     def main_proc(self) -> bool:
@@ -468,6 +469,7 @@ def _resume(run: _Run) -> None:
         if "optimizer" in doc:
             run.optimizer.load_state_dict(doc["optimizer"])
         run.start = int(doc["step"])
+        run.val_prior = dict(doc["meta"].get("metrics") or {})
         st = doc["meta"].get("rng")
         if st and run.rank == 0:
             run.rng.bit_generator.state = st
@@ -563,7 +565,7 @@ def _loop(run: _Run) -> tuple[list[float], list[tuple[int, float]], int, float]:
             if hasattr(bar, "set_postfix"):
                 bar.set_postfix(loss=f"{loss:.4f}", val_mm=f"{last_val:.3f}", stage=stage)
             if run.main_proc and (done % cfg.ckpt_every == 0 or done == run.total):
-                save_checkpoint(run.ckpt_path, model, optimizer, done, run.meta(done, _metrics(val_hist)),
+                save_checkpoint(run.ckpt_path, model, optimizer, done, run.meta(done, _metrics(val_hist, run.val_prior)),
                                 extra_tensors={"torch_rng": torch.get_rng_state()})
     finally:
         log_f.close()
@@ -572,13 +574,18 @@ def _loop(run: _Run) -> tuple[list[float], list[tuple[int, float]], int, float]:
     return losses, val_hist, samples, time.perf_counter() - t0
 
 
-def _metrics(val_hist: list[tuple[int, float]]) -> dict:
-    """Validation metrics stored in checkpoints (what ``nfrtool info`` shows)."""
+def _metrics(val_hist: list[tuple[int, float]], prior: dict | None = None) -> dict:
+    """Validation metrics stored in checkpoints (what ``nfrtool info`` shows); ``prior``: those of
+    the checkpoint a resumed run started from (the best is over the whole run, and a resumed run
+    that has not validated yet keeps them)."""
+    prior = dict(prior or {})
     if not val_hist:
-        return {}
+        return prior
     step, mm = val_hist[-1]
-    return {"val_mean_mm": round(float(mm), 4), "val_step": int(step),
-            "val_best_mm": round(float(min(v for _, v in val_hist)), 4)}
+    best = min(v for _, v in val_hist)
+    if "val_best_mm" in prior:
+        best = min(best, float(prior["val_best_mm"]))
+    return {"val_mean_mm": round(float(mm), 4), "val_step": int(step), "val_best_mm": round(float(best), 4)}
 
 
 def _finish(run: _Run, losses: list[float], val_hist: list, samples: int, elapsed: float) -> dict:
@@ -589,7 +596,7 @@ def _finish(run: _Run, losses: list[float], val_hist: list, samples: int, elapse
         if not run.main_proc:
             torch.distributed.destroy_process_group()
             return {"rank": run.rank, "world_size": run.world, "steps": run.total}
-    final = save_checkpoint(run.out / "model.pt", run.model, None, run.total, run.meta(run.total, _metrics(val_hist)))
+    final = save_checkpoint(run.out / "model.pt", run.model, None, run.total, run.meta(run.total, _metrics(val_hist, run.val_prior)))
     k = max(1, len(losses) // 5)
     summary = {"steps": run.total, "start_step": run.start, "stage1_steps": run.steps, "warmup_steps": run.warmup,
                "stage2_steps": run.total - run.steps, "time_s": round(elapsed, 2),

@@ -118,3 +118,23 @@ def test_augmented_batch_is_consistent(tiny_data):
     assert aug["src"] is again["src"]  # prepared once, reused
     assert torch.equal(aug["v_gt"], again["v_gt"])
     assert aug["v_gt"].shape[1] == len(aug["src"].mesh["vertices"])
+
+
+def test_info_shows_metrics_stored_at_training_time(tiny_run, tmp_path):
+    """The checkpoint carries the validation figures training measured (``nfrtool info`` prints them)."""
+    import json
+
+    from click.testing import CliRunner
+
+    from nfrtool.cli import cli
+
+    out, _ = tiny_run
+    vals = [(int(r["step"]), float(r["val_mm"])) for r in csv.DictReader(open(out / "log.csv")) if r["val_mm"]]
+    assert vals, "training logged no validation"
+    r = CliRunner().invoke(cli, ["--quiet", "info", str(out / "model.pt"), "--json", str(tmp_path / "i.json")])
+    assert r.exit_code == 0, r.output
+    m = json.loads((tmp_path / "i.json").read_text())["meta"]["metrics"]
+    last_step, last_mm = vals[-1]  # (test_resume_continues may have trained on: the latest run's figures)
+    assert m["val_step"] == last_step and abs(m["val_mean_mm"] - last_mm) < 1e-3, (m, vals)
+    assert abs(m["val_best_mm"] - min(v for _, v in vals)) < 1e-3, (m, vals)
+    assert f"val_mean_mm {m['val_mean_mm']}" in r.output
