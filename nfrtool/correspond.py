@@ -38,10 +38,13 @@ class RegistrationParams:
     (not below ``min_dist``); normal_cos: minimum cosine between paired normals;
     plane_weight / point_weight: point-to-plane and point-to-point parts of the data term;
     reverse_weight: weight of the target -> source pairs (coverage of the target);
+    boundary_weight: weight of the boundary pairs (each side's boundary vertices to the other's
+    boundary polylines — the rims of cut eyes and mouth and the outline pin the sliding);
+    boundary_samples: points per boundary edge for those closest-point queries;
     max_points: subsample of each side's vertices used as pairs (None: all).
     """
 
-    stiffness: tuple[float, ...] = (30.0, 10.0, 3.0, 1.0, 0.3)
+    stiffness: tuple[float, ...] = (100.0, 30.0, 10.0, 3.0)
     iters_per_step: int = 2
     rigid_iters: int = 8
     max_dist: float = 2.0
@@ -51,6 +54,8 @@ class RegistrationParams:
     plane_weight: float = 1.0
     point_weight: float = 0.1
     reverse_weight: float = 0.5
+    boundary_weight: float = 0.3
+    boundary_samples: int = 4
     max_points: int | None = 6000
 
 
@@ -117,10 +122,36 @@ def _subsample(n: int, m: int | None, seed: int) -> np.ndarray:
     return np.sort(np.random.default_rng(seed).choice(n, m, replace=False))
 
 
+def _boundary_edges(faces: np.ndarray) -> np.ndarray:
+    """(E, 2) edges used by exactly one face."""
+    from .geometry import edges_with_counts
+
+    e, c = edges_with_counts(faces)
+    return e[c == 1]
+
+
+class _Boundary:
+    """Points sampled along a mesh's boundary edges: (edge a, edge b, t) per sample."""
+
+    def __init__(self, faces: np.ndarray, n: int):
+        self.edges = _boundary_edges(faces)
+        self.verts = np.unique(self.edges)
+        t = (np.arange(n) + 0.5) / n
+        self.a = np.repeat(self.edges[:, 0], n)
+        self.b = np.repeat(self.edges[:, 1], n)
+        self.t = np.tile(t, len(self.edges))
+        self.a = np.concatenate([self.a, self.verts])
+        self.b = np.concatenate([self.b, self.verts])
+        self.t = np.concatenate([self.t, np.zeros(len(self.verts))])
+
+    def points(self, V: np.ndarray) -> np.ndarray:
+        return (1 - self.t)[:, None] * V[self.a] + self.t[:, None] * V[self.b]
+
+
 class _Pairs:
     """Two-way closest-point pairs between the moving source Y and the fixed target."""
 
-    def __init__(self, Y, sf, tv, tf, tn, thr, p: RegistrationParams, s_sub, t_sub):
+    def __init__(self, Y, sf, tv, tf, tn, thr, p: RegistrationParams, s_sub, t_sub, bounds=(None, None)):
         yn = vertex_normals(Y, sf)
         # source vertex -> target surface
         c = _closest(tv, tf, Y[s_sub])
@@ -136,6 +167,21 @@ class _Pairs:
         d = np.concatenate([c.distance[ok], c2.distance[ok2]])
         self.median = float(np.median(d)) if len(d) else float("inf")
         self.count = int(ok.sum() + ok2.sum())
+        # boundary <-> boundary (point-to-point): source boundary vertices to the target's
+        # boundary polylines, target boundary vertices to the source's
+        self.bnd = None
+        sb, tb = bounds
+        if sb is not None and len(sb.verts) and len(tb.verts):
+            from scipy.spatial import cKDTree
+
+            tq = tb.points(tv)
+            dd, j = cKDTree(tq).query(Y[sb.verts])
+            okb = dd < 2 * thr
+            sq = sb.points(Y)
+            dd2, j2 = cKDTree(sq).query(tv[tb.verts])
+            okb2 = dd2 < 2 * thr
+            self.bnd = (sb.verts[okb], tq[j[okb]], sb.a[j2[okb2]], sb.b[j2[okb2]], sb.t[j2[okb2]],
+                        tv[tb.verts[okb2]])
 
 
 def _tn(tv, tf):
@@ -194,13 +240,15 @@ def register(src_vertices: np.ndarray, src_faces: np.ndarray, tgt_vertices: np.n
     t_sub = _subsample(len(tv), params.max_points, 2)
     # data weights per pair, normalised so that stiffness is relative to "one vertex"
     wn = len(s_sub) / Vs
+    bounds = (_Boundary(sf, params.boundary_samples), _Boundary(tf, params.boundary_samples)) \
+        if params.boundary_weight > 0 else (None, None)
     Y = Y0.copy()
     thr = params.max_dist
     I3 = np.eye(3)
     hist = []
     for alpha in params.stiffness:
         for _ in range(params.iters_per_step):
-            pr = _Pairs(Y, sf, tv, tf, tn, thr, params, s_sub, t_sub)
+            pr = _Pairs(Y, sf, tv, tf, tn, thr, params, s_sub, t_sub, bounds)
             hist.append(pr.median)
             thr = float(np.clip(params.dist_factor * pr.median, params.min_dist, params.max_dist))
             i, q, n = pr.fwd
@@ -212,12 +260,22 @@ def register(src_vertices: np.ndarray, src_faces: np.ndarray, tgt_vertices: np.n
             # forward: rows for vertex i (selection)
             S = sp.csr_matrix((np.ones(len(i)), (np.arange(len(i)), i)), shape=(len(i), Vs))
             B = _bary_matrix(sf, tri, b, Vs)
-            A = sp.vstack([S, B]).tocsr()
-            Wblk = np.concatenate([Wf, Wr])  # (P, 3, 3)
+            blocks, Wl, dsts = [S, B], [Wf, Wr], [q, tp]
+            if pr.bnd is not None:
+                bi, bq, ba, bb, bt, btp = pr.bnd
+                wb = params.boundary_weight * (len(s_sub) / max(len(i), 1))
+                blocks.append(sp.csr_matrix((np.ones(len(bi)), (np.arange(len(bi)), bi)), shape=(len(bi), Vs)))
+                r = np.arange(len(ba))
+                blocks.append(sp.csr_matrix((np.concatenate([1 - bt, bt]), (np.concatenate([r, r]),
+                                            np.concatenate([ba, bb]))), shape=(len(ba), Vs)))
+                Wl += [np.broadcast_to(wb * I3, (len(bi), 3, 3)), np.broadcast_to(wb * I3, (len(ba), 3, 3))]
+                dsts += [bq, btp]
+            A = sp.vstack(blocks).tocsr()
+            Wblk = np.concatenate(Wl)  # (P, 3, 3)
             Wsp = _block_diag(Wblk)
             A3 = sp.kron(A, sp.identity(3)).tocsr()
             H = (A3.T @ Wsp @ A3).tocsr()
-            dst = np.concatenate([q, tp])  # (P, 3)
+            dst = np.concatenate(dsts)  # (P, 3)
             g = A3.T @ (Wsp @ dst.reshape(-1))
             # unknown: Y; regulariser on D = Y - Y0
             a = alpha * wn

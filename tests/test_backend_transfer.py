@@ -1,0 +1,125 @@
+"""The ``transfer`` back end on a small case of the realmotion kind, and the fit cache."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from nfrtool.backends import REGISTRY, make_backend
+from nfrtool.fit import closest_points
+from nfrtool.geometry import deformation_transfer
+from nfrtool.io import Mesh, read_mesh, write_mesh
+from nfrtool.procedural import IDENTITIES, expression_offsets
+from nfrtool.retarget import retarget_arrays
+
+from test_correspond import dela, grid, warp
+
+
+def motion(rest: np.ndarray, n: int = 6, seed: int = 0) -> np.ndarray:
+    """Frames (n, V, 3) of 'real' motion: the procedural rig's shapes plus a smooth non-rig field
+    (a lopsided lip/cheek movement no blendshape set contains)."""
+    from nfrtool.aus import AU_INDEX, N_AU
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        w = np.zeros(N_AU)
+        for name in ("jawOpen", "mouthSmile_L", "eyeBlink_R", "browInnerUp_L"):
+            w[AU_INDEX[name]] = rng.random()
+        x, y = rest[:, 0], rest[:, 1]
+        extra = np.zeros_like(rest)
+        extra[:, 0] = 0.3 * rng.random() * np.exp(-((x - 2) / 2) ** 2 - ((y + 4) / 2) ** 2)
+        extra[:, 2] = 0.2 * rng.random() * np.exp(-((x + 3) / 2) ** 2 - ((y + 1) / 2) ** 2)
+        out.append(rest + expression_offsets(rest, w, IDENTITIES["ada"]) + extra)
+    return np.stack(out)
+
+
+@pytest.fixture(scope="module")
+def case():
+    """Source: grid face + motion; target: re-proportioned, retriangulated; reference: deformation
+    transfer with the known correspondence (on the source's triangles) carried by barycentrics."""
+    sv, sf = grid()
+    dv, df = dela()
+    frames = motion(sv)
+    ref_grid = deformation_transfer(sv, sf, frames, warp(sv), sf)  # (N, Vs, 3)
+    c = closest_points(sv, sf, dv)
+    ref = np.einsum("qk,nqkd->nqd", c.bary, ref_grid[:, sf[c.triangle]])
+    return sv, sf, frames, warp(dv), df, ref
+
+
+def rel_error(out, ref, tgt):
+    return np.array([np.linalg.norm(o - r, axis=1).sum() / np.linalg.norm(r - tgt, axis=1).sum()
+                     for o, r in zip(out, ref)])
+
+
+def test_registered():
+    assert "transfer" in REGISTRY
+    be = make_backend("transfer")
+    assert be.name == "transfer" and be.carries_motion
+
+
+def test_transfer_matches_reference_deformation_transfer(case):
+    """Measured: relative error mean 0.077, worst 0.085 (doing nothing = 1)."""
+    sv, sf, frames, tv, tf, ref = case
+    out, codes = retarget_arrays(frames, sf, tv, tf, method="transfer", source_neutral=sv, standardize=False,
+                                 units="cm")
+    rel = rel_error(out, ref, tv)
+    assert out.shape == ref.shape and codes.shape == (len(frames), 128)
+    assert rel.mean() < 0.15 and rel.max() < 0.17, rel
+
+
+def test_cli_retarget_transfer(case, tmp_path):
+    from nfrtool.cli import cli as main
+
+    sv, sf, frames, tv, tf, ref = case
+    for k, f in enumerate(frames[:3]):
+        write_mesh(tmp_path / "src" / f"f{k}.obj", Mesh(f, sf))
+    write_mesh(tmp_path / "neutral.obj", Mesh(sv, sf))
+    write_mesh(tmp_path / "target.obj", Mesh(tv, tf))
+    r = CliRunner().invoke(main, ["-q", "retarget", str(tmp_path / "src"), str(tmp_path / "target.obj"), "-o",
+                                  str(tmp_path / "out"), "--method", "transfer", "--no-standardize", "--units", "cm",
+                                  "--source-neutral", str(tmp_path / "neutral.obj")])
+    assert r.exit_code == 0, r.output
+    out = np.stack([read_mesh(tmp_path / "out" / f"f{k}.obj").vertices for k in range(3)])
+    assert rel_error(out, ref[:3], tv).max() < 0.2
+
+
+# --------------------------------------------------------------------------- fit cache
+
+
+def test_memo_roundtrip_and_keys(tmp_path, monkeypatch):
+    from nfrtool import fitcache
+
+    monkeypatch.setenv("NFRTOOL_CACHE", str(tmp_path))
+    a = np.arange(12.0).reshape(4, 3)
+    k1 = fitcache.cache_key("x", [a], {"n": 1})
+    assert k1 == fitcache.cache_key("x", [a.copy()], {"n": 1})
+    assert k1 != fitcache.cache_key("x", [a], {"n": 2}) != fitcache.cache_key("x", [a + 1e-12], {"n": 1})
+    calls = []
+    doc = fitcache.memo("x", k1, lambda: calls.append(1) or {"v": a, "s": 2.5, "names": ["p"]})
+    again = fitcache.memo("x", k1, lambda: calls.append(1) or {})
+    assert calls == [1] and np.array_equal(again["v"], a) and again["s"] == 2.5 and again["names"] == ["p"]
+    assert not list(tmp_path.rglob("*.tmp*"))  # atomic writes left no temp files
+    (tmp_path / "fits" / "x" / f"{k1}.json").write_text("{broken")  # unreadable -> recomputed
+    assert fitcache.memo("x", k1, lambda: {"v": a + 1})["v"][0, 0] == 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.facekit
+def test_second_rig_fit_is_cached(facekit_dir, tmp_path, monkeypatch):
+    """blendshapes on a target fitted before: seconds instead of the fit, identical output."""
+    from nfrtool.retarget import blendshapes
+
+    monkeypatch.setenv("NFRTOOL_CACHE", str(tmp_path / "cache"))
+    sv, sf = grid(30)
+    write_mesh(tmp_path / "face.obj", Mesh(sv, sf))
+    t = []
+    for k in range(2):
+        t0 = time.perf_counter()
+        blendshapes(tmp_path / "face.obj", tmp_path / f"bs{k}", method="rig", facekit=facekit_dir,
+                    standardize=False, units="cm", glb=False)
+        t.append(time.perf_counter() - t0)
+    assert (tmp_path / "bs0" / "jawOpen.obj").read_bytes() == (tmp_path / "bs1" / "jawOpen.obj").read_bytes()
+    assert t[1] < 0.3 * t[0], t

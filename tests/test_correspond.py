@@ -1,0 +1,97 @@
+"""Dense correspondence between meshes of different triangulations, and deformation transfer through it."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nfrtool.backends.transfer import transfer_frames
+from nfrtool.correspond import correspond, register
+from nfrtool.fit import closest_points
+from nfrtool.geometry import PoissonSolver
+from nfrtool.procedural import IDENTITIES, _height, delaunay_face, grid_face
+
+
+def uncentred(v: np.ndarray, params=IDENTITIES["ada"]) -> np.ndarray:
+    """A procedural face moved back onto its analytic surface (the generators subtract the vertex
+    mean, which differs between triangulations)."""
+    from scipy.optimize import least_squares
+
+    def r(o):
+        w = v + o
+        return w[:, 2] - _height(params, w[:, 0], w[:, 1])
+
+    return v + least_squares(r, np.zeros(3)).x
+
+
+def grid(n=40):
+    v, f = grid_face(IDENTITIES["ada"], n=n)
+    return uncentred(v), f
+
+
+def dela(n_points=1500, seed=3):
+    v, f = delaunay_face(IDENTITIES["ada"], n_points=n_points, seed=seed)
+    return uncentred(v), f
+
+
+def warp(v: np.ndarray) -> np.ndarray:
+    """A smooth change of proportions (cm): wider jaw, longer nose, fuller cheeks, longer face."""
+    x, y = v[:, 0] / 7.5, v[:, 1] / 11.0
+    out = v.copy()
+    out[:, 0] += 0.6 * x * np.clip(-y, 0, 1)
+    out[:, 2] += 0.8 * np.exp(-(x / 0.15) ** 2 - (y / 0.2) ** 2)
+    out[:, 1] *= 1.05
+    return out
+
+
+def unwarp(p: np.ndarray, rest: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Points of warp(rest surface) -> their pre-images on the rest surface (through barycentrics)."""
+    c = closest_points(warp(rest), faces, p)
+    return np.einsum("qk,qkd->qd", c.bary, rest[faces[c.triangle]])
+
+
+@pytest.fixture(scope="module")
+def pair():
+    sv, sf = grid()  # 1832 vertices
+    dv, df = dela()  # same surface, other triangles
+    return sv, sf, warp(dv), df
+
+
+def test_retriangulated_self_correspondence():
+    """A mesh against itself retriangulated: every target vertex maps onto itself (measured 0.28 mm
+    median, 1.1 mm p95: the grid's staircase rims are pulled onto the other mesh's rims)."""
+    sv, sf = grid()
+    tv, tf = dela(seed=1)
+    dc = correspond(sv, sf, tv, tf)
+    err = np.linalg.norm(dc.vertex_map @ sv - tv, axis=1)
+    assert np.median(err) < 0.06 and np.percentile(err, 95) < 0.22  # cm
+    assert np.allclose(dc.rotation, np.eye(3), atol=2e-3)
+    assert np.allclose(np.asarray(dc.face_map.sum(axis=1)).ravel(), 1.0)
+
+
+def test_correspondence_through_a_change_of_proportions(pair):
+    """Warped and retriangulated target: the map lands on the true pre-images (measured median
+    0.86 mm, p95 2.4 mm; closest points would be off by 2.1 mm median)."""
+    sv, sf, tv, tf = pair
+    dc = correspond(sv, sf, tv, tf)
+    truth = unwarp(tv, sv, sf)
+    err = np.linalg.norm(dc.vertex_map @ sv - truth, axis=1)
+    naive = np.linalg.norm(closest_points(sv, sf, tv).point - truth, axis=1)
+    assert np.median(err) < 0.17 and np.percentile(err, 95) < 0.45
+    assert np.median(err) < 0.6 * np.median(naive)
+    Y, info = register(sv, sf, tv, tf)
+    assert info["residual"] < 0.01  # the registered source lies on the target (cm)
+
+
+def test_deformation_transfer_reproduces_a_known_deformation(pair):
+    """An affine deformation of the source (stretch + shear) is reproduced on the target, which has
+    other proportions and triangles (measured relative error 0.014)."""
+    sv, sf, tv, tf = pair
+    A = np.array([[1.08, 0.05, 0.0], [0.0, 0.95, 0.04], [0.02, 0.0, 1.03]])
+    frames = np.stack([sv @ A.T, sv @ np.linalg.matrix_power(A, 2).T])
+    dc = correspond(sv, sf, tv, tf)
+    out = transfer_frames(sv, frames, sf, dc, PoissonSolver(tv, tf), tv, progress=False)
+    for k, M in enumerate((A, A @ A)):
+        want = tv @ M.T
+        want += out[k].mean(0) - want.mean(0)  # translation is the source's mean displacement
+        rel = np.linalg.norm(out[k] - want, axis=1).sum() / np.linalg.norm(want - tv, axis=1).sum()
+        assert rel < 0.03, rel
