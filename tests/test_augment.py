@@ -39,8 +39,14 @@ def test_pair_consistency(pair):
     aug = Augmenter(0, mask_prob=1.0, holes=(2, 3))
     for i in range(5):
         n2, e2, a = aug.pair(n, e, f, index=i)
-        assert np.array_equal(a.faces, f[a.kept_faces][:, :] * 0 + a.faces)
-        assert np.allclose(n2, a.shapes[0]) and n2.shape == e2.shape
+        # the augmented faces are the kept input faces, renumbered onto the kept vertices
+        assert np.array_equal(a.kept_vertices[a.faces], f[a.kept_faces])
+        # both shapes got the same affine, computed independently here from the drawn parameters
+        scale, shift = np.asarray(a.params["scale"]), np.asarray(a.params["shift"])
+        centre = n[a.kept_vertices].mean(axis=0)
+        np.testing.assert_allclose(n2, (n[a.kept_vertices] - centre) * scale + centre + shift, atol=1e-9)
+        np.testing.assert_allclose(e2, (e[a.kept_vertices] - centre) * scale + centre + shift, atol=1e-9)
+        assert not np.allclose(e2, n2)  # the expression survived the augmentation
         # same faces and the same affine on both: Jacobians = A J A^-1 of the originals
         A = np.diag(a.params["scale"])
         J0 = deformation_jacobians(n, f[a.kept_faces], e)
