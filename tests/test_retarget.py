@@ -5,6 +5,8 @@ quality of the shipped model is measured in benchmarks and the model card.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import json
 
 import numpy as np
@@ -138,18 +140,25 @@ def test_missing_model_is_bad_data(tmp_path, faces_dir):
     assert r.exit_code == 1 and "none.pt: no such file" in r.output
 
 
-def test_auto_method_policy(tiny_model, tmp_path, monkeypatch):
-    """auto: an explicit model means NFR; without model and FaceKit there is a clear error."""
-    import nfrtool.retarget as R
+def test_auto_method_policy(tiny_model, tmp_path, monkeypatch, facekit_dir):
+    """auto: an explicit model means NFR; the FaceKit given means the rig (the first of the preference
+    list); nothing available is a clear error; an unknown method is a usage error."""
+    import dataclasses
+
+    import nfrtool.backends as B
+    from nfrtool.backends.nfr import NFRBackend
     from nfrtool.errors import UsageError
 
-    assert isinstance(R.make_backend("auto", tiny_model, command="retarget"), R.NFRBackend)
-    monkeypatch.setattr(R, "PACKAGE_MODEL", tmp_path / "missing.pt")
-    monkeypatch.setattr(R, "RigBackend", lambda facekit=None: (_ for _ in ()).throw(UsageError("no FaceKit")))
+    assert isinstance(B.make_backend("auto", tiny_model, command="retarget"), NFRBackend)
+    assert B.auto_choice("retarget", None, facekit_dir) == B.AUTO_PREFERENCE["retarget"][0] == "rig"
+    # the session's cache is empty and $NFRTOOL_FACEKIT unset (conftest): without --facekit, auto is nfr
+    assert B.auto_choice("retarget", None, None) == "nfr"
+    for name, info in list(B.REGISTRY.items()):
+        monkeypatch.setitem(B.REGISTRY, name, dataclasses.replace(info, available=lambda model, facekit: False))
     with pytest.raises(UsageError, match="no back end"):
-        R.make_backend("auto", None, command="retarget")
+        B.make_backend("auto", None, command="retarget")
     with pytest.raises(UsageError, match="unknown method"):
-        R.make_backend("magic")
+        B.make_backend("magic")
 
 
 def test_blendshapes_default_output_folder(tmp_path, tiny_model, faces_dir, monkeypatch):
