@@ -1,6 +1,6 @@
 """``nfrtool view``: a self-contained HTML page to look at a .glb (blendshapes, animation).
 
-The page holds everything it needs — three.js (vendored under ``assets/three``, inlined as
+The page holds everything it needs — three.js (vendored under ``assets/vendor/three``, inlined as
 ``data:`` URLs in an import map) and the .glb itself (base64) — so it opens from disk in any
 browser with WebGL and never touches the network. It shows the mesh (orbit with the mouse), a
 slider per morph target, and play/pause + a time slider for a file with a morph-weight animation.
@@ -21,7 +21,7 @@ from .core.errors import MeshError
 from .core.fs import atomic_path
 
 THREE_VERSION = "0.160.0"
-ASSETS = Path(__file__).parent / "assets" / "three"
+ASSETS = Path(__file__).parent / "assets" / "vendor" / "three"
 
 
 def _data_url(js: str) -> str:
