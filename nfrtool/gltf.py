@@ -78,6 +78,17 @@ class GltfLayout:
         return self.src[self.n_input:]
 
 
+
+def check_animation(animation, n_targets: int, fps: float) -> np.ndarray:
+    """Morph-weight animation (T, n_targets) as float64, checked (T >= 1, fps > 0); ValueError otherwise."""
+    a = np.asarray(animation, np.float64)
+    if a.ndim != 2 or a.shape[1] != n_targets or len(a) == 0:
+        raise ValueError(f"animation {a.shape} does not match {n_targets} targets")
+    if not fps > 0:
+        raise ValueError(f"fps must be positive, got {fps}")
+    return a
+
+
 def gltf_layout(mesh: Mesh) -> GltfLayout:
     """Split vertices with several UVs so every glTF vertex has one; input order kept first."""
     V = mesh.n_vertices
@@ -270,11 +281,7 @@ def write_glb(path: str | Path, mesh: Mesh, deltas: np.ndarray, names: list[str]
     doc["scenes"] = [{"name": name, "nodes": [0]}]
     doc["materials"] = [material]
     if animation is not None:
-        a = np.asarray(animation, np.float64)
-        if a.ndim != 2 or a.shape[1] != S or len(a) == 0:
-            raise ValueError(f"animation {a.shape} does not match {S} targets")
-        if not fps > 0:
-            raise ValueError(f"fps must be positive, got {fps}")
+        a = check_animation(animation, S, fps)
         times = np.arange(len(a), dtype=np.float64) / fps
         tin = b.accessor(times, "SCALAR", minmax=True)
         tout = b.accessor(a.reshape(-1), "SCALAR")

@@ -24,6 +24,7 @@ import numpy as np
 
 from .core.errors import NfrError, UsageError
 from .core.fs import atomic_path
+from .gltf import check_animation
 from .io import Mesh
 
 USD_SUFFIXES = (".usda", ".usdc", ".usd")
@@ -164,11 +165,7 @@ def write_usd(path: str | Path, mesh: Mesh, deltas: np.ndarray, names: list[str]
         UsdShade.MaterialBindingAPI.Apply(geo.GetPrim()).Bind(mat)
 
         if animation is not None:
-            a = np.asarray(animation, np.float64)
-            if a.ndim != 2 or a.shape[1] != S or len(a) == 0:
-                raise ValueError(f"animation {a.shape} does not match {S} targets")
-            if not fps > 0:
-                raise ValueError(f"fps must be positive, got {fps}")
+            a = check_animation(animation, S, fps)
             stage.SetTimeCodesPerSecond(float(fps))
             stage.SetFramesPerSecond(float(fps))
             stage.SetStartTimeCode(0)
