@@ -20,6 +20,8 @@ import numpy as np
 from .core.fs import atomic_path, remove_stale_temps  # noqa: F401  (public re-export)
 from .errors import MeshError, NfrError, UsageError
 
+#: suffixes read / written; the readers and writers themselves are in :data:`MESH_READERS` /
+#: :data:`MESH_WRITERS` (adding a format = one function + one table entry)
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
 WRITE_SUFFIXES = (".obj", ".ply")
 
@@ -244,7 +246,7 @@ def read_mesh(path: str | Path, check: bool = True) -> Mesh:
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
         raise MeshError(f"unsupported mesh format {suffix!r} (use {', '.join(MESH_SUFFIXES)})", path)
-    mesh = _read_obj(path) if suffix == ".obj" else _read_trimesh(path)
+    mesh = MESH_READERS[suffix](path)
     if check:
         from .geometry import validate_mesh
 
@@ -379,6 +381,13 @@ def _write_ply(path: Path, mesh: Mesh) -> None:
         fh.write(frec.tobytes())
 
 
+#: mesh readers by suffix: ``reader(path) -> Mesh`` (vertex order kept, polygons fan-triangulated)
+MESH_READERS = {".obj": _read_obj, ".ply": _read_trimesh, ".off": _read_trimesh, ".stl": _read_trimesh}
+#: mesh writers by suffix: ``writer(tmp_path, mesh)`` (called inside :func:`atomic_path`)
+MESH_WRITERS = {".obj": _write_obj, ".ply": _write_ply}
+assert tuple(MESH_READERS) == MESH_SUFFIXES and tuple(MESH_WRITERS) == WRITE_SUFFIXES
+
+
 def write_mesh(path: str | Path, mesh: Mesh | None = None, *, vertices: np.ndarray | None = None,
                faces: np.ndarray | None = None) -> Path:
     """Write OBJ or binary PLY by suffix (both keep UVs), atomically. Returns the path."""
@@ -393,7 +402,7 @@ def write_mesh(path: str | Path, mesh: Mesh | None = None, *, vertices: np.ndarr
     if not np.all(np.isfinite(mesh.vertices)):
         raise NfrError("refusing to write non-finite vertex coordinates", path)
     with atomic_path(path) as tmp:
-        (_write_obj if suffix == ".obj" else _write_ply)(tmp, mesh)
+        MESH_WRITERS[suffix](tmp, mesh)
     return path
 
 
