@@ -12,7 +12,7 @@ PKG = Path(__file__).resolve().parents[1] / "nfrtool"
 LAYERS: dict[str, int] = {}
 _TABLE = {
     0: ["core", "errors", "progress", "__init__"],                  # errors, files, paths, messages
-    1: ["geometry", "render"],                                       # arrays and operators, rasteriser
+    1: ["geometry", "render", "remesh"],                             # arrays and operators, rasteriser
     2: ["io", "aus", "gltf", "usd", "fbx", "viewer", "exchange"],    # formats
     3: ["ict", "procedural", "augment"],                             # faces
     4: ["standardize", "frame", "fit", "correspond", "transfer", "diffusionnet", "model", "data", "train",
