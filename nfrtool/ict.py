@@ -63,8 +63,6 @@ REGIONS: dict[str, tuple[int, int]] = {
     "eyelashes_left": (25351, 26035),
     "eyelashes_right": (26035, 26719),
 }
-#: Number of vertices of the full ICT FaceKit mesh.
-N_VERTICES = 26719
 #: Number of identity (PCA) modes.
 N_IDENTITY = 100
 

@@ -1,6 +1,6 @@
 """The NFR network (Neural Face Rigging, SIGGRAPH 2023): encoders, Jacobian decoder, checkpoints.
 
-Architecture (paper Sec. "Architecture", NOTES-method.md):
+Architecture (paper Sec. "Architecture"; what the paper leaves open, as the authors' public release does it):
 
 * :class:`ImageEncoder` (``CNN``): front rendering (RGB, optionally + depth) -> code c (128).
   Four 4x4 stride-2 weight-normalised convolutions (16, 32, 64, 128 channels, LeakyReLU 0.2),

@@ -1,6 +1,6 @@
 """Headless rendering of face meshes (pyrender offscreen) and picture helpers.
 
-Canonical frame (see NOTES-method.md): centimetres, face centred at the origin,
+Canonical frame (as the authors' release renders it): centimetres, face centred at the origin,
 looking +z, up +y, about 20 cm tall. The camera is a perspective camera at
 :data:`CAMERA_DISTANCE` cm on +z ('front') or +x ('side') looking at the
 origin, with a field of view that fits a 25 cm box centred at the origin.

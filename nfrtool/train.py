@@ -5,7 +5,7 @@ Losses (per batch)::
     L_dec = 10 L_v + 1 L_g + 1 L_n
     L_v   = mean over vertices of |v_e - v_e*|^2   (cm^2, both zero-mean)
     L_g   = mean over triangles and the 9 entries of (g - g*)^2, in the *normalised* Jacobian
-            units (training mean/std per entry; NOTES-method.md); g* = decoder output
+            units (training mean/std per entry; as the authors' release does); g* = decoder output
     L_n   = mean over vertices of |n_e - n_e*|^2   (area-weighted vertex normals)
     L_enc = |z_FACS - z*_FACS|^2 + |z*_ext|^2      (ICT samples; squared norms, batch mean)
           = sum L_r(z*_e)                          (scan samples: range penalty outside [0, 1])
@@ -319,12 +319,16 @@ def _step_losses(model: NFR, batch: dict, cfg: TrainConfig, use_gt_code: bool, s
 
 
 @torch.no_grad()
-def _validate(model: NFR, data: _Data, items: list) -> float:
-    """Mean per-vertex error (mm) of decoder(encoder(M_e)) on validation frames."""
+def _validate(model: NFR, data: _Data, items: list, stats: dict | None = None) -> float:
+    """Mean per-vertex error (mm) of decoder(encoder(M_e)) on validation frames.
+
+    ``stats``: filled with ``code_motion`` (:func:`nfrtool.evaluate.code_motion` of the predicted
+    vs true AUs of these frames), stored in checkpoints so ``nfrtool info`` can report a model
+    whose codes barely move."""
     if not items:
         return float("nan")
     model.eval()
-    errs = []
+    errs, z_all, a_all = [], [], []
     by_group: dict = {}
     for it in items:
         di, g = it
@@ -337,7 +341,13 @@ def _validate(model: NFR, data: _Data, items: list) -> float:
             z = model.expression_code(b["vfeat"], mesh.ops, b["image"])
             X = model.reconstruct(mesh, z)
             errs.append((X - b["v_gt"]).norm(dim=-1).mean(dim=-1).cpu().numpy() * 10.0)
+            z_all.append(z[:, :N_AU].cpu().numpy())
+            a_all.append(b["aus"])
     model.train()
+    if stats is not None:
+        from .evaluate import code_motion
+
+        stats["code_motion"] = code_motion(np.concatenate(z_all), np.concatenate(a_all))
     return float(np.concatenate(errs).mean())
 
 
@@ -394,6 +404,7 @@ class _Run:
     val_items: list
     start: int = 0
     val_prior: dict = field(default_factory=dict)  # metrics of the checkpoint resumed from
+    val_motion: dict | None = None  # code motion of the last validation (evaluate.code_motion)
 
     @property
     def main_proc(self) -> bool:
@@ -527,6 +538,7 @@ def _loop(run: _Run) -> tuple[list[float], list[tuple[int, float]], int, float]:
     bar = progress_bar(range(run.start, run.total), desc="train", total=run.total - run.start,
                        disable=not (cfg.progress and run.main_proc))
     last_val = float("nan")
+    vstats: dict = {}
     try:
         for step in bar:
             lr = cfg.lr * cfg.lr_decay ** (step // max(1, run.decay_every))
@@ -549,8 +561,9 @@ def _loop(run: _Run) -> tuple[list[float], list[tuple[int, float]], int, float]:
             val_mm = ""
             done = step + 1
             if run.main_proc and (done % run.val_every == 0 or done == run.total):
-                last_val = _validate(model, run.data, run.val_items)
+                last_val = _validate(model, run.data, run.val_items, vstats)
                 val_hist.append((done, last_val))
+                run.val_motion = vstats.get("code_motion")
                 val_mm = f"{last_val:.4f}"
             if done % cfg.log_every == 0 or val_mm:
                 writer.writerow([done, stage, f"{lr:.3g}", f"{loss:.6g}"]
@@ -565,7 +578,8 @@ def _loop(run: _Run) -> tuple[list[float], list[tuple[int, float]], int, float]:
             if hasattr(bar, "set_postfix"):
                 bar.set_postfix(loss=f"{loss:.4f}", val_mm=f"{last_val:.3f}", stage=stage)
             if run.main_proc and (done % cfg.ckpt_every == 0 or done == run.total):
-                save_checkpoint(run.ckpt_path, model, optimizer, done, run.meta(done, _metrics(val_hist, run.val_prior)),
+                save_checkpoint(run.ckpt_path, model, optimizer, done,
+                                run.meta(done, _metrics(val_hist, run.val_prior, run.val_motion)),
                                 extra_tensors={"torch_rng": torch.get_rng_state()})
     finally:
         log_f.close()
@@ -574,10 +588,11 @@ def _loop(run: _Run) -> tuple[list[float], list[tuple[int, float]], int, float]:
     return losses, val_hist, samples, time.perf_counter() - t0
 
 
-def _metrics(val_hist: list[tuple[int, float]], prior: dict | None = None) -> dict:
+def _metrics(val_hist: list[tuple[int, float]], prior: dict | None = None, motion: dict | None = None) -> dict:
     """Validation metrics stored in checkpoints (what ``nfrtool info`` shows); ``prior``: those of
     the checkpoint a resumed run started from (the best is over the whole run, and a resumed run
-    that has not validated yet keeps them)."""
+    that has not validated yet keeps them); ``motion``: the last validation's code motion
+    (``code_motion_ratio``: predicted/true AU spread, ``codes_static``: below the threshold)."""
     prior = dict(prior or {})
     if not val_hist:
         return prior
@@ -585,7 +600,11 @@ def _metrics(val_hist: list[tuple[int, float]], prior: dict | None = None) -> di
     best = min(v for _, v in val_hist)
     if "val_best_mm" in prior:
         best = min(best, float(prior["val_best_mm"]))
-    return {"val_mean_mm": round(float(mm), 4), "val_step": int(step), "val_best_mm": round(float(best), 4)}
+    out = {"val_mean_mm": round(float(mm), 4), "val_step": int(step), "val_best_mm": round(float(best), 4)}
+    if motion and motion.get("ratio") is not None:
+        out.update(code_motion_ratio=motion["ratio"], code_motion_corr=motion["corr"],
+                   codes_static=motion["static"], code_motion_frames=motion["n_frames"])
+    return out
 
 
 def _finish(run: _Run, losses: list[float], val_hist: list, samples: int, elapsed: float) -> dict:
@@ -596,7 +615,7 @@ def _finish(run: _Run, losses: list[float], val_hist: list, samples: int, elapse
         if not run.main_proc:
             torch.distributed.destroy_process_group()
             return {"rank": run.rank, "world_size": run.world, "steps": run.total}
-    final = save_checkpoint(run.out / "model.pt", run.model, None, run.total, run.meta(run.total, _metrics(val_hist, run.val_prior)))
+    final = save_checkpoint(run.out / "model.pt", run.model, None, run.total, run.meta(run.total, _metrics(val_hist, run.val_prior, run.val_motion)))
     k = max(1, len(losses) // 5)
     summary = {"steps": run.total, "start_step": run.start, "stage1_steps": run.steps, "warmup_steps": run.warmup,
                "stage2_steps": run.total - run.steps, "time_s": round(elapsed, 2),
