@@ -79,9 +79,23 @@ class TransferTarget:
         key = hashlib.sha1(np.ascontiguousarray(src_neutral, np.float64).tobytes()
                            + np.ascontiguousarray(src_faces, np.int64).tobytes()).digest()
         if key not in self._corr:
+            import dataclasses
+
+            from .. import fitcache
+            from ..correspond import register
+
             t = time.perf_counter()
-            self._corr[key] = correspond(src_neutral, src_faces, self.vertices, self.faces,
-                                         params=self.backend.params.registration)
+            prm = self.backend.params.registration
+            sv = np.ascontiguousarray(src_neutral, np.float64)
+            sf = np.ascontiguousarray(src_faces, np.int64)
+            ck = fitcache.cache_key("register", [sv, sf, self.vertices, self.faces], dataclasses.asdict(prm),
+                                    modules=("nfrtool.correspond", "nfrtool.geometry"))
+            doc = fitcache.memo("register", ck, lambda: dict(zip(("registered", "info"),
+                                                                 register(sv, sf, self.vertices, self.faces,
+                                                                          params=prm))))
+            self._corr[key] = correspond(sv, sf, self.vertices, self.faces, params=prm,
+                                         registered=np.asarray(doc["registered"]))
+            self._corr[key].info.update(doc.get("info", {}))
             self.timings["correspondence_s"] = time.perf_counter() - t
             c = self._corr[key]
             info(f"dense correspondence: median distance {10 * c.info['target_distance_median']:.2f} mm "
