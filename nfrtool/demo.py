@@ -20,7 +20,7 @@ from .geometry import PoissonSolver, deformation_transfer
 from .core.fs import write_json
 from .io import Mesh, read_mesh, write_mesh
 from .procedural import IDENTITIES, delaunay_face, expression_offsets, grid_face, keyframed_performance
-from .progress import info, progress_bar
+from .progress import info, progress_bar, warn
 
 
 def nearest_correspondence(src_vertices: np.ndarray, tgt_vertices: np.ndarray) -> np.ndarray:
@@ -91,11 +91,11 @@ def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36, mode
     report: dict = {"command": "demo", "frames": n_frames, "source_vertices": len(src_v),
                     "target_vertices": len(tgt_v), "method": "deformation transfer (Sumner & Popovic 2004)",
                     "transfer_seconds": round(t_transfer, 3), "outputs": str(out_dir)}
-    rows = [(frames, src_f, "source"), (out, tgt_f, "transfer")]
+    rows = [(frames, src_f, "source"), (out, tgt_f, "deformation transfer")]
     out_nfr = _nfr_stage(out_dir, frames, src_f, tgt_mesh, weights, report, model, out_mesh, to_user) \
         if use_model else None
     if out_nfr is not None:
-        rows.append((out_nfr, tgt_f, "NFR"))
+        rows.append((out_nfr, tgt_f, "NFR (neural model)"))
     if truth_available:
         truth = np.stack([tgt_v + expression_offsets(tgt_v, w) for w in weights])
         err_mm = _err_mm(out, truth)
@@ -112,10 +112,15 @@ def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36, mode
         info(f"demo: no contact sheet ({exc})")
     write_json(out_dir / "report.json", report)
     dt = time.perf_counter() - t0
-    err = f", error {report['error_mm']['mean']:.2f} mm (doing nothing {report['doing_nothing_mm']['mean']:.2f} mm)" \
-        if truth_available else ""
+    err = (f", deformation transfer error {report['error_mm']['mean']:.2f} mm "
+           f"(doing nothing {report['doing_nothing_mm']['mean']:.2f} mm)") if truth_available else ""
     if "nfr" in report and "error_mm" in report["nfr"]:
-        err += f"; NFR {report['nfr']['error_mm']['mean']:.2f} mm, AU error {report['nfr']['au_mae']:.3f}"
+        err += (f"; NFR (neural model) {report['nfr']['error_mm']['mean']:.2f} mm, "
+                f"AU error {report['nfr']['au_mae']:.3f}")
+    if "nfr" in report and report["nfr"].get("code_motion", {}).get("static"):
+        from .evaluate import motion_warning
+
+        warn("demo: " + motion_warning(report["nfr"]["code_motion"], "the NFR model"))
     report["summary"] = f"demo: {n_frames} frames retargeted in {dt:.1f} s{err}; outputs in {out_dir}/"
     return report
 
@@ -134,6 +139,7 @@ def _nfr_stage(out_dir: Path, frames: np.ndarray, src_f: np.ndarray, tgt_mesh: M
     """Encode the source frames and decode them on the target with the NFR model, if any."""
     from .backends.nfr import NFRBackend
     from .core.paths import PACKAGE_MODEL
+    from .evaluate import code_motion
 
     if model is None and not PACKAGE_MODEL.exists():
         info("demo: no NFR model packaged; deformation transfer only")
@@ -149,7 +155,8 @@ def _nfr_stage(out_dir: Path, frames: np.ndarray, src_f: np.ndarray, tgt_mesh: M
     write_weights(out_dir / "weights_nfr.csv", np.clip(codes[:, :weights.shape[1]], 0, None),
                   frames=[f"frame_{i:03d}" for i in range(len(out))])
     report["nfr"] = {"model": str(backend.path), "seconds": round(dt, 3),
-                     "au_mae": float(np.abs(codes[:, :weights.shape[1]] - weights).mean())}
+                     "au_mae": float(np.abs(codes[:, :weights.shape[1]] - weights).mean()),
+                     "code_motion": code_motion(codes[:, :weights.shape[1]], weights)}
     return out
 
 

@@ -12,24 +12,86 @@ reported as mean ± std, median and 90th percentile. Methods:
   of this rig can reach).
 
 AU error: mean absolute error of the recovered 53 weights against the true AUs.
+
+Code motion (:func:`code_motion`): whether the predicted AU weights *move* over a sequence as
+much as the true ones do (per-AU standard deviation over the frames, predicted / true, median
+over the AUs that move in the truth). A model that reads the same code off every frame gives a
+static face however small its mean error; ``evaluate`` reports it and warns.
 """
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .aus import N_AU
+from .aus import AU_NAMES, N_AU
 from .errors import UsageError
 from .core.fs import write_json
 
 __all__ = ["vertex_errors_mm", "error_stats", "bounded_ls_inverse_rig", "evaluate_predictions",
-           "markdown_table", "evaluate", "METHODS", "write_json"]
+           "markdown_table", "evaluate", "METHODS", "write_json", "MotionParams", "code_motion",
+           "motion_warning", "motion_probe"]
 
 METHODS = ("Seol (bounded LS, true rig)", "Ours (ICT rig)", "Ours (NFR)")
 NEUTRAL = "Neutral (doing nothing)"  #: the reference row: the identity's neutral as the prediction
 CM_TO_MM = 10.0
+
+
+@dataclass(frozen=True)
+class MotionParams:
+    """Thresholds of the code-motion check (AU weights are unitless, in [0, 1])."""
+
+    active_std: float = 0.05  #: an AU is judged when its true weight's std over the frames is at least this
+    min_ratio: float = 0.25  #: static when the median predicted/true std ratio is below this
+    min_active: int = 1  #: fewer moving AUs than this: no verdict (``static`` is None)
+
+
+def code_motion(aus_pred: np.ndarray, aus_true: np.ndarray, params: MotionParams = MotionParams()) -> dict:
+    """Do the predicted AU weights move over a sequence as the true ones do?
+
+    aus_pred, aus_true: (N, 53) weights of the same N frames (a talking sequence or any set of
+    expressions). Per AU, std over the frames; judged over the AUs whose true std is at least
+    ``params.active_std``. Returns ``ratio`` (median over judged AUs of std_pred / std_true; 1 =
+    moves as much as the truth, 0 = constant), ``corr`` (median Pearson correlation, NaN-safe),
+    ``n_active``, ``static`` (ratio < ``min_ratio``; None without enough moving AUs) and
+    ``per_au`` {name: {std_pred, std_true, mean_pred, mean_true}} of the judged AUs.
+    """
+    P = np.asarray(aus_pred, np.float64)[:, :N_AU]
+    T = np.asarray(aus_true, np.float64)[:, :N_AU]
+    if P.shape != T.shape or P.ndim != 2:
+        raise UsageError(f"predicted AUs {P.shape} and true AUs {T.shape} differ in shape")
+    sp, st = P.std(axis=0), T.std(axis=0)
+    active = np.flatnonzero(st >= params.active_std) if len(P) > 1 else np.zeros(0, np.int64)
+    out: dict = {"n_frames": int(len(P)), "n_active": int(len(active)), "min_ratio": params.min_ratio}
+    if len(active) < max(1, params.min_active):
+        return {**out, "ratio": None, "corr": None, "static": None, "per_au": {}}
+    ratio = float(np.median(sp[active] / st[active]))
+    corrs = []
+    for j in active:
+        corrs.append(0.0 if sp[j] < 1e-12 else float(np.corrcoef(P[:, j], T[:, j])[0, 1]))
+    per = {AU_NAMES[j]: {"std_pred": round(float(sp[j]), 5), "std_true": round(float(st[j]), 5),
+                         "mean_pred": round(float(P[:, j].mean()), 5), "mean_true": round(float(T[:, j].mean()), 5)}
+           for j in active}
+    return {**out, "ratio": round(ratio, 5), "corr": round(float(np.median(corrs)), 5),
+            "static": bool(ratio < params.min_ratio), "per_au": per}
+
+
+def motion_warning(motion: dict, what: str = "the model") -> str | None:
+    """One line when ``motion`` (from :func:`code_motion`) says the codes barely move, else None."""
+    if not motion or not motion.get("static"):
+        return None
+    per = motion.get("per_au") or {}
+    name = max(per, key=lambda k: per[k]["std_true"]) if per else None
+    ex = ""
+    if name:
+        a = per[name]
+        ex = (f"; e.g. {name} reads {a['mean_pred']:.3f} ± {a['std_pred']:.3f} where the truth moves "
+              f"{a['mean_true']:.3f} ± {a['std_true']:.3f}")
+    return (f"{what}'s expression codes barely move: predicted AU spread is {100 * motion['ratio']:.2g} % of the "
+            f"true spread (median over {motion['n_active']} moving AUs, {motion['n_frames']} frames){ex}; "
+            f"--method nfr will give a nearly static face")
 
 
 def vertex_errors_mm(pred: np.ndarray, gt: np.ndarray, unit_to_mm: float = CM_TO_MM, center: bool = True) -> np.ndarray:
@@ -159,11 +221,64 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
     preds[METHODS[1]], apreds[METHODS[1]] = np.concatenate(P_rig), np.concatenate(A_nfr)
     preds[METHODS[2]], apreds[METHODS[2]] = np.concatenate(P_nfr), np.concatenate(A_nfr)
     results = evaluate_predictions(gt, preds, aus, apreds)
+    motion = code_motion(apreds[METHODS[2]], aus)
+    warning = motion_warning(motion)
     if heatmaps:
         _heatmap_sheet(heatmaps, gt, preds[METHODS[2]], ds.faces, n_heatmaps)
     title = f"Inverse rigging on {Path(data).name} ({split}{', ' + dataset if dataset else ''}, {len(gt)} frames)"
     return {"split": split, "dataset": dataset, "n_frames": int(len(gt)), "results": results,
-            "table": markdown_table(results, title), "model_meta": getattr(model, "meta", {}).get("train", {})}
+            "table": markdown_table(results, title), "code_motion": motion,
+            "warnings": [warning] if warning else [], "model_meta": getattr(model, "meta", {}).get("train", {})}
+
+
+#: probe performance: frames and seed of the random sparse AU vectors on the ICT rig
+PROBE_FRAMES = 32
+PROBE_SEED = 0
+
+
+def motion_probe(model, facekit: str | Path | None = None, n_frames: int = PROBE_FRAMES,
+                 params: MotionParams = MotionParams()) -> dict:
+    """:func:`code_motion` of a model (NFR instance or checkpoint path) on a built-in probe.
+
+    With the ICT FaceKit (``facekit``; its ``low`` template, the training triangulation): the mean
+    identity driven by ``n_frames`` random sparse AU vectors (as ICT-Random-AU, seed
+    :data:`PROBE_SEED`). Without it: the procedural grid face (:mod:`nfrtool.procedural`, out of
+    the training distribution) driven by its keyframed performance (7 moving AUs). The result
+    has ``probe`` naming which one ran.
+    """
+    import torch
+
+    from .model import NFR, load_model, prepare_mesh
+
+    if not isinstance(model, NFR):
+        model = load_model(model)
+    model.eval()
+    if facekit is not None:
+        from .data import random_aus
+        from .ict import load_template_rig
+
+        rig = load_template_rig(facekit, "low", progress=False)
+        aus = random_aus(np.random.default_rng(PROBE_SEED), n_frames)
+        zero_id = np.zeros((len(aus), rig.identity.shape[0]))
+        neutral, frames = rig.evaluate(zero_id[:1])[0], rig.evaluate(zero_id, aus)
+        faces, probe = rig.faces, f"ICT low template, mean identity, {n_frames} random AU vectors"
+    else:
+        from .procedural import expression_offsets, grid_face, keyframed_performance
+
+        v, faces = grid_face()
+        aus = keyframed_performance(max(n_frames, 8))
+        neutral, frames = v, np.stack([v + expression_offsets(v, w) for w in aus])
+        probe = f"procedural grid face (out of distribution), {len(aus)}-frame keyframed performance"
+    renderer = None
+    if model.config.use_image:
+        from .render import Renderer
+
+        renderer = Renderer(model.config.image_size)
+    mesh = prepare_mesh(neutral, faces, renderer=None, k=model.config.k_eig, device=model.device, solver=False)
+    with torch.no_grad():
+        z = np.concatenate([model.encode_expression_mesh(mesh, frames[s:s + 16], renderer)[:, :N_AU].cpu().numpy()
+                            for s in range(0, len(frames), 16)])
+    return {**code_motion(z, aus, params), "probe": probe}
 
 
 def _heatmap_sheet(path: str | Path, gt: np.ndarray, pred: np.ndarray, faces: np.ndarray, n: int) -> Path:

@@ -79,3 +79,113 @@ def test_heatmap_sheet(tmp_path):
     p = _heatmap_sheet(tmp_path / "hm.png", gt, pred, f, 2)
     im = np.asarray(Image.open(p))
     assert im.ndim == 3 and im.shape[0] > 2 * 200 and im.shape[1] >= 2 * 200
+
+
+# --------------------------------------------------------------------------- code motion (honest output)
+
+def _performance():
+    from nfrtool.procedural import keyframed_performance
+
+    return keyframed_performance(36)  # 7 AUs move (blink, smile, jaw, brows)
+
+
+def test_constant_codes_are_flagged_and_moving_codes_are_not():
+    from nfrtool.aus import AU_INDEX
+    from nfrtool.evaluate import code_motion, motion_warning
+
+    true = _performance()
+    rng = np.random.default_rng(0)
+    static = np.full_like(true, 0.035) + rng.normal(scale=0.001, size=true.shape)  # today's packaged model
+    m = code_motion(static, true)
+    assert m["n_active"] == 7 and m["n_frames"] == 36
+    assert m["static"] is True and m["ratio"] < 0.01
+    w = motion_warning(m)
+    assert w is not None and "barely move" in w and "7 moving AUs" in w and "\n" not in w
+    moving = 0.8 * true + rng.normal(scale=0.02, size=true.shape)
+    m = code_motion(moving, true)
+    assert m["static"] is False and 0.7 < m["ratio"] < 0.95 and m["corr"] > 0.95
+    assert motion_warning(m) is None
+    assert m["per_au"]["jawOpen"]["std_true"] == pytest.approx(true[:, AU_INDEX["jawOpen"]].std(), abs=1e-5)
+    # a quarter of the truth's spread is the line
+    assert code_motion(0.2 * true, true)["static"] is True and code_motion(0.3 * true, true)["static"] is False
+    # nothing moves in the truth: no verdict
+    flat = code_motion(static, np.zeros_like(true))
+    assert flat["static"] is None and flat["ratio"] is None and motion_warning(flat) is None
+
+
+def _constant_code_model(tmp_path, value=0.035):
+    """A tiny NFR whose expression encoder outputs ``value`` whatever the mesh (last layer zeroed)."""
+    from nfrtool.model import NFR, preset, save_checkpoint
+
+    torch.manual_seed(0)
+    model = NFR(preset("tiny", use_image=False, k_eig=16))
+    with torch.no_grad():
+        model.dn_e.last.weight.zero_()
+        model.dn_e.last.bias.fill_(value)
+    return model, save_checkpoint(tmp_path / "static.pt", model)
+
+
+def test_probe_flags_constant_code_model_and_passes_an_oracle(tmp_path, monkeypatch):
+    """The built-in probe (procedural faces): constant codes -> static; an encoder that reads the
+    true weights off the geometry (least squares on the procedural expressions) -> not static."""
+    from nfrtool.evaluate import motion_probe
+    from nfrtool.procedural import expression_offsets, grid_face
+
+    model, _ = _constant_code_model(tmp_path)
+    m = motion_probe(model)
+    assert "procedural" in m["probe"] and m["n_active"] == 7
+    assert m["static"] is True and m["ratio"] == pytest.approx(0.0, abs=1e-6)
+
+    v, _ = grid_face()
+    basis = np.stack([expression_offsets(v, np.eye(53)[j]).reshape(-1) for j in range(53)], axis=1)
+
+    def oracle(mesh, vertices, renderer=None):
+        V = np.asarray(vertices) - np.asarray(vertices).mean(axis=1, keepdims=True)
+        d = (V - (v - v.mean(0))).reshape(len(V), -1)
+        w = np.linalg.lstsq(basis, d.T, rcond=None)[0].T
+        return torch.as_tensor(np.concatenate([w, np.zeros((len(w), 75))], axis=1), dtype=torch.float32)
+
+    monkeypatch.setattr(model, "encode_expression_mesh", oracle)
+    m = motion_probe(model)
+    assert m["static"] is False and m["ratio"] > 0.7 and m["corr"] > 0.9
+
+
+def test_eval_and_info_report_static_codes(tmp_path, facekit_dir, arkit_csv):
+    """`nfrtool eval` and `nfrtool info`: a constant-code model gets the one-line warning and the
+    JSON field; `info` reads what training stored when there is one."""
+    from click.testing import CliRunner
+
+    from nfrtool.cli import cli
+    from nfrtool.data import build_dataset
+    from nfrtool.model import load_checkpoint, save_checkpoint
+
+    build_dataset(facekit_dir, tmp_path / "d", [arkit_csv], n_random_ids=3, n_random_aus=4, n_real_ids=1,
+                  n_real_frames=10, seed=0)
+    model, path = _constant_code_model(tmp_path)
+    r = CliRunner().invoke(cli, ["--quiet", "eval", "--model", str(path), "--data", str(tmp_path / "d"),
+                                 "--max-samples", "6", "--no-baseline", "--json", str(tmp_path / "e.json")])
+    assert r.exit_code == 0, r.output
+    rep = json.loads((tmp_path / "e.json").read_text())
+    assert rep["code_motion"]["static"] is True and rep["code_motion"]["ratio"] < 1e-5
+    assert len(rep["warnings"]) == 1 and "barely move" in rep["warnings"][0]
+    assert "warning:" in r.output and "STATIC" in r.output
+
+    r = CliRunner().invoke(cli, ["info", str(path), "--json", str(tmp_path / "i.json")])
+    assert r.exit_code == 0, r.output
+    rep = json.loads((tmp_path / "i.json").read_text())
+    assert rep["code_motion"]["source"] == "probe" and rep["code_motion"]["static"] is True
+    assert "warning:" in r.output and "barely move" in r.output
+
+    # what training's validation stored is reported without running the probe
+    save_checkpoint(tmp_path / "moving.pt", model, meta={"metrics": {"val_mean_mm": 0.5, "val_step": 10,
+                                                                       "code_motion_ratio": 0.93,
+                                                                       "codes_static": False,
+                                                                       "code_motion_frames": 32}})
+    r = CliRunner().invoke(cli, ["info", str(tmp_path / "moving.pt"), "--json", str(tmp_path / "j.json")])
+    assert r.exit_code == 0, r.output
+    rep = json.loads((tmp_path / "j.json").read_text())
+    assert rep["code_motion"] == {"source": "checkpoint", "ratio": 0.93, "static": False}
+    assert "warning" not in r.output and "0.930" in r.output
+    r = CliRunner().invoke(cli, ["info", str(tmp_path / "moving.pt"), "--no-probe"])
+    assert r.exit_code == 0 and "warning" not in r.output
+    assert load_checkpoint(tmp_path / "moving.pt")["meta"]["metrics"]["codes_static"] is False

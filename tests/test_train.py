@@ -47,6 +47,9 @@ def test_tiny_training_loss_falls(tiny_run):
     assert model.meta["train"]["preset"] == "tiny"
     assert not torch.allclose(model.jac_std, torch.ones(9))  # normalisation stats were fitted
     assert (out / "summary.json").is_file() and (out / "checkpoint.pt").is_file()
+    m = model.meta["metrics"]  # validation stores whether the codes move (nfrtool info reports it)
+    assert 0.0 <= m["code_motion_ratio"] < 10 and isinstance(m["codes_static"], bool)
+    assert m["codes_static"] == (m["code_motion_ratio"] < 0.25) and m["code_motion_frames"] == 6
 
 
 def test_resume_continues(tiny_run, tiny_data):

@@ -112,6 +112,12 @@ def eval_cmd(model_path, data, split, dataset, max_samples, facekit, no_baseline
     if heatmaps:
         progress.info(f"wrote {heatmaps}")
     click.echo(r["table"])
+    m = r["code_motion"]
+    if m.get("ratio") is not None:
+        click.echo(f"code motion (NFR AUs, predicted/true spread over {m['n_frames']} frames): {m['ratio']:.3f}, "
+                   f"correlation {m['corr']:.2f}" + (" — STATIC" if m["static"] else ""))
+    for w in r["warnings"]:
+        progress.warn(w)
     write_json_report(json_path, r)
 
 
@@ -119,9 +125,13 @@ def eval_cmd(model_path, data, split, dataset, max_samples, facekit, no_baseline
 @click.argument("model_path", type=InputPath("file"))
 @click.option("--faces", "n_faces", type=click.IntRange(min=1), default=7007, show_default=True,
               help="Triangle count for the FLOPs estimate.")
+@click.option("--probe/--no-probe", default=None,
+              help="Check whether the expression codes move on a built-in probe (ICT rig frames with the "
+                   "FaceKit, else procedural faces). Default: when training stored no such check.")
+@facekit_option()
 @json_option
-def info_cmd(model_path, n_faces, json_path):
-    """Parameter counts, FLOPs per frame and training metadata of a checkpoint."""
+def info_cmd(model_path, n_faces, probe, facekit, json_path):
+    """Parameter counts, FLOPs per frame, training metadata and code motion of a checkpoint."""
     from ..model import count_parameters, flops_per_frame, load_checkpoint, load_model
 
     doc = load_checkpoint(model_path)
@@ -142,4 +152,36 @@ def info_cmd(model_path, n_faces, json_path):
     m = doc["meta"].get("metrics")
     click.echo("metrics: " + (", ".join(f"{k} {v}" for k, v in m.items()) if m else
                               "none stored (checkpoint written before nfrtool stored validation metrics)"))
+    report["code_motion"] = _code_motion_report(model, m or {}, probe, facekit)
     write_json_report(json_path, report)
+
+
+def _code_motion_report(model, metrics: dict, probe: bool | None, facekit) -> dict:
+    """Print (and return) whether the model's codes move: training's stored check, or the probe."""
+    from ..core.paths import resolve_facekit
+    from ..evaluate import motion_probe, motion_warning
+
+    stored = metrics.get("code_motion_ratio")
+    if stored is not None and not probe:
+        static = bool(metrics.get("codes_static"))
+        click.echo(f"code motion (stored by validation at step {metrics.get('val_step')}, "
+                   f"{metrics.get('code_motion_frames')} frames): predicted/true AU spread {stored:.3f}"
+                   + (" — STATIC" if static else ""))
+        if static:
+            progress.warn(f"the model's expression codes barely move: predicted AU spread is "
+                          f"{100 * stored:.2g} % of the true spread on validation frames; "
+                          f"--method nfr will give a nearly static face")
+        return {"source": "checkpoint", "ratio": stored, "static": static}
+    if probe is False:
+        return {"source": None}
+    try:
+        r = motion_probe(model, facekit=resolve_facekit(facekit))
+    except NfrError as exc:
+        click.echo(f"code motion: probe failed ({exc})")
+        return {"source": "probe", "error": str(exc)}
+    click.echo(f"code motion (probe: {r['probe']}): predicted/true AU spread {r['ratio']:.3f}, "
+               f"correlation {r['corr']:.2f}" + (" — STATIC" if r["static"] else ""))
+    w = motion_warning(r)
+    if w:
+        progress.warn(w)
+    return {"source": "probe", **r}
