@@ -12,9 +12,9 @@ from .exchange import check_rig_output, formats_option, fps_option, names_option
 from .options import InputPath, OutputPath, arkit_option, job_options, out_option
 
 
-def _job(no_std: bool, method, model, facekit, units) -> dict:
-    """The keyword arguments every job function takes, from the shared options."""
-    return dict(method=method, model=model, facekit=facekit, standardize=not no_std, units=units)
+def _job(method, model, facekit, no_std: bool, units, front, up) -> dict:
+    """The keyword arguments every job function takes, from the options of :func:`job_options`."""
+    return dict(method=method, model=model, facekit=facekit, standardize=not no_std, units=units, front=front, up=up)
 
 
 @command("retarget")
@@ -30,8 +30,7 @@ def _job(no_std: bool, method, model, facekit, units) -> dict:
 @names_option
 @fps_option(default=30.0)
 @job_options
-def retarget_cmd(src, tgt, out, codes, skip_existing, batch, source_neutral, names, fps, method, model, facekit,
-                 no_std, units, json_path):
+def retarget_cmd(src, tgt, out, codes, skip_existing, batch, source_neutral, names, fps, json_path, **job):
     """Transfer the expression of SRC (mesh or sequence) onto the neutral TGT.
 
     SRC: files, folders, globs, list files or `-` (paths on stdin); any topology.
@@ -41,7 +40,7 @@ def retarget_cmd(src, tgt, out, codes, skip_existing, batch, source_neutral, nam
 
     check_rig_output(out)
     done(retarget(list(src), tgt, out, codes=codes, skip_existing=skip_existing, batch=batch,
-                  source_neutral=source_neutral, names=names, fps=fps, **_job(no_std, method, model, facekit, units)), json_path)
+                  source_neutral=source_neutral, names=names, fps=fps, **_job(**job)), json_path)
 
 
 @command("encode")
@@ -55,7 +54,7 @@ def retarget_cmd(src, tgt, out, codes, skip_existing, batch, source_neutral, nam
               help="The subject's neutral mesh (same topology): weights relative to it (best for few meshes).")
 @names_option
 @job_options
-def encode_cmd(meshes, out, extended, fmt, fps, neutral, names, method, model, facekit, no_std, units, json_path):
+def encode_cmd(meshes, out, extended, fmt, fps, neutral, names, json_path, **job):
     """Inverse rig: the 53 named blendshape weights of each mesh.
 
     Meshes of one topology are read as one subject (identity shared by all); without
@@ -64,7 +63,7 @@ def encode_cmd(meshes, out, extended, fmt, fps, neutral, names, method, model, f
     from ..retarget import encode
 
     done(encode(list(meshes), out, extended=extended, fmt=fmt, fps=fps, neutral=neutral, names=names,
-                **_job(no_std, method, model, facekit, units)), json_path)
+                **_job(**job)), json_path)
 
 
 @command("rig")
@@ -78,8 +77,7 @@ def encode_cmd(meshes, out, extended, fmt, fps, neutral, names, method, model, f
 @names_option(dest="shape_names")
 @fps_option(default=30.0)
 @job_options
-def rig_cmd(tgt, assignments, weights, out, skip_existing, shape_names, fps, method, model, facekit, no_std, units,
-            json_path):
+def rig_cmd(tgt, assignments, weights, out, skip_existing, shape_names, fps, json_path, **job):
     """Pose a neutral face by blendshape weights (edit or animate any mesh)."""
     from ..aus import parse_assignments, read_weights
     from ..retarget import rig_frames
@@ -99,7 +97,7 @@ def rig_cmd(tgt, assignments, weights, out, skip_existing, shape_names, fps, met
         raise UsageError("give --set NAME=VALUE or --weights FILE")
     check_rig_output(out)
     done(rig_frames(tgt, w, out, names, skip_existing=skip_existing, names=shape_names, fps=fps,
-                    **_job(no_std, method, model, facekit, units)), json_path)
+                    **_job(**job)), json_path)
 
 
 @command("animate")
@@ -113,8 +111,7 @@ def rig_cmd(tgt, assignments, weights, out, skip_existing, shape_names, fps, met
 @names_option
 @fps_option(help="Frame rate of a one-file animation (default: the recording's, from its timecodes, / --every).")
 @job_options
-def animate_cmd(tgt, arkit, out, every, start, end, skip_existing, names, fps, method, model, facekit, no_std, units,
-                json_path):
+def animate_cmd(tgt, arkit, out, every, start, end, skip_existing, names, fps, json_path, **job):
     """Drive a neutral face from a Live Link Face / ARKit recording."""
     from ..aus import read_livelink
     from ..retarget import rig_frames
@@ -129,7 +126,7 @@ def animate_cmd(tgt, arkit, out, every, start, end, skip_existing, names, fps, m
 
         fps = recording_fps(timecodes) / every
     done(rig_frames(tgt, w[sel], out, [f"frame_{i:05d}" for i in sel], skip_existing=skip_existing, names=names, fps=fps,
-                    **_job(no_std, method, model, facekit, units)), json_path)
+                    **_job(**job)), json_path)
 
 
 @command("blendshapes")
@@ -139,7 +136,7 @@ def animate_cmd(tgt, arkit, out, every, start, end, skip_existing, names, fps, m
 @names_option
 @formats_option
 @job_options
-def blendshapes_cmd(tgt, out, no_glb, names, formats, method, model, facekit, no_std, units, json_path):
+def blendshapes_cmd(tgt, out, no_glb, names, formats, json_path, **job):
     """Export the blendshapes of a neutral face: OBJs (ICT names unless --names arkit) + a .glb with ARKit-named
     morph targets (--format for USD/FBX too)."""
     from ..io import check_writable
@@ -148,4 +145,4 @@ def blendshapes_cmd(tgt, out, no_glb, names, formats, method, model, facekit, no
     if out is None:
         out = f"{Path(tgt).stem}_blendshapes"
         check_writable([out], kind="dir")
-    done(blendshapes(tgt, out, glb=not no_glb, names=names, formats=formats, **_job(no_std, method, model, facekit, units)), json_path)
+    done(blendshapes(tgt, out, glb=not no_glb, names=names, formats=formats, **_job(**job)), json_path)

@@ -9,7 +9,7 @@ import numpy as np
 from .. import progress
 from ..errors import NfrError, UsageError
 from .base import command, done, write_json_report
-from .options import InputPath, json_option, model_option, out_option
+from .options import InputPath, json_option, model_option, orientation_options, out_option
 
 
 @command("demo")
@@ -19,8 +19,10 @@ from .options import InputPath, json_option, model_option, out_option
               help="Your own neutral face mesh (same topology as the demo source is not needed).")
 @model_option()
 @click.option("--no-model", is_flag=True, help="Deformation transfer only (skip NFR).")
+@orientation_options
 @json_option
-def demo_cmd(out_dir: str, target: str | None, model: str | None, no_model: bool, json_path: str | None) -> None:
+def demo_cmd(out_dir: str, target: str | None, model: str | None, no_model: bool, front: str | None, up: str | None,
+             json_path: str | None) -> None:
     """Run the whole chain on built-in procedural faces (no data needed)."""
     from ..demo import run_demo
 
@@ -28,7 +30,8 @@ def demo_cmd(out_dir: str, target: str | None, model: str | None, no_model: bool
         from ..model import load_checkpoint
 
         load_checkpoint(model)
-    report = run_demo(Path(out_dir), target=Path(target) if target else None, model=model, use_model=not no_model)
+    report = run_demo(Path(out_dir), target=Path(target) if target else None, model=model, use_model=not no_model,
+                      front=front, up=up)
     write_json_report(json_path, report)
     click.echo(report["summary"])
 

@@ -190,7 +190,7 @@ def job_options(f):
     for o in reversed([method_option, model_option(), facekit_option(),
                        click.option("--no-standardize", "no_std", is_flag=True,
                                     help="Meshes are already standardized (canonical frame, eyes/mouth cut)."),
-                       units_option, json_option]):
+                       units_option, orientation_options, json_option]):
         f = o(f)
     return f
 
