@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .geometry import rigid_fit_batched
 from .io import Mesh, check_face_size, check_surface, units_scale
 from .progress import info
 
@@ -40,11 +41,18 @@ class CanonicalFrame:
         """Canonical frames (…, V', 3) -> full user-topology frames (…, V, 3).
 
         Vertices not kept (parts standardization set aside: eyeballs, teeth, lashes…) follow
-        the kept surface: each detached set-aside shell of 4+ vertices moves *rigidly*, by
-        the rotation + translation that best fits the displacements of its vertices' nearest
-        kept vertices (so an eyeball turns and shifts with the lids but is never crushed);
-        other vertices (loose ones, the rims of cut openings) take their nearest kept vertex's
-        displacement.
+        the kept surface (:class:`FollowParams`):
+
+        * a detached *closed* shell (an eyeball, a tooth: a solid body) moves rigidly with the
+          skull — the rigid motion of the most rigid share of the kept surface (least trimmed
+          squares), so a blink, whose lids are the eyeball's nearest kept vertices, leaves the
+          eyeball where it is — unless its nearest kept vertices move rigidly together in a
+          way the skull does not explain (a jaw under the lower teeth): then it follows them
+          (blended in between);
+        * another detached shell of 4+ vertices (eyelashes, a lacrimal strip) moves rigidly by
+          the rotation + translation that best fits its vertices' nearest kept vertices;
+        * other vertices (loose ones, the rims of cut openings) take their nearest kept
+          vertex's displacement.
         """
         c = np.asarray(canonical, np.float64)
         A = self.matrix[:3, :3]
@@ -52,11 +60,20 @@ class CanonicalFrame:
         out = np.broadcast_to(self.user.vertices, (*c.shape[:-2], *self.user.vertices.shape)).copy()
         out[..., self.kept, :] = back
         if len(self.kept) < self.user.n_vertices:
-            rest_idx, near, parts = self._nearest()
-            disp = back[..., near, :] - self.user.vertices[self.kept[near]]
-            out[..., rest_idx, :] = self.user.vertices[rest_idx] + disp
-            for part in parts:  # indices into rest_idx
-                out[..., rest_idx[part], :] = _rigid_follow(self.user.vertices[rest_idx[part]], disp[..., part, :])
+            rest_idx, near, parts, closed = self._nearest()
+            U = self.user.vertices
+            disp = back[..., near, :] - U[self.kept[near]]
+            out[..., rest_idx, :] = U[rest_idx] + disp
+            skull = None
+            for part, shut in zip(parts, closed):  # indices into rest_idx
+                if not shut:
+                    out[..., rest_idx[part], :] = _rigid_follow(U[rest_idx[part]], disp[..., part, :])
+                    continue
+                if skull is None:
+                    skull = _skull_motion(U[self.kept], back, FOLLOW)
+                nk = np.unique(near[part])
+                out[..., rest_idx[part], :] = _solid_follow(U[rest_idx[part]], U[self.kept[nk]], back[..., nk, :],
+                                                            skull, FOLLOW)
         return out
 
     def _nearest(self):
@@ -87,22 +104,91 @@ class CanonicalFrame:
                 order = np.argsort(lab, kind="stable")
                 cuts = np.flatnonzero(np.diff(lab[order])) + 1
                 parts = [p for p in np.split(order, cuts) if len(p) >= 4 and not np.isin(lab[p[0]], attached)]
-            self._follow = (rest, near, parts)
+            # closed shells (every edge shared by two of its triangles): solid bodies
+            closed = []
+            for p in parts:
+                fp = f[np.isin(f, p).all(axis=1)]
+                ep = np.sort(np.concatenate([fp[:, [0, 1]], fp[:, [1, 2]], fp[:, [2, 0]]]), axis=1)
+                _, cnt = np.unique(ep, axis=0, return_counts=True)
+                closed.append(bool(len(fp)) and bool(np.all(cnt == 2)))
+            self._follow = (rest, near, parts, closed)
         return self._follow
 
 
-def _rigid_follow(rest: np.ndarray, disp: np.ndarray) -> np.ndarray:
-    """Rest points (P, 3) moved by the rigid motion closest to displacements (…, P, 3) (Kabsch)."""
-    target = rest + disp
-    c0 = rest.mean(axis=0)
-    c1 = target.mean(axis=-2, keepdims=True)
-    H = np.einsum("pi,...pj->...ij", rest - c0, target - c1)
+@dataclass(frozen=True)
+class FollowParams:
+    """How closed set-aside shells (eyeballs, teeth) follow the kept surface.
+
+    skull_fraction: share of the kept vertices whose best rigid fit is the skull's motion (least
+    trimmed squares; the rest are the moving parts of the expression); skull_iters: its C-steps;
+    skull_max_points: kept vertices used at most (evenly strided); local_threshold: a shell follows
+    its nearest kept vertices' own rigid motion only when that fits them better than the skull's
+    by more than this share of the skull's residual (fully at 100 %, linearly in between).
+    """
+
+    skull_fraction: float = 0.3
+    skull_iters: int = 12
+    skull_max_points: int = 20000
+    local_threshold: float = 0.7
+
+
+FOLLOW = FollowParams()
+
+
+def _weighted_rigid(rest: np.ndarray, moved: np.ndarray, w: np.ndarray):
+    """Weighted Kabsch per frame: rest (P, 3), moved (…, P, 3), w (…, P) -> (R, c0, c1) with
+    moved ≈ R (rest - c0) + c1; R (…, 3, 3), c0 and c1 (…, 3)."""
+    ws = w / np.maximum(w.sum(axis=-1, keepdims=True), 1e-300)
+    c0 = np.einsum("...p,pi->...i", ws, rest)
+    c1 = np.einsum("...p,...pi->...i", ws, moved)
+    H = np.einsum("...p,...pi,...pj->...ij", ws, rest - c0[..., None, :], moved - c1[..., None, :])
     U, _, Vt = np.linalg.svd(H)
     d = np.sign(np.linalg.det(np.einsum("...ij,...jk->...ik", U, Vt)))
     D = np.broadcast_to(np.eye(3), H.shape).copy()
     D[..., 2, 2] = d
-    R = np.einsum("...ji,...jk,...kl->...il", Vt, D, np.swapaxes(U, -1, -2))  # (…, 3, 3)
-    return np.einsum("...ij,pj->...pi", R, rest - c0) + c1
+    R = np.einsum("...ji,...jk,...kl->...il", Vt, D, np.swapaxes(U, -1, -2))
+    return R, c0, c1
+
+
+def _apply_rigid(motion, points: np.ndarray) -> np.ndarray:
+    """Points (P, 3) moved by (R, c0, c1) of :func:`_weighted_rigid`: (…, P, 3)."""
+    R, c0, c1 = motion
+    return np.einsum("...ij,...pj->...pi", R, points - c0[..., None, :]) + c1[..., None, :]
+
+
+def _skull_motion(rest: np.ndarray, moved: np.ndarray, params: FollowParams = FOLLOW):
+    """The rigid motion of the most rigid ``skull_fraction`` of the surface rest (V, 3) -> moved
+    (…, V, 3) (least trimmed squares by C-steps): what an expression leaves still (forehead, nose
+    bridge, skull) tells where the head went."""
+    if len(rest) > params.skull_max_points:
+        idx = np.linspace(0, len(rest) - 1, params.skull_max_points).astype(np.int64)
+        rest, moved = rest[idx], moved[..., idx, :]
+    w = np.ones(moved.shape[:-1])
+    for _ in range(params.skull_iters):
+        motion = _weighted_rigid(rest, moved, w)
+        r = np.linalg.norm(_apply_rigid(motion, rest) - moved, axis=-1)
+        w = (r <= np.quantile(r, params.skull_fraction, axis=-1, keepdims=True)).astype(np.float64)
+    return _weighted_rigid(rest, moved, w)
+
+
+def _solid_follow(points: np.ndarray, ring_rest: np.ndarray, ring_moved: np.ndarray, skull,
+                  params: FollowParams = FOLLOW) -> np.ndarray:
+    """A closed shell's points (P, 3) moved with the skull, or with its nearest kept vertices
+    ring_rest (Q, 3) -> ring_moved (…, Q, 3) where those move rigidly on their own (see
+    :class:`FollowParams`): (…, P, 3)."""
+    local = _weighted_rigid(ring_rest, ring_moved, np.ones(ring_moved.shape[:-1]))
+
+    def rms(motion):
+        return np.sqrt(np.mean(np.sum((_apply_rigid(motion, ring_rest) - ring_moved) ** 2, axis=-1), axis=-1))
+
+    gain = 1.0 - rms(local) / np.maximum(rms(skull), 1e-300)
+    a = np.clip((gain - params.local_threshold) / (1.0 - params.local_threshold), 0.0, 1.0)[..., None, None]
+    return a * _apply_rigid(local, points) + (1.0 - a) * _apply_rigid(skull, points)
+
+
+def _rigid_follow(rest: np.ndarray, disp: np.ndarray) -> np.ndarray:
+    """Rest points (P, 3) moved by the rigid motion closest to displacements (…, P, 3) (Kabsch)."""
+    return rigid_fit_batched(rest, rest + disp)
 
 
 def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: str | Path | None = None, *,

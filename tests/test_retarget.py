@@ -215,3 +215,41 @@ def test_cut_rims_follow_vertex_by_vertex():
     near = np.argmin(np.linalg.norm(v[drop][:, None] - v[kept][None], axis=-1), axis=1)
     np.testing.assert_allclose(out[drop], v[drop] + np.c_[0 * near, 0 * near, 0.1 * v[kept][near, 0]], atol=1e-12)
     assert np.ptp(out[drop][:, 2] - v[drop][:, 2]) > 0.05  # not one rigid shift: the rim sheared too
+
+
+def _face_with_ball():
+    """A grid face with a closed 5-vertex shell (an 'eyeball') behind its centre, set aside."""
+    v, f = grid_face(n=12)
+    c = v.mean(0)
+    ball = c + np.array([[0, 0, -1.0], [0.5, 0, -1.5], [-0.5, 0, -1.5], [0, 0.5, -1.5], [0, -0.5, -1.5]])
+    bf = np.array([[0, 1, 3], [0, 3, 2], [0, 2, 4], [0, 4, 1], [1, 4, 2], [1, 2, 3]]) + len(v)
+    user = Mesh(np.concatenate([v, ball]), np.concatenate([f, bf]))
+    return Prepared(user, v.copy(), f, np.arange(len(v)), np.eye(4)), v, ball
+
+
+def test_closed_shell_stays_when_only_its_lids_move():
+    """A blink: the kept vertices nearest the eyeball (its 'lids') close over it; the rest of the
+    face is still, so the eyeball must not move at all (it used to follow the lids)."""
+    p, v, ball = _face_with_ball()
+    lids = np.argsort(np.linalg.norm(v[:, :2] - ball[0, :2], axis=1))[:25]  # the eyeball's nearest kept vertices
+    assert np.isin(np.unique(p._nearest()[1]), lids).all()
+    upper = lids[v[lids, 1] > ball[0, 1]]
+    moved = v.copy()
+    moved[upper, 1] -= 0.8 * (v[upper, 1] - ball[0, 1])  # the upper lid closes, the lower one stays
+    out = p.to_user(moved[None])[0]
+    np.testing.assert_allclose(out[len(v):], ball, atol=1e-9)
+
+
+def test_closed_shell_moves_with_the_head():
+    """The whole kept surface turns and shifts rigidly (a head motion): the eyeball goes with it exactly."""
+    p, v, ball = _face_with_ball()
+    a = 0.3
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    t = np.array([1.0, -2.0, 0.5])
+    lids = np.argsort(np.linalg.norm(v[:, :2] - ball[0, :2], axis=1))[:25]
+    upper = lids[v[lids, 1] > ball[0, 1]]
+    blink = v.copy()
+    blink[upper, 1] -= 0.8 * (v[upper, 1] - ball[0, 1])
+    moved = blink @ R.T + t  # a blink on a turning head
+    out = p.to_user(moved[None])[0]
+    np.testing.assert_allclose(out[len(v):], ball @ R.T + t, atol=1e-9)
