@@ -699,7 +699,7 @@ def test_killed_write_leaves_no_file_skip_existing_would_accept(six, corpus, tmp
     import nfrtool.io as nio
 
     out = tmp_path / "out"
-    real = nio._write_obj
+    real = nio.MESH_WRITERS[".obj"]
     calls = {"n": 0}
 
     def dying_write(path, mesh):
@@ -709,7 +709,7 @@ def test_killed_write_leaves_no_file_skip_existing_would_accept(six, corpus, tmp
             raise KeyboardInterrupt
         real(path, mesh)
 
-    monkeypatch.setattr(nio, "_write_obj", dying_write)
+    monkeypatch.setitem(nio.MESH_WRITERS, ".obj", dying_write)
     args = ["retarget", str(six / "seq"), str(corpus / "tgt.obj"), "-o", str(out), *_nfr(corpus)]
     r = CliRunner().invoke(cli, ["-q", *args])
     assert r.exit_code != 0
@@ -717,7 +717,7 @@ def test_killed_write_leaves_no_file_skip_existing_would_accept(six, corpus, tmp
     # a SIGKILL (no clean-up at all) leaves at most a hidden temp file beside the outputs
     (out / ".f3.abcd1234.tmp.obj").write_text("v 0 0 0\nv 1 0")
     assert [p.name for p in resolve_inputs([str(out)])] == ["f0.obj", "f1.obj", "f2.obj"]
-    monkeypatch.setattr(nio, "_write_obj", real)
+    monkeypatch.setitem(nio.MESH_WRITERS, ".obj", real)
     _ok([*args, "--skip-existing", "--json", str(tmp_path / "r.json")])
     assert json.loads((tmp_path / "r.json").read_text())["written"] == 3
     assert not (out / ".f3.abcd1234.tmp.obj").exists()  # the resume removed the stale temp file
