@@ -142,3 +142,14 @@ def test_python_dash_m_and_light_import():
 def test_no_old_cli_modules():
     pkg = Path(__import__("nfrtool").__file__).parent
     assert not list(pkg.glob("cli_*.py")) and not (pkg / "cli.py").exists()
+
+
+def test_verbose_traceback_for_errors_found_while_parsing(tmp_path):
+    """A missing input file is found while the options are parsed: still exit 1, one error line, and --verbose
+    adds the traceback there too."""
+    args = ["rig", str(tmp_path / "t.obj"), "--weights", str(tmp_path / "none.csv"), "-o", str(tmp_path / "o")]
+    (tmp_path / "t.obj").write_text("v 0 0 0\n")
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 1 and r.output.strip() == f"error: {tmp_path / 'none.csv'}: no such file", r.output
+    r = CliRunner().invoke(cli, ["--verbose", *args])
+    assert r.exit_code == 1 and "Traceback" in r.output and "error: " in r.output
