@@ -388,7 +388,7 @@ def garbage(corpus) -> Path:
     g = corpus / "garbage"
     g.mkdir()
     blob = (corpus / "garbage.obj").read_bytes()
-    for suffix in ("txt", "lst", "csv", "json", "pt", "toml", "npy", "obj", "ply"):
+    for suffix in ("txt", "lst", "csv", "json", "pt", "toml", "npy", "obj", "ply", "glb"):
         (g / f"bin.{suffix}").write_bytes(blob)
         (g / f"empty.{suffix}").write_bytes(b"")
     (g / "columns.csv").write_text("foo,bar\n1,2\n3,4\n")  # no blendshape column
@@ -459,6 +459,9 @@ def _garbage_cases(c: Path, g: Path, o: str) -> dict[str, tuple[list[str], str, 
             f"render-compare-{f}": (["render", src, "--compare", m, "-o", o + ".png"], f, problem),
             f"demo-target-{f}": (["demo", "-o", o, "--target", m, "--no-model"], f, problem),
         }
+    # glTF for the viewer
+    for f in ("bin.glb", "empty.glb"):
+        cases[f"view-{f}"] = (["view", str(g / f), "-o", o + ".html"], f, "glTF")
     # training config (--config)
     for f, problem in (("bin.toml", "binary"), ("unknown_key.toml", "unknown key"), ("wrong_type.toml", "not int")):
         cases[f"train-config-{f}"] = (["train", "--config", str(g / f), "--data", str(c / "broken_dataset"),
