@@ -478,6 +478,33 @@ def test_garbage_in_every_file_option(case, corpus, garbage, work):
     expect_clean_failure(args, work, name, problem, code=1)
 
 
+def test_every_file_option_has_a_garbage_case():
+    """Each option that takes an input file appears, with a bad file, in the corpus above (new options too)."""
+    import click
+
+    from nfrtool.cli.options import InputPath
+
+    c, g = Path("/c"), Path("/c/garbage")
+    all_cases = [a for a, _, _ in _cases(c, "/o", "/c/tgt.obj").values()]
+    all_cases += [a for a, _, _ in _garbage_cases(c, g, "/o").values()]
+    all_cases += [["ict", "export", "--identity-weights", "/c/garbage.csv"],  # test_bad_inputs_with_facekit
+                  ["standardize", "--cut-mask", "/c/garbage/bin.txt"]]  # test_garbage_standardize
+    covered = set()
+    for args in all_cases:
+        name = tuple(args[:2]) if args[0] in ("data", "ict") else (args[0],)
+        for opt, value in zip(args, args[1:]):
+            if opt.startswith("--") and value.startswith("/c/"):
+                covered.add((name, opt))
+
+    def walk(group, prefix=()):
+        for n, cmd in group.commands.items():
+            yield from walk(cmd, (*prefix, n)) if isinstance(cmd, click.Group) else [((*prefix, n), cmd)]
+
+    wanted = {(name, p.opts[-1]) for name, cmd in walk(cli) for p in cmd.params
+              if isinstance(p, click.Option) and isinstance(p.type, InputPath) and p.type.kind == "file"}
+    assert wanted - covered == set()
+
+
 def test_pickle_checkpoint_message_gives_no_unsafe_advice(corpus, garbage, tmp_path, capfd):
     line = expect_clean_failure(["info", str(garbage / "pickle.pt")], tmp_path, "pickle.pt", code=1)
     assert "nfrtool refuses to load arbitrary objects" in line
