@@ -153,3 +153,17 @@ def test_verbose_traceback_for_errors_found_while_parsing(tmp_path):
     assert r.exit_code == 1 and r.output.strip() == f"error: {tmp_path / 'none.csv'}: no such file", r.output
     r = CliRunner().invoke(cli, ["--verbose", *args])
     assert r.exit_code == 1 and "Traceback" in r.output and "error: " in r.output
+
+
+def test_every_output_option_is_checked_before_work():
+    """Every option naming something the command writes uses OutputPath (checked writable while parsing)."""
+    from nfrtool.cli.options import OutputPath
+
+    outputs = {"--out", "--json", "--codes", "--sheet", "--heatmaps"}
+    seen = 0
+    for name, cmd in COMMANDS.items():
+        for p in cmd.params:
+            if isinstance(p, click.Option) and outputs & set(p.opts):
+                assert isinstance(p.type, OutputPath), (name, p.opts)
+                seen += 1
+    assert seen >= 30
