@@ -6,10 +6,12 @@ and exit 1; usage errors exit 2; ``--verbose`` shows the traceback (see :mod:`nf
 One module per command family (imports stay light: torch, pymeshlab and pyrender load inside the
 commands): :mod:`~nfrtool.cli.meshes` (demo, transfer, render, check, aus),
 :mod:`~nfrtool.cli.standardize` (standardize, augment), :mod:`~nfrtool.cli.jobs` (retarget, encode,
-rig, animate, blendshapes), :mod:`~nfrtool.cli.train` (train, eval, info), :mod:`~nfrtool.cli.ict`
-(``ict``), :mod:`~nfrtool.cli.data` (``data``). Shared options live in :mod:`~nfrtool.cli.options`.
-To add a command: write it in its family's module with ``@command(...)`` from :mod:`.base` and list
-it in :data:`COMMANDS` below.
+rig, animate, blendshapes), :mod:`~nfrtool.cli.exchange` (view; the rig-file output options),
+:mod:`~nfrtool.cli.train` (train, eval, info), :mod:`~nfrtool.cli.ict` (``ict``), :mod:`~nfrtool.cli.data`
+(``data``). Shared options live in :mod:`~nfrtool.cli.options`. To add a command: write it in its
+family's module with ``@command(...)`` from :mod:`.base`, take its options from :mod:`.options`
+(input files as ``InputPath``, outputs as ``OutputPath``), and add it to ``_register_commands`` below
+(the order there is the order of ``nfrtool --help``).
 """
 from __future__ import annotations
 
