@@ -38,7 +38,7 @@ from .geometry import edges_with_counts, face_areas, face_normals, gradient_oper
 
 __all__ = ["NeutralFit", "ExpressionFit", "Correspondence", "FitParams", "Opening", "closest_points", "fit_neutral",
            "mesh_to_template", "blendshape_deltas", "fit_expressions", "retarget_with_rig", "find_openings",
-           "side_labels", "contour_pairs"]
+           "side_labels", "contour_pairs", "rim_correspondence", "relax_stretch", "noise_floor"]
 
 
 # --------------------------------------------------------------------------- closest points
@@ -186,11 +186,15 @@ class FitParams:
     fraction of the template opening's width and its width is within ``width_ratio`` (×, ÷).
     ``contour_weight``: weight of the rim-to-rim (arc-length) pairs in the non-rigid
     refinement, relative to all closest-point pairs of one direction (which sum to 1).
-    ``contour_in_fit``: also use the rims as landmarks in the coefficient fit (weight
-    ``contour_landmark_weight`` as ``landmark_weight``). ``exact_rims``: openings whose rim vertices
+    ``exact_rims``: openings whose rim vertices
     take the template rim point at the same arc length (:func:`rim_correspondence`; on the
     ARKit face mesh this removes a zig-zag of the mouth rim in mouthFunnel, but closes the
-    eyes less well in eyeBlink, hence the mouth only).
+    eyes less well in eyeBlink, hence the mouth only). ``rim_mode``: rim points paired by
+    closest point on the other rim's same side (``"closest"``, corners on corners) or by equal
+    normalised arc length (``"arc"``). ``rim_tol``: all this only for openings whose rims the
+    fitted model misses (median rim-to-rim distance after the coefficient fit above this
+    fraction of the opening's width): a mesh the rig already fits there keeps plain closest
+    points (ICT's own faces, re-triangulated, are fitted better without).
 
     Inline numbers of the fit: ``rigid_iters`` similarity-ICP rounds per start
     (``rigid_wide_iters`` first rounds with ``rigid_wide`` × the rejection distance and no
@@ -205,10 +209,10 @@ class FitParams:
     match_dist: float = 0.5
     width_ratio: float = 2.0
     contour_weight: float = 1.0
-    contour_in_fit: bool = False
-    contour_landmark_weight: float = 0.1
     sided: bool = True
     exact_rims: tuple[str, ...] = ("mouth",)
+    rim_mode: str = "closest"
+    rim_tol: float = 0.04
     rigid_iters: int = 6
     rigid_wide_iters: int = 2
     rigid_wide: float = 2.0
@@ -373,10 +377,24 @@ def _polyline_at(P: np.ndarray, u: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(u, s, P[:, k]) for k in range(3)], 1)
 
 
-def contour_pairs(template_X: np.ndarray, template_openings, vertices: np.ndarray, openings):
-    """Rim-to-rim pairs: every template rim vertex of a matched opening paired with the point
-    at the same normalised arc length along the same side of the mesh's rim (corner to
-    corner). Returns (template vertex ids (n,), mesh-frame targets (n, 3))."""
+def _closest_on_polyline(P: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For points q (n, 3) the closest point on the polyline P (m, 3): (segment j (n,), t (n,) in
+    [0, 1]) with the point ``(1 - t) P[j] + t P[j + 1]``."""
+    a, b = P[:-1], P[1:]
+    ab = b - a
+    t = np.einsum("nsd,sd->ns", q[:, None, :] - a[None], ab) / np.maximum(np.einsum("sd,sd->s", ab, ab), 1e-300)
+    t = np.clip(t, 0.0, 1.0)
+    d = np.linalg.norm(a[None] + t[..., None] * ab[None] - q[:, None, :], axis=-1)
+    j = np.argmin(d, axis=1)
+    return j, t[np.arange(len(q)), j]
+
+
+def contour_pairs(template_X: np.ndarray, template_openings, vertices: np.ndarray, openings,
+                  mode: str = "closest"):
+    """Rim-to-rim pairs: every template rim vertex of a matched opening paired with a point on
+    the same side of the mesh's rim: the closest one (``mode="closest"``; corners to corners),
+    or the one at the same normalised arc length (``"arc"``). Returns (template vertex ids (n,),
+    mesh-frame targets (n, 3))."""
     byname = {o.name: o for o in openings}
     ti, tg = [], []
     for to in template_openings:
@@ -384,11 +402,15 @@ def contour_pairs(template_X: np.ndarray, template_openings, vertices: np.ndarra
         if o is None:
             continue
         for ts, ms in ((to.upper, o.upper), (to.lower, o.lower)):
-            Tp = template_X[ts]
-            s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(Tp, axis=0), axis=1))]
-            u = s / max(s[-1], 1e-12)
+            Tp, Mp = template_X[ts], vertices[ms]
+            if mode == "arc":
+                tgt = _polyline_at(Mp, _arc_params(Tp))
+            else:
+                j, t = _closest_on_polyline(Mp, Tp)
+                tgt = (1 - t)[:, None] * Mp[j] + t[:, None] * Mp[j + 1]
+                tgt[0], tgt[-1] = Mp[0], Mp[-1]
             ti.append(ts)
-            tg.append(_polyline_at(vertices[ms], u))
+            tg.append(tgt)
     if not ti:
         return np.zeros(0, np.int64), np.zeros((0, 3))
     ti, tg = np.concatenate(ti), np.concatenate(tg)
@@ -403,9 +425,10 @@ def _arc_params(P: np.ndarray) -> np.ndarray:
 
 
 def rim_correspondence(template_X: np.ndarray, template_faces: np.ndarray, template_openings,
-                       vertices: np.ndarray, openings):
+                       vertices: np.ndarray, openings, mode: str = "closest"):
     """Exact rim correspondence: every rim vertex of a matched mesh opening lands on the same
-    side of the template's rim at the same normalised arc length (corner to corner).
+    side of the template's rim: its closest point there (``mode="closest"``; corners on
+    corners) or the point at the same normalised arc length (``"arc"``).
 
     Returns (mesh vertex ids (n,), template triangle (n,), barycentric (n, 3)), the points
     lying on the template's boundary edges.
@@ -425,10 +448,14 @@ def rim_correspondence(template_X: np.ndarray, template_faces: np.ndarray, templ
                     e2f.setdefault((min(x, y), max(x, y)), f)
                     v2f.setdefault(int(x), f)
         for ts, ms in ((to.upper, o.upper), (to.lower, o.lower)):
-            ut = _arc_params(template_X[ts])
-            um = _arc_params(vertices[ms])
-            j = np.clip(np.searchsorted(ut, um, side="right") - 1, 0, len(ts) - 2)
-            lam = np.clip((um - ut[j]) / np.maximum(ut[j + 1] - ut[j], 1e-12), 0.0, 1.0)
+            if mode == "arc":
+                ut = _arc_params(template_X[ts])
+                um = _arc_params(vertices[ms])
+                j = np.clip(np.searchsorted(ut, um, side="right") - 1, 0, len(ts) - 2)
+                lam = np.clip((um - ut[j]) / np.maximum(ut[j + 1] - ut[j], 1e-12), 0.0, 1.0)
+            else:
+                j, lam = _closest_on_polyline(template_X[ts], vertices[ms])
+                j[0], lam[0], j[-1], lam[-1] = 0, 0.0, len(ts) - 2, 1.0
             for m_id, a, b, lm in zip(ms, ts[j], ts[j + 1], lam):
                 f = e2f.get((min(a, b), max(a, b)))
                 w = np.zeros(3)
@@ -454,6 +481,24 @@ def _face_labels(labels: np.ndarray | None, faces: np.ndarray) -> np.ndarray | N
     fl = np.asarray(labels)[faces]
     mx, mn = fl.max(axis=1), np.where(fl > 0, fl, 127).min(axis=1)
     return np.where((mx > 0) & (mx == mn), mx, 0).astype(np.int8)
+
+
+def _rim_gaps(template_X: np.ndarray, template_openings, vertices: np.ndarray, openings) -> dict:
+    """{opening name: median distance (units) of the mesh's rim vertices to the same side of the
+    template's rim}, for the matched openings."""
+    byname = {o.name: o for o in openings}
+    out = {}
+    for to in template_openings:
+        o = byname.get(to.name)
+        if o is None:
+            continue
+        d = []
+        for ts, ms in ((to.upper, o.upper), (to.lower, o.lower)):
+            Tp, q = template_X[ts], vertices[ms]
+            j, t = _closest_on_polyline(Tp, q)
+            d.append(np.linalg.norm((1 - t)[:, None] * Tp[j] + t[:, None] * Tp[j + 1] - q, axis=1))
+        out[o.name] = float(np.median(np.concatenate(d)))
+    return out
 
 
 def _query_sided(surf: "_Surface", p: np.ndarray, qlab: np.ndarray | None, slab: np.ndarray | None,
@@ -774,7 +819,8 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
     openings are matched to the template's (:func:`find_openings`), each split at its corners
     into an upper and a lower rim; vertices near a rim only correspond to the same side of
     the other mesh, and the refinement pulls the template's rims onto the mesh's (arc length
-    along each side). The openings and labels found are in ``info`` (``openings``) and
+    along each side) -- for openings whose rims the fitted model misses (``rim_tol``). The
+    openings kept apart, the rim gaps (``rim_gaps``) are in ``info``; labels in
     :attr:`NeutralFit.labels`.
     """
     prm = DEFAULT_PARAMS if params is None else params
@@ -833,18 +879,7 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
             best = (score, s, R, t)
     _, s, R, t = best
 
-    # --- lips and eyelids: the template's openings, the mesh's matching ones, side labels
-    t_open = _template_openings(rig.neutral, tf) if prm.sided else []
-    sides, m_open = None, []
-    if t_open:
-        t_lab = side_labels(rig.neutral, tf, t_open, prm)
-        m_open = find_openings(P, F, s * Y @ R.T + t, t_open, R, prm)
-        if m_open:
-            byname = {o.name for o in m_open}
-            t_lab = np.where(np.isin(t_lab, [lab for o in t_open if o.name in byname for lab in o.labels]), t_lab, 0)
-            sides = (t_lab.astype(np.int8), side_labels(P, F, m_open, prm))
-    t_use = [o for o in t_open if o.name in {m.name for m in m_open}]
-
+    sides, m_open, t_use = None, [], []
     # --- alternate: correspondences, similarity, coefficients
     thr = max_dist
     for it in range(n_iter):
@@ -853,11 +888,6 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
         pr = _pairs(X, tf, mesh, mesh_vn, thr, normal_cos, t_bmask, m_sub, t_sub, sides)
         thr = float(np.clip(prm.thr_factor * pr.median, prm.thr_min, max_dist))
         l_t, l_p, l_w = lm_t, lm_p, landmark_weight
-        if prm.contour_in_fit and t_use:
-            ct, cp = contour_pairs(X, t_use, P, m_open)
-            l_t = ct if lm_t is None else np.concatenate([lm_t, ct])
-            l_p = cp if lm_p is None else np.concatenate([lm_p, cp])
-            l_w = landmark_weight + prm.contour_landmark_weight if lm_t is not None else prm.contour_landmark_weight
         src, dst, w = _pair_points(pr, X)
         if l_t is not None:
             src = np.concatenate([src, X[l_t]])
@@ -869,14 +899,28 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
 
     Y = model.shape(c)
     Xm = s * Y @ R.T + t
-    contours = (lambda X_: contour_pairs(X_, t_use, P, m_open)) if t_use and prm.contour_weight > 0 else None
+    # --- lips and eyelids: where the fitted model's rims miss the mesh's, keep the sides apart
+    gaps: dict = {}
+    t_open = _template_openings(rig.neutral, tf) if prm.sided else []
+    if t_open:
+        m_open = find_openings(P, F, Xm, t_open, R, prm)
+        gaps = _rim_gaps(Xm, t_open, P, m_open)
+        m_open = [o for o in m_open if gaps[o.name] > prm.rim_tol * o.width]
+        if m_open:
+            names = {o.name for o in m_open}
+            t_lab = side_labels(rig.neutral, tf, t_open, prm)
+            t_lab = np.where(np.isin(t_lab, [lab for o in t_open if o.name in names for lab in o.labels]), t_lab, 0)
+            sides = (t_lab.astype(np.int8), side_labels(P, F, m_open, prm))
+            t_use = [o for o in t_open if o.name in names]
+    contours = (lambda X_: contour_pairs(X_, t_use, P, m_open, prm.rim_mode)) \
+        if t_use and prm.contour_weight > 0 else None
     X = _refine(Xm, tf, mesh, mesh_vn, t_bmask, normal_cos, refine_steps, m_sub, t_sub, sides=sides,
                 contours=contours, params=prm) if refine else Xm
     tsurf = _Surface(X, tf, t_bmask)
     corr = _query_sided(tsurf, P, None if sides is None else sides[1], None if sides is None else sides[0])
     t_exact = [o for o in t_use if o.name in prm.exact_rims]
     if t_exact:
-        rv, rt, rb = rim_correspondence(X, tf, t_exact, P, m_open)
+        rv, rt, rb = rim_correspondence(X, tf, t_exact, P, m_open, prm.rim_mode)
         corr.triangle[rv], corr.bary[rv] = rt, rb
         corr.point[rv] = np.einsum("nk,nkd->nd", rb, X[tf[rt]])
         corr.distance[rv] = np.linalg.norm(corr.point[rv] - P[rv], axis=1)
@@ -884,7 +928,7 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
     wid = c[is_id]
     wex = c[~is_id] if expression else np.zeros(rig.expression.shape[0])
     info = {"model_median": float(np.median(_Surface(Xm, tf, t_bmask).query(P).distance)),
-            "openings": [o.name for o in m_open]}
+            "openings": [o.name for o in m_open], "rim_gaps": gaps}
     return NeutralFit(float(s), R, t, wid, wex, Xm, X, tf.copy(), corr.triangle, corr.bary, corr.distance,
                       pr.median, info=info, labels=None if sides is None else sides[1],
                       template_labels=None if sides is None else sides[0])
@@ -1058,6 +1102,17 @@ def _lip_mask(fit: NeutralFit) -> np.ndarray | None:
         return None
     m = np.isin(fit.labels, OPENING_LABELS["mouth"])
     return m if m.any() else None
+
+
+def noise_floor(deltas: np.ndarray, floor: float) -> np.ndarray:
+    """Displacements (..., V, 3) with every vertex's length shrunk by ``floor`` (units, e.g. cm;
+    shorter ones become 0): removes the sub-millimetre motion ICT's scanned expressions carry
+    over the whole face, where an artist's target is exactly still."""
+    d = np.asarray(deltas, np.float64)
+    if floor <= 0:
+        return d.copy()
+    n = np.linalg.norm(d, axis=-1, keepdims=True)
+    return d * (np.maximum(n - floor, 0.0) / np.maximum(n, 1e-300))
 
 
 def _relax_lips(fit: NeutralFit, P, F, deltas, limit):
