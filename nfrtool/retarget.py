@@ -131,8 +131,10 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     pos = {i: k for k, i in enumerate(need)}
     if carries and todo and neutral is None:
         neutral = backend.estimate_neutral(src_canon, sp.faces)
-    for s in progress_bar(range(0, len(todo), batch), desc="retarget", total=(len(todo) + batch - 1) // batch):
-        idx = todo[s:s + batch]
+    # a back end that carries motion gets long runs of frames at once (it solves a sequence in its subspace)
+    step = max(batch, 512) if carries else batch
+    for s in progress_bar(range(0, len(todo), step), desc="retarget", total=(len(todo) + step - 1) // step):
+        idx = todo[s:s + step]
         if carries:
             canon = backend.transfer(neutral, src_canon[[pos[i] for i in idx]], sp.faces, rig, progress=False)
         else:

@@ -33,13 +33,19 @@ class TransferParams:
     """Tunables of the transfer back end.
 
     registration: :class:`nfrtool.correspond.RegistrationParams`; batch: frames per Poisson
-    solve; neutral_frames: at most this many frames (evenly spaced) estimate a missing source
+    solve; chunk, subspace_min_frames, subspace_tol, frame_tol, max_rank_fraction: the
+    subspace solve of long sequences (see :func:`transfer_frames`; relative Frobenius norms); neutral_frames: at most this many frames (evenly spaced) estimate a missing source
     neutral; rest_scale (cm), rest_power: in that estimate each vertex weighs the frames by
     1 / (rest_scale^2 + |rig displacement there|^2)^rest_power (frames where it rests count most).
     """
 
     registration: RegistrationParams = field(default_factory=RegistrationParams)
     batch: int = 32
+    chunk: int = 512
+    subspace_min_frames: int = 48
+    subspace_tol: float = 1e-4
+    frame_tol: float = 1e-3
+    max_rank_fraction: float = 0.5
     neutral_frames: int = 24
     rest_scale: float = 0.05
     rest_power: float = 2.0
@@ -105,40 +111,101 @@ class TransferTarget:
 
 def transfer_frames(src_neutral: np.ndarray, src_frames: np.ndarray, src_faces: np.ndarray,
                     corr: DenseCorrespondence, solver: PoissonSolver, tgt_vertices: np.ndarray,
-                    batch: int = 32, progress: bool = True, timings: dict | None = None) -> np.ndarray:
+                    batch: int = 32, progress: bool = True, timings: dict | None = None,
+                    params: "TransferParams | None" = None) -> np.ndarray:
     """Deformation transfer of frames (N, Vs, 3) relative to ``src_neutral`` (Vs, 3) onto the
     target neutral ``tgt_vertices`` (Vt, 3) through ``corr``: returns (N, Vt, 3), cm.
 
     Per frame: source Jacobians (Fs, 3, 3), conjugated by the frames' rotation, mixed onto the
     target triangles (``corr.face_map``), one pre-factored Poisson solve; the translation is
-    the source's mean displacement at the corresponded points."""
+    the source's mean displacement at the corresponded points.
+
+    The transfer is linear in the Jacobians, so a long sequence is solved in its own subspace:
+    per chunk of ``params.chunk`` frames, the Jacobians' mean and principal directions (up to
+    relative residual ``params.subspace_tol``) are solved once and every frame is their
+    combination; a frame the subspace does not hold (residual above ``params.frame_tol``) is
+    solved directly. Same result as solving every frame (to ``frame_tol``), far fewer solves.
+    """
+    prm = params or TransferParams()
     sv = np.asarray(src_neutral, np.float64)
     Fr = np.asarray(src_frames, np.float64)
     N, Vs = len(Fr), len(sv)
     Vt, Ft = len(tgt_vertices), corr.face_map.shape[0]
     jop = JacobianOperator(sv, src_faces)
+    Fs = len(jop.faces)
     R = corr.rotation
+    f0, f1, f2 = jop.faces.T
+    # R J R^T = sum_k (R col_k) (x) (R row_k of E^-1): rotate the frames and the rest inverse once
+    Einv = np.einsum("ij,fkj->fki", R, jop.rest_inverse)  # (Fs, 3 (k), 3), rows rotated
+    okf = jop.ok
+
+    def jacobians(P: np.ndarray) -> np.ndarray:
+        """Frames (n, Vs, 3) -> conjugated Jacobians (n, Fs*9) (rows = output axis)."""
+        Q = P @ R.T
+        a = Q[:, f0]
+        e1, e2 = Q[:, f1] - a, Q[:, f2] - a
+        c = np.empty_like(e1)
+        c[..., 0] = e1[..., 1] * e2[..., 2] - e1[..., 2] * e2[..., 1]
+        c[..., 1] = e1[..., 2] * e2[..., 0] - e1[..., 0] * e2[..., 2]
+        c[..., 2] = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]
+        c /= np.sqrt(np.maximum(np.sqrt((c * c).sum(-1, keepdims=True)), 1e-20))
+        J = e1[..., :, None] * Einv[None, :, 0, None, :]
+        J += e2[..., :, None] * Einv[None, :, 1, None, :]
+        J += c[..., :, None] * Einv[None, :, 2, None, :]
+        if not okf.all():
+            J[:, ~okf] = np.eye(3)
+        return J.reshape(len(P), Fs * 9)
     fm = corr.face_map.tocsr()
     vm_mean = np.asarray(corr.vertex_map.mean(axis=0)).reshape(-1)  # (Vs,) weights of the mean
     out = np.empty((N, Vt, 3))
-    t_poisson = 0.0
-    rng = range(0, N, batch)
-    it = progress_bar(rng, desc="transfer", total=len(rng)) if progress else rng
+    clock = {"poisson_s": 0.0, "solves": 0}
+
+    def exact(Jc: np.ndarray) -> np.ndarray:
+        """(B, Fs*9) conjugated source Jacobians -> zero-mean target vertices (B, Vt, 3)."""
+        res = np.empty((len(Jc), Vt, 3))
+        for a in range(0, len(Jc), batch):
+            Jb = Jc[a:a + batch]
+            B = len(Jb)
+            Jt = fm @ Jb.reshape(B, Fs, 9).transpose(1, 0, 2).reshape(Fs, 9 * B)  # (Ft, 9B)
+            Jt = np.moveaxis(Jt.reshape(Ft, B, 3, 3), 1, 0)
+            t = time.perf_counter()
+            res[a:a + B] = solver.solve(Jt)
+            clock["poisson_s"] += time.perf_counter() - t
+            clock["solves"] += B
+        return res
+
+    chunk = max(int(prm.chunk), 1)
+    rng = range(0, N, chunk)
+    it = progress_bar(rng, desc="transfer", total=len(rng)) if progress and len(rng) > 1 else rng
     base = np.asarray(tgt_vertices, np.float64)[solver.referenced].mean(axis=0)
     for s in it:
-        P = Fr[s:s + batch]
-        B = len(P)
-        J = jop(P)  # (B, Fs, 3, 3)
-        J = np.einsum("ij,bfjk,lk->bfil", R, J, R)
-        Jt = fm @ np.moveaxis(J.reshape(B, -1, 9), 0, 1).reshape(J.shape[1], 9 * B)  # (Ft, 9B)
-        Jt = np.moveaxis(Jt.reshape(Ft, B, 3, 3), 1, 0)
-        t = time.perf_counter()
-        X = solver.solve(Jt)
-        t_poisson += time.perf_counter() - t
+        P = Fr[s:s + chunk]
+        n = len(P)
+        J = jacobians(P)
+        X = None
+        if n >= prm.subspace_min_frames:
+            mean = J.mean(axis=0)
+            D = J - mean
+            w, V = np.linalg.eigh(D @ D.T)
+            w, V = np.clip(w[::-1], 0, None), V[:, ::-1]
+            tail = np.concatenate([np.cumsum(w[::-1])[::-1][1:], [0.0]])  # energy left after k+1 terms
+            k = int(np.searchsorted(-tail, -(prm.subspace_tol ** 2) * max(w.sum(), 1e-300))) + 1
+            if k <= prm.max_rank_fraction * n:
+                U = D.T @ (V[:, :k] / np.sqrt(np.maximum(w[:k], 1e-300)))  # (Fs*9, k) orthonormal
+                C = D @ U  # (n, k)
+                Xb = exact(np.concatenate([mean[None], U.T]))
+                X = Xb[0][None] + np.einsum("nk,kvd->nvd", C, Xb[1:])
+                r2 = np.maximum((D ** 2).sum(1) - (C ** 2).sum(1), 0.0)
+                bad = np.flatnonzero(r2 > prm.frame_tol ** 2 * np.maximum((D ** 2).sum(1), 1e-300))
+                if len(bad):
+                    X[bad] = exact(J[bad])
+        if X is None:
+            X = exact(J)
         shift = np.einsum("v,bvd->bd", vm_mean, P - sv) @ R.T
-        out[s:s + B] = X + (base + shift)[:, None, :]
+        out[s:s + n] = X + (base + shift)[:, None, :]
     if timings is not None:
-        timings["poisson_s"] = timings.get("poisson_s", 0.0) + t_poisson
+        timings["poisson_s"] = timings.get("poisson_s", 0.0) + clock["poisson_s"]
+        timings["solves"] = timings.get("solves", 0) + clock["solves"]
     return out
 
 
@@ -266,6 +333,7 @@ class TransferBackend:
         corr = target.correspondence(src_neutral, src_faces)
         t = time.perf_counter()
         out = transfer_frames(src_neutral, src_frames, src_faces, corr, target.solver, target.vertices,
-                              batch=self.params.batch, progress=progress, timings=target.timings)
+                              batch=self.params.batch, progress=progress, timings=target.timings,
+                              params=self.params)
         target.timings["transfer_s"] = target.timings.get("transfer_s", 0.0) + time.perf_counter() - t
         return out
