@@ -405,7 +405,7 @@ def test_rig_ict_head_against_rig(ict_head, facekit_dir):
     for eye in ("eyeball_left", "eyeball_right"):
         move = 10 * np.linalg.norm(blink[_region(eye)] - rest[_region(eye)], axis=1)
         print(f"blink: {eye} moved up to {move.max():.3f} mm")
-        assert move.max() < 0.1, (eye, move.max())  # measured 2.3 / 2.7 mm before the fix
+        assert move.max() < 0.1, (eye, move.max())  # measured 0.000 mm (2.3 / 2.7 mm before frame.FollowParams)
 
 
 def test_animate_ict_head_from_livelink(ict_head, facekit_dir, arkit_csv):
