@@ -9,6 +9,8 @@ from nfrtool.augment import Augmenter, augment_many
 from nfrtool.geometry import deformation_jacobians
 from nfrtool.io import read_mesh
 
+pytestmark = pytest.mark.facekit
+
 
 @pytest.fixture(scope="module")
 def pair(facekit_dir):

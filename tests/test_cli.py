@@ -155,6 +155,8 @@ def test_check_and_aus(tmp_path):
     assert r.exit_code == 0 and len(r.output.strip().splitlines()) == 53 and "EyeBlinkLeft" in r.output
 
 
+@pytest.mark.slow  # ~40 s on 2 loaded cores
+@pytest.mark.gl
 def test_demo_runs(tmp_path):
     r = CliRunner().invoke(cli, ["--quiet", "demo", "-o", str(tmp_path / "demo"), "--json", str(tmp_path / "d.json")])
     assert r.exit_code == 0, r.output
@@ -170,6 +172,7 @@ def test_demo_runs(tmp_path):
         assert (tmp_path / "demo" / "weights_nfr.csv").exists()
 
 
+@pytest.mark.gl
 def test_render_command(tmp_path):
     v, f = grid_face(n=20)
     w = keyframed_performance(4)

@@ -96,6 +96,12 @@ def test_rig_zero_weights_is_neutral(tmp_path, tiny_model, faces_dir):
     _run(["rig", str(faces_dir / "tgt.obj"), "--weights", str(tmp_path / "w.csv"), "-o", str(tmp_path / "frames"),
           "--model", str(tiny_model), "--no-standardize"])
     assert sorted(p.name for p in (tmp_path / "frames").iterdir()) == ["a.obj", "b.obj", "c.obj"]
+    # weight 0 is the neutral, a non-zero weight moves the face (even an untrained decoder's
+    # decode(z) - decode(0) is not zero): a back end that returned the target would pass the above
+    tgt = read_mesh(faces_dir / "tgt.obj").vertices
+    a, c = (read_mesh(tmp_path / "frames" / f"{n}.obj").vertices for n in "ac")
+    np.testing.assert_allclose(a, tgt, atol=1e-5)
+    assert np.linalg.norm(c - tgt, axis=1).max() > 1e-3 * np.ptp(tgt, axis=0).max()
 
 
 def test_animate_from_livelink(tmp_path, tiny_model, faces_dir, arkit_csv):
@@ -140,6 +146,7 @@ def test_missing_model_is_bad_data(tmp_path, faces_dir):
     assert r.exit_code == 1 and "none.pt: no such file" in r.output
 
 
+@pytest.mark.facekit
 def test_auto_method_policy(tiny_model, tmp_path, monkeypatch, facekit_dir):
     """auto: an explicit model means NFR; the FaceKit given means the rig (the first of the preference
     list); nothing available is a clear error; an unknown method is a usage error."""
@@ -253,3 +260,17 @@ def test_closed_shell_moves_with_the_head():
     moved = blink @ R.T + t  # a blink on a turning head
     out = p.to_user(moved[None])[0]
     np.testing.assert_allclose(out[len(v):], ball @ R.T + t, atol=1e-9)
+
+
+def test_rig_target_deform_is_linear_in_the_deltas():
+    """The rig back end's prepared target: deform(w) = neutral + sum_k w_k delta_k (no fitting here)."""
+    from nfrtool.backends.rig import RigTarget
+
+    rng = np.random.default_rng(0)
+    t = RigTarget.__new__(RigTarget)  # skip the fit: give it a neutral and 53 deltas directly
+    t.vertices = rng.standard_normal((40, 3))
+    t.deltas = rng.standard_normal((53, 40, 3))
+    w = rng.uniform(0, 1, (3, 53))
+    out = t.deform(np.concatenate([w, np.zeros((3, 75))], axis=1))
+    np.testing.assert_allclose(out, t.vertices + np.einsum("nk,kvd->nvd", w, t.deltas), atol=1e-12)
+    np.testing.assert_allclose(t.deform(np.zeros((1, 53)))[0], t.vertices, atol=0)
