@@ -510,6 +510,9 @@ class AlignParams:
     crop_min_points: int = 500
     crop_max_kept: float = 0.9  #: skip crops that keep more than this fraction
     crop_up_cos: float = 0.8  #: initial rotations whose up is within this cosine of the crop axis
+    face_refine_iters: int = 20  #: final ICP on the input inside the template face core's box (0: off)
+    face_box_margin_cm: float = 1.0
+    face_refine_tolerance: float = 0.05  #: keep the face refinement unless it worsens the score more
     neck_margin_cm: float = 1.0  #: input below the template's neck bottom by more than this is not fitted
     fit_weight: float = 0.5  #: weight of the median fit in the score (it favours shrinking busts)
     relief_weight: float = 2.0  #: cm of score per unit of missing face relief (1 - correlation)
@@ -785,6 +788,21 @@ def _align(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, units
                              core=fitter.core_fine)
         return judge(_Pose(s, R, t, source=p.source))
 
+    core = tpl.vertices[tpl.core]
+    lo, hi = core.min(axis=0) - params.face_box_margin_cm, core.max(axis=0) + params.face_box_margin_cm
+
+    def face_refine(p: _Pose) -> _Pose:
+        """The chosen pose refined on the input's face only (inside the face core's box): necks,
+        shoulders and hair no longer pull the eyes and mouth off the template's."""
+        y = p.s * pts @ p.R.T + p.t
+        inside = np.all((y > lo) & (y < hi), axis=1)
+        if inside.sum() < params.crop_min_points:
+            return p
+        face = _Fitter(tpl, pts[inside], params)
+        s, R, t = face.icp(p.s, p.R, p.t, iters=params.face_refine_iters, pts=face.pts, core=face.core_fine)
+        q = judge(_Pose(s, R, t, source=p.source + " + face"))
+        return q if q.score <= p.score + params.face_refine_tolerance else p
+
     def distinct(poses: list[_Pose]) -> list[_Pose]:
         uniq: list[_Pose] = []
         for p in sorted(poses, key=lambda q: q.score):
@@ -815,6 +833,8 @@ def _align(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, units
     final = distinct([best] + [refine(p) for p in distinct(found)[: params.final_keep] if p is not first])
     rest = [p for p in distinct(found) if all(_rot_angle(p.R, q.R) > params.distinct_angle_deg for q in final)]
     uniq = final + rest
+    if params.face_refine_iters:
+        uniq[0] = face_refine(uniq[0])
     return uniq[0], uniq
 
 

@@ -214,7 +214,8 @@ def _hand():
     return Mesh(np.asarray(m.vertices), np.asarray(m.faces, np.int64))
 
 
-@pytest.mark.parametrize("make", [_sphere, _box, pytest.param(_hand, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("make", [pytest.param(_sphere, marks=pytest.mark.slow), _box,  # the CLI test has a sphere
+                                  pytest.param(_hand, marks=pytest.mark.slow)])
 def test_not_a_face_is_refused(make, tpl):
     with pytest.raises(MeshError, match="does not look like a face"):
         standardize_mesh(make(), tpl, quiet=True)
