@@ -54,6 +54,10 @@ class RigBackend:
         return RigTarget(self, vertices, faces)
 
 
+#: cm: displacements shorter than this are ICT's scan noise and skin sliding, not the expression
+BLENDSHAPE_FLOOR_CM = 0.03
+
+
 class RigTarget:
     """A neutral target fitted once: its (53, V, 3) blendshape displacements."""
 
@@ -70,4 +74,10 @@ class RigTarget:
         return self.vertices + np.einsum("nk,kvd->nvd", w, self.deltas)
 
     def blendshapes(self) -> np.ndarray:
-        return self.deltas.copy()
+        """(53, V, 3) exported blendshapes: the deltas less ICT's sub-millimetre far-field motion
+        (:func:`nfrtool.fit.noise_floor`, ``BLENDSHAPE_FLOOR_CM``; ARKit face mesh vs its artist's
+        targets: median 0.685 -> 0.604, 43 -> 46 of 51 better than nothing). ``deform`` keeps the
+        exact deltas (a floor costs the ICT cross-topology retarget 0.03 -> 0.33 mm)."""
+        from ..fit import noise_floor
+
+        return noise_floor(self.deltas, BLENDSHAPE_FLOOR_CM)
