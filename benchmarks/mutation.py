@@ -220,6 +220,7 @@ def run_tier(copy: Path, marker: str, paths: list[str], deselect: list[str], sto
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--only", nargs="*", help="mutation names (default: all)")
+    ap.add_argument("--quick", nargs="*", default=["tests"], help="paths for the quick tier (default: tests)")
     ap.add_argument("--slow", nargs="*", default=["tests"], help="paths for the slow tier (default: tests)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the unmutated run")
     ap.add_argument("--quick-only", action="store_true", help="only the quick tier")
@@ -256,7 +257,7 @@ def main(argv=None) -> int:
     base_q: list[str] = []
     base_s: list[str] = []
     if not a.no_baseline:
-        ok, base_q, dt = run_tier(copy, "not slow", ["tests"], [], False, a.timeout)
+        ok, base_q, dt = run_tier(copy, "not slow", a.quick, [], False, a.timeout)
         print(f"baseline quick tier: {'pass' if ok else 'FAIL ' + ' '.join(base_q)} ({dt:.0f} s)", flush=True)
         if not a.quick_only:
             ok, base_s, dt = run_tier(copy, "slow", a.slow, [], False, a.timeout)
@@ -269,7 +270,7 @@ def main(argv=None) -> int:
         p = copy / m.path
         p.write_text(patched[m.name])
         try:
-            ok_q, fq, dq = run_tier(copy, "not slow", ["tests"], base_q, True, a.timeout)
+            ok_q, fq, dq = run_tier(copy, "not slow", a.quick, base_q, True, a.timeout)
             quick = "yes" if ok_q is False else ("timeout" if ok_q is None else "no")
             full, first = quick, fq
             if ok_q and not a.quick_only:
