@@ -106,6 +106,14 @@ class TrainConfig:
     cache_dir: str | None = None
     max_cached_images: int = 20000
     progress: bool = True
+    max_time_s: float | None = None  #: wall-clock budget of this call (s): stop at the first step past it
+    time_schedule: bool = False  #: warm-up and LR decay follow the fraction of max_time_s spent, not the step
+    amp: bool = False  #: bfloat16 autocast of the encoders and decoder on CUDA (always off on the CPU)
+    device_solver: str = "auto"  #: Poisson solve on the device (dense Cholesky): auto (on CUDA), on, off
+    time_clock: str = "wall"  #: clock of max_time_s: wall, or process (CPU seconds of this process: fair on a shared CPU)
+    decoder_out_scale: float = 1.0  #: scale of the decoder's initial output layer (< 1: start near the mean Jacobian)
+    jac_subset: int = 0  #: > 0: decode only this many random triangles and supervise their Jacobians (L_g) ...
+    full_every: int = 4  #: ... except every full_every-th step: all triangles, Poisson solve, L_v + L_g + L_n
 
     @classmethod
     def from_preset(cls, preset: str = "tiny", **overrides) -> "TrainConfig":
@@ -166,11 +174,28 @@ class _Source:
     """One training subject: a prepared neutral mesh plus a way to fetch its frames."""
 
     def __init__(self, key, neutral: np.ndarray, faces: np.ndarray, model_cfg: ModelConfig, renderer, device,
-                 cache_dir):
+                 cache_dir, device_solver: bool = False):
         self.key = key
         self.mesh = prepare_mesh(neutral, faces, renderer=renderer, k=model_cfg.k_eig, device=device,
                                  cache_dir=cache_dir)
+        if device_solver:
+            from .model import DevicePoissonSolver
+
+            self.mesh.solver = DevicePoissonSolver(self.mesh.solver, device)
         self.jop = JacobianOperator(self.mesh.vertices, self.mesh.faces)
+
+
+def use_device_solver(cfg: "TrainConfig", device: torch.device) -> bool:
+    """Whether the Poisson solve runs on ``device`` (``cfg.device_solver``: auto = on CUDA)."""
+    mode = str(cfg.device_solver).lower()
+    if mode not in ("auto", "on", "off"):
+        raise UsageError(f"device_solver must be auto, on or off, not {cfg.device_solver!r}")
+    return mode == "on" or (mode == "auto" and device.type == "cuda")
+
+
+def use_amp(cfg: "TrainConfig", device: torch.device) -> bool:
+    """bfloat16 autocast: only when asked and on CUDA (never on the CPU: float32 there)."""
+    return bool(cfg.amp) and device.type == "cuda"
 
 
 class _Data:
@@ -212,7 +237,7 @@ class _Data:
         s = self.sources.get(key)
         if s is None:
             s = self.sources[key] = _Source(key, neutral, faces, self.model_cfg, self.renderer, self.device,
-                                            self.cfg.cache_dir)
+                                            self.cfg.cache_dir, use_device_solver(self.cfg, self.device))
         return s
 
     def _render(self, key, V: np.ndarray, faces) -> np.ndarray:
@@ -299,15 +324,24 @@ def _sample(groups: dict, batch_size: int, rng) -> list:
 
 # --------------------------------------------------------------------------- losses
 
-def _step_losses(model: NFR, batch: dict, cfg: TrainConfig, use_gt_code: bool, scan: bool) -> dict:
+def _step_losses(model: NFR, batch: dict, cfg: TrainConfig, use_gt_code: bool, scan: bool,
+                 full: bool = True) -> dict:
+    """The paper's losses; ``full=False`` with ``cfg.jac_subset``: L_g on random triangles only
+    (no Poisson solve, L_v = L_n = 0) — the decoder runs on ``jac_subset`` triangles."""
     src: _Source = batch["src"]
     mesh = src.mesh
     z_pred = model.expression_code(batch["vfeat"], mesh.ops, batch["image"])
     z_dec = batch["z_gt"] if use_gt_code and not scan else z_pred
-    X, Jn = model.reconstruct(mesh, z_dec, return_normalised=True)
-    L_v = (X - batch["v_gt"]).square().sum(-1).mean()
-    L_g = (Jn - model.normalise_jacobians(batch["J_gt"])).square().mean()
-    L_n = (torch_vertex_normals(X, mesh.faces_t) - batch["n_gt"]).square().sum(-1).mean()
+    if cfg.jac_subset and not full and not scan:
+        idx = torch.randint(len(mesh.faces), (int(cfg.jac_subset),), device=mesh.tri.device)
+        Jn = model.decode_normalised(mesh.tri[idx], z_dec, *model.identity(mesh))
+        L_g = (Jn - model.normalise_jacobians(batch["J_gt"][:, idx])).square().mean()
+        X, L_v, L_n = None, torch.zeros((), device=Jn.device), torch.zeros((), device=Jn.device)
+    else:
+        X, Jn = model.reconstruct(mesh, z_dec, return_normalised=True)
+        L_v = (X - batch["v_gt"]).square().sum(-1).mean()
+        L_g = (Jn - model.normalise_jacobians(batch["J_gt"])).square().mean()
+        L_n = (torch_vertex_normals(X, mesh.faces_t) - batch["n_gt"]).square().sum(-1).mean()
     if scan:
         L_enc = range_penalty(z_pred).sum(-1).mean()
     else:
@@ -405,6 +439,13 @@ class _Run:
     start: int = 0
     val_prior: dict = field(default_factory=dict)  # metrics of the checkpoint resumed from
     val_motion: dict | None = None  # code motion of the last validation (evaluate.code_motion)
+    stopped_at: int | None = None  # the step where the time budget (max_time_s) stopped the loop
+    cpu_s: float | None = None  # process CPU seconds of the loop
+
+    @property
+    def end_step(self) -> int:
+        """The step the run ended at (``total``, or where the time budget stopped it)."""
+        return self.total if self.stopped_at is None else self.stopped_at
 
     @property
     def main_proc(self) -> bool:
@@ -461,6 +502,9 @@ def _setup(cfg: TrainConfig) -> _Run:
     if cfg.stage2_steps and not data.scans:
         info("stage 2 skipped: no scan sequences given")
     model = NFR(model_cfg).to(device)
+    if cfg.decoder_out_scale != 1.0:
+        with torch.no_grad():
+            model.decoder.out.weight.mul_(float(cfg.decoder_out_scale))
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     val_items = data.val_items
     if len(val_items) > cfg.val_samples:
@@ -539,13 +583,28 @@ def _loop(run: _Run) -> tuple[list[float], list[tuple[int, float]], int, float]:
                        disable=not (cfg.progress and run.main_proc))
     last_val = float("nan")
     vstats: dict = {}
+    amp = use_amp(cfg, run.device)
+    done = run.start
+    if cfg.time_clock not in ("wall", "process"):
+        raise UsageError(f"time_clock must be wall or process, not {cfg.time_clock!r}")
+    clock = time.process_time if cfg.time_clock == "process" else time.perf_counter
+    c0, cpu0 = clock(), time.process_time()
     try:
         for step in bar:
-            lr = cfg.lr * cfg.lr_decay ** (step // max(1, run.decay_every))
+            elapsed = clock() - c0
+            if cfg.max_time_s is not None and step > run.start and elapsed >= cfg.max_time_s:
+                run.stopped_at = done  # out of time: the last finished step gets the checkpoint below
+                break
+            sched = step
+            if cfg.time_schedule and cfg.max_time_s:
+                sched = int(run.steps * min(1.0, elapsed / float(cfg.max_time_s)))
+            lr = cfg.lr * cfg.lr_decay ** (sched // max(1, run.decay_every))
             for g in optimizer.param_groups:
                 g["lr"] = lr
             batch, scan, stage = _batch(run, step)
-            res = _step_losses(model, batch, cfg, use_gt_code=step < run.warmup, scan=scan)
+            with torch.autocast(device_type=run.device.type, dtype=torch.bfloat16, enabled=amp):
+                res = _step_losses(model, batch, cfg, use_gt_code=sched < run.warmup, scan=scan,
+                                   full=not cfg.jac_subset or step % max(1, cfg.full_every) == 0)
             optimizer.zero_grad(set_to_none=True)
             res["loss"].backward()
             if run.dist_on:
@@ -581,10 +640,24 @@ def _loop(run: _Run) -> tuple[list[float], list[tuple[int, float]], int, float]:
                 save_checkpoint(run.ckpt_path, model, optimizer, done,
                                 run.meta(done, _metrics(val_hist, run.val_prior, run.val_motion)),
                                 extra_tensors={"torch_rng": torch.get_rng_state()})
+        if run.stopped_at is not None and run.main_proc:
+            if not val_hist or val_hist[-1][0] != done:
+                last_val = _validate(model, run.data, run.val_items, vstats)
+                val_hist.append((done, last_val))
+                run.val_motion = vstats.get("code_motion")
+                writer.writerow([done, stage, f"{lr:.3g}", f"{loss:.6g}"]
+                                + [f"{float(res[k].detach()):.6g}" for k in ("L_v", "L_g", "L_n", "L_enc")]
+                                + [f"{last_val:.4f}", f"{time.perf_counter() - t0:.2f}"])
+            info(f"time budget {cfg.max_time_s:.0f} s reached after step {done} of {run.total} "
+                 f"(--resume continues)")
+            save_checkpoint(run.ckpt_path, model, optimizer, done,
+                            run.meta(done, _metrics(val_hist, run.val_prior, run.val_motion)),
+                            extra_tensors={"torch_rng": torch.get_rng_state()})
     finally:
         log_f.close()
         if tb is not None:
             tb.close()
+    run.cpu_s = time.process_time() - cpu0
     return losses, val_hist, samples, time.perf_counter() - t0
 
 
@@ -615,9 +688,10 @@ def _finish(run: _Run, losses: list[float], val_hist: list, samples: int, elapse
         if not run.main_proc:
             torch.distributed.destroy_process_group()
             return {"rank": run.rank, "world_size": run.world, "steps": run.total}
-    final = save_checkpoint(run.out / "model.pt", run.model, None, run.total, run.meta(run.total, _metrics(val_hist, run.val_prior, run.val_motion)))
+    final = save_checkpoint(run.out / "model.pt", run.model, None, run.end_step,
+                            run.meta(run.end_step, _metrics(val_hist, run.val_prior, run.val_motion)))
     k = max(1, len(losses) // 5)
-    summary = {"steps": run.total, "start_step": run.start, "stage1_steps": run.steps, "warmup_steps": run.warmup,
+    summary = {"steps": run.end_step, "steps_planned": run.total, "start_step": run.start, "stage1_steps": run.steps, "warmup_steps": run.warmup,
                "stage2_steps": run.total - run.steps, "time_s": round(elapsed, 2),
                "samples_per_s": round(samples / elapsed, 3) if elapsed > 0 else None,
                # initial = mean of the first 3 steps; final = mean of the last 20 % of the steps
@@ -625,7 +699,10 @@ def _finish(run: _Run, losses: list[float], val_hist: list, samples: int, elapse
                "last_loss": float(np.mean(losses[-k:])) if losses else None,
                "val_mm": val_hist, "model": str(final), "checkpoint": str(run.ckpt_path),
                "log": str(run.out / "log.csv"), "n_train": run.n_train, "device": str(run.device),
-               "world_size": run.world}
+               "world_size": run.world, "amp": use_amp(run.cfg, run.device),
+               "device_solver": use_device_solver(run.cfg, run.device), "time_budget_s": run.cfg.max_time_s,
+               "stopped_by_time": run.stopped_at is not None,
+               "cpu_s": round(run.cpu_s, 2) if run.cpu_s is not None else None}
     if losses:
         summary["loss_ratio"] = summary["first_loss"] / max(summary["last_loss"], 1e-30)
     write_json(run.out / "summary.json", summary)

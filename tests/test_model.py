@@ -132,3 +132,27 @@ def test_reconstruct_is_the_one_forward_pass(meshes):
     assert np.allclose(Xn, ref.double().numpy(), atol=1e-4)
     assert Jn.shape == (2, mesh.faces.shape[0], 9)
     assert torch.allclose(model(mesh, z), X, atol=1e-6)
+
+
+def test_device_poisson_solver_matches_the_sparse_one():
+    """DevicePoissonSolver (dense Cholesky in torch, the GPU path) = PoissonSolver: values and gradients."""
+    from nfrtool.geometry import JacobianOperator, PoissonSolver
+    from nfrtool.model import DevicePoissonSolver
+    from nfrtool.procedural import grid_face
+
+    v, f = grid_face(n=20)
+    sparse = PoissonSolver(v, f)
+    dense = DevicePoissonSolver(sparse, "cpu")
+    rng = np.random.default_rng(0)
+    E = v + 0.2 * rng.normal(size=(2, *v.shape))
+    J = torch.tensor(JacobianOperator(v, f)(E), dtype=torch.float32, requires_grad=True)
+    a, b = sparse.torch_solve(J), dense.torch_solve(J)
+    assert a.shape == b.shape == (2, len(v), 3)
+    assert float((a - b).abs().max()) < 1e-5 * float(a.abs().max())
+    assert float(b.detach().mean(dim=1).abs().max()) < 1e-5  # zero mean, as the sparse solve
+    w = torch.randn_like(a)
+    ga, = torch.autograd.grad((a * w).sum(), J)
+    gb, = torch.autograd.grad((dense.torch_solve(J) * w).sum(), J)
+    assert float((ga - gb).abs().max()) < 1e-5 * float(ga.abs().max())
+    one = dense.torch_solve(J[0])
+    assert one.shape == (len(v), 3) and torch.allclose(one, b[0])

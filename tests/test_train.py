@@ -141,3 +141,106 @@ def test_info_shows_metrics_stored_at_training_time(tiny_run, tmp_path):
     assert m["val_step"] == last_step and abs(m["val_mean_mm"] - last_mm) < 1e-3, (m, vals)
     assert abs(m["val_best_mm"] - min(v for _, v in vals)) < 1e-3, (m, vals)
     assert f"val_mean_mm {m['val_mean_mm']}" in r.output
+
+
+# --------------------------------------------------------------------------- the GPU run's code path, on the CPU
+
+def _gpu_script():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "gpu_train.py"
+    spec = importlib.util.spec_from_file_location("gpu_train", path)
+    mod = importlib.util.module_from_spec(spec)
+    import sys
+
+    sys.modules["gpu_train"] = mod  # (dataclasses look their module up)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_device_selection_amp_and_solver_flags():
+    from nfrtool.train import use_amp, use_device_solver
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda", 0)
+    cfg = TrainConfig.from_preset("tiny", amp=True)
+    assert use_amp(cfg, cuda) is True and use_amp(cfg, cpu) is False  # never half precision on the CPU
+    assert use_device_solver(cfg, cuda) is True and use_device_solver(cfg, cpu) is False  # auto
+    assert use_device_solver(TrainConfig.from_preset("tiny", device_solver="on"), cpu) is True
+    with pytest.raises(Exception, match="device_solver"):
+        use_device_solver(TrainConfig.from_preset("tiny", device_solver="gpu"), cpu)
+
+
+def test_gpu_script_fails_fast_without_cuda(tmp_path, capsys):
+    if torch.cuda.is_available():
+        pytest.skip("a CUDA device is present")
+    rc = _gpu_script().main(["-o", str(tmp_path / "out"), "--facekit", str(tmp_path)])
+    assert rc == 2 and not (tmp_path / "out").exists()  # before any work
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: no CUDA device")
+
+
+@pytest.mark.slow
+@pytest.mark.facekit
+def test_gpu_script_runs_its_code_path_on_cpu(tmp_path, facekit_dir, arkit_csv, monkeypatch):
+    """benchmarks/gpu_train.py end to end on the CPU: data, a time-budgeted, time-scheduled run on
+    the device solver (dense Cholesky, here on the CPU), AMP asked for but off, eval, outputs kept."""
+    import json
+
+    mod = _gpu_script()
+    from pathlib import Path
+
+    arkit = Path(arkit_csv).parent
+    if not all((arkit / n).is_file() for n in mod.ARKIT_FILES):
+        pytest.skip("the model card's ARKit recordings are not beside the test one")
+    out = tmp_path / "gpu"
+    import nfrtool.train as T
+
+    orig = T.TrainConfig.from_preset
+
+    def on_device_solver(*a, **k):  # the CUDA default (auto -> on) forced on the CPU
+        return orig(*a, **{**k, "device_solver": "on", "model": {"use_image": False}})
+
+    monkeypatch.setattr(T.TrainConfig, "from_preset", on_device_solver)
+    rc = mod.main(["-o", str(out), "--facekit", str(facekit_dir), "--arkit-dir", str(arkit), "--device", "cpu",
+                   "--preset", "tiny", "--minutes", "0.2", "--steps", "40", "--small-data", "--amp",
+                   "--eval-samples", "3", "--threads", "1", "--batch-size", "2"])
+    assert rc == 0
+    s = json.loads((out / "run" / "summary.json").read_text())
+    assert s["stopped_by_time"] is True and 0 < s["steps"] < 40 and s["time_s"] < 12 + 10
+    assert s["amp"] is False and s["device_solver"] is True and s["device"] == "cpu"
+    model = load_model(out / "run" / "model.pt", device="cpu")
+    assert model.step == s["steps"] and model.meta["train"]["time_schedule"] is True
+    assert "code_motion_ratio" in model.meta["metrics"]
+    ev = json.loads((out / "eval.json").read_text())
+    assert ev["n_frames"] == 3 and "code_motion" in ev and ev["env"]["device"] == "cpu"
+    assert (out / "eval.md").read_text().startswith("**Inverse rigging")
+    assert "gpu_train: done" in (out / "gpu_train.log").read_text()
+    rows = list(csv.DictReader(open(out / "run" / "log.csv")))
+    assert int(rows[-1]["step"]) == s["steps"] and rows[-1]["val_mm"] != ""
+
+
+def test_triangle_subset_steps_and_small_output_init(tmp_path, tiny_data):
+    """jac_subset: L_g alone on random triangles between full steps (Poisson, L_v, L_n every
+    full_every-th step); decoder_out_scale shrinks the decoder's initial output layer; a
+    process-time budget stops the run."""
+    out = tmp_path / "run"
+    s = train(TrainConfig.from_preset("tiny", out=str(out), data=[str(tiny_data)], steps=6, warmup_steps=3,
+                                      threads=1, progress=False, model={"use_image": False}, jac_subset=64,
+                                      full_every=3, decoder_out_scale=0.01))
+    rows = list(csv.DictReader(open(out / "log.csv")))
+    assert len(rows) == 6 and s["stopped_by_time"] is False and s["cpu_s"] > 0
+    full = [float(r["L_v"]) > 0 for r in rows]
+    assert full == [True, False, False, True, False, False]  # steps 0 and 3 are full
+    assert all(np.isfinite(float(r["L_g"])) and float(r["L_g"]) > 0 for r in rows)
+    # a 0.01-scaled output layer: the first step's Jacobians are close to the mean -> small L_v
+    train(TrainConfig.from_preset("tiny", out=str(tmp_path / "r2"), data=[str(tiny_data)], steps=1,
+                                  threads=1, progress=False, model={"use_image": False}))
+    assert float(rows[0]["L_v"]) < 0.1 * float(next(csv.DictReader(open(tmp_path / "r2" / "log.csv")))["L_v"])
+    s = train(TrainConfig.from_preset("tiny", out=str(tmp_path / "r3"), data=[str(tiny_data)], steps=1000,
+                                      threads=1, progress=False, model={"use_image": False}, max_time_s=1.0,
+                                      time_clock="process"))
+    assert s["stopped_by_time"] is True and s["steps"] < 1000 and s["steps_planned"] == 1000
+    with pytest.raises(Exception, match="time_clock"):
+        train(TrainConfig.from_preset("tiny", out=str(tmp_path / "r4"), data=[str(tiny_data)], steps=1,
+                                      threads=1, progress=False, model={"use_image": False}, time_clock="gpu"))
