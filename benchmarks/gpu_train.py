@@ -19,7 +19,10 @@ On this project's device tool: extract the FaceKit into an ignored folder of the
 (``tar -xJf ../shared/data/ict-facekit.tar.xz -C .gpu`` with ``.gpu/`` in ``.git/info/exclude``),
 copy the ARKit CSVs beside it, carry ``.gpu`` and run
 ``pip install -q --no-deps -e . && python benchmarks/gpu_train.py --facekit .gpu/ICT-FaceKit
---arkit-dir .gpu/arkit -o $OUT/gpu`` (torch, scipy, numpy come with the machine's Python).
+--arkit-dir .gpu/arkit -o $OUT/gpu``. torch, scipy and numpy come with the machine's Python; the
+other dependencies (robust-laplacian, trimesh, pymeshlab, fast-simplification, pyrender-maintained
+with PyOpenGL, imageio, pygltflib, tqdm) travel as wheels in a carried ``.whl/`` (the device
+README's recipe, Python 3.12). ``--no-image`` trains without the image CNN where no OpenGL works.
 """
 from __future__ import annotations
 
@@ -51,6 +54,7 @@ class GpuRun:
     random_aus: int = 1000
     real_ids: int = 22
     real_frames: int = 400
+    use_image: bool = True  #: the image CNN (needs OpenGL renders)
 
 
 def cuda_problem(device: str) -> str | None:
@@ -94,7 +98,8 @@ def train_config(run: GpuRun, out: Path, data: Path, device: str, amp: bool, thr
         run.preset, out=str(out), data=[str(data)], device=device, amp=amp, threads=threads,
         steps=n, warmup_steps=int(run.warmup_frac * n), lr=run.lr, lr_decay_every=max(1, n // (run.lr_decays + 1)),
         batch_size=run.batch_size, max_time_s=60.0 * minutes, time_schedule=True,
-        ckpt_every=max(1, n // 20), val_every=max(1, n // 10), progress=True)
+        ckpt_every=max(1, n // 20), val_every=max(1, n // 10), progress=True,
+        model={} if run.use_image else {"use_image": False})
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-samples", type=int, default=GpuRun.eval_samples)
     ap.add_argument("--preset", default=GpuRun.preset, choices=("tiny", "small", "paper"))
     ap.add_argument("--batch-size", type=int, default=GpuRun.batch_size)
+    ap.add_argument("--no-image", action="store_true", help="no image CNN (no OpenGL renders)")
+    ap.add_argument("--lr", type=float, default=GpuRun.lr)
     a = ap.parse_args(argv)
 
     problem = cuda_problem(a.device)  # fail fast: before any data is built
@@ -141,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     from dataclasses import replace
 
-    run = replace(GpuRun(), preset=a.preset, batch_size=a.batch_size)
+    run = replace(GpuRun(), preset=a.preset, batch_size=a.batch_size, lr=a.lr, use_image=not a.no_image)
     env = environment(a.device)
     write_json(a.out / "env.json", env)
     say(f"gpu_train: {json.dumps(env)}")

@@ -199,18 +199,19 @@ def test_gpu_script_runs_its_code_path_on_cpu(tmp_path, facekit_dir, arkit_csv, 
     orig = T.TrainConfig.from_preset
 
     def on_device_solver(*a, **k):  # the CUDA default (auto -> on) forced on the CPU
-        return orig(*a, **{**k, "device_solver": "on", "model": {"use_image": False}})
+        return orig(*a, **{**k, "device_solver": "on"})
 
     monkeypatch.setattr(T.TrainConfig, "from_preset", on_device_solver)
     rc = mod.main(["-o", str(out), "--facekit", str(facekit_dir), "--arkit-dir", str(arkit), "--device", "cpu",
                    "--preset", "tiny", "--minutes", "0.2", "--steps", "40", "--small-data", "--amp",
-                   "--eval-samples", "3", "--threads", "1", "--batch-size", "2"])
+                   "--eval-samples", "3", "--threads", "1", "--batch-size", "2", "--no-image"])
     assert rc == 0
     s = json.loads((out / "run" / "summary.json").read_text())
     assert s["stopped_by_time"] is True and 0 < s["steps"] < 40 and s["time_s"] < 12 + 10
     assert s["amp"] is False and s["device_solver"] is True and s["device"] == "cpu"
     model = load_model(out / "run" / "model.pt", device="cpu")
     assert model.step == s["steps"] and model.meta["train"]["time_schedule"] is True
+    assert model.config.use_image is False and model.meta["train"]["device_solver"] == "on"
     assert "code_motion_ratio" in model.meta["metrics"]
     ev = json.loads((out / "eval.json").read_text())
     assert ev["n_frames"] == 3 and "code_motion" in ev and ev["env"]["device"] == "cpu"
