@@ -18,7 +18,7 @@ _TABLE = {
     4: ["standardize", "frame", "fit", "correspond", "transfer", "diffusionnet", "model", "data", "train",
         "evaluate", "fitcache"],                                     # standardize / rig fitting / neural model
     5: ["backends"],                                                 # retarget back ends
-    6: ["retarget", "demo"],                                         # jobs
+    6: ["retarget", "demo", "jobs"],                                 # jobs
     7: ["cli"],                                                      # command line
 }
 for _rank, _names in _TABLE.items():

@@ -4,9 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
-import numpy as np
 
-from .. import progress
 from ..errors import NfrError, UsageError
 from .base import command, done, write_json_report
 from .options import InputPath, json_option, model_option, orientation_options, out_option
@@ -72,46 +70,11 @@ def transfer_cmd(meshes: tuple[str, ...], out: str, correspondence: str | None, 
 @click.option("--every", type=click.IntRange(min=1), default=1, show_default=True, help="Use every N-th mesh only.")
 def render_cmd(meshes, out, view, compare, vmax, cols, fps, size, every) -> None:
     """Shaded previews, distance heatmaps, contact sheets and GIF/MP4 of meshes."""
-    from ..io import read_mesh, read_sequence, resolve_inputs
-    from ..render import contact_sheet, distance_heatmap, preview_images, save_animation, save_png
+    from ..io import resolve_inputs
+    from ..jobs import render_files
 
-    out_p = Path(out)
-    if out_p.suffix.lower() not in (".png", ".gif", ".mp4"):
-        raise UsageError(f"{out}: output must be .png, .gif or .mp4")
-    paths = resolve_inputs(meshes)[::every]
-    if compare:
-        if len(paths) != 1:
-            raise UsageError("--compare takes exactly one MESH")
-        a, b = read_mesh(compare), read_mesh(paths[0])
-        if a.n_vertices != b.n_vertices:
-            raise NfrError(f"--compare needs the same topology ({a.n_vertices} vs {b.n_vertices} vertices)", compare)
-        img, d = distance_heatmap(a.vertices, b.vertices, b.faces, size=size, vmax=vmax)
-        save_png(out_p, img)
-        progress.info(f"wrote {out_p}: distance mean {d.mean():.4g}, max {d.max():.4g} (mesh units)")
-        return
-    views = ("front", "side") if view == "both" else (view,)
-    try:
-        first, frames = read_sequence(paths)
-        groups = [(frames, first.faces, [p.stem for p in paths])]
-    except NfrError:
-        if out_p.suffix.lower() != ".png":
-            raise
-        groups = []  # unrelated meshes: one preview each
-        for p in paths:
-            m = read_mesh(p)
-            groups.append(([m.vertices], m.faces, [p.stem]))
-    images, labels = [], []
-    for frames_, faces_, names in progress.progress_bar(groups, desc="render"):
-        images += preview_images(list(frames_), faces_, views=views, size=size)
-        labels += [f"{n} {v}" if len(views) > 1 else n for n in names for v in views]
-    if out_p.suffix.lower() == ".png":
-        ncols = cols or (len(views) if len(images) <= 2 else min(len(images), 6 if len(views) == 1 else 2 * 3))
-        save_png(out_p, contact_sheet(images, ncols=ncols, labels=labels))
-    else:
-        per = len(views)
-        merged = [np.concatenate(images[i:i + per], axis=1) for i in range(0, len(images), per)]
-        save_animation(out_p, merged, fps=fps)
-    progress.info(f"wrote {out_p} ({len(images)} images)")
+    render_files(resolve_inputs(meshes)[::every], out, view=view, compare=compare, vmax=vmax, cols=cols, fps=fps,
+                 size=size)
 
 
 @command("check")

@@ -31,6 +31,14 @@ def one_line(message: str, limit: int = 400) -> str:
     return text if len(text) <= limit else text[: limit - 3].rstrip() + "..."
 
 
+def error_message(exc: BaseException) -> str:
+    """``<file>: <problem>`` of a library error or an OSError (not yet squeezed by :func:`one_line`)."""
+    if isinstance(exc, OSError) and not isinstance(exc, NfrError):
+        where = exc.filename if exc.filename is not None else ""
+        return f"{where}: {exc.strerror or exc}" if where else str(exc.strerror or exc)
+    return str(exc)
+
+
 def click_error(exc: BaseException, exit_code: int | None = None):
     """The click exception that prints ``error: <file>: <problem>`` on one line and exits 1 (2 for usage).
 
@@ -40,11 +48,7 @@ def click_error(exc: BaseException, exit_code: int | None = None):
 
     if exit_code is None:
         exit_code = 2 if isinstance(exc, UsageError) else 1
-    if isinstance(exc, OSError) and not isinstance(exc, NfrError):
-        where = exc.filename if exc.filename is not None else ""
-        msg = f"{where}: {exc.strerror or exc}" if where else str(exc.strerror or exc)
-    else:
-        msg = str(exc)
+    msg = error_message(exc)
 
     class _OneLine(click.ClickException):
         def show(self, file=None) -> None:
