@@ -118,3 +118,11 @@ def test_arkit_face_mesh_no_spikes(facekit_dir, wild_dir):
         a, o = edge_stretch(nv, art, mesh.faces), edge_stretch(nv, ours, mesh.faces)
         # measured 03:30 UTC: jawOpen 17 (artist 16), funnel 3 (2), pucker 0 (0), blinks 1, 0 (6)
         assert o.count <= 1.5 * a.count + 2, (name, int(o.count), int(a.count), float(o.worst))
+
+
+def test_noise_floor_shrinks_lengths():
+    d = np.array([[[0.0, 0.0, 0.01], [0.0, 0.3, 0.4], [0.0, 0.0, 0.0]]])
+    out = F.noise_floor(d, 0.03)
+    assert np.allclose(out[0, 0], 0.0) and np.allclose(out[0, 2], 0.0)
+    assert np.isclose(np.linalg.norm(out[0, 1]), 0.47) and np.allclose(out[0, 1] / 0.47, d[0, 1] / 0.5)
+    assert np.array_equal(F.noise_floor(d, 0.0), d)
