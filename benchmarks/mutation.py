@@ -253,7 +253,7 @@ def main(argv=None) -> int:
             patched[m.name] = m.patch(originals[m.path])
             compile(patched[m.name], m.path, "exec")
         except (PatchError, SyntaxError) as e:
-            raise SystemExit(f"mutation {m.name}: cannot patch {m.path}: {e}")
+            raise SystemExit(f"mutation {m.name}: cannot patch {m.path}: {e}") from None
     base_q: list[str] = []
     base_s: list[str] = []
     if not a.no_baseline:

@@ -16,6 +16,7 @@ from .geometry import rigid_fit_batched
 from .io import Mesh, check_face_size, check_surface, units_scale
 from .progress import info
 
+
 @dataclass
 class CanonicalFrame:
     """A user mesh moved into the canonical frame, and the way back.

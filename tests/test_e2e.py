@@ -185,7 +185,8 @@ def crosstopo(ict, arkit_csv, tmp_path_factory):
     """ICT identity 92 posed by 4 real ARKit frames on a 7k-face triangulation -> identity 96 on a 10k one."""
     full, high = ict
     d = tmp_path_factory.mktemp("crosstopo")
-    W = livelink_to_ict(arkit_csv, full.names)[active_frames(livelink_to_ict(arkit_csv, full.names), 4)]
+    W = livelink_to_ict(arkit_csv, full.names)
+    W = W[active_frames(W, 4)]
     a, b = TEST_IDENTITIES[:2]
     f1, t1, b1 = resample(high.evaluate(_one_hot(a)), high.faces, 7000)
     f2, t2, b2 = resample(high.evaluate(_one_hot(b)), high.faces, 10000)
