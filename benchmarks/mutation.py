@@ -223,6 +223,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", nargs="*", default=["tests"], help="paths for the quick tier (default: tests)")
     ap.add_argument("--slow", nargs="*", default=["tests"], help="paths for the slow tier (default: tests)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the unmutated run")
+    ap.add_argument("--deselect", nargs="*", default=[], help="test ids known to fail unmutated (with --no-baseline)")
     ap.add_argument("--quick-only", action="store_true", help="only the quick tier")
     ap.add_argument("--timeout", type=float, default=1800, help="seconds per pytest run")
     ap.add_argument("--list", action="store_true")
@@ -254,14 +255,16 @@ def main(argv=None) -> int:
             compile(patched[m.name], m.path, "exec")
         except (PatchError, SyntaxError) as e:
             raise SystemExit(f"mutation {m.name}: cannot patch {m.path}: {e}") from None
-    base_q: list[str] = []
-    base_s: list[str] = []
+    base_q: list[str] = list(a.deselect)
+    base_s: list[str] = list(a.deselect)
     if not a.no_baseline:
-        ok, base_q, dt = run_tier(copy, "not slow", a.quick, [], False, a.timeout)
-        print(f"baseline quick tier: {'pass' if ok else 'FAIL ' + ' '.join(base_q)} ({dt:.0f} s)", flush=True)
+        ok, fails, dt = run_tier(copy, "not slow", a.quick, [], False, a.timeout)
+        base_q += fails
+        print(f"baseline quick tier: {'pass' if ok else 'FAIL ' + ' '.join(fails)} ({dt:.0f} s)", flush=True)
         if not a.quick_only:
-            ok, base_s, dt = run_tier(copy, "slow", a.slow, [], False, a.timeout)
-            print(f"baseline slow tier: {'pass' if ok else 'FAIL ' + ' '.join(base_s)} ({dt:.0f} s)", flush=True)
+            ok, fails, dt = run_tier(copy, "slow", a.slow, [], False, a.timeout)
+            base_s += fails
+            print(f"baseline slow tier: {'pass' if ok else 'FAIL ' + ' '.join(fails)} ({dt:.0f} s)", flush=True)
     rows = []
     for m in chosen:
         if m.name not in patched:
