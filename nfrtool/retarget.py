@@ -129,8 +129,15 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
         z[need] = backend.encode(src_canon, sp.faces, batch=batch, neutral=neutral)
     rig = backend.target(tp.vertices, tp.faces) if todo else None
     pos = {i: k for k, i in enumerate(need)}
+    motion = "transfer" if carries else "codes"
     if carries and todo and neutral is None:
         neutral = backend.estimate_neutral(src_canon, sp.faces)
+        if backend.rig_explains():  # ICT-made motion: the rig's weights carry it exactly
+            info(f"the ICT rig explains the source motion (residual {10 * backend.last_estimate['rig_residual_cm']:.3f} mm): "
+                 "its weights drive the target (give --source-neutral to transfer the motion itself)")
+            carries, motion = False, "rig weights"
+            if not codes:
+                z[need] = backend.encode(src_canon, sp.faces, batch=batch)
     # a back end that carries motion gets long runs of frames at once (it solves a sequence in its subspace)
     step = max(batch, 512) if carries else batch
     for s in progress_bar(range(0, len(todo), step), desc="retarget", total=(len(todo) + step - 1) // step):
@@ -145,7 +152,7 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     if codes:
         write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=names or "ict")
     dt = time.perf_counter() - t0
-    return {"command": "retarget", "method": backend.name, "frames": len(src_paths), "written": len(todo),
+    return {"command": "retarget", "method": backend.name, "motion": motion, "frames": len(src_paths), "written": len(todo),
             "skipped": len(outs) - len(todo), "target": str(target), "seconds": round(dt, 3),
             "source_standardization": sp.report, "target_standardization": tp.report,
             "summary": f"retargeted {len(todo)} frame(s) onto {Path(target).name} with {backend.name} in {dt:.1f} s"}
