@@ -26,6 +26,18 @@ Learning rate: ``lr`` decayed x``lr_decay`` (0.75) every ``lr_decay_every`` step
 1e-4, every 100 epochs). The ``tiny`` preset uses lr 5e-3 (and warm-up for half its steps) so that it learns in minutes on a
 CPU. Several processes (``torchrun``) train data-parallel: see :func:`_init_distributed`.
 
+Budgets and speed-ups (all off by default, so ``--preset paper`` stays the paper's schedule):
+``max_time_s`` stops the run at the first step past a wall-clock (``time_clock="wall"``) or
+process-CPU (``"process"``: fair on a shared CPU) budget, with a checkpoint there;
+``time_schedule`` makes warm-up and LR decay follow the fraction of that budget spent.
+``jac_subset`` > 0 decodes only that many random triangles and supervises their Jacobians
+(L_g, the rig gives exact targets) on all but every ``full_every``-th step, which is a full
+step (all triangles, Poisson solve, L_v + L_g + L_n). ``decoder_out_scale`` < 1 shrinks the
+decoder's initial output layer (start near the mean Jacobian, i.e. near the neutral face).
+On CUDA the Poisson solve runs on the GPU (``device_solver``, :class:`DevicePoissonSolver`)
+and ``amp`` turns on bfloat16 autocast (never on the CPU). Validation also stores the code
+motion (:func:`nfrtool.evaluate.code_motion`) in the checkpoint's metrics.
+
 Outputs in ``out``: ``checkpoint.pt`` (latest, atomic, every ``ckpt_every`` steps, used by
 ``resume``), ``model.pt`` (final), ``log.csv``, ``summary.json``, ``config.json``.
 """
