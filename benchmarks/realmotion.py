@@ -164,7 +164,7 @@ def speed(work: Path, n_frames: int, n_vertices: int) -> dict:
     """The speed table (see the module docstring)."""
     import pymeshlab
 
-    from nfrtool.backends.transfer import TransferBackend, transfer_frames
+    from nfrtool.backends.transfer import EdgeSolver, TransferParams, transfer_frames
     from nfrtool.correspond import correspond
     from nfrtool.geometry import PoissonSolver
     from nfrtool.io import Mesh, write_mesh
@@ -198,7 +198,8 @@ def speed(work: Path, n_frames: int, n_vertices: int) -> dict:
     neutral = sp.to_canonical(v0)
     tp = timed("standardize target", lambda: prepare(tgt, True, "auto", None))
     dc = timed("correspondence (registration + maps)", lambda: correspond(neutral, sp.faces, tp.vertices, tp.faces))
-    solver = timed("Poisson factorisation", lambda: PoissonSolver(tp.vertices, tp.faces))
+    solver_cls = EdgeSolver if TransferParams().solver == "edges" else PoissonSolver  # what the back end uses
+    solver = timed("Poisson factorisation", lambda: solver_cls(tp.vertices, tp.faces))
     tim: dict = {}
     X = timed("transfer all frames (Jacobians, map, solve)",
               lambda: transfer_frames(neutral, canon, sp.faces, dc, solver, tp.vertices, batch=32, progress=False,

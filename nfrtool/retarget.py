@@ -137,7 +137,8 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
                  "its weights drive the target (give --source-neutral to transfer the motion itself)")
             carries, motion = False, "rig weights"
             if not codes:
-                z[need] = backend.encode(src_canon, sp.faces, batch=batch)
+                est = backend.estimate_codes(len(need))  # the estimate's fit read every frame already
+                z[need] = est if est is not None else backend.encode(src_canon, sp.faces, batch=batch)
     # a back end that carries motion gets long runs of frames at once (it solves a sequence in its subspace)
     step = max(batch, 512) if carries else batch
     for s in progress_bar(range(0, len(todo), step), desc="retarget", total=(len(todo) + step - 1) // step):

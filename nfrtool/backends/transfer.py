@@ -24,6 +24,7 @@ import scipy.sparse as sp
 from ..correspond import DenseCorrespondence, RegistrationParams, correspond
 from ..geometry import JacobianOperator, PoissonSolver
 from ..progress import info, progress_bar
+from . import CODE_SIZE
 
 __all__ = ["TransferParams", "TransferBackend", "TransferTarget", "EdgeSolver", "transfer_frames", "estimate_neutral"]
 
@@ -340,7 +341,7 @@ def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: Transfe
     w = 1.0 / (params.rest_scale ** 2 + (disp ** 2).sum(-1)) ** params.rest_power  # (n, V)
     est = np.einsum("nv,nvd->vd", w / w.sum(axis=0), Fs - disp)
     return est, {"frames": len(sub), "weights_sum_mean": float(W.sum(axis=1).mean()),
-                 "rig_residual_cm": float(np.median(ef.residual))}
+                 "rig_residual_cm": float(np.median(ef.residual)), "frame_ids": sub, "weights": W}
 
 
 class TransferBackend:
@@ -381,6 +382,14 @@ class TransferBackend:
         """See :func:`estimate_neutral` (needs the ICT FaceKit); what it found is in ``last_estimate``."""
         est, self.last_estimate = estimate_neutral(frames, faces, self.rig_backend().rig, self.params)
         return est
+
+    def estimate_codes(self, n_frames: int) -> np.ndarray | None:
+        """The last estimate's rig codes (n_frames, 128) when it used every one of ``n_frames`` frames."""
+        e = self.last_estimate
+        if e.get("weights") is None or len(e.get("frame_ids", [])) != n_frames:
+            return None
+        W = np.asarray(e["weights"])
+        return np.concatenate([W, np.zeros((len(W), CODE_SIZE - W.shape[1]))], axis=1)
 
     def rig_explains(self) -> bool:
         """Did the last neutral estimate find motion the ICT rig reproduces (tracked-fit residual at
