@@ -95,3 +95,39 @@ def test_deformation_transfer_reproduces_a_known_deformation(pair):
         want += out[k].mean(0) - want.mean(0)  # translation is the source's mean displacement
         rel = np.linalg.norm(out[k] - want, axis=1).sum() / np.linalg.norm(want - tv, axis=1).sum()
         assert rel < 0.03, rel
+
+
+def test_edge_solver_reproduces_affine_maps():
+    """The edge-form least squares: identity Jacobians give the rest mesh, a constant affine J its image."""
+    from nfrtool.backends.transfer import EdgeSolver
+
+    tv, tf = dela(n_points=600, seed=2)
+    es = EdgeSolver(tv, tf)
+    A = np.array([[1.1, 0.2, 0.0], [0.0, 0.9, 0.1], [0.05, 0.0, 1.2]])
+    X = es.solve(np.stack([np.broadcast_to(np.eye(3), (len(tf), 3, 3)), np.broadcast_to(A, (len(tf), 3, 3))]))
+    assert np.abs(X[0] - (tv - tv.mean(0))).max() < 1e-6
+    want = tv @ A.T
+    assert np.abs(X[1] - (want - want.mean(0))).max() < 1e-6
+
+
+def test_subspace_solve_matches_solving_every_frame(pair):
+    """A long sequence solved in its own subspace gives the per-frame solve's result (measured 7e-5
+    of the displacement at most, 10 solves instead of 120)."""
+    from nfrtool.backends.transfer import EdgeSolver, TransferParams
+
+    sv, sf, tv, tf = pair
+    rng = np.random.default_rng(0)
+    x, y = sv[:, 0], sv[:, 1]
+    modes = [np.stack([0 * x, -0.4 * np.exp(-((y + 5) / 2) ** 2), 0 * x], 1),
+             np.stack([0.3 * np.exp(-((x - 3) / 2) ** 2), 0 * x, 0 * x], 1),
+             np.stack([0 * x, 0 * x, 0.3 * np.exp(-(x / 2) ** 2 - ((y - 4) / 2) ** 2)], 1)]
+    frames = sv + np.einsum("nk,kvd->nvd", rng.random((120, 3)), np.stack(modes))
+    dc = correspond(sv, sf, tv, tf)
+    es = EdgeSolver(tv, tf)
+    t_all, t_sub = {}, {}
+    X0 = transfer_frames(sv, frames, sf, dc, es, tv, progress=False, timings=t_all,
+                         params=TransferParams(subspace_min_frames=10 ** 9))
+    X1 = transfer_frames(sv, frames, sf, dc, es, tv, progress=False, timings=t_sub)
+    rel = np.linalg.norm(X1 - X0, axis=2).sum(1) / np.linalg.norm(X0 - tv, axis=2).sum(1)
+    assert rel.max() < 2e-4, rel.max()
+    assert t_all["solves"] == 120 and t_sub["solves"] <= 20
