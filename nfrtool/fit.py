@@ -194,14 +194,10 @@ class FitParams:
     normalised arc length (``"arc"``). ``rim_tol``: all this only for openings whose rims the
     fitted model misses (median rim-to-rim distance after the coefficient fit above this
     fraction of the opening's width): a mesh the rig already fits there keeps plain closest
-    points (ICT's own faces, re-triangulated, are fitted better without).
-
-    Inline numbers of the fit: ``rigid_iters`` similarity-ICP rounds per start
-    (``rigid_wide_iters`` first rounds with ``rigid_wide`` × the rejection distance and no
-    normal test); ``thr_factor``/``thr_min``: rejection distance = factor × median residual,
-    at least ``thr_min`` (coefficient fit); ``refine_thr_factor``/``refine_thr_min``/
-    ``refine_thr_max``: the same in the refinement; ``refine_eps``: small offset ridge (per
-    vertex, relative to the data); ``final_thr``: rejection distance of the reported residual.
+    points (ICT's own faces, re-triangulated, are fitted better without). ``corner_tol``: a
+    mesh loop is an opening only when both its corners lie within this fraction of the
+    template opening's width of the fitted template's corners (a slit cut part-way along
+    closed lips is not the mouth).
     """
 
     side_radius: float = 0.35
@@ -213,6 +209,7 @@ class FitParams:
     exact_rims: tuple[str, ...] = ("mouth",)
     rim_mode: str = "closest"
     rim_tol: float = 0.04
+    corner_tol: float = 0.15
     rigid_iters: int = 6
     rigid_wide_iters: int = 2
     rigid_wide: float = 2.0
@@ -333,8 +330,12 @@ def find_openings(vertices: np.ndarray, faces: np.ndarray, template_X: np.ndarra
                 best, best_d = i, d
         if best is None:
             continue
-        used.add(best)
         up, lo, w = _split_loop(vertices, loops[best], ax, ay)
+        corners = vertices[[up[0], up[-1]]]
+        t_corners = template_X[[to.upper[0], to.upper[-1]]]
+        if np.linalg.norm(corners - t_corners, axis=1).max() > params.corner_tol * tw:
+            continue
+        used.add(best)
         out.append(Opening(to.name, loops[best], up, lo, w, to.labels))
     return out
 
