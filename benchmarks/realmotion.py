@@ -109,7 +109,7 @@ def build(work: Path, n_frames: int) -> None:
         t0 = random_warp(rm.change_identity(v0, strength, seed), extra, seed)
         nf, tri, bary = remesh(t0, f0, kind, ratio)
 
-        def on(x):
+        def on(x, tri=tri, bary=bary):
             return np.einsum("qk,qkj->qj", bary, x[f0[tri]])
 
         write_obj(case / "target.obj", on(t0), nf)

@@ -324,7 +324,7 @@ def correspond(src_vertices: np.ndarray, src_faces: np.ndarray, tgt_vertices: np
         Y, info = register(sv, sf, tv, tf, init=init, params=params)
     else:
         Y = np.asarray(registered, np.float64)
-    Vs, Fs, Vt, Ft = len(sv), len(sf), len(tv), len(tf)
+    Vs, Fs, Ft = len(sv), len(sf), len(tf)
     ns = len(_FACE_SAMPLES)
     pts = np.einsum("sk,fkd->fsd", _FACE_SAMPLES, tv[tf]).reshape(-1, 3)
     c = _closest(Y, sf, pts)

@@ -6,6 +6,7 @@ import time
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from test_correspond import dela, grid, warp
 
 from nfrtool.backends import REGISTRY, make_backend
 from nfrtool.fit import closest_points
@@ -13,8 +14,6 @@ from nfrtool.geometry import deformation_transfer
 from nfrtool.io import Mesh, read_mesh, write_mesh
 from nfrtool.procedural import IDENTITIES, expression_offsets
 from nfrtool.retarget import retarget_arrays
-
-from test_correspond import dela, grid, warp
 
 
 def motion(rest: np.ndarray, n: int = 6, seed: int = 0) -> np.ndarray:
@@ -24,7 +23,7 @@ def motion(rest: np.ndarray, n: int = 6, seed: int = 0) -> np.ndarray:
 
     rng = np.random.default_rng(seed)
     out = []
-    for k in range(n):
+    for _ in range(n):
         w = np.zeros(N_AU)
         for name in ("jawOpen", "mouthSmile_L", "eyeBlink_R", "browInnerUp_L"):
             w[AU_INDEX[name]] = rng.random()
@@ -98,7 +97,7 @@ def test_memo_roundtrip_and_keys(tmp_path, monkeypatch):
     assert k1 == fitcache.cache_key("x", [a.copy()], {"n": 1})
     assert k1 != fitcache.cache_key("x", [a], {"n": 2}) != fitcache.cache_key("x", [a + 1e-12], {"n": 1})
     calls = []
-    doc = fitcache.memo("x", k1, lambda: calls.append(1) or {"v": a, "s": 2.5, "names": ["p"]})
+    fitcache.memo("x", k1, lambda: calls.append(1) or {"v": a, "s": 2.5, "names": ["p"]})
     again = fitcache.memo("x", k1, lambda: calls.append(1) or {})
     assert calls == [1] and np.array_equal(again["v"], a) and again["s"] == 2.5 and again["names"] == ["p"]
     assert not list(tmp_path.rglob("*.tmp*"))  # atomic writes left no temp files

@@ -115,7 +115,7 @@ class TransferTarget:
     ``deform`` / ``blendshapes`` (weights -> shapes) are the ICT-rig fit's (built on first use).
     """
 
-    def __init__(self, backend: "TransferBackend", vertices: np.ndarray, faces: np.ndarray):
+    def __init__(self, backend: TransferBackend, vertices: np.ndarray, faces: np.ndarray):
         self.backend = backend
         self.vertices = np.asarray(vertices, np.float64)
         self.faces = np.asarray(faces, np.int64)
@@ -171,7 +171,7 @@ class TransferTarget:
 def transfer_frames(src_neutral: np.ndarray, src_frames: np.ndarray, src_faces: np.ndarray,
                     corr: DenseCorrespondence, solver: PoissonSolver, tgt_vertices: np.ndarray,
                     batch: int = 32, progress: bool = True, timings: dict | None = None,
-                    params: "TransferParams | None" = None) -> np.ndarray:
+                    params: TransferParams | None = None) -> np.ndarray:
     """Deformation transfer of frames (N, Vs, 3) relative to ``src_neutral`` (Vs, 3) onto the
     target neutral ``tgt_vertices`` (Vt, 3) through ``corr``: returns (N, Vt, 3), cm.
 
@@ -188,7 +188,7 @@ def transfer_frames(src_neutral: np.ndarray, src_frames: np.ndarray, src_faces: 
     prm = params or TransferParams()
     sv = np.asarray(src_neutral, np.float64)
     Fr = np.asarray(src_frames, np.float64)
-    N, Vs = len(Fr), len(sv)
+    N = len(Fr)
     Vt, Ft = len(tgt_vertices), corr.face_map.shape[0]
     jop = JacobianOperator(sv, src_faces)
     Fs = len(jop.faces)
