@@ -1095,14 +1095,20 @@ def relax_stretch(vertices: np.ndarray, faces: np.ndarray, deltas: np.ndarray, l
     return out
 
 
-def _lip_mask(fit: NeutralFit) -> np.ndarray | None:
-    """(V,) bool: the mesh's lip vertices (labels of the mouth's two sides); None without labels.
+def _lip_mask(fit: NeutralFit, faces: np.ndarray | None = None, rings: int = 2) -> np.ndarray | None:
+    """(V,) bool: the mesh's lip vertices (labels of the mouth's two sides, grown by ``rings``
+    rings over ``faces`` so the free vertices at the corners count); None without labels.
     ICT's scanned lips unroll their inner surface (funnel, pucker), which stretches a mesh
     whose inner lip strip is narrow; eyelids close by design and keep their stretch."""
     if fit.labels is None:
         return None
     m = np.isin(fit.labels, OPENING_LABELS["mouth"])
-    return m if m.any() else None
+    if not m.any():
+        return None
+    if faces is not None:
+        for _ in range(rings):
+            m = m | np.bincount(faces[m[faces].any(axis=1)].reshape(-1), minlength=len(m)).astype(bool)
+    return m
 
 
 def noise_floor(deltas: np.ndarray, floor: float) -> np.ndarray:
@@ -1117,7 +1123,7 @@ def noise_floor(deltas: np.ndarray, floor: float) -> np.ndarray:
 
 
 def _relax_lips(fit: NeutralFit, P, F, deltas, limit):
-    mask = _lip_mask(fit)
+    mask = _lip_mask(fit, F)
     return deltas if limit is None or mask is None else relax_stretch(P, F, deltas, limit, mask=mask)
 
 
