@@ -515,15 +515,16 @@ class AlignParams:
     face_refine_tolerance: float = 0.05  #: keep the face refinement unless it worsens the score more
     neck_margin_cm: float = 1.0  #: input below the template's neck bottom by more than this is not fitted
     fit_weight: float = 0.5  #: weight of the median fit in the score (it favours shrinking busts)
+    stage_relief_stride: int = 4  #: every n-th relief sample in the pruning stages
     relief_weight: float = 2.0  #: cm of score per unit of missing face relief (1 - correlation)
     confidence_warn: float = 0.5  #: below this confidence a warning names the --front/--up fix
     confidence_relief: tuple = (0.3, 0.6)  #: face relief mapped to confidence 0..1
     confidence_margin: float = 0.5  #: score margin over the best other orientation for confidence 1
     other_pose_deg: float = 45.0  #: a candidate this far in rotation is another orientation
     poor_fit_cm: float = 1.0  #: median fit above which a warning is given
-    #: face evidence = relief correlation - coverage / 1 cm; below this the mesh is not a face (measured:
-    #: wild heads 0.29..0.68, sphere -0.38, box -0.18, hand-like blob -0.27)
-    face_min_evidence: float = 0.0
+    #: face evidence = relief correlation (best over proportions) - coverage / 1 cm; below this the mesh is
+    #: not a face (measured: wild heads 0.37..0.68, a 35 % wider avatar 0.34; box -0.11, sphere -0.4, hand -0.56)
+    face_min_evidence: float = 0.1
     face_max_fit_cm: float = 2.0  #: a median fit above this is not a face either
 
 
@@ -536,6 +537,8 @@ class ReliefParams:
     n_samples: int = 40000  #: input surface samples for the depth map
     margin_cm: float = -0.5  #: grow (+) or shrink (-) the core's xy box
     min_cells: int = 40  #: fewer filled cells: no evidence (correlation 0)
+    scales_x: tuple = (0.8, 0.9, 1.0, 1.12, 1.25)  #: face proportions tried for the is-it-a-face evidence
+    scales_y: tuple = (0.9, 1.0, 1.12)
 
 
 ALIGN = AlignParams()
@@ -614,7 +617,7 @@ def _distinct(res: list, n: int, params: AlignParams) -> list:
 
 
 def _search(tpl: StdTemplate, pts: np.ndarray, fit: _Fitter, rots: list, units_auto: bool,
-            params: AlignParams = ALIGN, sizes: FaceSize | None = None) -> list:
+            params: AlignParams = ALIGN, sizes: FaceSize | None = None, evidence=None) -> list:
     """Staged similarity-ICP search over initial rotations and scales -> distinct (score, s, R, t)
     poses, best first (the last stage's number of them)."""
     sizes = FACE_SIZE if sizes is None else sizes
@@ -638,7 +641,8 @@ def _search(tpl: StdTemplate, pts: np.ndarray, fit: _Fitter, rots: list, units_a
         res = []
         for s, R, t in pool:
             s, R, t = fit.icp(s, R, t, iters=iters, pts=P, core=Cc)
-            res.append((fit.score(s, R, t, P, Cc), s, R, t))
+            sc = fit.score(s, R, t, P, Cc) + (0.0 if evidence is None else evidence(s, R, t))
+            res.append((sc, s, R, t))
         res = _distinct(res, keep_n, params)
         pool = [(s, R, t) for _, s, R, t in res]
     return res
@@ -698,7 +702,8 @@ class _Pose:
     relief: float = 0.0  #: face relief correlation with the template's
     relief_amp: float = 0.0
     score: float = 0.0  #: what the choice minimises
-    evidence: float = 0.0  #: relief - coverage (cm): below AlignParams.face_min_evidence, not a face
+    relief_scaled: float = 0.0  #: the best relief correlation over face proportions (RELIEF.scales_*)
+    evidence: float = 0.0  #: relief_scaled - coverage (cm): below AlignParams.face_min_evidence, not a face
     source: str = "whole"
     fitter: "_Fitter | None" = None  #: the fitter (input points) that found the pose
 
@@ -769,6 +774,13 @@ def _align(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, units
 
     y_floor = float(tpl.vertices[:, 1].min()) - params.neck_margin_cm
 
+    coarse = dense[:: params.stage_relief_stride]
+
+    def missing_relief(s, R, t) -> float:
+        """The pruning stages rank poses by their ICP score plus the face relief they lack, so
+        a face that the similarity fit matches badly (stylized proportions) is not pruned."""
+        return params.relief_weight * (1.0 - _relief_match(tpl_relief, s * coarse @ R.T + t, box)[0])
+
     def judge(p: _Pose) -> _Pose:
         """Score a pose on the whole input: coverage of the face core, median fit, face relief."""
         s, R, t = p.s, p.R, p.t
@@ -778,7 +790,6 @@ def _align(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, units
         p.coverage_cm = fit.coverage(s, R, t)
         p.relief, p.relief_amp = _relief_match(tpl_relief, s * dense @ R.T + t, box)
         p.score = p.coverage_cm + params.fit_weight * p.fit_cm + params.relief_weight * (1.0 - p.relief)
-        p.evidence = p.relief - p.coverage_cm
         return p
 
     def refine(p: _Pose) -> _Pose:
@@ -812,7 +823,7 @@ def _align(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, units
         return uniq
 
     found = [judge(_Pose(s, R, t, source="whole", fitter=fit))
-             for _, s, R, t in _search(tpl, pts, fit, rots, units_auto, params)]
+             for _, s, R, t in _search(tpl, pts, fit, rots, units_auto, params, evidence=missing_relief)]
     first = min(found, key=lambda q: q.score)
     best = refine(first)
     # closed busts: shoulders can pull the whole-mesh fit to a wrong pose. When the fit is
@@ -828,14 +839,21 @@ def _align(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, units
                 continue
             sub = _Fitter(tpl, pts[keep], params)
             found += [judge(_Pose(s, R, t, source="top-crop " + _axis_name(ax), fitter=sub))
-                      for _, s, R, t in _search(tpl, sub.pts, sub, r_up, True, params)[: params.crop_keep]]
+                      for _, s, R, t in _search(tpl, sub.pts, sub, r_up, True, params,
+                                                evidence=missing_relief)[: params.crop_keep]]
     # the stage poses are judged as found; the few best distinct ones are refined and judged again
     final = distinct([best] + [refine(p) for p in distinct(found)[: params.final_keep] if p is not first])
     rest = [p for p in distinct(found) if all(_rot_angle(p.R, q.R) > params.distinct_angle_deg for q in final)]
     uniq = final + rest
     if params.face_refine_iters:
         uniq[0] = face_refine(uniq[0])
-    return uniq[0], uniq
+    # is it a face at all? the relief again, allowing other proportions (artists' heads), against coverage
+    b = uniq[0]
+    canon = b.s * dense @ b.R.T + b.t
+    b.relief_scaled = max(_relief_match(tpl_relief, canon * [1.0 / sx, 1.0 / sy, 1.0], box)[0]
+                          for sx in RELIEF.scales_x for sy in RELIEF.scales_y)
+    b.evidence = b.relief_scaled - b.coverage_cm
+    return b, uniq
 
 
 # --------------------------------------------------------------------------- cut
@@ -1027,12 +1045,12 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
     pose, cands = _align(v, f, tpl, k_units, units == "auto", up_v, front_v)
     s, R, t, err = pose.s, pose.R, pose.t, pose.fit_cm
     rep.scale, rep.fit_error_cm = float(s), err
-    rep.pose = pose.summary()
+    rep.pose = {**pose.summary(), "face_evidence": round(pose.evidence, 3)}
     rep.pose_candidates = [c.summary() for c in cands[:4]]
     rep.confidence, other = _confidence(pose, cands)
     fixed = up_v is not None or front_v is not None
     if pose.evidence < ALIGN.face_min_evidence or pose.fit_cm > ALIGN.face_max_fit_cm:
-        what = (f"no face found (nose, eye and mouth relief {pose.relief:.2f}, template face coverage "
+        what = (f"no face found (nose, eye and mouth relief {pose.relief_scaled:.2f}, template face coverage "
                 f"{pose.coverage_cm:.2f} cm, fit {pose.fit_cm:.2f} cm)")
         if not fixed:  # with the user's axes it is taken as a face, with a warning
             raise MeshError(f"does not look like a face: {what}; if it is one, pass its --front/--up", path)

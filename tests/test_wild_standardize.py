@@ -159,6 +159,19 @@ def test_avatar_axis_conventions_all(avatar, avatar_ref, tpl, tip_tpl, k):
     assert _same_place(out, rep, avatar_ref) < 0.1
 
 
+def test_stylized_avatar_turned(avatar, tpl, tip_tpl):
+    """An artist's head of other proportions (35 % wider, 20 % flatter), turned 180 degrees: the
+    similarity fit alone prefers a sideways pose; the face relief keeps the right one in the search."""
+    mesh, n_head = avatar
+    v = mesh.vertices * [1.35, 1.0, 0.8]
+    flip = np.diag([-1.0, 1.0, -1.0])
+    out, rep = standardize_mesh(Mesh(v @ flip.T, mesh.faces), tpl, quiet=True)
+    assert (rep.pose["front"], rep.pose["up"]) == ("-z", "+y"), rep.pose_candidates
+    assert rep.confidence >= 0.5 and rep.n_cut_loops == 3
+    assert np.all(rep.kept_vertices < n_head)
+    assert np.linalg.norm((_nose_tip(out) - tip_tpl)[:2]) < 1.0  # where the template's is (flatter: less deep)
+
+
 def test_standing_height_head_cm(wild_dir, tpl, tip_tpl):
     """A head scan in cm at standing height (y 131..163 cm), far off the origin sideways too."""
     m = read_mesh(wild_dir / "coma_template.obj")
