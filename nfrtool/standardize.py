@@ -723,7 +723,7 @@ def _confidence(best: _Pose, cands: list[_Pose], params: AlignParams = ALIGN) ->
     c_relief = float(np.clip((best.relief - lo) / (hi - lo), 0.0, 1.0))
     others = [c for c in cands if c is not best and _rot_angle(c.R, best.R) > params.other_pose_deg]
     if not others:
-        return c_relief, None
+        return round(c_relief, 3), None
     other = min(others, key=lambda c: c.score)
     c_margin = float(np.clip((other.score - best.score) / params.confidence_margin, 0.0, 1.0))
     return round(min(c_relief, c_margin), 3), other
