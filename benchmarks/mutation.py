@@ -90,6 +90,7 @@ class Mutation:
     what: str
     patch: object
     optional: bool = False  # the file may not exist yet (a back end still being written)
+    first: tuple[str, ...] = ()  # quick-tier tests run first (the tier is the same; -x stops sooner)
 
 
 _UNCHANGED_TARGET = """
@@ -135,33 +136,35 @@ def _swap_lips(src: str) -> str:
 MUTATIONS: list[Mutation] = [
     Mutation("rig-deform-unchanged", "nfrtool/backends/rig.py",
              "rig back end: RigTarget.deform returns the unchanged target",
-             lambda s: prepend_to_function(s, "RigTarget.deform", _UNCHANGED_TARGET)),
+             lambda s: prepend_to_function(s, "RigTarget.deform", _UNCHANGED_TARGET),
+             first=("tests/test_retarget.py::test_rig_target_deform_is_linear_in_the_deltas",)),
     Mutation("nfr-deform-unchanged", "nfrtool/backends/nfr.py",
              "nfr back end: NFRTarget.deform returns the unchanged target",
-             lambda s: prepend_to_function(s, "NFRTarget.deform", _UNCHANGED_TARGET)),
+             lambda s: prepend_to_function(s, "NFRTarget.deform", _UNCHANGED_TARGET),
+             first=("tests/test_retarget.py::test_rig_zero_weights_is_neutral",)),
     Mutation("transfer-unchanged", "nfrtool/backends/transfer.py",
              "deformation-transfer back end: transfer_frames returns the unchanged target",
              lambda s: prepend_to_function(s, "transfer_frames", """
                  import numpy as _np_mut
                  _t = _np_mut.asarray(tgt_vertices, float)
                  return _np_mut.broadcast_to(_t, (len(src_frames), *_t.shape)).copy()
-             """), optional=True),
+             """), optional=True, first=("tests/test_backend_transfer.py",)),
     Mutation("poisson-zeros", "nfrtool/geometry.py",
              "PoissonSolver.solve returns zeros",
              lambda s: prepend_to_function(s, "PoissonSolver.solve", """
                  import numpy as _np_mut
                  _J = _np_mut.asarray(J)
                  return _np_mut.zeros((self.n_vertices, 3) if _J.ndim == 3 else (_J.shape[0], self.n_vertices, 3))
-             """)),
+             """), first=("tests/test_geometry.py",)),
     Mutation("no-eye-mouth-cut", "nfrtool/standardize.py",
              "standardization skips the eye/mouth cut (_cut_openings removes nothing)",
              lambda s: prepend_to_function(s, "_cut_openings", """
                  import numpy as _np_mut
                  return _np_mut.zeros(len(f), bool), {}
-             """)),
+             """), first=("tests/test_standardize.py",)),
     Mutation("lips-swapped", "nfrtool/fit.py",
              "upper/lower lip swapped in the correspondence blendshapes are carried through",
-             _swap_lips),
+             _swap_lips, first=("tests/test_stretch.py",)),
 ]
 
 
@@ -273,7 +276,7 @@ def main(argv=None) -> int:
         p = copy / m.path
         p.write_text(patched[m.name])
         try:
-            ok_q, fq, dq = run_tier(copy, "not slow", a.quick, base_q, True, a.timeout)
+            ok_q, fq, dq = run_tier(copy, "not slow", [*m.first, *a.quick], base_q, True, a.timeout)
             quick = "yes" if ok_q is False else ("timeout" if ok_q is None else "no")
             full, first = quick, fq
             if ok_q and not a.quick_only:
