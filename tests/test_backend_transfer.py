@@ -60,7 +60,7 @@ def test_registered():
 
 
 def test_transfer_matches_reference_deformation_transfer(case):
-    """Measured: relative error mean 0.077, worst 0.085 (doing nothing = 1)."""
+    """Measured: relative error mean 0.079, worst 0.087 (doing nothing = 1)."""
     sv, sf, frames, tv, tf, ref = case
     out, codes = retarget_arrays(frames, sf, tv, tf, method="transfer", source_neutral=sv, standardize=False,
                                  units="cm")
