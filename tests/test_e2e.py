@@ -225,10 +225,11 @@ def test_retarget_crosstopo_default_path(crosstopo, facekit_dir):
     assert np.abs(codes - W).mean() < 0.0015, np.abs(codes - W).mean()  # measured 0.00074 (zeros: 0.18)
     print(f"crosstopo: mean {err.mean():.4f} mm, median {np.median(err):.4f}, p90 {np.percentile(err, 90):.4f}; "
           f"doing nothing {nothing.mean():.3f}")
+    # measured 03:58 UTC (02:50: mean 0.108, median 0.043, p90 0.070 before the fit improved)
     assert nothing.mean() > 1.5  # the frames really move the face (measured 3.0 mm)
-    assert err.mean() < 0.2, err.mean()  # measured 0.108 mm (README, 12 frames x 3 pairs: 0.031)
-    assert np.median(err) < 0.085, np.median(err)  # measured 0.043 mm
-    assert np.percentile(err, 90) < 0.14, np.percentile(err, 90)  # measured 0.070 mm
+    assert err.mean() < 0.05, err.mean()  # measured 0.024 mm (README, 12 frames x 3 pairs: 0.031)
+    assert np.median(err) < 0.009, np.median(err)  # measured 0.0044 mm
+    assert np.percentile(err, 90) < 0.035, np.percentile(err, 90)  # measured 0.017 mm
 
 
 def test_encode_known_weights(crosstopo, facekit_dir):
@@ -285,8 +286,8 @@ def test_retarget_realmotion_default_path(realmotion, facekit_dir):
         cos.append((dr * do).sum() / (np.linalg.norm(dr) * np.linalg.norm(do) + 1e-12))
     rel, cos = np.array(rel), np.array(cos)
     print(f"realmotion: relative error {rel.mean():.3f} (worst {rel.max():.3f}), cosine {cos.mean():.3f}")
-    assert rel.mean() < 0.75, rel  # measured 0.577 (per frame 0.53-0.66; 1.0 = doing nothing)
-    assert cos.mean() > 0.75, cos  # measured 0.862
+    assert rel.mean() < 0.75, rel  # measured 0.585 (worst frame 0.685; 1.0 = doing nothing)
+    assert cos.mean() > 0.75, cos  # measured 0.851
 
 
 # --------------------------------------------------------------------------- blendshapes
@@ -345,8 +346,8 @@ def test_blendshapes_arkit_face_mesh(arkit_face, facekit_dir, tmp_path):
     print(f"blendshapes: median {np.median(vals):.3f}, mean {vals.mean():.3f}, "
           f"{(vals < 1).sum()}/{len(vals)} better than nothing")
     assert len(scores) == 51
-    assert np.median(vals) < 0.80, np.median(vals)  # measured 0.695 (doing nothing: 1.0)
-    assert (vals < 1).sum() >= 38, (vals < 1).sum()  # measured 43/51 better than doing nothing
+    assert np.median(vals) < 0.70, np.median(vals)  # measured 0.607 (0.695 before the noise floor; nothing: 1.0)
+    assert (vals < 1).sum() >= 42, (vals < 1).sum()  # measured 46/51 better than doing nothing
     # jawOpen opens the mouth downwards: the lower lip moves, the upper lip (nearly) stays
     upper, lower = _lip_rows(m.vertices, m.faces)
     jaw = read_mesh(outs["jawopen"]).vertices - m.vertices
@@ -354,8 +355,8 @@ def test_blendshapes_arkit_face_mesh(arkit_face, facekit_dir, tmp_path):
     g_up, g_low = (np.linalg.norm(targets["jawOpen"][x], axis=1).mean() for x in (upper, lower))
     print(f"jawOpen: upper lip {up:.3f}, lower lip {low:.3f} (artist: {g_up:.3f}, {g_low:.3f})")
     assert g_low > 4 * g_up  # the split found the lips (artist: 32.5 vs 4.1 mm)
-    assert low > 0.5 * g_low, (low, g_low)  # measured 28.6 mm (artist 32.5)
-    assert low > 2.5 * up, (up, low)  # measured 28.6 vs 6.9 mm (ratio 4.1)
+    assert low > 0.5 * g_low, (low, g_low)  # measured 30 mm (artist 32.5)
+    assert low > 2.5 * up, (up, low)  # measured 30 vs 7 mm (ratio 4.3); lips swapped: 12 vs 15
     assert (jaw[lower, 1] < 0).mean() > 0.9  # the lower lip goes down
 
 
@@ -398,8 +399,8 @@ def test_rig_ict_head_against_rig(ict_head, facekit_dir):
     moved = 10 * np.linalg.norm(truth[face] - rest[face], axis=1)
     print(f"rig: face error median {np.median(err):.4f} mm, mean {err.mean():.4f} (motion {moved.mean():.3f})")
     assert moved.mean() > 1.5  # measured 3.36 mm
-    assert np.median(err) < 0.004, np.median(err)  # measured 0.0016 mm (the surface the rig fit sees)
-    assert err.mean() < 0.7, err.mean()  # measured 0.355 mm (set-aside rims of the cut eyes/mouth dominate)
+    assert np.median(err) < 0.003, np.median(err)  # measured 0.0015 mm (the surface the rig fit sees)
+    assert err.mean() < 0.5, err.mean()  # measured 0.250 mm (set-aside rims of the cut eyes/mouth dominate)
     blink = read_mesh(d / "posed" / "blink.obj").vertices
     lid = 10 * np.linalg.norm(blink[face] - rest[face], axis=1).max()
     assert lid > 5  # the lids did close (measured 9.6 mm)
@@ -428,4 +429,4 @@ def test_animate_ict_head_from_livelink(ict_head, facekit_dir, arkit_csv):
     print(f"animate: face error per frame {[round(e.mean(), 4) for e in err]} mm (motion {np.round(moved, 3)})")
     assert min(moved) > 0.5  # measured 1.06-2.71 mm
     assert max(np.median(e) for e in err) < 0.003, err  # measured 0.0006-0.0014 mm
-    assert max(e.mean() for e in err) < 0.4, err  # measured 0.15-0.20 mm (set-aside rims dominate)
+    assert max(e.mean() for e in err) < 0.3, err  # measured 0.10-0.15 mm (set-aside rims dominate)
