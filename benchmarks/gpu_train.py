@@ -40,7 +40,10 @@ ARKIT_FILES = ("neurosync_angry_164.csv", "neurosync_fearful_161.csv", "neurosyn
 
 @dataclass(frozen=True)
 class GpuRun:
-    """The configuration the GPU run trains (sizes: the model card's ``small`` data set)."""
+    """The configuration the GPU run trains (sizes: the model card's ``small`` data set).
+
+    The best arm of the CPU ablation at equal budget (MODEL_CARD.md): the paper's losses on every
+    step (no triangle subsets), lr 6e-4, the default output init, images on."""
 
     preset: str = "small"
     minutes: float = 8.0  #: training budget (wall clock); data, eval and start-up come on top
