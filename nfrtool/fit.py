@@ -194,7 +194,10 @@ class FitParams:
     normalised arc length (``"arc"``). ``rim_tol``: all this only for openings whose rims the
     fitted model misses (median rim-to-rim distance after the coefficient fit above this
     fraction of the opening's width): a mesh the rig already fits there keeps plain closest
-    points (ICT's own faces, re-triangulated, are fitted better without). ``corner_tol``: a
+    points (ICT's own faces, re-triangulated, are fitted better without), and only when the
+    mesh's rim vertices lie farther than ``rim_fit_tol`` (median, units) from the model's
+    surface (where the model fits the lips that closely, closest points are already right).
+    ``corner_tol``: a
     mesh loop is an opening only when both its corners lie within this fraction of the
     template opening's width of the fitted template's corners (a slit cut part-way along
     closed lips is not the mouth).
@@ -209,6 +212,7 @@ class FitParams:
     exact_rims: tuple[str, ...] = ("mouth",)
     rim_mode: str = "closest"
     rim_tol: float = 0.04
+    rim_fit_tol: float = 0.01
     corner_tol: float = 0.15
     rigid_iters: int = 6
     rigid_wide_iters: int = 2
@@ -902,11 +906,14 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
     Xm = s * Y @ R.T + t
     # --- lips and eyelids: where the fitted model's rims miss the mesh's, keep the sides apart
     gaps: dict = {}
+    on_model: dict = {}
     t_open = _template_openings(rig.neutral, tf) if prm.sided else []
     if t_open:
         m_open = find_openings(P, F, Xm, t_open, R, prm)
         gaps = _rim_gaps(Xm, t_open, P, m_open)
-        m_open = [o for o in m_open if gaps[o.name] > prm.rim_tol * o.width]
+        xs = _Surface(Xm, tf, t_bmask)
+        on_model = {o.name: float(np.median(xs.query(P[o.loop]).distance)) for o in m_open}
+        m_open = [o for o in m_open if gaps[o.name] > prm.rim_tol * o.width and on_model[o.name] > prm.rim_fit_tol]
         if m_open:
             names = {o.name for o in m_open}
             t_lab = side_labels(rig.neutral, tf, t_open, prm)
@@ -929,7 +936,8 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
     wid = c[is_id]
     wex = c[~is_id] if expression else np.zeros(rig.expression.shape[0])
     info = {"model_median": float(np.median(_Surface(Xm, tf, t_bmask).query(P).distance)),
-            "openings": [o.name for o in m_open], "rim_gaps": gaps}
+            "openings": [o.name for o in m_open], "rim_gaps": gaps,
+            "rim_on_model": on_model}
     return NeutralFit(float(s), R, t, wid, wex, Xm, X, tf.copy(), corr.triangle, corr.bary, corr.distance,
                       pr.median, info=info, labels=None if sides is None else sides[1],
                       template_labels=None if sides is None else sides[0])
