@@ -38,7 +38,7 @@ def tiny_run(tmp_path_factory, tiny_data):
 
 def test_tiny_training_loss_falls(tiny_run):
     out, s = tiny_run
-    assert s["steps"] == 120 and s["time_s"] < 180
+    assert s["steps"] == 120 and s["cpu_s"] < 180  # process CPU time: the wall clock depends on the shared machine
     assert s["loss_ratio"] >= 5.0, s
     rows = list(csv.DictReader(open(out / "log.csv")))
     assert len(rows) == 120 and rows[-1]["val_mm"] != ""
@@ -245,3 +245,29 @@ def test_triangle_subset_steps_and_small_output_init(tmp_path, tiny_data):
     with pytest.raises(Exception, match="time_clock"):
         train(TrainConfig.from_preset("tiny", out=str(tmp_path / "r4"), data=[str(tiny_data)], steps=1,
                                       threads=1, progress=False, model={"use_image": False}, time_clock="gpu"))
+
+
+def test_ablation_arms_are_valid_configs_and_paper_stays_paper(tmp_path):
+    """benchmarks/train_profile.py's arms load through the TOML config path; the paper preset keeps
+    every speed-up off (all triangles and the Poisson solve every step, no budget, paper init, lr 1e-4)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    from nfrtool.train import load_config_file
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "train_profile.py"
+    spec = importlib.util.spec_from_file_location("train_profile", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["train_profile"] = mod
+    spec.loader.exec_module(mod)
+    for arm in mod.ARMS:
+        f = tmp_path / f"{arm}.toml"
+        f.write_text(mod._toml(mod.ablation_config(arm, 100)))
+        cfg = TrainConfig.from_preset("small", **load_config_file(f))
+        assert cfg.max_time_s == 100.0 and cfg.time_clock == "process" and cfg.time_schedule is True
+        assert (cfg.jac_subset > 0) == ("subset" in arm or arm == "combo")
+    paper = TrainConfig.from_preset("paper")
+    assert (paper.jac_subset, paper.max_time_s, paper.time_schedule, paper.decoder_out_scale, paper.amp) == \
+        (0, None, False, 1.0, False)
+    assert paper.lr == 1e-4 and paper.epochs == 300 and paper.lr_decay == 0.75
