@@ -506,8 +506,8 @@ def _rim_gaps(template_X: np.ndarray, template_openings, vertices: np.ndarray, o
     return out
 
 
-def _query_sided(surf: "_Surface", p: np.ndarray, qlab: np.ndarray | None, slab: np.ndarray | None,
-                 k: int = 8) -> "Correspondence":
+def _query_sided(surf: _Surface, p: np.ndarray, qlab: np.ndarray | None, slab: np.ndarray | None,
+                 k: int = 8) -> Correspondence:
     """Closest points on ``surf`` for points p (Q, 3) with side labels qlab (Q,): a labelled
     point only sees triangles with no vertex of the other side (surface labels slab (V,))."""
     if qlab is None or slab is None or not np.any(qlab):
@@ -695,7 +695,7 @@ class _Pairs:
     median: float
 
 
-def _pairs(X, tf, mesh: "_Surface", mesh_vn, thr, cos_min, t_bmask, m_sub=None, t_sub=None, sides=None) -> _Pairs:
+def _pairs(X, tf, mesh: _Surface, mesh_vn, thr, cos_min, t_bmask, m_sub=None, t_sub=None, sides=None) -> _Pairs:
     """Two-way closest-point pairs; ``sides`` = (template labels (Vt,), mesh labels (V,)) keeps
     each labelled vertex on triangles of its own side (see :func:`side_labels`)."""
     t_lab, m_lab = sides if sides is not None else (None, None)
@@ -887,7 +887,7 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
     sides, m_open, t_use = None, [], []
     # --- alternate: correspondences, similarity, coefficients
     thr = max_dist
-    for it in range(n_iter):
+    for _ in range(n_iter):
         Y = model.shape(c)
         X = s * Y @ R.T + t
         pr = _pairs(X, tf, mesh, mesh_vn, thr, normal_cos, t_bmask, m_sub, t_sub, sides)
@@ -1325,7 +1325,7 @@ def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, *, fit
         Hie, Hee = Hfull[:Kid, Kid:], Hfull[Kid:, Kid:] + lam_ex * np.eye(Kex)
         return emb, idx, sw, J, Hfull, G, gall, lam_sp, Hie, Hee
 
-    for it in range(n_iter):
+    for _ in range(n_iter):
         Ysub = model(W[sub])  # (ns, Vt, 3) rig frame
         emb, idx, sw, J, Hfull, G, gall, lam_sp, Hie, Hee = linearise(Ysub)
         # --- joint system over [pose | identity | W_sub]
