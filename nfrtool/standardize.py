@@ -43,13 +43,15 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import MeshError, NfrError, UsageError
-from .geometry import boundary_loops, connected_components, face_areas, face_centroids, face_normals
+from .geometry import (boundary_loops, connected_components, face_areas, face_centroids, face_normals,
+                       similarity_transform)
+from .ict import REGIONS as ICT_REGIONS
 from .io import Mesh, units_scale
 from .core.progress import warn
 
 # ICT FaceKit ranges (see nfrtool.ict.REGIONS); duplicated here so the template loader
 # works without building the full rig.
-_ICT_HIGH_STOP = 11248  # Face 0..9408 + Head and Neck 9409..11247
+_ICT_HIGH_STOP = ICT_REGIONS["head_and_neck"][1]  # Face + Head and Neck: the ICT "high" template
 _ICT_NARROW_FACE_STOP = 6706  # "Narrow face area" 0..6705
 
 
@@ -61,6 +63,8 @@ class FaceSize:
     typical_extent_cm: float = 24.0  #: largest extent of a face with some head
     search_extent_cm: tuple = (12.0, 45.0)  #: outside (guessed units): the search tries rescaled starts
     output_extent_cm: tuple = (13.0, 60.0)  #: outside after standardization: a warning
+    #: with explicit --units, a fitted scale outside this range says the units are probably wrong
+    explicit_units_scale: tuple = (0.5, 2.0)
 
 
 FACE_SIZE = FaceSize()
@@ -339,27 +343,6 @@ def _sample_surface(v: np.ndarray, f: np.ndarray, n: int, seed: int = 0) -> np.n
     return np.einsum("nk,nkd->nd", w, v[f[idx]])
 
 
-def _umeyama(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None = None,
-             scale_range: tuple[float, float] = (1e-6, 1e6)) -> tuple[float, np.ndarray, np.ndarray]:
-    """Weighted similarity (s, R, t) minimising sum w |s R src + t - dst|^2."""
-    if w is None:
-        w = np.ones(len(src))
-    w = w / w.sum()
-    mu_s, mu_d = w @ src, w @ dst
-    xs, xd = src - mu_s, dst - mu_d
-    C = (xd * w[:, None]).T @ xs
-    U, S, Vt = np.linalg.svd(C)
-    D = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        D[2, 2] = -1
-    R = U @ D @ Vt
-    var = float(w @ np.sum(xs * xs, axis=1))
-    s = float(np.trace(np.diag(S) @ D) / max(var, 1e-30))
-    s = float(np.clip(s, *scale_range))
-    t = mu_d - s * R @ mu_s
-    return s, R, t
-
-
 def _points_in_polygon(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
     """Even-odd rule: (N,2) points inside the closed (M,2) polygon."""
     x, y = p[:, 0][:, None], p[:, 1][:, None]
@@ -590,7 +573,7 @@ class _Fitter:
             src = np.concatenate([pts[m1], self.pts[j2[m2]]])
             dst = np.concatenate([tv[j1[m1]], core[m2]])
             w = np.concatenate([np.ones(int(m1.sum())), np.full(int(m2.sum()), p.rev_weight)])
-            s2, R2, t2 = _umeyama(src, dst, w, scale_range=(s / p.scale_step, s * p.scale_step))
+            s2, R2, t2 = similarity_transform(src, dst, w, scale_range=(s / p.scale_step, s * p.scale_step))
             conv = abs(s2 / s - 1) < 1e-5 and np.abs(R2 - R).max() < 1e-5 and np.abs(t2 - t).max() < 1e-4
             s, R, t = s2, R2, t2
             if conv:
@@ -876,7 +859,7 @@ def _nudge_loop(tpl: StdTemplate, loop: np.ndarray, x: np.ndarray) -> np.ndarray
         y = s * patch @ R.T + t
         d, j = tree.query(y)
         m = d <= max(np.quantile(d, c.nudge_quantile), 1e-9)
-        s, R, t = _umeyama(patch[m], near[j[m]], scale_range=c.nudge_scale)
+        s, R, t = similarity_transform(patch[m], near[j[m]], scale_range=c.nudge_scale)
     shift = s * lc @ R.T + t - lc
     ang = math.degrees(math.acos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
     if np.linalg.norm(shift) > c.nudge_max_shift * r or ang > c.nudge_max_angle_deg:  # implausible: keep the rigid placement
@@ -1052,6 +1035,11 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
     if pose.evidence < ALIGN.face_min_evidence or pose.fit_cm > ALIGN.face_max_fit_cm:
         what = (f"no face found (nose, eye and mouth relief {pose.relief_scaled:.2f}, template face coverage "
                 f"{pose.coverage_cm:.2f} cm, fit {pose.fit_cm:.2f} cm)")
+        ext = float(np.max(np.ptp(v[np.unique(f)], axis=0))) * k_units if len(f) else 0.0
+        lo, hi = FACE_SIZE.search_extent_cm
+        if units != "auto" and not lo < ext < hi:  # the given units make it no face-sized thing
+            raise MeshError(f"does not look like a face in --units {units}: {ext:.3g} cm across (a face with some "
+                            f"head is {lo:g}-{hi:g} cm); check --units (or --units auto)", path)
         if not fixed:  # with the user's axes it is taken as a face, with a warning
             raise MeshError(f"does not look like a face: {what}; if it is one, pass its --front/--up", path)
         rep.warnings.append(f"{what}: is the mesh a face?")
@@ -1114,6 +1102,10 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
         rep.warnings.append(f"implausible size after standardization ({ext:.1f} cm): check --units")
     if err > ALIGN.poor_fit_cm:
         rep.warnings.append(f"poor fit to the template (median {err:.2f} cm): check --up/--front")
+    s_lo, s_hi = FACE_SIZE.explicit_units_scale
+    if units != "auto" and not s_lo <= rep.scale <= s_hi:
+        rep.warnings.append(f"the face fitted at {rep.scale:.3g}x its size in the given --units {units}: "
+                            "the units are probably wrong (or try --units auto)")
     for w in rep.warnings if not quiet else ():
         warn(f"{path or 'mesh'}: standardization: {w}")
     uv, fuv = carried_uvs(mesh, F0, rep)

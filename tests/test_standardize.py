@@ -10,6 +10,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from nfrtool.geometry import boundary_loops, face_centroids
+from nfrtool.errors import MeshError
 from nfrtool.io import Mesh, read_mesh, write_mesh
 
 from nfrtool.standardize import ict_template, parse_axis, standardize_mesh, standardize_sequence
@@ -154,3 +155,19 @@ def test_uvs_are_carried(ict_mesh, ict_result, tmp_path):
     write_mesh(tmp_path / "std.obj", out)
     back = read_mesh(tmp_path / "std.obj")
     np.testing.assert_allclose(back.uv[back.face_uv], out.uv[out.face_uv], atol=1e-6)
+
+
+def test_explicit_units_are_never_overridden_silently(facekit_dir):
+    """Explicit --units are used as given: a cm head declared as mm (10x too small) is not silently
+    rescaled but refused naming --units; a plausible one fitted far from scale 1 is warned about."""
+    from nfrtool.standardize import ict_template, standardize_mesh
+
+    tpl = ict_template(facekit_dir)
+    m = Mesh(tpl.vertices + tpl.offset, tpl.faces)
+    _, ok = standardize_mesh(m, tpl, units="cm", quiet=True)
+    assert abs(ok.scale - 1) < 0.05 and not any("--units" in w for w in ok.warnings)
+    with pytest.raises(MeshError, match="--units mm"):
+        standardize_mesh(m, tpl, units="mm", quiet=True)
+    big = Mesh((tpl.vertices + tpl.offset) * 2.5, tpl.faces)  # a 2.5x head in cm: fitted, but said
+    _, warned = standardize_mesh(big, tpl, units="cm", quiet=True)
+    assert warned.scale < 0.5 and any("units are probably wrong" in w for w in warned.warnings)
