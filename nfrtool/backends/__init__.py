@@ -90,10 +90,6 @@ def _transfer(model=None, facekit=None, device=None):
     return TransferBackend(facekit)
 
 
-def _always(model, facekit) -> bool:
-    return True
-
-
 def _has_model(model, facekit) -> bool:
     return Path(model).is_file() if model else PACKAGE_MODEL.exists()
 
@@ -114,7 +110,9 @@ REGISTRY: dict[str, BackendInfo] = {
                        "the neural model: DiffusionNet + CNN encoders, Jacobian decoder, Poisson solve"),
     "rig": BackendInfo("rig", _rig, _has_facekit, "the ICT FaceKit (--facekit / $NFRTOOL_FACEKIT)",
                        "ICT-rig fitting: inverse rig by bounded least squares, ICT's displacements carried over"),
-    "transfer": BackendInfo("transfer", _transfer, _always,
+    # auto takes it only with the FaceKit (standardization and a missing source neutral need it);
+    # --method transfer --no-standardize --source-neutral works without
+    "transfer": BackendInfo("transfer", _transfer, _has_facekit,
                             "nothing more (the ICT FaceKit for --codes, weights -> shapes, or a missing --source-neutral)",
                             "dense correspondence + deformation transfer: carries any motion, not only a rig's shapes"),
 }
@@ -128,13 +126,17 @@ def register(info: BackendInfo) -> None:
 #: what ``--method auto`` prefers per command, best first, with the measurement that put it there
 #: (README, "Measured quality"; re-measure when a back end changes):
 #:
-#: * retarget: rig — cross-topology ICT retarget 0.031 mm (nfr 3.19, doing nothing 3.22);
+#: * retarget: transfer — real (non-ICT) motion, ``../shared/tools/realmotion.py``, relative error
+#:   0.058 with ``--source-neutral`` and 0.50 without (rig 1.08, doing nothing 1.0); cross-topology
+#:   ICT retarget 0.031 mm (ICT-made motion is recognised and carried by the rig's weights; rig
+#:   0.031, nfr 3.19, doing nothing 3.22);
 #: * encode: rig — the same fit reads the weights (nfr's AU error 0.082 is worse than zeros, 0.054);
-#: * rig / animate / blendshapes: rig — ARKit face-mesh blendshapes median 0.688 (nfr 1.17, nothing 1.0).
+#: * rig / animate / blendshapes: rig — ARKit face-mesh blendshapes median 0.604, 47/51 better than
+#:   nothing (nfr 1.17, nothing 1.0); transfer delegates these to the rig.
 #:
 #: ``auto`` runs the first available entry; an explicit ``--model`` means nfr.
 AUTO_PREFERENCE: dict[str, tuple[str, ...]] = {
-    "retarget": ("rig", "nfr"),
+    "retarget": ("transfer", "rig", "nfr"),
     "encode": ("rig", "nfr"),
     "rig": ("rig", "nfr"),
     "animate": ("rig", "nfr"),
