@@ -30,7 +30,7 @@ def method_help() -> str:
 
     parts = [f"{name}: {info.help}" for name, info in REGISTRY.items()]
     return ("; ".join(parts) + "; auto: the back end measured best for the command among those available "
-            "(the ICT rig fit when the FaceKit is found, else nfr; --model means nfr).")
+            "(with the FaceKit: transfer for retarget, the rig fit for the others; else nfr; --model means nfr).")
 
 
 # --------------------------------------------------------------------------- path types
