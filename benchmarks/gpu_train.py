@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--arkit-dir", type=Path, default=Path(__file__).resolve().parents[2] / "shared/data/arkit")
     ap.add_argument("--device", default="cuda", help="cuda (default), cuda:N, or cpu (tests)")
     ap.add_argument("--minutes", type=float, default=GpuRun.minutes, help="training budget (wall clock)")
-    ap.add_argument("--steps", type=int, default=None, help="nominal schedule length (default %d)" % GpuRun.nominal_steps)
+    ap.add_argument("--steps", type=int, default=None, help=f"nominal schedule length (default {GpuRun.nominal_steps})")
     ap.add_argument("--amp", action="store_true", help="bfloat16 autocast on CUDA (never on the CPU)")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ap.add_argument("--small-data", action="store_true", help="a tiny data set (tests)")

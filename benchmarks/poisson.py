@@ -9,7 +9,6 @@ import platform
 import time
 
 import numpy as np
-import trimesh
 
 from nfrtool.geometry import JacobianOperator, PoissonSolver
 

@@ -13,7 +13,6 @@ import argparse
 import json
 import time
 
-import numpy as np
 import torch
 
 
@@ -30,9 +29,8 @@ def matmul_gflops(n: int = 1024, reps: int = 5, device="cpu") -> float:
 
 
 def main() -> None:
-    from nfrtool.model import NFR, Z_E, default_device, flops_per_frame, prepare_mesh, preset
+    from nfrtool.model import NFR, default_device, flops_per_frame, prepare_mesh, preset, torch_vertex_normals
     from nfrtool.procedural import grid_face
-    from nfrtool.model import torch_vertex_normals
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--preset", default="tiny")

@@ -204,7 +204,7 @@ def ablate(data: Path, out: Path, arms: list[str], budget_cpu_s: float, preset: 
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
         procs.append((arm, subprocess.Popen(cmd, env=env, stdout=open(folder / "train.log", "w"),
                                             stderr=subprocess.STDOUT)))
-    for arm, p in procs:
+    for _arm, p in procs:
         p.wait()
     rows = ["| arm | steps | samples | samples/CPU-s | val mm (32 frames) | test NFR mm | test ICT-rig mm | "
             "AU MAE | code motion |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]

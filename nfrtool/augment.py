@@ -10,7 +10,6 @@ the augmented neutral and expression still match. Deterministic under a seed.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 import csv
 import io as _io
 import json
-import os
 from pathlib import Path
 
 import numpy as np

@@ -36,7 +36,6 @@ Scan sequences
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -302,16 +301,16 @@ class ICTDataset:
     def faces(self) -> np.ndarray:
         return self.template.faces
 
-    def _view(self, mask: np.ndarray) -> "ICTDataset":
+    def _view(self, mask: np.ndarray) -> ICTDataset:
         return ICTDataset(self.folder, _indices=self.indices[mask], _shared=self._shared)
 
-    def split(self, name: str) -> "ICTDataset":
+    def split(self, name: str) -> ICTDataset:
         """Samples of one split ('train', 'val', 'test')."""
         if name not in SPLITS:
             raise UsageError(f"unknown split {name!r} (use {', '.join(SPLITS)})")
         return self._view(self._shared["samples"]["split"][self.indices] == SPLITS.index(name))
 
-    def subset(self, dataset: str) -> "ICTDataset":
+    def subset(self, dataset: str) -> ICTDataset:
         """Samples of one dataset ('random_au', 'real_au')."""
         if dataset not in DATASETS:
             raise UsageError(f"unknown dataset {dataset!r} (use {', '.join(DATASETS)})")

@@ -8,16 +8,15 @@ CSV, scored against the procedural ground truth, and pictured in a contact sheet
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
 from .aus import write_weights
+from .core.fs import write_json
 from .errors import NfrError
 from .geometry import PoissonSolver, deformation_transfer
-from .core.fs import write_json
 from .io import Mesh, read_mesh, write_mesh
 from .procedural import IDENTITIES, delaunay_face, expression_offsets, grid_face, keyframed_performance
 from .progress import info, progress_bar, warn

@@ -15,7 +15,6 @@ runs in float32 on whatever device the operators are on.
 from __future__ import annotations
 
 import hashlib
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -78,7 +77,7 @@ class Operators:
     def device(self) -> torch.device:
         return self.mass.device if self.is_torch else torch.device("cpu")
 
-    def to_torch(self, device: str | torch.device = "cpu") -> "Operators":
+    def to_torch(self, device: str | torch.device = "cpu") -> Operators:
         """Copy as float32 torch tensors on ``device`` (gradients as sparse COO)."""
         device = torch.device(device)
 

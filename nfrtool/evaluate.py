@@ -20,15 +20,14 @@ static face however small its mean error; ``evaluate`` reports it and warns.
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .aus import AU_NAMES, N_AU
-from .errors import UsageError
 from .core.fs import write_json
+from .errors import UsageError
 
 __all__ = ["vertex_errors_mm", "error_stats", "bounded_ls_inverse_rig", "evaluate_predictions",
            "markdown_table", "evaluate", "METHODS", "write_json", "MotionParams", "code_motion",

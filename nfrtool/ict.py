@@ -39,8 +39,8 @@ from .core.fs import atomic_dir, save_npz, write_json
 from .core.paths import cache_root, find_facekit
 from .errors import MeshError, NfrError, UsageError
 from .io import Mesh, read_mesh, read_vertices, write_mesh
-from .remesh import decimate_keep_ids, improve_slivers, normal_agreement, repair_flips
 from .progress import debug, info, progress_bar
+from .remesh import decimate_keep_ids, improve_slivers, normal_agreement, repair_flips
 
 #: Vertex ranges ``name -> (start, stop)`` (stop exclusive) of the ICT FaceKit README's
 #: "Face Model Topology" table (whose ranges are written inclusive, ``[0:9408]``).

@@ -30,11 +30,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from .aus import N_AU
+from .core.fs import atomic_path
 from .diffusionnet import DiffusionNet, Operators, compute_operators
 from .errors import NfrError, UsageError
 from .geometry import PoissonSolver, face_centroids, face_normals, vertex_normals
-from .core.fs import atomic_path
 
 __all__ = ["ModelConfig", "PRESETS", "preset", "ImageEncoder", "NFR", "PreparedMesh", "prepare_mesh", "mesh_features",
            "default_device", "save_checkpoint", "load_checkpoint", "load_model", "count_parameters",
@@ -62,7 +61,7 @@ class ModelConfig:
     groups: int = 32  #: GroupNorm groups (clamped to divide dec_width)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
+    def from_dict(cls, d: dict) -> ModelConfig:
         known = {f.name for f in fields(cls)}
         unknown = set(d) - known
         if unknown:
@@ -219,11 +218,11 @@ class NFR(nn.Module):
         J = n * self.jac_std + self.jac_mean
         return J.reshape(*J.shape[:-1], 3, 3)
 
-    def identity(self, mesh: "PreparedMesh") -> tuple[torch.Tensor, torch.Tensor]:
+    def identity(self, mesh: PreparedMesh) -> tuple[torch.Tensor, torch.Tensor]:
         """(z_i (1,100), c_i (1,128)) of a prepared neutral mesh."""
         return self.identity_code(mesh.vfeat, mesh.ops, mesh.image)
 
-    def reconstruct(self, mesh: "PreparedMesh", z_e: torch.Tensor, identity=None, *,
+    def reconstruct(self, mesh: PreparedMesh, z_e: torch.Tensor, identity=None, *,
                     return_normalised: bool = False, differentiable: bool = True):
         """THE forward pass (training, validation, evaluation and the back end all use it).
 
@@ -241,7 +240,7 @@ class NFR(nn.Module):
             X = mesh.solver.solve(J.detach().cpu().double().numpy())
         return (X, Jn) if return_normalised else X
 
-    def forward(self, mesh: "PreparedMesh", z_e: torch.Tensor) -> torch.Tensor:
+    def forward(self, mesh: PreparedMesh, z_e: torch.Tensor) -> torch.Tensor:
         """Deform a prepared mesh (see :func:`prepare_mesh`) with codes z_e (B,128) -> vertices (B,V,3)."""
         return self.reconstruct(mesh, z_e)
 
@@ -516,7 +515,7 @@ def flops_per_frame(model: NFR, n_faces: int, n_vertices: int | None = None) -> 
     dec = model.decoder
     w = dec.first.out_features
     dec_fl = 2 * F * dec.n_tri * w + 2 * dec.n_code * w
-    dec_fl += sum(2 * F * l.in_features * l.out_features for l in dec.hidden) + 2 * F * w * 9
+    dec_fl += sum(2 * F * lin.in_features * lin.out_features for lin in dec.hidden) + 2 * F * w * 9
     enc_e = _dn_flops(model.dn_e, V, cfg.k_eig)
     enc_i = _dn_flops(model.dn_i, V, cfg.k_eig)
     return {"image_cnn": cnn, "expression_encoder": enc_e, "decoder": dec_fl, "identity_encoder_per_mesh": enc_i,

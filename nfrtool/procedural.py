@@ -134,7 +134,6 @@ def expression_offsets(rest: np.ndarray, weights: np.ndarray, params: FaceParams
     jaw opening (rotation of the lower face), blinks (upper lids down), smiles (mouth
     corners up and back), inner brow raise.
     """
-    p = params or FaceParams()
     w = np.asarray(weights, dtype=np.float64)
     x, y, z = rest[:, 0], rest[:, 1], rest[:, 2]
     # rest was centred: estimate the feature heights relative to the mask

@@ -58,7 +58,7 @@ def repair_flips(v: np.ndarray, f: np.ndarray, ref: np.ndarray, max_iter: int = 
         bad = np.nonzero(q <= 0)[0]
         if len(bad) == 0:
             break
-        def score(ti, tj, nf):
+        def score(ti, tj, nf, q=q):
             nq = float(normal_agreement(v, nf, ref).min())
             return nq if nq > min(q[ti], q[tj]) else None
 
@@ -153,7 +153,7 @@ def improve_slivers(v: np.ndarray, f: np.ndarray, ref: np.ndarray, min_angle_deg
         n = face_cross(v, f)
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
-        def score(ti, tj, nf):
+        def score(ti, tj, nf, n=n, ang=ang):
             if float(n[ti] @ n[tj]) < cos_dih or normal_agreement(v, nf, ref).min() <= 0.2:
                 return None
             na = float(_min_angles(v, nf).min())

@@ -20,8 +20,9 @@ import ctypes.util
 import math
 import os
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Literal
 
 import numpy as np
 
@@ -295,7 +296,7 @@ class Renderer:
             except Exception:
                 pass
 
-    def __enter__(self) -> "Renderer":
+    def __enter__(self) -> Renderer:
         return self
 
     def __exit__(self, *exc) -> None:

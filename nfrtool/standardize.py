@@ -34,20 +34,25 @@ from __future__ import annotations
 
 import json
 import math
-import os
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .core.progress import warn
 from .errors import MeshError, NfrError, UsageError
-from .geometry import (boundary_loops, connected_components, face_areas, face_centroids, face_normals,
-                       similarity_transform)
+from .geometry import (
+    boundary_loops,
+    connected_components,
+    face_areas,
+    face_centroids,
+    face_normals,
+    similarity_transform,
+)
 from .ict import REGIONS as ICT_REGIONS
 from .io import Mesh, units_scale
-from .core.progress import warn
 
 # ICT FaceKit ranges (see nfrtool.ict.REGIONS); duplicated here so the template loader
 # works without building the full rig.
@@ -688,7 +693,7 @@ class _Pose:
     relief_scaled: float = 0.0  #: the best relief correlation over face proportions (RELIEF.scales_*)
     evidence: float = 0.0  #: relief_scaled - coverage (cm): below AlignParams.face_min_evidence, not a face
     source: str = "whole"
-    fitter: "_Fitter | None" = None  #: the fitter (input points) that found the pose
+    fitter: _Fitter | None = None  #: the fitter (input points) that found the pose
 
     def summary(self) -> dict:
         fr = _axis_name(self.R.T @ np.array([0.0, 0.0, 1.0]))
@@ -1044,7 +1049,7 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
             raise MeshError(f"does not look like a face: {what}; if it is one, pass its --front/--up", path)
         rep.warnings.append(f"{what}: is the mesh a face?")
     if rep.confidence < ALIGN.confidence_warn:
-        hint = (f"check --front/--up" if fixed or other is None else
+        hint = ("check --front/--up" if fixed or other is None else
                 f"if the face is wrong, pass its axes, e.g. --front {other.summary()['front']} --up {other.summary()['up']}")
         rep.warnings.append(f"uncertain pose (confidence {rep.confidence:.2f}): face found looking {rep.pose['front']}, "
                             f"up {rep.pose['up']} in the input's axes; {hint}")
@@ -1168,7 +1173,7 @@ def _component_filter_small_hidden(v, f, ao) -> np.ndarray:
 def _count_facial_loops(x: np.ndarray, loops: list[np.ndarray], tpl: StdTemplate) -> int:
     """Boundary loops that sit at one of the template's eye/mouth openings."""
     k = 0
-    for name, lp in tpl.openings.items():
+    for lp in tpl.openings.values():
         poly = tpl.vertices[lp]
         c2 = poly[:, :2].mean(axis=0)
         big = c2 + (poly[:, :2] - c2) * CUT.loop_count_grow

@@ -44,7 +44,6 @@ Outputs in ``out``: ``checkpoint.pt`` (latest, atomic, every ``ckpt_every`` step
 from __future__ import annotations
 
 import csv
-import json
 import math
 import time
 from dataclasses import asdict, dataclass, field, fields
@@ -54,11 +53,21 @@ import numpy as np
 import torch
 
 from .aus import N_AU
+from .core.fs import write_json
 from .errors import NfrError, UsageError
 from .geometry import JacobianOperator, vertex_normals
-from .core.fs import write_json
-from .model import (NFR, PRESETS, Z_E, ModelConfig, default_device, load_checkpoint, mesh_features,
-                    prepare_mesh, save_checkpoint, torch_vertex_normals)
+from .model import (
+    NFR,
+    PRESETS,
+    Z_E,
+    ModelConfig,
+    default_device,
+    load_checkpoint,
+    mesh_features,
+    prepare_mesh,
+    save_checkpoint,
+    torch_vertex_normals,
+)
 from .progress import info, progress_bar
 
 __all__ = ["TrainConfig", "TRAIN_PRESETS", "train", "range_penalty", "load_config_file"]
@@ -128,7 +137,7 @@ class TrainConfig:
     full_every: int = 4  #: ... except every full_every-th step: all triangles, Poisson solve, L_v + L_g + L_n
 
     @classmethod
-    def from_preset(cls, preset: str = "tiny", **overrides) -> "TrainConfig":
+    def from_preset(cls, preset: str = "tiny", **overrides) -> TrainConfig:
         if preset not in TRAIN_PRESETS:
             raise UsageError(f"unknown preset {preset!r} (use {', '.join(TRAIN_PRESETS)})")
         known = {f.name for f in fields(cls)}
@@ -197,7 +206,7 @@ class _Source:
         self.jop = JacobianOperator(self.mesh.vertices, self.mesh.faces)
 
 
-def use_device_solver(cfg: "TrainConfig", device: torch.device) -> bool:
+def use_device_solver(cfg: TrainConfig, device: torch.device) -> bool:
     """Whether the Poisson solve runs on ``device`` (``cfg.device_solver``: auto = on CUDA)."""
     mode = str(cfg.device_solver).lower()
     if mode not in ("auto", "on", "off"):
@@ -205,7 +214,7 @@ def use_device_solver(cfg: "TrainConfig", device: torch.device) -> bool:
     return mode == "on" or (mode == "auto" and device.type == "cuda")
 
 
-def use_amp(cfg: "TrainConfig", device: torch.device) -> bool:
+def use_amp(cfg: TrainConfig, device: torch.device) -> bool:
     """bfloat16 autocast: only when asked and on CUDA (never on the CPU: float32 there)."""
     return bool(cfg.amp) and device.type == "cuda"
 
@@ -438,7 +447,7 @@ class _Run:
     device: torch.device
     model_cfg: ModelConfig
     rng: np.random.Generator
-    data: "_Data"
+    data: _Data
     n_train: int
     steps: int          # stage-1 steps
     warmup: int         # steps decoded from the true z_FACS

@@ -6,8 +6,18 @@ import json
 import numpy as np
 import pytest
 
-from nfrtool.aus import (ARKIT_NAMES, AU_INDEX, AU_NAMES, arkit_to_ict, ict_to_arkit, parse_assignments,
-                         read_livelink, read_weights, write_livelink, write_weights)
+from nfrtool.aus import (
+    ARKIT_NAMES,
+    AU_INDEX,
+    AU_NAMES,
+    arkit_to_ict,
+    ict_to_arkit,
+    parse_assignments,
+    read_livelink,
+    read_weights,
+    write_livelink,
+    write_weights,
+)
 from nfrtool.errors import NfrError, UsageError
 
 

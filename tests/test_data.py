@@ -8,7 +8,7 @@ import pytest
 from click.testing import CliRunner
 
 from nfrtool.aus import AU_NAMES
-from nfrtool.data import (ICTDataset, build_dataset, load_scan_sequence, random_aus, read_multiface_tracked)
+from nfrtool.data import ICTDataset, build_dataset, load_scan_sequence, random_aus, read_multiface_tracked
 from nfrtool.errors import MeshError, NfrError
 from nfrtool.ict import load_rig, make_template
 from nfrtool.io import Mesh, read_mesh, write_mesh

@@ -7,8 +7,16 @@ import numpy as np
 import pytest
 import torch
 
-from nfrtool.evaluate import (METHODS, NEUTRAL, bounded_ls_inverse_rig, error_stats, evaluate, evaluate_predictions,
-                              markdown_table, vertex_errors_mm)
+from nfrtool.evaluate import (
+    METHODS,
+    NEUTRAL,
+    bounded_ls_inverse_rig,
+    error_stats,
+    evaluate,
+    evaluate_predictions,
+    markdown_table,
+    vertex_errors_mm,
+)
 
 torch.set_num_threads(1)
 

@@ -8,9 +8,19 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from nfrtool.errors import MeshError
-from nfrtool.geometry import (JacobianOperator, PoissonSolver, boundary_loops, deformation_jacobians,
-                              deformation_transfer, face_areas, face_centroids, face_normals, gradient_operator,
-                              validate_mesh, vertex_normals)
+from nfrtool.geometry import (
+    JacobianOperator,
+    PoissonSolver,
+    boundary_loops,
+    deformation_jacobians,
+    deformation_transfer,
+    face_areas,
+    face_centroids,
+    face_normals,
+    gradient_operator,
+    validate_mesh,
+    vertex_normals,
+)
 
 
 @pytest.fixture(scope="module")
@@ -147,7 +157,7 @@ def test_boundary_loops_of_open_cylinder():
     m = trimesh.creation.cylinder(radius=1, height=2, sections=16)
     keep = np.abs(m.face_normals[:, 2]) < 0.5  # drop the caps
     loops = boundary_loops(np.asarray(m.faces)[keep])
-    assert sorted(len(l) for l in loops) == [16, 16]
+    assert sorted(len(lp) for lp in loops) == [16, 16]
 
 
 def test_similarity_transform_recovers_known_motion():

@@ -11,9 +11,17 @@ from click.testing import CliRunner
 from nfrtool.aus import AU_NAMES
 from nfrtool.errors import NfrError, UsageError
 from nfrtool.geometry import boundary_loops, validate_mesh
+from nfrtool.ict import (
+    LANDMARKS_68,
+    REGIONS,
+    ICTRig,
+    export_shape,
+    find_facekit,
+    load_rig,
+    make_template,
+    template_landmarks,
+)
 from nfrtool.io import read_mesh, read_vertices
-from nfrtool.ict import (LANDMARKS_68, REGIONS, ICTRig, export_shape, find_facekit, load_rig, make_template,
-                         template_landmarks)
 
 
 @pytest.fixture(scope="module")

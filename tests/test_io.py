@@ -7,9 +7,17 @@ import numpy as np
 import pytest
 import trimesh
 
-from nfrtool.errors import MeshError, UsageError
-from nfrtool.io import (Mesh, guess_units, natural_key, output_paths, read_mesh, read_sequence,
-                        resolve_inputs, units_scale, write_mesh)
+from nfrtool.errors import MeshError, NfrError, UsageError
+from nfrtool.io import (
+    guess_units,
+    natural_key,
+    output_paths,
+    read_mesh,
+    read_sequence,
+    resolve_inputs,
+    units_scale,
+    write_mesh,
+)
 
 QUAD_OBJ = """# two quads sharing an edge, with uvs and normals
 v 0 0 0
@@ -87,7 +95,7 @@ def test_ascii_ply_and_binary_ply_roundtrip(tmp_path):
 def test_write_is_atomic_no_temp_left(tmp_path):
     write_mesh(tmp_path / "x.obj", vertices=np.eye(3), faces=np.array([[0, 1, 2]]))
     assert [p.name for p in tmp_path.iterdir()] == ["x.obj"]
-    with pytest.raises(Exception):
+    with pytest.raises(NfrError, match="non-finite"):
         write_mesh(tmp_path / "y.obj", vertices=np.full((3, 3), np.nan), faces=np.array([[0, 1, 2]]))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["x.obj"]
 

@@ -7,8 +7,20 @@ import numpy as np
 import pytest
 import torch
 
-from nfrtool.model import (NFR, C_IMG, Z_E, Z_I, ImageEncoder, count_parameters, flops_per_frame, load_checkpoint,
-                           load_model, prepare_mesh, preset, save_checkpoint)
+from nfrtool.model import (
+    C_IMG,
+    NFR,
+    Z_E,
+    Z_I,
+    ImageEncoder,
+    count_parameters,
+    flops_per_frame,
+    load_checkpoint,
+    load_model,
+    prepare_mesh,
+    preset,
+    save_checkpoint,
+)
 from nfrtool.procedural import delaunay_face, grid_face
 
 torch.set_num_threads(1)

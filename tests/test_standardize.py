@@ -9,10 +9,9 @@ from click.testing import CliRunner
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from nfrtool.errors import MeshError, UsageError
 from nfrtool.geometry import boundary_loops, face_centroids
-from nfrtool.errors import MeshError
 from nfrtool.io import Mesh, read_mesh, write_mesh
-
 from nfrtool.standardize import ict_template, parse_axis, standardize_mesh, standardize_sequence
 
 WILD = ["flamefitting_scan.obj", "coma_template.obj", "meshtalk_face_template.obj", "biwi_template_faceformer.ply",
@@ -44,7 +43,7 @@ def _dist_to_outer(points, ict_vertices, ict_faces):
 def test_parse_axis():
     assert parse_axis("-z").tolist() == [0, 0, -1]
     assert parse_axis(None) is None
-    with pytest.raises(Exception):
+    with pytest.raises(UsageError, match="must be one of"):
         parse_axis("w")
 
 

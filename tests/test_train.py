@@ -105,7 +105,7 @@ def test_augmented_batches_and_gloo_world_size_1(tmp_path, tiny_data, monkeypatc
 def test_augmented_batch_is_consistent(tiny_data):
     """An augmented batch: the neutral and every frame share the augmented faces, and the
     ground-truth Jacobians are those between them."""
-    from nfrtool.model import ModelConfig, PRESETS
+    from nfrtool.model import PRESETS, ModelConfig
     from nfrtool.train import _Data
 
     cfg = TrainConfig.from_preset("tiny", data=[str(tiny_data)], augment=1.0)

@@ -21,9 +21,10 @@ line in :data:`REGISTRY` (name, factory, what it needs, a one-line help). ``--me
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 

@@ -60,7 +60,7 @@ class NFRBackend:
             out.append(z.detach().cpu().numpy().astype(np.float64))
         return np.concatenate(out)
 
-    def target(self, vertices: np.ndarray, faces: np.ndarray) -> "NFRTarget":
+    def target(self, vertices: np.ndarray, faces: np.ndarray) -> NFRTarget:
         return NFRTarget(self, vertices, faces)
 
 

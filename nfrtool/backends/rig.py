@@ -50,7 +50,7 @@ class RigBackend:
             weights = fit_expressions(frames, faces, self.rig).weights
         return np.concatenate([weights, np.zeros((len(weights), CODE_SIZE - N_AU))], axis=1)
 
-    def target(self, vertices: np.ndarray, faces: np.ndarray) -> "RigTarget":
+    def target(self, vertices: np.ndarray, faces: np.ndarray) -> RigTarget:
         return RigTarget(self, vertices, faces)
 
 
