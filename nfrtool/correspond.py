@@ -22,7 +22,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .geometry import face_normals, vertex_normals
+from .geometry import face_normals, similarity_transform, vertex_normals
 
 __all__ = ["RegistrationParams", "DenseCorrespondence", "register", "correspond", "compose_fits",
            "similarity_icp"]
@@ -99,21 +99,6 @@ def _laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
     A = ((A + A.T) > 0).astype(np.float64)
     deg = np.asarray(A.sum(axis=1)).reshape(-1)
     return (sp.identity(n) - sp.diags(1.0 / np.maximum(deg, 1.0)) @ A).tocsr()
-
-
-def _kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None = None, scale: bool = True):
-    """(s, R, t) minimising sum w |s R src + t - dst|^2."""
-    w = np.ones(len(src)) if w is None else np.asarray(w, np.float64)
-    w = w / max(w.sum(), 1e-300)
-    ms, md = w @ src, w @ dst
-    a, b = src - ms, dst - md
-    H = (a * w[:, None]).T @ b
-    U, S, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
-    D = np.diag([1.0, 1.0, d])
-    R = Vt.T @ D @ U.T
-    s = float((S * np.diag(D)).sum() / max((w * (a ** 2).sum(1)).sum(), 1e-300)) if scale else 1.0
-    return s, R, md - s * R @ ms
 
 
 def _subsample(n: int, m: int | None, seed: int) -> np.ndarray:
@@ -207,7 +192,7 @@ def similarity_icp(sv, sf, tv, tf, params: RegistrationParams = RegistrationPara
         dst = np.concatenate([q, tp])
         if len(src) < 10:
             break
-        s, R, t = _kabsch(src, dst, scale=scale and it >= 1)
+        s, R, t = similarity_transform(src, dst, scale=scale and it >= 1)
         thr = float(np.clip(params.dist_factor * pr.median * 2, params.min_dist * 2, params.max_dist * 2))
     return s, R, t
 
@@ -332,7 +317,7 @@ def correspond(src_vertices: np.ndarray, src_faces: np.ndarray, tgt_vertices: np
                              shape=(Ft, Fs))
     cv = _closest(Y, sf, tv)
     vertex_map = _bary_matrix(sf, cv.triangle, cv.bary, Vs)
-    _, R, _ = _kabsch(sv, Y)
+    _, R, _ = similarity_transform(sv, Y)
     info["target_distance_median"] = float(np.median(cv.distance))
     info["target_distance_p95"] = float(np.percentile(cv.distance, 95))
     return DenseCorrespondence(Y, face_map, vertex_map, R, float(info.get("residual", np.median(cv.distance))), info)

@@ -34,7 +34,14 @@ import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from .errors import UsageError
-from .geometry import edges_with_counts, face_areas, face_normals, gradient_operator, vertex_normals
+from .geometry import (
+    edges_with_counts,
+    face_areas,
+    face_normals,
+    gradient_operator,
+    similarity_transform,
+    vertex_normals,
+)
 
 __all__ = ["NeutralFit", "ExpressionFit", "Correspondence", "FitParams", "Opening", "closest_points", "fit_neutral",
            "mesh_to_template", "blendshape_deltas", "fit_expressions", "retarget_with_rig", "find_openings",
@@ -537,22 +544,6 @@ def _query_sided(surf: _Surface, p: np.ndarray, qlab: np.ndarray | None, slab: n
 
 # --------------------------------------------------------------------------- small helpers
 
-def _umeyama(src: np.ndarray, dst: np.ndarray, w: np.ndarray, scale: bool = True):
-    """Weighted similarity (s, R, t) minimising sum w |s R src + t - dst|^2."""
-    w = w / max(w.sum(), 1e-300)
-    ms, md = w @ src, w @ dst
-    a, b = src - ms, dst - md
-    C = (b * w[:, None]).T @ a
-    U, S, Vt = np.linalg.svd(C)
-    D = np.eye(3)
-    if np.linalg.det(U @ Vt) < 0:
-        D[2, 2] = -1
-    R = U @ D @ Vt
-    var = float(w @ np.einsum("ij,ij->i", a, a))
-    s = float(np.trace(np.diag(S) @ D) / var) if scale and var > 0 else 1.0
-    return s, R, md - s * R @ ms
-
-
 def _uniform_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
     e, _ = edges_with_counts(faces)
     A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
@@ -874,7 +865,7 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
                 w = np.concatenate([w, np.full(len(lm_t), landmark_weight / len(lm_t))])
             if len(src) < 10:
                 break
-            ds, dR, dt = _umeyama(src, dst, w, scale=it >= 1)
+            ds, dR, dt = similarity_transform(src, dst, w, scale=it >= 1)
             s, R, t = ds * s, dR @ R, ds * dR @ t + dt
         X = s * Y @ R.T + t
         pr = _pairs(X, tf, mesh, mesh_vn, max_dist, normal_cos, t_bmask, m_sub, t_sub)
@@ -898,7 +889,7 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
             src = np.concatenate([src, X[l_t]])
             dst = np.concatenate([dst, l_p])
             w = np.concatenate([w, np.full(len(l_t), l_w / len(l_t))])
-        ds, dR, dt = _umeyama(src, dst, w, scale=True)
+        ds, dR, dt = similarity_transform(src, dst, w)
         s, R, t = ds * s, dR @ R, ds * dR @ t + dt
         c, s, R, t = _solve_coeffs(model, pr, s, R, t, c, reg, lo, hi, l_t, l_p, l_w, pose=joint_pose)
 
@@ -1489,7 +1480,7 @@ def fit_expressions(frames: np.ndarray, faces: np.ndarray, rig, neutral_fit: Neu
                 a, b, w = _pair_points(pr, X)
                 prs.append(pr), srcs.append(a), dsts.append(b), ws.append(w)
             # shared pose first (from all subset pairs), then the coefficients under it
-            ds, dR, dt = _umeyama(np.concatenate(srcs), np.concatenate(dsts), np.concatenate(ws), scale=True)
+            ds, dR, dt = similarity_transform(np.concatenate(srcs), np.concatenate(dsts), np.concatenate(ws))
             s, R, t = ds * s, dR @ R, ds * dR @ t + dt
             for j, pr in enumerate(prs):
                 Hj, gj = _normal_eq(Ball, rig.neutral, pr, s, R, t)
