@@ -80,6 +80,12 @@ class DenseCorrespondence:
 # --------------------------------------------------------------------------- helpers
 
 
+
+def _arrays(sv, sf, tv, tf) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Source/target vertices as float64 and faces as int64."""
+    return (np.asarray(sv, np.float64), np.asarray(sf, np.int64), np.asarray(tv, np.float64),
+            np.asarray(tf, np.int64))
+
 def _closest(vertices, faces, points):
     from .fit import closest_points
 
@@ -205,10 +211,7 @@ def register(src_vertices: np.ndarray, src_faces: np.ndarray, tgt_vertices: np.n
     similarity ICP aligns the source first. Displacements from the start are kept
     Laplacian-smooth (stiffness ``params.stiffness``, decreasing).
     """
-    sv = np.asarray(src_vertices, np.float64)
-    sf = np.asarray(src_faces, np.int64)
-    tv = np.asarray(tgt_vertices, np.float64)
-    tf = np.asarray(tgt_faces, np.int64)
+    sv, sf, tv, tf = _arrays(src_vertices, src_faces, tgt_vertices, tgt_faces)
     info: dict = {}
     if init is None:
         s, R, t = similarity_icp(sv, sf, tv, tf, params)
@@ -300,10 +303,7 @@ def correspond(src_vertices: np.ndarray, src_faces: np.ndarray, tgt_vertices: np
                registered: np.ndarray | None = None) -> DenseCorrespondence:
     """Register the source neutral onto the target (:func:`register`, unless ``registered`` is
     given) and build the target <- source maps (see :class:`DenseCorrespondence`)."""
-    sv = np.asarray(src_vertices, np.float64)
-    sf = np.asarray(src_faces, np.int64)
-    tv = np.asarray(tgt_vertices, np.float64)
-    tf = np.asarray(tgt_faces, np.int64)
+    sv, sf, tv, tf = _arrays(src_vertices, src_faces, tgt_vertices, tgt_faces)
     info: dict = {}
     if registered is None:
         Y, info = register(sv, sf, tv, tf, init=init, params=params)
