@@ -523,6 +523,7 @@ def check_writable(paths, kind: str = "any") -> None:
                 raise NfrError("is a file; expected an output folder", p)
             if not os.access(p if p.is_dir() else p.parent, os.W_OK | os.X_OK):
                 raise NfrError("cannot write here (permission denied)", p)
+            _probe_write(p if p.is_dir() else p.parent, p)
             continue
         up = p.parent
         while not up.exists() and up != up.parent:
@@ -531,6 +532,20 @@ def check_writable(paths, kind: str = "any") -> None:
             raise NfrError(f"cannot write here: {up} is a file, not a folder", p)
         if not os.access(up, os.W_OK | os.X_OK):
             raise NfrError(f"cannot write here: {up} is not writable (permission denied)", p)
+        _probe_write(up, p)
+
+
+def _probe_write(folder: Path, dest: Path) -> None:
+    """Create and delete a temp file in ``folder`` (permission bits do not tell on every file
+    system, e.g. /proc or a read-only mount as root): NfrError naming ``dest`` when it fails."""
+    import tempfile
+
+    try:
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".nfrtool-probe.")
+    except OSError as exc:
+        raise NfrError(f"cannot write here ({exc.strerror or exc})", dest) from None
+    os.close(fd)
+    os.unlink(tmp)
 
 
 def output_paths(inputs: list[Path], out_dir: Path, suffix: str | None = None) -> list[Path]:

@@ -96,9 +96,9 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     if is_rig_file(out):
         check_writable([out, *([codes] if codes else [])], kind="file")
         first, frames = read_sequence(src_paths, progress=True)
-        sp, src_canon = prepare_sequence(first, frames, standardize, units, facekit, front=front, up=up)
+        sp, src_canon, neutral = _prepare_source(first, frames, source_neutral, standardize, units, facekit, front, up)
         tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
-        z = backend.encode(src_canon, sp.faces, batch=batch, neutral=_neutral_canon(source_neutral, first, sp))
+        z = backend.encode(src_canon, sp.faces, batch=batch, neutral=neutral)
         rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces), backend.name, names=names,
                          animation=z[:, :N_AU], fps=fps)
         if codes:
@@ -121,9 +121,8 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     every = codes or (carries and source_neutral is None and todo)
     need = list(range(len(src_paths))) if every else sorted({0, *todo})
     first, frames = read_sequence([src_paths[i] for i in need], progress=True)
-    sp, src_canon = prepare_sequence(first, frames, standardize, units, facekit, front=front, up=up)
+    sp, src_canon, neutral = _prepare_source(first, frames, source_neutral, standardize, units, facekit, front, up)
     tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
-    neutral = _neutral_canon(source_neutral, first, sp)
     z = np.zeros((len(src_paths), CODE_SIZE))
     if codes or not carries:
         z[need] = backend.encode(src_canon, sp.faces, batch=batch, neutral=neutral)
@@ -159,15 +158,24 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
             "summary": f"retargeted {len(todo)} frame(s) onto {Path(target).name} with {backend.name} in {dt:.1f} s"}
 
 
-def _neutral_canon(path: str | Path | None, first: Mesh, prepared: CanonicalFrame) -> np.ndarray | None:
-    """The subject's neutral mesh (same topology as ``first``) in ``prepared``'s canonical frame."""
-    if path is None:
-        return None
-    m = read_mesh(path)
+def _prepare_source(first: Mesh, frames: np.ndarray, neutral_path: str | Path | None, standardize: bool,
+                    units: str, facekit, front: str | None, up: str | None
+                    ) -> tuple[CanonicalFrame, np.ndarray, np.ndarray | None]:
+    """A subject's frames (N, V, 3) in the canonical frame, and its neutral there (or None).
+
+    With the subject's neutral (same topology as ``first``), the standardization (transform and
+    cut) is computed on the neutral and applied to every frame: an expressive first frame (open
+    mouth, raised brows) is a worse guide to where the face is. Without, the first frame decides.
+    """
+    if neutral_path is None:
+        sp, canon = prepare_sequence(first, frames, standardize, units, facekit, front=front, up=up)
+        return sp, canon, None
+    m = read_mesh(neutral_path)
     if m.n_vertices != first.n_vertices or not np.array_equal(m.faces, first.faces):
         raise MeshError(f"neutral topology ({m.n_vertices} vertices) differs from the frames' "
-                        f"({first.n_vertices})", path)
-    return prepared.to_canonical(m.vertices)
+                        f"({first.n_vertices})", neutral_path)
+    sp, canon = prepare_sequence(m, frames, standardize, units, facekit, front=front, up=up)
+    return sp, canon, sp.to_canonical(m.vertices)
 
 
 def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None, facekit=None,
@@ -200,8 +208,8 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
              "as its own subject; give one subject's frames in one topology to fit them jointly")
     z = np.zeros((len(paths), CODE_SIZE))
     for idx, m, fr in groups:
-        p, canon = prepare_sequence(m, fr, standardize, units, facekit, front=front, up=up)
-        z[idx] = backend.encode(canon, p.faces, neutral=_neutral_canon(neutral, m, p))
+        p, canon, nc = _prepare_source(m, fr, neutral, standardize, units, facekit, front, up)
+        z[idx] = backend.encode(canon, p.faces, neutral=nc)
     if fmt == "livelink":
         write_livelink(out, z[:, :N_AU], fps=fps)
     else:

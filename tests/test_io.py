@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import io as _io
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -165,3 +166,12 @@ def test_check_files_reports_every_bad_file(tmp_path):
     assert [r["ok"] for r in rows] == [False, True, False]
     assert "binary" in rows[0]["problem"] and "out of range" in rows[2]["problem"]
     assert rows[1]["vertices"] == 3 and rows[1]["faces"] == 1
+
+
+@pytest.mark.skipif(not Path("/proc/self").exists(), reason="needs Linux /proc")
+def test_check_writable_probes_folders_permission_bits_do_not_tell():
+    """As root /proc looks writable to os.access, yet no file can be created there."""
+    from nfrtool.io import check_writable
+
+    with pytest.raises(NfrError, match="cannot write here"):
+        check_writable([Path("/proc/x.obj")], kind="file")

@@ -274,3 +274,20 @@ def test_rig_target_deform_is_linear_in_the_deltas():
     out = t.deform(np.concatenate([w, np.zeros((3, 75))], axis=1))
     np.testing.assert_allclose(out, t.vertices + np.einsum("nk,kvd->nvd", w, t.deltas), atol=1e-12)
     np.testing.assert_allclose(t.deform(np.zeros((1, 53)))[0], t.vertices, atol=0)
+
+
+def test_source_standardization_is_computed_on_the_given_neutral(tmp_path):
+    """With --source-neutral the source's transform comes from the neutral, not the (expressive) first frame."""
+    from nfrtool.io import Mesh, write_mesh
+    from nfrtool.procedural import grid_face
+    from nfrtool.retarget import _prepare_source
+
+    v, f = grid_face(n=12)
+    write_mesh(tmp_path / "neutral.obj", Mesh(v, f))
+    frames = np.stack([v + [0.0, 0.0, 3.0], v + [0.0, 1.0, 3.0]])  # both far from the neutral
+    sp, canon, neutral = _prepare_source(Mesh(frames[0], f), frames, tmp_path / "neutral.obj", False, "cm",
+                                         None, None, None)
+    assert np.allclose(neutral.mean(axis=0), 0.0, atol=1e-6)  # centred on the neutral
+    assert np.allclose(canon[0] - neutral, [0.0, 0.0, 3.0], atol=1e-5)  # OBJ stores ~7 digits
+    sp2, canon2, n2 = _prepare_source(Mesh(frames[0], f), frames, None, False, "cm", None, None, None)
+    assert n2 is None and np.allclose(canon2[0].mean(axis=0), 0.0, atol=1e-9)

@@ -41,8 +41,11 @@ _TEMP_NAME = re.compile(r"^\.(?P<stem>.+)\.[a-z0-9_]{8}\.tmp(?P<suffix>\.[^.]*)?
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temp path beside ``path`` (same suffix); rename onto ``path`` only on success."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
+    except OSError as exc:  # name the output the user asked for, not our temp file
+        raise OSError(exc.errno, f"cannot write here ({exc.strerror or exc})", str(path)) from None
     os.close(fd)
     os.chmod(tmp, FILE_MODE)
     tmp_path = Path(tmp)
