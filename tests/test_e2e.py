@@ -166,6 +166,11 @@ def arkit_key(name: str) -> str:
 # --------------------------------------------------------------------------- shared cases
 
 
+#: bounds of the realmotion-style case (~2x measured; 1.0 = doing nothing)
+REALMOTION_NO_NEUTRAL = 0.7  # measured 0.450 (worst frame 0.587; the rig back end: 0.585)
+REALMOTION_WITH_NEUTRAL = 0.08  # measured 0.041 (worst frame 0.044), cosine 0.999
+
+
 @pytest.fixture(scope="module")
 def ict(facekit_dir):
     from nfrtool.ict import load_rig, make_template
@@ -212,7 +217,8 @@ def test_retarget_crosstopo_default_path(crosstopo, facekit_dir):
     d, W, gt, tgt = crosstopo
     rep = _run("retarget", d / "src", d / "target.obj", "-o", d / "out", "--facekit", facekit_dir,
                "--codes", d / "codes.csv", "--json", d / "r.json")
-    assert rep["method"] == "rig" and rep["written"] == len(W)
+    # auto runs the transfer back end for retarget; ICT-made motion is recognised and carried by the rig's weights
+    assert rep["method"] == "transfer" and rep["motion"] == "rig weights" and rep["written"] == len(W)
     assert rep["source_standardization"]["standardized"] and rep["target_standardization"]["standardized"]
     err, nothing = [], []
     for j in range(len(W)):
@@ -273,21 +279,42 @@ def realmotion(arkit_face, arkit_csv, tmp_path_factory):
     return d, carry(t0, f0, tri, bary), np.array(refs)
 
 
+def _realmotion_scores(d: Path, t0: np.ndarray, refs: np.ndarray, out: str) -> tuple[np.ndarray, np.ndarray]:
+    rel, cos = [], []
+    for i, ref in enumerate(refs):
+        o = read_mesh(d / out / f"f{i:03d}.obj").vertices
+        dr, do = ref - t0, o - t0
+        rel.append(np.linalg.norm(o - ref, axis=1).sum() / np.linalg.norm(dr, axis=1).sum())
+        cos.append((dr * do).sum() / (np.linalg.norm(dr) * np.linalg.norm(do) + 1e-12))
+    return np.array(rel), np.array(cos)
+
+
 def test_retarget_realmotion_default_path(realmotion, facekit_dir):
+    """No source neutral: the transfer back end estimates it from the frames (the weak spot)."""
     d, t0, refs = realmotion
     rep = _run("retarget", d / "src", d / "target.obj", "-o", d / "out", "--facekit", facekit_dir,
                "--json", d / "r.json")
-    assert rep["method"] == "rig"
-    rel, cos = [], []
-    for i, ref in enumerate(refs):
-        out = read_mesh(d / "out" / f"f{i:03d}.obj").vertices
-        dr, do = ref - t0, out - t0
-        rel.append(np.linalg.norm(out - ref, axis=1).sum() / np.linalg.norm(dr, axis=1).sum())
-        cos.append((dr * do).sum() / (np.linalg.norm(dr) * np.linalg.norm(do) + 1e-12))
-    rel, cos = np.array(rel), np.array(cos)
-    print(f"realmotion: relative error {rel.mean():.3f} (worst {rel.max():.3f}), cosine {cos.mean():.3f}")
-    assert rel.mean() < 0.75, rel  # measured 0.585 (worst frame 0.685; 1.0 = doing nothing)
-    assert cos.mean() > 0.75, cos  # measured 0.851
+    assert rep["method"] == "transfer" and rep["motion"] == "transfer"
+    rel, cos = _realmotion_scores(d, t0, refs, "out")
+    print(f"realmotion (estimated neutral): relative error {rel.mean():.3f} (worst {rel.max():.3f}), "
+          f"cosine {cos.mean():.3f}")
+    assert rel.mean() < REALMOTION_NO_NEUTRAL, rel  # see the measured figure beside the constant
+    assert cos.mean() > 0.75, cos
+
+
+def test_retarget_realmotion_with_source_neutral(realmotion, arkit_face, facekit_dir):
+    """With the source's neutral the motion itself is transferred: near the reference."""
+    d, t0, refs = realmotion
+    m, _ = arkit_face
+    write_mesh(d / "source_neutral.obj", vertices=m.vertices, faces=m.faces)
+    rep = _run("retarget", d / "src", d / "target.obj", "-o", d / "out_sn", "--facekit", facekit_dir,
+               "--source-neutral", d / "source_neutral.obj", "--json", d / "r_sn.json")
+    assert rep["method"] == "transfer" and rep["motion"] == "transfer"
+    rel, cos = _realmotion_scores(d, t0, refs, "out_sn")
+    print(f"realmotion (given neutral): relative error {rel.mean():.3f} (worst {rel.max():.3f}), cosine {cos.mean():.3f}")
+    assert rel.mean() < REALMOTION_WITH_NEUTRAL, rel
+    assert rel.max() < 2 * REALMOTION_WITH_NEUTRAL, rel
+    assert cos.mean() > 0.95, cos
 
 
 # --------------------------------------------------------------------------- blendshapes

@@ -148,8 +148,9 @@ def test_missing_model_is_bad_data(tmp_path, faces_dir):
 
 @pytest.mark.facekit
 def test_auto_method_policy(tiny_model, tmp_path, monkeypatch, facekit_dir):
-    """auto: an explicit model means NFR; the FaceKit given means the rig (the first of the preference
-    list); nothing available is a clear error; an unknown method is a usage error."""
+    """auto: an explicit model means NFR; the FaceKit given means the first of the preference list
+    (transfer for retarget, the rig fit for rig/blendshapes); nothing available is a clear error; an
+    unknown method is a usage error."""
     import dataclasses
 
     import nfrtool.backends as B
@@ -157,7 +158,8 @@ def test_auto_method_policy(tiny_model, tmp_path, monkeypatch, facekit_dir):
     from nfrtool.errors import UsageError
 
     assert isinstance(B.make_backend("auto", tiny_model, command="retarget"), NFRBackend)
-    assert B.auto_choice("retarget", None, facekit_dir) == B.AUTO_PREFERENCE["retarget"][0] == "rig"
+    assert B.auto_choice("retarget", None, facekit_dir) == B.AUTO_PREFERENCE["retarget"][0] == "transfer"
+    assert B.auto_choice("blendshapes", None, facekit_dir) == "rig"
     # the session's cache is empty and $NFRTOOL_FACEKIT unset (conftest): without --facekit, auto is nfr
     assert B.auto_choice("retarget", None, None) == "nfr"
     for name, info in list(B.REGISTRY.items()):
