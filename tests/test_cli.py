@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
 
 import numpy as np
 import pytest
@@ -59,7 +58,7 @@ def test_bad_input_one_line_error_no_output(tmp_path, name):
                  ["transfer", str(bad), str(good), str(good), "-o", str(out)]):
         r = CliRunner().invoke(cli, args)
         assert r.exit_code == 1, (args, r.output)
-        lines = [l for l in r.output.strip().splitlines() if l.strip()]
+        lines = [ln for ln in r.output.strip().splitlines() if ln.strip()]
         assert len(lines) == 1, r.output
         assert name in lines[0] and "Traceback" not in r.output
         assert not out.exists()

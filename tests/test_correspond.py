@@ -56,6 +56,7 @@ def pair():
     return sv, sf, warp(dv), df
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_retriangulated_self_correspondence():
     """A mesh against itself retriangulated: every target vertex maps onto itself (measured 0.28 mm
     median, 1.1 mm p95: the grid's staircase rims are pulled onto the other mesh's rims)."""
@@ -68,6 +69,7 @@ def test_retriangulated_self_correspondence():
     assert np.allclose(np.asarray(dc.face_map.sum(axis=1)).ravel(), 1.0)
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_correspondence_through_a_change_of_proportions(pair):
     """Warped and retriangulated target: the map lands on the true pre-images (measured median
     0.86 mm, p95 2.4 mm; closest points would be off by 2.1 mm median)."""

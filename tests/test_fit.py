@@ -47,6 +47,7 @@ def test_closest_points_exact():
     assert c.on_boundary.tolist() == [False, True]
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_fit_neutral_recovers_identity(rigs):
     full, low, high = rigs
     wid = _identity(1)
@@ -94,6 +95,7 @@ def sequence(rigs):
     return frames, f, W, wid
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_fit_expressions_recovers_weights(rigs, sequence):
     full, low, high = rigs
     frames, f, W, wid = sequence
@@ -110,6 +112,7 @@ def test_fit_expressions_recovers_weights(rigs, sequence):
     assert np.median(moved) < 0.42, np.median(moved)  # measured 0.212 mm
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_fit_expressions_with_known_neutral(rigs, sequence):
     full, low, high = rigs
     frames, f, W, wid = sequence
@@ -120,6 +123,7 @@ def test_fit_expressions_with_known_neutral(rigs, sequence):
     assert mae < 0.013, mae  # measured 0.0065
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_retarget_between_identities(rigs, sequence):
     full, low, high = rigs
     frames, f, W, _ = sequence

@@ -9,8 +9,7 @@ import pytest
 import trimesh
 
 from nfrtool.errors import NfrError
-from nfrtool.render import (BOX_SIZE, CAMERA_DISTANCE, Renderer, contact_sheet, heatmap_colors,
-                            save_png)
+from nfrtool.render import BOX_SIZE, CAMERA_DISTANCE, Renderer, contact_sheet, heatmap_colors, save_png
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,6 @@ quality of the shipped model is measured in benchmarks and the model card.
 from __future__ import annotations
 
 import dataclasses
-
 import json
 
 import numpy as np
@@ -151,7 +150,6 @@ def test_auto_method_policy(tiny_model, tmp_path, monkeypatch, facekit_dir):
     """auto: an explicit model means NFR; the FaceKit given means the first of the preference list
     (transfer for retarget, the rig fit for rig/blendshapes); nothing available is a clear error; an
     unknown method is a usage error."""
-    import dataclasses
 
     import nfrtool.backends as B
     from nfrtool.backends.nfr import NFRBackend

@@ -63,6 +63,7 @@ def test_ict_head_to_outer_surface(ict_mesh, ict_result):
     assert abs(tip[0]) < 1.0 and tip[2] > 5
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_ict_rotated_mm(ict_mesh, tpl, ict_result):
     R = Rotation.from_euler("xyz", [70, -130, 25], degrees=True).as_matrix()
     v = (ict_mesh.vertices @ R.T) * 10.0 + np.array([300.0, -120.0, 55.0])
@@ -78,6 +79,7 @@ def test_ict_rotated_mm(ict_mesh, tpl, ict_result):
     assert cKDTree(ref.vertices).query(out.vertices)[0].mean() < 0.3
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 @pytest.mark.parametrize("name", WILD)
 def test_wild(name, wild_dir, tpl):
     m = read_mesh(wild_dir / name)
@@ -94,6 +96,7 @@ def test_wild(name, wild_dir, tpl):
     assert np.allclose(rep.apply(m.vertices), out.vertices)
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_sequence_shared_topology(ict_mesh, facekit_dir, tpl):
     expr = read_mesh(facekit_dir / "FaceXModel" / "jawOpen.obj")
     frames = np.stack([ict_mesh.vertices, expr.vertices, 0.5 * (ict_mesh.vertices + expr.vertices)])
@@ -103,6 +106,7 @@ def test_sequence_shared_topology(ict_mesh, facekit_dir, tpl):
     assert np.allclose(outs[2].vertices, 0.5 * (outs[0].vertices + outs[1].vertices))
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_cut_mask_and_no_cut(wild_dir, tpl, tmp_path):
     m = read_mesh(wild_dir / "mediapipe_canonical_face_model.obj")
     out, rep = standardize_mesh(m, tpl, cut="none")
@@ -113,6 +117,7 @@ def test_cut_mask_and_no_cut(wild_dir, tpl, tmp_path):
     assert rep2.cut_mask_vertices == 4 and not np.isin(rep2.kept_vertices, [0, 1, 2, 3]).any()
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_max_faces_keeps_mapping(wild_dir, tpl):
     m = read_mesh(wild_dir / "biwi_template_faceformer.ply")
     out, rep = standardize_mesh(m, tpl, max_faces=8000)
@@ -120,6 +125,7 @@ def test_max_faces_keeps_mapping(wild_dir, tpl):
     assert np.allclose(rep.apply(m.vertices), out.vertices)
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_cli(wild_dir, tmp_path, facekit_dir):
     from nfrtool.cli.standardize import standardize_cmd
 
@@ -156,6 +162,7 @@ def test_uvs_are_carried(ict_mesh, ict_result, tmp_path):
     np.testing.assert_allclose(back.uv[back.face_uv], out.uv[out.face_uv], atol=1e-6)
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_explicit_units_are_never_overridden_silently(facekit_dir):
     """Explicit --units are used as given: a cm head declared as mm (10x too small) is not silently
     rescaled but refused naming --units; a plausible one fitted far from scale 1 is warned about."""

@@ -36,6 +36,7 @@ def tiny_run(tmp_path_factory, tiny_data):
     return out, s
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_tiny_training_loss_falls(tiny_run):
     out, s = tiny_run
     assert s["steps"] == 120 and s["cpu_s"] < 180  # process CPU time: the wall clock depends on the shared machine
@@ -52,6 +53,7 @@ def test_tiny_training_loss_falls(tiny_run):
     assert m["codes_static"] == (m["code_motion_ratio"] < 0.25) and m["code_motion_frames"] == 6
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_resume_continues(tiny_run, tiny_data):
     out, _ = tiny_run
     s = train(TrainConfig.from_preset("tiny", out=str(out), data=[str(tiny_data)], steps=126, warmup_steps=120,
@@ -61,6 +63,7 @@ def test_resume_continues(tiny_run, tiny_data):
     assert [int(r["step"]) for r in rows][-6:] == list(range(121, 127))
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_stage2_with_generated_scans(tmp_path, tiny_data):
     from nfrtool.aus import AU_INDEX, N_AU
     from nfrtool.io import write_mesh
@@ -83,6 +86,7 @@ def test_stage2_with_generated_scans(tmp_path, tiny_data):
     assert all(np.isfinite(float(r["loss"])) for r in rows)
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_augmented_batches_and_gloo_world_size_1(tmp_path, tiny_data, monkeypatch):
     """The torch.distributed path (gloo, world size 1, as under `torchrun --nproc_per_node 1`)
     with augmentation on every batch: trains, all-reduces, writes a loadable model."""
@@ -123,6 +127,7 @@ def test_augmented_batch_is_consistent(tiny_data):
     assert aug["v_gt"].shape[1] == len(aug["src"].mesh["vertices"])
 
 
+@pytest.mark.slow  # its training fixture takes ~35 s
 def test_info_shows_metrics_stored_at_training_time(tiny_run, tmp_path):
     """The checkpoint carries the validation figures training measured (``nfrtool info`` prints them)."""
     import json
@@ -221,6 +226,7 @@ def test_gpu_script_runs_its_code_path_on_cpu(tmp_path, facekit_dir, arkit_csv, 
     assert int(rows[-1]["step"]) == s["steps"] and rows[-1]["val_mm"] != ""
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_triangle_subset_steps_and_small_output_init(tmp_path, tiny_data):
     """jac_subset: L_g alone on random triangles between full steps (Poisson, L_v, L_n every
     full_every-th step); decoder_out_scale shrinks the decoder's initial output layer; a

@@ -110,6 +110,7 @@ def _check_face(out, rep, tip_tpl, n_head=None):
         assert np.all(rep.kept_vertices < n_head)  # eyeballs and teeth set aside
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_avatar_head(avatar, avatar_ref, tip_tpl):
     out, rep = avatar_ref
     _check_face(out, rep, tip_tpl, avatar[1])
@@ -159,6 +160,7 @@ def test_avatar_axis_conventions_all(avatar, avatar_ref, tpl, tip_tpl, k):
     assert _same_place(out, rep, avatar_ref) < 0.1
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_stylized_avatar_turned(avatar, tpl, tip_tpl):
     """An artist's head of other proportions (35 % wider, 20 % flatter), turned 180 degrees: the
     similarity fit alone prefers a sideways pose; the face relief keeps the right one in the search."""
@@ -172,6 +174,7 @@ def test_stylized_avatar_turned(avatar, tpl, tip_tpl):
     assert np.linalg.norm((_nose_tip(out) - tip_tpl)[:2]) < 1.0  # where the template's is (flatter: less deep)
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_standing_height_head_cm(wild_dir, tpl, tip_tpl):
     """A head scan in cm at standing height (y 131..163 cm), far off the origin sideways too."""
     m = read_mesh(wild_dir / "coma_template.obj")
@@ -234,6 +237,7 @@ def test_not_a_face_is_refused(make, tpl):
         standardize_mesh(make(), tpl, quiet=True)
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_not_a_face_cli_one_line(tpl, tmp_path, facekit_dir):
     from nfrtool.cli.standardize import standardize_cmd
 
@@ -246,6 +250,7 @@ def test_not_a_face_cli_one_line(tpl, tmp_path, facekit_dir):
     assert not (tmp_path / "out" / "sphere.obj").exists()
 
 
+@pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_wrong_front_is_reported(avatar, tpl, capsys):
     """Forced the wrong way round (--front -z on a +z face): kept as asked, but said loudly."""
     mesh, _ = avatar
