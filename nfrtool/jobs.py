@@ -56,7 +56,7 @@ def standardize_files(paths: list[Path], out_dir: str | Path, *, units: str = "a
         if renderer is not None:
             m = np.asarray(rep.matrix)  # the whole input (cut parts too) in the canonical frame
             images.append(renderer.render(mesh.vertices @ m[:3, :3].T + m[:3, 3], mesh.faces)[0])
-            images.append(renderer.render(out.vertices, out.faces)[0])
+            images.append(renderer.render(out.vertices, out.faces, color=_rim_colors(out))[0])
             labels += [f"{p.stem[:18]} before", "after"]
     if renderer is not None and res["written"]:  # nothing standardized: no sheet either
         from .render import contact_sheet, save_png
@@ -64,6 +64,18 @@ def standardize_files(paths: list[Path], out_dir: str | Path, *, units: str = "a
         save_png(sheet, contact_sheet(images, 2, labels))
         info(f"wrote {sheet}")
     return res
+
+
+def _rim_colors(mesh) -> np.ndarray:
+    """Per-vertex albedo (V, 3) for a standardized mesh's sheet: grey, its opening rims (the cut eyes
+    and mouth, the outline) red, so the cut shows even where the inside of a closed head shows through."""
+    from .geometry import boundary_loops
+    from .render import ALBEDO
+
+    col = np.full((mesh.n_vertices, 3), ALBEDO, np.float64)
+    for loop in boundary_loops(mesh.faces):
+        col[loop] = (0.85, 0.1, 0.1)
+    return col
 
 
 def augment_files(paths: list[Path], out_dir: str | Path, count: int = 10, seed: int = 0) -> dict:
