@@ -27,4 +27,4 @@ def test_standardize_files_reports_and_sheet_shows_the_cut(facekit_dir, tmp_path
     h, w, _ = im.shape
     before, after = im[:, : w // 2], im[:, w // 2:]
     red = lambda a: ((a[..., 0] > 80) & (a[..., 0] > 2 * a[..., 1]) & (a[..., 0] > 2 * a[..., 2])).sum()  # noqa: E731
-    assert red(after) > 30 and red(before) == 0, (red(before), red(after))  # ICT's own head (lenient shading-proof test)
+    assert red(after) > 100 and red(before) == 0, (red(before), red(after))  # measured 0 / 193 red pixels
