@@ -212,10 +212,6 @@ def parse_assignments(items: list[str] | tuple[str, ...]) -> np.ndarray:
     return w
 
 
-#: kept for callers of the old private name; the home is :func:`nfrtool.core.fs.write_text`
-_atomic_text = write_text
-
-
 def write_weights(path: str | Path, weights: np.ndarray, frames: list[str] | None = None,
                   extra: np.ndarray | None = None, names: str = "ict") -> None:
     """Write (N, 53) weights as CSV (``frame`` + names [+ ext_0..]) or JSON (by suffix), atomically.

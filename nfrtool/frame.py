@@ -68,7 +68,7 @@ class CanonicalFrame:
             skull = None
             for part, shut in zip(parts, closed):  # indices into rest_idx
                 if not shut:
-                    out[..., rest_idx[part], :] = _rigid_follow(U[rest_idx[part]], disp[..., part, :])
+                    out[..., rest_idx[part], :] = rigid_fit_batched(U[rest_idx[part]], U[rest_idx[part]] + disp[..., part, :])
                     continue
                 if skull is None:
                     skull = _skull_motion(U[self.kept], back, FOLLOW)
@@ -185,11 +185,6 @@ def _solid_follow(points: np.ndarray, ring_rest: np.ndarray, ring_moved: np.ndar
     gain = 1.0 - rms(local) / np.maximum(rms(skull), 1e-300)
     a = np.clip((gain - params.local_threshold) / (1.0 - params.local_threshold), 0.0, 1.0)[..., None, None]
     return a * _apply_rigid(local, points) + (1.0 - a) * _apply_rigid(skull, points)
-
-
-def _rigid_follow(rest: np.ndarray, disp: np.ndarray) -> np.ndarray:
-    """Rest points (P, 3) moved by the rigid motion closest to displacements (…, P, 3) (Kabsch)."""
-    return rigid_fit_batched(rest, rest + disp)
 
 
 def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: str | Path | None = None, *,

@@ -86,13 +86,8 @@ _TEMPLATE_VERSION = 1
 
 # --------------------------------------------------------------------------- locating files
 
-def default_cache_dir() -> Path:
-    """The cache root (:func:`nfrtool.core.paths.cache_root`)."""
-    return cache_root()
-
-
 def _ict_cache(cache_dir: str | Path | None) -> Path:
-    return (Path(cache_dir) if cache_dir is not None else default_cache_dir()) / "ict"
+    return (Path(cache_dir) if cache_dir is not None else cache_root()) / "ict"
 
 
 def _expression_names(model: Path) -> list[str]:
