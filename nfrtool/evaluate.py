@@ -6,6 +6,9 @@ reported as mean ± std, median and 90th percentile. Methods:
 
 * **Ours (NFR)**: decoder(encoder(M_e)) on the test identity's neutral, Poisson-solved.
 * **Ours (ICT rig)**: the ICT rig evaluated with the true identity and the predicted z_FACS.
+* With a basis-decoder model also **Ours (NFR, analysis-by-synthesis)** and its ICT-rig row: the
+  codes fitted through the decoder (:func:`nfrtool.model.fit_codes`: bounded least squares of
+  z_FACS on the frame's Jacobians relative to the neutral) instead of read by DN_e.
 * **Seol (bounded LS, true rig)**: a stand-in for Seol et al. 2011 that knows the true rig
   and identity: ``scipy.optimize.lsq_linear`` of the expression displacement on the 53
   blendshapes with bounds [0, 1] (an upper bound on what optimisation-based inverse rigging
@@ -30,10 +33,12 @@ from .core.fs import write_json
 from .errors import UsageError
 
 __all__ = ["vertex_errors_mm", "error_stats", "bounded_ls_inverse_rig", "evaluate_predictions",
-           "markdown_table", "evaluate", "METHODS", "write_json", "MotionParams", "code_motion",
+           "markdown_table", "evaluate", "METHODS", "METHODS_ABS", "write_json", "MotionParams", "code_motion",
            "motion_warning", "motion_probe"]
 
 METHODS = ("Seol (bounded LS, true rig)", "Ours (ICT rig)", "Ours (NFR)")
+#: rows of a basis-decoder model whose codes come from analysis by synthesis (model.fit_codes)
+METHODS_ABS = ("Ours (ICT rig, analysis-by-synthesis AUs)", "Ours (NFR, analysis-by-synthesis)")
 NEUTRAL = "Neutral (doing nothing)"  #: the reference row: the identity's neutral as the prediction
 CM_TO_MM = 10.0
 
@@ -168,7 +173,7 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
     import torch
 
     from .data import ICTDataset
-    from .model import NFR, load_model, prepare_mesh
+    from .model import NFR, fit_codes, load_model, prepare_mesh
     from .progress import progress_bar
 
     if not isinstance(model, NFR):
@@ -192,6 +197,8 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
     rig = ds.rig
     basis = rig.expression
     gts, P_nfr, P_rig, P_ls, A_true, A_nfr, A_ls, P_0 = [], [], [], [], [], [], [], []
+    abs_on = bool(getattr(model, "is_basis", False))
+    P_abs, P_abs_rig, A_abs = [], [], []
     groups = [local[ident == k] for k in np.unique(ident)]
     chunks = [g[s:s + batch_size] for g in groups for s in range(0, len(g), batch_size)]
     for idx in progress_bar(chunks, desc="eval", disable=not progress):
@@ -200,7 +207,13 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
                             device=model.device)
         with torch.no_grad():
             z = model.encode_expression_mesh(mesh, b["expression"], renderer)
-            X = model.reconstruct(mesh, z).cpu().numpy()
+            bases = model.bases(mesh) if abs_on else None
+            X = model.reconstruct(mesh, z, bases=bases).cpu().numpy()
+            if abs_on:
+                za = fit_codes(model, mesh, b["expression"] - b["neutral"][0].mean(axis=0), bases=bases)
+                P_abs.append(model.reconstruct(mesh, torch.as_tensor(za, dtype=torch.float32), bases=bases).cpu().numpy())
+                A_abs.append(za[:, :N_AU])
+                P_abs_rig.append(rig.evaluate(b["identity"], za[:, :N_AU]))
         zf = z[:, :N_AU].cpu().numpy().astype(np.float64)
         gts.append(b["expression"])
         P_0.append(np.broadcast_to(b["neutral"], b["expression"].shape))
@@ -219,15 +232,21 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
         preds[METHODS[0]], apreds[METHODS[0]] = np.concatenate(P_ls), np.concatenate(A_ls)
     preds[METHODS[1]], apreds[METHODS[1]] = np.concatenate(P_rig), np.concatenate(A_nfr)
     preds[METHODS[2]], apreds[METHODS[2]] = np.concatenate(P_nfr), np.concatenate(A_nfr)
+    if abs_on:
+        preds[METHODS_ABS[0]], apreds[METHODS_ABS[0]] = np.concatenate(P_abs_rig), np.concatenate(A_abs)
+        preds[METHODS_ABS[1]], apreds[METHODS_ABS[1]] = np.concatenate(P_abs), np.concatenate(A_abs)
     results = evaluate_predictions(gt, preds, aus, apreds)
     motion = code_motion(apreds[METHODS[2]], aus)
+    if abs_on:
+        motion_abs = code_motion(apreds[METHODS_ABS[1]], aus)
     warning = motion_warning(motion)
     if heatmaps:
         _heatmap_sheet(heatmaps, gt, preds[METHODS[2]], ds.faces, n_heatmaps)
     title = f"Inverse rigging on {Path(data).name} ({split}{', ' + dataset if dataset else ''}, {len(gt)} frames)"
     return {"split": split, "dataset": dataset, "n_frames": int(len(gt)), "results": results,
             "table": markdown_table(results, title), "code_motion": motion,
-            "warnings": [warning] if warning else [], "model_meta": getattr(model, "meta", {}).get("train", {})}
+            "warnings": [warning] if warning else [], "model_meta": getattr(model, "meta", {}).get("train", {}),
+            **({"code_motion_abs": motion_abs} if abs_on else {})}
 
 
 #: probe performance: frames and seed of the random sparse AU vectors on the ICT rig
@@ -247,7 +266,7 @@ def motion_probe(model, facekit: str | Path | None = None, n_frames: int = PROBE
     """
     import torch
 
-    from .model import NFR, load_model, prepare_mesh
+    from .model import NFR, fit_codes, load_model, prepare_mesh
 
     if not isinstance(model, NFR):
         model = load_model(model)

@@ -23,6 +23,7 @@ Geometry is in centimetres, centred (mean subtracted) by :func:`prepare_mesh`.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
@@ -37,7 +38,7 @@ from .geometry import PoissonSolver, face_centroids, face_normals, vertex_normal
 
 __all__ = ["ModelConfig", "PRESETS", "preset", "ImageEncoder", "NFR", "PreparedMesh", "prepare_mesh", "mesh_features",
            "default_device", "save_checkpoint", "load_checkpoint", "load_model", "count_parameters",
-           "flops_per_frame", "Z_E", "Z_I", "C_IMG", "torch_vertex_normals", "DevicePoissonSolver"]
+           "flops_per_frame", "BasisDecoder", "positional_encoding", "fit_codes", "CodeFitParams", "Z_E", "Z_I", "C_IMG", "torch_vertex_normals", "DevicePoissonSolver"]
 
 Z_E = 128  #: expression code size (first 53 = z_FACS)
 Z_I = 100  #: identity code size
@@ -59,6 +60,10 @@ class ModelConfig:
     dec_width: int = 256
     dec_depth: int = 8  #: linear layers in the decoder MLP (depth-1 hidden layers + output)
     groups: int = 32  #: GroupNorm groups (clamped to divide dec_width)
+    decoder: str = "mlp"  #: "mlp" (the paper's per-triangle MLP) or "basis" (rig-structured, see BasisDecoder)
+    n_freq: int = 6  #: basis decoder: Fourier frequencies of the centroid positional encoding
+    local_features: int = 32  #: basis decoder: per-triangle DiffusionNet features of the neutral (0 = off)
+    residual_width: int = 64  #: basis decoder: width of the non-linear residual on the codes (0 = off)
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
@@ -79,6 +84,9 @@ PRESETS: dict[str, ModelConfig] = {
     "small": ModelConfig(width=64, n_blocks_e=4, n_blocks_i=2, k_eig=64, image_size=128, dec_width=128,
                          dec_depth=6, groups=16),
     "paper": ModelConfig(),
+    # rig-structured decoder (per-triangle bases x z_e), trained on the rig's exact Jacobian bases
+    "basis": ModelConfig(width=64, n_blocks_e=4, n_blocks_i=2, k_eig=64, image_size=128, dec_width=256,
+                         dec_depth=5, groups=16, decoder="basis"),
 }
 
 
@@ -148,6 +156,72 @@ class JacobianDecoder(nn.Module):
         return self.out(h).reshape(B, F, 9)
 
 
+def positional_encoding(x: torch.Tensor, n_freq: int) -> torch.Tensor:
+    """(…, D) -> (…, 2 D n_freq) [sin, cos](2^k pi x), k < n_freq (x in decimetres)."""
+    if n_freq <= 0:
+        return x[..., :0]
+    f = (2.0 ** torch.arange(n_freq, device=x.device, dtype=x.dtype)) * math.pi
+    a = (x[..., None] * f).flatten(-2)
+    return torch.cat([torch.sin(a), torch.cos(a)], dim=-1)
+
+
+class BasisDecoder(nn.Module):
+    """Rig-structured Jacobian decoder: J_n(f) = b_0(f) + sum_k z_k b_k(f) + r(f, z).
+
+    The bases b_0..b_K (K = ``n_code`` = |z_e|) of triangle f come from an MLP over the triangle's
+    input (centroid, its positional encoding, normal, local DiffusionNet features) and the identity
+    codes (c_i, z_i): computed once per neutral, every frame is then a contraction with z_e
+    (:meth:`bases`, :meth:`contract`). ``r`` is a small non-linear residual on (trunk features, z_e)
+    whose output layer starts at zero. Units: normalised Jacobians (see ``NFR.jac_mean/jac_std``).
+    """
+
+    def __init__(self, n_tri: int, n_id: int, n_code: int, width: int, depth: int, groups: int,
+                 residual_width: int = 64):
+        super().__init__()
+        if depth < 2:
+            raise UsageError("decoder depth must be >= 2")
+        g = max(1, min(groups, width))
+        while width % g:
+            g -= 1
+        self.n_tri, self.n_id, self.n_code = n_tri, n_id, n_code
+        self.first = nn.Linear(n_tri + n_id, width)
+        self.norms = nn.ModuleList([nn.GroupNorm(g, width)])
+        self.hidden = nn.ModuleList()
+        for _ in range(depth - 2):
+            self.hidden.append(nn.Linear(width, width))
+            self.norms.append(nn.GroupNorm(g, width))
+        self.out = nn.Linear(width, (1 + n_code) * 9)
+        with torch.no_grad():  # bases start small: the first steps do not fight a random rig
+            self.out.weight.mul_(0.1)
+            self.out.bias.zero_()
+        self.residual = None
+        if residual_width:
+            self.residual = nn.Sequential(nn.Linear(width + n_code, residual_width), nn.ReLU(),
+                                          nn.Linear(residual_width, 9))
+            with torch.no_grad():
+                self.residual[-1].weight.zero_()
+                self.residual[-1].bias.zero_()
+
+    def bases(self, tri: torch.Tensor, id_codes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """tri (F, n_tri), id_codes (n_id,) or (1, n_id) -> (bases (F, 1+K, 9), trunk features (F, width))."""
+        W = self.first.weight
+        h = tri @ W[:, : self.n_tri].T + (id_codes.reshape(1, -1) @ W[:, self.n_tri:].T) + self.first.bias
+        h = torch.relu(self.norms[0](h))
+        for lin, norm in zip(self.hidden, self.norms[1:]):
+            h = torch.relu(norm(lin(h)))
+        return self.out(h).reshape(len(tri), 1 + self.n_code, 9), h
+
+    def contract(self, bases: tuple[torch.Tensor, torch.Tensor], z: torch.Tensor) -> torch.Tensor:
+        """Bases from :meth:`bases`, codes z (B, K) -> (B, F, 9)."""
+        Bk, h = bases
+        Jn = Bk[:, 0][None] + torch.einsum("bk,fki->bfi", z, Bk[:, 1:])
+        if self.residual is not None:
+            F, w = h.shape
+            x = torch.cat([h[None].expand(len(z), F, w), z[:, None, :].expand(len(z), F, z.shape[-1])], dim=-1)
+            Jn = Jn + self.residual(x)
+        return Jn
+
+
 class NFR(nn.Module):
     """Neural Face Rigging network; see the module docstring."""
 
@@ -157,7 +231,17 @@ class NFR(nn.Module):
         self.cnn = ImageEncoder(cfg.image_channels) if cfg.use_image else None
         self.dn_i = DiffusionNet(6 + C_IMG, Z_I, width=cfg.width, n_block=cfg.n_blocks_i, outputs_at="global_mean")
         self.dn_e = DiffusionNet(6 + C_IMG, Z_E, width=cfg.width, n_block=cfg.n_blocks_e, outputs_at="global_mean")
-        self.decoder = JacobianDecoder(6, C_IMG + Z_I + Z_E, cfg.dec_width, cfg.dec_depth, cfg.groups)
+        self.dn_f = None
+        if cfg.decoder == "basis":
+            if cfg.local_features:
+                self.dn_f = DiffusionNet(6, cfg.local_features, width=cfg.width, n_block=2, outputs_at="faces")
+            n_tri = 6 + 6 * cfg.n_freq + cfg.local_features
+            self.decoder = BasisDecoder(n_tri, C_IMG + Z_I, Z_E, cfg.dec_width, cfg.dec_depth, cfg.groups,
+                                        cfg.residual_width)
+        elif cfg.decoder == "mlp":
+            self.decoder = JacobianDecoder(6, C_IMG + Z_I + Z_E, cfg.dec_width, cfg.dec_depth, cfg.groups)
+        else:
+            raise UsageError(f"unknown decoder {cfg.decoder!r} (use mlp or basis)")
         self.register_buffer("jac_mean", torch.eye(3).reshape(9).clone())
         self.register_buffer("jac_std", torch.ones(9))
 
@@ -203,10 +287,38 @@ class NFR(nn.Module):
         return self.dn_e(self._dn_input(vfeat, c_e), ops)
 
     # -- decoder
+    @property
+    def is_basis(self) -> bool:
+        """Rig-structured decoder (:class:`BasisDecoder`)?"""
+        return isinstance(self.decoder, BasisDecoder)
+
+    def triangle_input(self, mesh: PreparedMesh) -> torch.Tensor:
+        """Per-triangle decoder input of a prepared neutral: (F, 6) [centroid, normal] for the MLP
+        decoder; for the basis decoder also the centroid's positional encoding and the local
+        DiffusionNet features (F, 6 + 6 n_freq + local_features)."""
+        if not self.is_basis:
+            return mesh.tri
+        tri = mesh.tri.to(self.device)
+        parts = [tri, positional_encoding(tri[:, :3], self.config.n_freq)]
+        if self.dn_f is not None:
+            parts.append(self.dn_f(mesh.vfeat.to(self.device), mesh.ops))
+        return torch.cat(parts, dim=-1)
+
+    def bases(self, mesh: PreparedMesh, identity=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Basis decoder only: (bases (F, 1+128, 9), trunk features) of a prepared neutral, computed
+        once and reused for every frame (``reconstruct(..., bases=...)``, :meth:`fit_codes`)."""
+        if not self.is_basis:
+            raise UsageError("bases() needs a model with the basis decoder")
+        z_i, c_i = identity if identity is not None else self.identity(mesh)
+        return self.decoder.bases(self.triangle_input(mesh), torch.cat([c_i.reshape(-1), z_i.reshape(-1)]))
+
     def decode_normalised(self, tri: torch.Tensor, z_e: torch.Tensor, z_i: torch.Tensor,
                           c_i: torch.Tensor) -> torch.Tensor:
-        """(B, F, 9) Jacobians in normalised units."""
+        """(B, F, 9) Jacobians in normalised units (``tri``: :meth:`triangle_input`)."""
         z_e = z_e.reshape(-1, Z_E)
+        if self.is_basis:
+            return self.decoder.contract(self.decoder.bases(tri.to(self.device),
+                                                            torch.cat([c_i.reshape(-1), z_i.reshape(-1)])), z_e)
         B = z_e.shape[0]
         z_i = z_i.reshape(-1, Z_I).expand(B, -1)
         c_i = c_i.reshape(-1, C_IMG).expand(B, -1)
@@ -223,16 +335,22 @@ class NFR(nn.Module):
         return self.identity_code(mesh.vfeat, mesh.ops, mesh.image)
 
     def reconstruct(self, mesh: PreparedMesh, z_e: torch.Tensor, identity=None, *,
-                    return_normalised: bool = False, differentiable: bool = True):
+                    return_normalised: bool = False, differentiable: bool = True, bases=None):
         """THE forward pass (training, validation, evaluation and the back end all use it).
 
         Codes z_e (B,128) -> per-triangle Jacobians -> Poisson solve on ``mesh`` -> vertices
         (B,V,3), zero mean, cm. ``identity``: (z_i, c_i) when already computed (else from ``mesh``).
         ``differentiable=False`` solves in float64 numpy (no autograd) and returns an array;
         ``return_normalised`` also returns the normalised Jacobians (B,F,9) (the L_g loss target).
+        ``bases``: the basis decoder's :meth:`bases` of ``mesh`` when already computed.
         """
-        z_i, c_i = identity if identity is not None else self.identity(mesh)
-        Jn = self.decode_normalised(mesh.tri, z_e, z_i, c_i)
+        if self.is_basis:
+            if bases is None:
+                bases = self.bases(mesh, identity)
+            Jn = self.decoder.contract(bases, z_e.reshape(-1, Z_E).to(self.device))
+        else:
+            z_i, c_i = identity if identity is not None else self.identity(mesh)
+            Jn = self.decode_normalised(mesh.tri, z_e, z_i, c_i)
         J = (Jn * self.jac_std + self.jac_mean).reshape(*Jn.shape[:-1], 3, 3)
         if differentiable:
             X = mesh.solver.torch_solve(J)
@@ -255,6 +373,63 @@ class NFR(nn.Module):
         if self.cnn is not None and renderer is not None:
             img = torch.as_tensor(renderer.render_batch(list(V), mesh.faces), device=self.device)
         return self.expression_code(vf, mesh.ops, img)
+
+
+@dataclass(frozen=True)
+class CodeFitParams:
+    """Analysis-by-synthesis encoder (:func:`fit_codes`): ``n_fit`` code entries fitted (the FACS
+    part), bounded to [lower, upper]; ``ridge``: Tikhonov weight relative to the Gram matrix's mean
+    diagonal (keeps rarely-moving shapes from absorbing noise)."""
+
+    n_fit: int = 53
+    lower: float = 0.0
+    upper: float = 1.0
+    ridge: float = 1e-4
+
+
+def fit_codes(model: NFR, mesh: PreparedMesh, frames: np.ndarray, identity=None, bases=None,
+              params: CodeFitParams = CodeFitParams()) -> np.ndarray:
+    """Codes (N, 128) of expression frames (N, V, 3) (cm, same topology and frame as ``mesh``, the
+    frames' prepared *neutral*) by analysis by synthesis through the basis decoder: the bounded,
+    area-weighted least squares z_FACS whose decoded Jacobians b_0 + sum_k z_k b_k best match the
+    frames' own deformation Jacobians relative to the neutral (the residual head is left out; the
+    other code entries are zero). Needs ``model.is_basis``."""
+    from scipy.linalg import cholesky, solve_triangular
+    from scipy.optimize import lsq_linear
+
+    from .geometry import JacobianOperator, face_areas
+
+    if not model.is_basis:
+        raise UsageError("analysis-by-synthesis encoding needs a model with the basis decoder")
+    X = np.asarray(frames, np.float64)
+    if X.ndim == 2:
+        X = X[None]
+    if X.shape[1:] != mesh.vertices.shape:
+        raise NfrError(f"frames {X.shape[1:]} do not match the neutral's {mesh.vertices.shape}")
+    with torch.no_grad():
+        Bk, _ = bases if bases is not None else model.bases(mesh, identity)
+    B = Bk.detach().cpu().double().numpy()  # (F, 1+K, 9)
+    mean = model.jac_mean.cpu().double().numpy()
+    std = model.jac_std.cpu().double().numpy()
+    J = JacobianOperator(mesh.vertices, mesh.faces)(X - X.mean(axis=1, keepdims=True))
+    R = (J.reshape(len(X), len(mesh.faces), 9) - mean) / std - B[None, :, 0]  # (N, F, 9)
+    n = int(params.n_fit)
+    A = B[:, 1:1 + n]  # (F, n, 9)
+    w = face_areas(mesh.vertices, mesh.faces)
+    w = w / max(float(w.mean()), 1e-30)
+    G = np.einsum("fki,fli,f->kl", A, A, w)
+    G += params.ridge * max(float(np.trace(G)) / n, 1e-12) * np.eye(n)
+    h = np.einsum("fki,nfi,f->nk", A, R, w)
+    L = cholesky(G, lower=True)
+    z = np.zeros((len(X), Z_E))
+    if np.isinf(params.lower) and np.isinf(params.upper):
+        z[:, :n] = np.linalg.solve(G, h.T).T
+        return z
+    for i in range(len(X)):
+        rhs = solve_triangular(L, h[i], lower=True)
+        z[i, :n] = np.clip(lsq_linear(L.T, rhs, bounds=(params.lower, params.upper), method="bvls").x,
+                           params.lower, params.upper)
+    return z
 
 
 def torch_vertex_normals(V: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
@@ -479,7 +654,7 @@ def load_model(path: str | Path, device: str | torch.device | None = None) -> NF
 
 def count_parameters(model: NFR) -> dict[str, int]:
     parts = {"image_cnn": model.cnn, "identity_encoder": model.dn_i, "expression_encoder": model.dn_e,
-             "decoder": model.decoder}
+             "decoder": model.decoder, "local_features": model.dn_f}
     out = {k: (sum(p.numel() for p in m.parameters()) if m is not None else 0) for k, m in parts.items()}
     out["total"] = sum(out.values())
     return out

@@ -80,6 +80,11 @@ TRAIN_PRESETS: dict[str, dict] = {
     "small": dict(steps=20000, warmup_steps=5000, batch_size=8, lr=3e-4, lr_decay_every=5000, ckpt_every=1000,
                   val_every=1000, val_samples=32,
                   dataset_sizes=dict(n_random_ids=8, n_random_aus=256, n_real_ids=22, n_real_frames=200)),
+    # basis: the rig-structured decoder supervised by the rig's exact per-triangle Jacobian bases
+    # (objective "basis", see _loop_basis); minutes to an hour on 2 CPU cores
+    "basis": dict(objective="basis", steps=3000, warmup_steps=0, batch_size=4, lr=1e-3, lr_decay=0.5,
+                  lr_decay_every=1000, ckpt_every=100, val_every=500, val_samples=32, augment=0.3,
+                  dataset_sizes=dict(n_random_ids=4, n_random_aus=64, n_real_ids=8, n_real_frames=200)),
     # paper: 300 epochs (100 warm-up), lr 1e-4 x0.75 every 100 epochs; steps derived from epochs
     "paper": dict(epochs=300, warmup_epochs=100, lr_decay_epochs=100, batch_size=8, lr=1e-4, ckpt_every=2000,
                   val_samples=256,
@@ -135,6 +140,11 @@ class TrainConfig:
     decoder_out_scale: float = 1.0  #: scale of the decoder's initial output layer (< 1: start near the mean Jacobian)
     jac_subset: int = 0  #: > 0: decode only this many random triangles and supervise their Jacobians (L_g) ...
     full_every: int = 4  #: ... except every full_every-th step: all triangles, Poisson solve, L_v + L_g + L_n
+    objective: str = "paper"  #: paper (the paper's losses) or basis (rig bases supervised directly: _loop_basis)
+    basis_pool: int = 64  #: basis objective: distinct random training identities (each prepared once)
+    basis_triangles: int = 2048  #: basis objective: random triangles whose 54 bases are supervised per step
+    lambda_b: float = 1.0  #: basis objective: weight of the basis loss L_b
+    enc_every: int = 1  #: basis objective: train the expression encoder (L_enc) every enc_every-th step
 
     @classmethod
     def from_preset(cls, preset: str = "tiny", **overrides) -> TrainConfig:
@@ -578,8 +588,19 @@ def _batch(run: _Run, step: int) -> tuple[dict, bool, int]:
     return data.ict_batch(_sample(groups, cfg.batch_size, rng), aug=aug), False, stage
 
 
-def _loop(run: _Run) -> tuple[list[float], list[tuple[int, float]], int, float]:
-    """The optimisation loop: returns (losses, validation history, samples seen, seconds)."""
+def _paper_step(run: _Run, step: int, sched: int) -> tuple[dict, int, int]:
+    """One step of the paper's objective: (losses, stage, samples)."""
+    batch, scan, stage = _batch(run, step)
+    with torch.autocast(device_type=run.device.type, dtype=torch.bfloat16, enabled=use_amp(run.cfg, run.device)):
+        res = _step_losses(run.model, batch, run.cfg, use_gt_code=sched < run.warmup, scan=scan,
+                           full=not run.cfg.jac_subset or step % max(1, run.cfg.full_every) == 0)
+    return res, stage, batch["v_gt"].shape[0]
+
+
+def _loop(run: _Run, step_fn=None) -> tuple[list[float], list[tuple[int, float]], int, float]:
+    """The optimisation loop: returns (losses, validation history, samples seen, seconds).
+    ``step_fn(run, step, sched) -> (losses, stage, samples)``: the objective (default the paper's)."""
+    step_fn = step_fn or _paper_step
     cfg, model, optimizer = run.cfg, run.model, run.optimizer
     log_path = run.out / "log.csv"
     new_log = not (cfg.resume and log_path.is_file() and run.start > 0)
@@ -604,7 +625,6 @@ def _loop(run: _Run) -> tuple[list[float], list[tuple[int, float]], int, float]:
                        disable=not (cfg.progress and run.main_proc))
     last_val = float("nan")
     vstats: dict = {}
-    amp = use_amp(cfg, run.device)
     done = run.start
     if cfg.time_clock not in ("wall", "process"):
         raise UsageError(f"time_clock must be wall or process, not {cfg.time_clock!r}")
@@ -622,10 +642,7 @@ def _loop(run: _Run) -> tuple[list[float], list[tuple[int, float]], int, float]:
             lr = cfg.lr * cfg.lr_decay ** (sched // max(1, run.decay_every))
             for g in optimizer.param_groups:
                 g["lr"] = lr
-            batch, scan, stage = _batch(run, step)
-            with torch.autocast(device_type=run.device.type, dtype=torch.bfloat16, enabled=amp):
-                res = _step_losses(model, batch, cfg, use_gt_code=sched < run.warmup, scan=scan,
-                                   full=not cfg.jac_subset or step % max(1, cfg.full_every) == 0)
+            res, stage, n_samples = step_fn(run, step, sched)
             optimizer.zero_grad(set_to_none=True)
             res["loss"].backward()
             if run.dist_on:
@@ -637,7 +654,7 @@ def _loop(run: _Run) -> tuple[list[float], list[tuple[int, float]], int, float]:
             if not math.isfinite(loss):
                 raise NfrError(f"training diverged at step {step} (loss {loss})")
             losses.append(loss)
-            samples += batch["v_gt"].shape[0]
+            samples += n_samples
             val_mm = ""
             done = step + 1
             if run.main_proc and (done % run.val_every == 0 or done == run.total):
@@ -680,6 +697,109 @@ def _loop(run: _Run) -> tuple[list[float], list[tuple[int, float]], int, float]:
             tb.close()
     run.cpu_s = time.process_time() - cpu0
     return losses, val_hist, samples, time.perf_counter() - t0
+
+
+class _BasisSubject:
+    """A training identity for the basis objective: prepared neutral, rig shapes, target bases."""
+
+    def __init__(self, src: _Source, shapes: np.ndarray, targets: torch.Tensor, aug=None):
+        self.src, self.shapes, self.targets, self.aug = src, shapes, targets, aug
+
+
+def _basis_subject(run: _Run, i: int, aug: int | None) -> _BasisSubject:
+    """Identity ``i`` of the pool (N(0,1) on the training modes, seeded by i), augmented by ``aug``:
+    neutral + the rig's 53 shapes, and the target bases in normalised units, (F, 1 + 128, 9):
+    b_0 = norm(J(neutral)), b_k = (J(neutral + delta_k) - J(neutral)) / std: (F, 54, 9) (zero beyond)."""
+    from .data import train_identities
+
+    key = ("basis", i, aug)
+    cache = run.data.sources.setdefault("_basis", {})
+    if key in cache:
+        return cache[key]
+    rig = run.data.datasets[0].rig
+    idw = train_identities(np.random.default_rng((run.cfg.seed, 104729, i)), 1)[0]
+    neutral = rig.evaluate(idw, None)
+    shapes = np.concatenate([neutral[None], neutral[None] + rig.expression])  # (54, V, 3)
+    faces = rig.faces
+    if aug is not None:
+        from .augment import Augmenter
+
+        a = Augmenter(run.cfg.seed + 15485863 + 7919 * i)(shapes, faces, index=int(aug))
+        shapes, faces = a.shapes, a.faces
+    shapes = shapes - shapes[0].mean(axis=0)
+    src = run.data.source(key, shapes[0], faces)
+    J = src.jop(shapes).reshape(len(shapes), len(faces), 9)  # (54, F, 9)
+    std = run.model.jac_std.cpu().numpy().astype(np.float64)
+    T = np.zeros((len(faces), 1 + N_AU, 9), np.float32)  # the extra entries' targets (zero) are implicit
+    T[:, 0] = (J[0] - run.model.jac_mean.cpu().numpy()) / std
+    T[:, 1:] = ((J[1:] - J[0][None]) / std).transpose(1, 0, 2)
+    subj = _BasisSubject(src, shapes, torch.as_tensor(T, device=run.device), aug)
+    cache[key] = subj
+    return subj
+
+
+def _au_pool(run: _Run) -> np.ndarray:
+    """Training AU vectors of the datasets (real ARKit and random), (N, 53)."""
+    pool = run.data.sources.get("_aus")
+    if pool is None:
+        rows = []
+        for ds in run.data.datasets:
+            tr = ds.split("train")
+            rows.append(tr._shared["samples"]["aus"][tr.indices].astype(np.float64))
+        pool = run.data.sources["_aus"] = np.concatenate(rows)
+    return pool
+
+
+def _basis_step(run: _Run, step: int, sched: int) -> tuple[dict, int, int]:
+    """One step of the basis objective (losses, stage, samples):
+
+    * L_b: the decoder's bases on ``basis_triangles`` random triangles of one pool identity
+      against the rig's exact bases (all 1 + 128: the 75 extra entries' targets are zero);
+    * L_enc: the expression encoder on ``batch_size`` frames of that identity (AU vectors from the
+      training data or random), as the paper's L_enc;
+    * every ``full_every``-th step also L_v + L_n: the frames decoded from their true codes through
+      all triangles' bases and the Poisson solve.
+    L = lambda_b L_b + lambda_e L_enc + lambda_v L_v + lambda_n L_n.
+    """
+    from .data import random_aus
+
+    cfg, model, rng = run.cfg, run.model, run.rng
+    aug = int(rng.integers(max(1, cfg.augment_pool))) if cfg.augment > 0 and rng.random() < cfg.augment else None
+    subj = _basis_subject(run, int(rng.integers(max(1, cfg.basis_pool))), aug)
+    mesh = subj.src.mesh
+    z_i, c_i = model.identity(mesh)
+    tri_in = model.triangle_input(mesh)
+    F = len(mesh.faces)
+    full = step % max(1, cfg.full_every) == 0
+    idx = torch.randint(F, (min(F, int(cfg.basis_triangles)),), device=run.device)
+    ids = torch.cat([c_i.reshape(-1), z_i.reshape(-1)])
+    if full:
+        bases = model.decoder.bases(tri_in, ids)
+        Bp = bases[0][idx]
+    else:
+        Bp = model.decoder.bases(tri_in[idx], ids)[0]
+    # mean over the 54 supervised bases, plus the extra entries' bases pulled to zero
+    L_b = (Bp[:, :1 + N_AU] - subj.targets[idx]).square().mean() + Bp[:, 1 + N_AU:].square().mean()
+    zero = torch.zeros((), device=run.device)
+    L_v = L_n = L_enc = zero
+    if not full and (cfg.lambda_e <= 0 or step % max(1, cfg.enc_every)):
+        return {"loss": cfg.lambda_b * L_b, "L_v": L_v, "L_g": L_b, "L_n": L_n, "L_enc": L_enc}, 1, 1
+    nb = max(1, int(cfg.batch_size))
+    aus = _au_pool(run)
+    W = np.where(rng.random((nb, 1)) < 0.5, aus[rng.integers(len(aus), size=nb)], random_aus(rng, nb))
+    frames = subj.shapes[0][None] + np.einsum("bk,kvd->bvd", W, subj.shapes[1:] - subj.shapes[0][None])
+    batch = run.data._frames(subj.src, frames, [("basis", step, j) for j in range(nb)])
+    z_gt = torch.zeros(nb, Z_E, device=run.device)
+    z_gt[:, :N_AU] = torch.as_tensor(W, dtype=torch.float32, device=run.device)
+    if cfg.lambda_e > 0 and step % max(1, cfg.enc_every) == 0:
+        z_pred = model.expression_code(batch["vfeat"], mesh.ops, batch["image"])
+        L_enc = (z_pred[:, :N_AU] - z_gt[:, :N_AU]).square().sum(-1).mean() + z_pred[:, N_AU:].square().sum(-1).mean()
+    if full:
+        X = model.reconstruct(mesh, z_gt, bases=bases)
+        L_v = (X - batch["v_gt"]).square().sum(-1).mean()
+        L_n = (torch_vertex_normals(X, mesh.faces_t) - batch["n_gt"]).square().sum(-1).mean()
+    loss = cfg.lambda_b * L_b + cfg.lambda_e * L_enc + cfg.lambda_v * L_v + cfg.lambda_n * L_n
+    return {"loss": loss, "L_v": L_v, "L_g": L_b, "L_n": L_n, "L_enc": L_enc}, 1, nb
 
 
 def _metrics(val_hist: list[tuple[int, float]], prior: dict | None = None, motion: dict | None = None) -> dict:
@@ -740,6 +860,10 @@ def train(config: TrainConfig | dict) -> dict:
     """
     run = _setup(_resolve(config))
     _resume(run)
+    if run.cfg.objective == "basis":
+        return _finish(run, *_loop(run, _basis_step))
+    if run.cfg.objective != "paper":
+        raise UsageError(f"objective must be paper or basis, not {run.cfg.objective!r}")
     return _finish(run, *_loop(run))
 
 

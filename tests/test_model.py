@@ -168,3 +168,100 @@ def test_device_poisson_solver_matches_the_sparse_one():
     assert float((ga - gb).abs().max()) < 1e-5 * float(ga.abs().max())
     one = dense.torch_solve(J[0])
     assert one.shape == (len(v), 3) and torch.allclose(one, b[0])
+
+
+# --------------------------------------------------------------------------- basis decoder
+
+def _basis(**kw):
+    torch.manual_seed(0)
+    cfg = dict(width=16, k_eig=16, image_size=32, dec_width=32, dec_depth=3, groups=4, n_freq=3,
+               local_features=8, residual_width=16)
+    cfg.update(kw)
+    return NFR(preset("basis", **cfg))
+
+
+def test_basis_decoder_is_affine_in_the_codes_and_matches_reconstruct(meshes):
+    """J_n(z) = b_0 + sum_k z_k b_k (+ a residual that starts at zero): affine in z, one forward."""
+    from nfrtool.model import BasisDecoder
+
+    model = _basis().eval()
+    assert model.is_basis and isinstance(model.decoder, BasisDecoder)
+    mesh = meshes[1]
+    with torch.no_grad():
+        B, h = model.bases(mesh)
+        assert B.shape == (len(mesh.faces), 1 + Z_E, 9) and h.shape == (len(mesh.faces), 32)
+        z = torch.rand(3, Z_E)
+        Jn = model.decoder.contract((B, h), z)
+        ref = B[:, 0][None] + torch.einsum("bk,fki->bfi", z, B[:, 1:])
+        assert torch.allclose(Jn, ref, atol=1e-6)  # residual output layer starts at zero
+        a, b = model.decoder.contract((B, h), z[:1]), model.decoder.contract((B, h), 2 * z[:1])
+        c = model.decoder.contract((B, h), torch.zeros(1, Z_E))
+        assert torch.allclose(b - c, 2 * (a - c), atol=1e-5)
+        X1 = model.reconstruct(mesh, z)
+        X2 = model.reconstruct(mesh, z, bases=(B, h))
+        assert X1.shape == (3, len(mesh.vertices), 3) and torch.allclose(X1, X2, atol=1e-5)
+    # gradients reach the bases MLP, the local DiffusionNet and the identity encoder
+    model.train()
+    model.reconstruct(mesh, torch.rand(2, Z_E)).square().sum().backward()
+    for part in (model.decoder.first, model.dn_f.first, model.dn_i.first):
+        assert part.weight.grad is not None and part.weight.grad.abs().sum() > 0
+    assert count_parameters(model)["local_features"] > 0
+
+
+def test_positional_encoding_known_values():
+    from nfrtool.model import positional_encoding
+
+    x = torch.tensor([[0.25, 0.0, -0.5]])
+    pe = positional_encoding(x, 2)
+    assert pe.shape == (1, 12)
+    # sin(pi/4), sin(0), sin(-pi/2), sin(pi/2), ... then the cosines
+    assert np.allclose(pe[0, :6].numpy(), np.sin(np.pi * np.array([0.25, 0.5, 0.0, 0.0, -0.5, -1.0])), atol=1e-6)
+    assert positional_encoding(x, 0).shape == (1, 0)
+
+
+def test_fit_codes_recovers_known_weights_from_exact_bases(meshes, monkeypatch):
+    """Analysis by synthesis with bases equal to a rig's exact Jacobian deltas recovers its weights."""
+    from nfrtool.geometry import JacobianOperator
+    from nfrtool.model import CodeFitParams, fit_codes
+
+    model = _basis().eval()
+    mesh = meshes[0]
+    V, F = mesh.vertices, mesh.faces
+    rng = np.random.default_rng(0)
+    c = V[:, :2]
+    deltas = np.zeros((53, *V.shape))
+    for k in range(53):  # smooth bumps at random places, random directions, 0.2-0.5 cm
+        ctr = c[rng.integers(len(c))]
+        r2 = ((c - ctr) ** 2).sum(-1) / (0.3 * np.ptp(c, axis=0).max()) ** 2
+        deltas[k] = np.exp(-r2)[:, None] * rng.normal(0, 0.3, 3)
+    jop = JacobianOperator(V, F)
+    J0 = jop(V).reshape(len(F), 9)
+    Jk = jop(V[None] + deltas).reshape(53, len(F), 9)
+    std, mean = model.jac_std.numpy(), model.jac_mean.numpy()
+    B = np.zeros((len(F), 1 + Z_E, 9), np.float32)
+    B[:, 0] = (J0 - mean) / std
+    B[:, 1:54] = ((Jk - J0[None]) / std).transpose(1, 0, 2)
+    bases = (torch.as_tensor(B), torch.zeros(len(F), 32))
+    w = np.zeros((4, 53))
+    w[:, rng.choice(53, 6, replace=False)] = rng.uniform(0.2, 0.9, (4, 6))
+    frames = V[None] + np.einsum("bk,kvd->bvd", w, deltas) + np.array([1.0, -2.0, 0.5])  # translation: no effect
+    z = fit_codes(model, mesh, frames, bases=bases, params=CodeFitParams(ridge=1e-8))
+    assert z.shape == (4, Z_E) and np.all(z[:, 53:] == 0)
+    assert np.abs(z[:, :53] - w).max() < 0.05, np.abs(z[:, :53] - w).max()
+    assert z.min() >= 0 and z.max() <= 1
+    with pytest.raises(Exception, match="do not match"):
+        fit_codes(model, mesh, frames[:, :10], bases=bases)
+    with pytest.raises(Exception, match="basis decoder"):
+        fit_codes(_tiny(), mesh, frames)
+
+
+def test_basis_checkpoint_round_trip(tmp_path, meshes):
+    model = _basis().eval()
+    path = save_checkpoint(tmp_path / "b.pt", model, step=3)
+    back = load_model(path, device="cpu")
+    assert back.is_basis and back.config.decoder == "basis"
+    z = torch.rand(2, Z_E)
+    with torch.no_grad():
+        assert torch.equal(model.reconstruct(meshes[0], z), back.reconstruct(meshes[0], z))
+    with pytest.raises(Exception, match="unknown decoder"):
+        NFR(preset("tiny", decoder="cubic"))

@@ -48,9 +48,22 @@ class NFRBackend:
     def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16, neutral=None) -> np.ndarray:
         """Expression codes (N, CODE_SIZE) of canonical frames (N, V, 3) sharing ``faces``.
 
-        ``neutral`` is accepted for symmetry with the rig back end and not needed: NFR's
+        A basis-decoder model given the frames' ``neutral`` (V, 3) fits the codes by analysis by
+        synthesis through its decoder (:func:`nfrtool.model.fit_codes`); otherwise NFR's
         expression encoder reads each frame on its own."""
         import torch
+
+        if neutral is not None and self.model.is_basis:
+            from ..model import fit_codes
+
+            mesh = self._prepare(np.asarray(neutral, np.float64), faces, solver=False)
+            with torch.no_grad():
+                bases = self.model.bases(mesh)
+            out = []
+            for s in progress_bar(range(0, len(frames), batch), desc="encode",
+                                  total=(len(frames) + batch - 1) // batch):
+                out.append(fit_codes(self.model, mesh, np.asarray(frames[s:s + batch], np.float64), bases=bases))
+            return np.concatenate(out)
 
         mesh = self._prepare(frames[0], faces, solver=False)
         out = []
@@ -76,6 +89,7 @@ class NFRTarget:
         m = backend.model
         with torch.no_grad():
             self.identity = m.identity(self.mesh)
+            self.bases = m.bases(self.mesh, self.identity) if m.is_basis else None  # once per target
         self._zero = None
 
     def _decode(self, z: np.ndarray) -> np.ndarray:
@@ -84,7 +98,7 @@ class NFRTarget:
         m = self.backend.model
         zt = torch.as_tensor(np.asarray(z, np.float32), device=m.device)
         with torch.no_grad():
-            return m.reconstruct(self.mesh, zt, self.identity, differentiable=False)
+            return m.reconstruct(self.mesh, zt, self.identity, differentiable=False, bases=self.bases)
 
     def deform(self, codes: np.ndarray, batch: int = 32) -> np.ndarray:
         """Codes (N, CODE_SIZE) or AU weights (N, 53) -> canonical vertices (N, V, 3).

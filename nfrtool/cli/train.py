@@ -44,7 +44,9 @@ def _no_leftovers_on_error(folder: str | Path):
 
 
 @command("train")
-@click.option("--preset", type=click.Choice(["tiny", "small", "paper"]), default="tiny", show_default=True)
+@click.option("--preset", type=click.Choice(["tiny", "small", "paper", "basis"]), default="tiny", show_default=True,
+              help="tiny/small/paper: the paper's decoder and losses at three sizes; basis: the rig-structured "
+                   "decoder trained on the ICT rig's exact Jacobian bases (learns on a CPU in about an hour).")
 @facekit_option()
 @arkit_option(multiple=True, help="Live Link Face CSV for ICT-Real-AU (one file per flag; repeat the flag for more).")
 @click.option("--data", "data", multiple=True, type=InputPath("dir"),
