@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ap.add_argument("--small-data", action="store_true", help="a tiny data set (tests)")
     ap.add_argument("--eval-samples", type=int, default=GpuRun.eval_samples)
-    ap.add_argument("--preset", default=GpuRun.preset, choices=("tiny", "small", "paper"))
+    ap.add_argument("--preset", default=GpuRun.preset, choices=("tiny", "small", "paper", "basis"))
     ap.add_argument("--batch-size", type=int, default=GpuRun.batch_size)
     ap.add_argument("--no-image", action="store_true", help="no image CNN (no OpenGL renders)")
     ap.add_argument("--lr", type=float, default=GpuRun.lr)

@@ -163,6 +163,9 @@ ARMS: dict[str, dict] = {
     "outinit": {"decoder_out_scale": 0.01},  # decoder starts near the mean Jacobian (near the neutral face)
     "noimage": {"model": {"use_image": False}},  # no renders, no CNN (not the paper's encoder input)
     "combo": {"jac_subset": 1024, "full_every": 4, "lr": 2e-3, "decoder_out_scale": 0.01},
+    # the rig-structured decoder (preset basis) trained on the rig's exact bases (objective basis)
+    "basis": {"_preset": "basis", "objective": "basis", "lr": 1e-3, "warmup_steps": 0, "batch_size": 4,
+              "enc_every": 2, "full_every": 8, "augment": 0.3, "augment_pool": 2, "basis_pool": 48},
 }
 
 
@@ -171,7 +174,7 @@ def ablation_config(arm: str, budget_cpu_s: float, nominal: int = 100000) -> dic
     base = {"max_time_s": float(budget_cpu_s), "time_clock": "process", "time_schedule": True, "steps": nominal,
             "warmup_steps": nominal // 4, "lr": 6e-4, "lr_decay_every": nominal // 5, "ckpt_every": 25,
             "val_every": nominal, "val_samples": 32, "seed": 0, "batch_size": 8}
-    return {**base, **ARMS[arm]}
+    return {**base, **{k: v for k, v in ARMS[arm].items() if not k.startswith("_")}}
 
 
 def _toml(d: dict) -> str:
@@ -193,13 +196,16 @@ def ablate(data: Path, out: Path, arms: list[str], budget_cpu_s: float, preset: 
     import subprocess
     import sys
 
+    from nfrtool.evaluate import METHODS_ABS
+
     out.mkdir(parents=True, exist_ok=True)
     procs = []
     for arm in arms:
         folder = out / arm
         folder.mkdir(exist_ok=True)
         (folder / "arm.toml").write_text(_toml(ablation_config(arm, budget_cpu_s)))
-        cmd = ["nice", "-n", "10", sys.executable, "-m", "nfrtool.cli", "-q", "train", "--preset", preset,
+        cmd = ["nice", "-n", "10", sys.executable, "-m", "nfrtool.cli", "-q", "train",
+               "--preset", ARMS[arm].get("_preset", preset),
                "--config", str(folder / "arm.toml"), "--data", str(data), "-o", str(folder / "run"), "--threads", "1"]
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
         procs.append((arm, subprocess.Popen(cmd, env=env, stdout=open(folder / "train.log", "w"),
@@ -207,7 +213,7 @@ def ablate(data: Path, out: Path, arms: list[str], budget_cpu_s: float, preset: 
     for _arm, p in procs:
         p.wait()
     rows = ["| arm | steps | samples | samples/CPU-s | val mm (32 frames) | test NFR mm | test ICT-rig mm | "
-            "AU MAE | code motion |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+            "AU MAE | code motion | test NFR mm, ABS | AU MAE, ABS |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     evals = []
     for arm in arms:  # evaluations concurrently too
         run = out / arm / "run"
@@ -225,10 +231,12 @@ def ablate(data: Path, out: Path, arms: list[str], budget_cpu_s: float, preset: 
         samples = s["samples_per_s"] * s["time_s"] if s.get("samples_per_s") else 0
         rows.append(f"| {arm} | {s['steps']} | {samples:.0f} | {samples / s['cpu_s']:.2f} | {s['val_mm'][-1][1]:.3f} | "
                     f"{r['Ours (NFR)']['mean']:.3f} | {r['Ours (ICT rig)']['mean']:.3f} | "
-                    f"{r['Ours (NFR)']['au_mae']:.4f} | {e['code_motion']['ratio']:.3f} |")
+                    f"{r['Ours (NFR)']['au_mae']:.4f} | {e['code_motion']['ratio']:.3f} | "
+                    + (f"{r[METHODS_ABS[1]]['mean']:.3f} | {r[METHODS_ABS[1]]['au_mae']:.4f} |"
+                       if METHODS_ABS[1] in r else " | |"))
         if arm == arms[0]:
             n = r["Neutral (doing nothing)"]
-            nothing = f"| doing nothing | | | | | {n['mean']:.3f} | | {n['au_mae']:.4f} | |"
+            nothing = f"| doing nothing | | | | | {n['mean']:.3f} | | {n['au_mae']:.4f} | | | |"
     rows.append(nothing)
     text = "\n".join(rows) + "\n"
     (out / "ablation.md").write_text(text)

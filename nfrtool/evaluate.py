@@ -266,7 +266,7 @@ def motion_probe(model, facekit: str | Path | None = None, n_frames: int = PROBE
     """
     import torch
 
-    from .model import NFR, fit_codes, load_model, prepare_mesh
+    from .model import NFR, load_model, prepare_mesh
 
     if not isinstance(model, NFR):
         model = load_model(model)

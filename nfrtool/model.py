@@ -310,15 +310,22 @@ class NFR(nn.Module):
         if not self.is_basis:
             raise UsageError("bases() needs a model with the basis decoder")
         z_i, c_i = identity if identity is not None else self.identity(mesh)
-        return self.decoder.bases(self.triangle_input(mesh), torch.cat([c_i.reshape(-1), z_i.reshape(-1)]))
+        return self.bases_from(self.triangle_input(mesh), z_i, c_i)
+
+    def bases_from(self, tri: torch.Tensor, z_i: torch.Tensor, c_i: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`bases` from a triangle input and identity codes. b_0 is the rest Jacobian (the
+        identity, normalised) by construction: the decoder decodes relative to the neutral it runs
+        on, so z = 0 gives back that neutral exactly; the network's own b_0 channel is unused."""
+        Bk, h = self.decoder.bases(tri.to(self.device), torch.cat([c_i.reshape(-1), z_i.reshape(-1)]))
+        rest = ((torch.eye(3, device=self.device).reshape(9) - self.jac_mean) / self.jac_std).to(Bk.dtype)
+        return torch.cat([rest.expand(len(Bk), 1, 9), Bk[:, 1:]], dim=1), h
 
     def decode_normalised(self, tri: torch.Tensor, z_e: torch.Tensor, z_i: torch.Tensor,
                           c_i: torch.Tensor) -> torch.Tensor:
         """(B, F, 9) Jacobians in normalised units (``tri``: :meth:`triangle_input`)."""
         z_e = z_e.reshape(-1, Z_E)
         if self.is_basis:
-            return self.decoder.contract(self.decoder.bases(tri.to(self.device),
-                                                            torch.cat([c_i.reshape(-1), z_i.reshape(-1)])), z_e)
+            return self.decoder.contract(self.bases_from(tri, z_i, c_i), z_e)
         B = z_e.shape[0]
         z_i = z_i.reshape(-1, Z_I).expand(B, -1)
         c_i = c_i.reshape(-1, C_IMG).expand(B, -1)

@@ -772,14 +772,14 @@ def _basis_step(run: _Run, step: int, sched: int) -> tuple[dict, int, int]:
     F = len(mesh.faces)
     full = step % max(1, cfg.full_every) == 0
     idx = torch.randint(F, (min(F, int(cfg.basis_triangles)),), device=run.device)
-    ids = torch.cat([c_i.reshape(-1), z_i.reshape(-1)])
     if full:
-        bases = model.decoder.bases(tri_in, ids)
+        bases = model.bases_from(tri_in, z_i, c_i)
         Bp = bases[0][idx]
     else:
-        Bp = model.decoder.bases(tri_in[idx], ids)[0]
-    # mean over the 54 supervised bases, plus the extra entries' bases pulled to zero
-    L_b = (Bp[:, :1 + N_AU] - subj.targets[idx]).square().mean() + Bp[:, 1 + N_AU:].square().mean()
+        Bp = model.bases_from(tri_in[idx], z_i, c_i)[0]
+    # mean over the 53 supervised bases (b_0 is the rest Jacobian by construction), plus the
+    # extra entries' bases pulled to zero
+    L_b = (Bp[:, 1:1 + N_AU] - subj.targets[idx, 1:]).square().mean() + Bp[:, 1 + N_AU:].square().mean()
     zero = torch.zeros((), device=run.device)
     L_v = L_n = L_enc = zero
     if not full and (cfg.lambda_e <= 0 or step % max(1, cfg.enc_every)):

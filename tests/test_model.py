@@ -193,6 +193,8 @@ def test_basis_decoder_is_affine_in_the_codes_and_matches_reconstruct(meshes):
         z = torch.rand(3, Z_E)
         Jn = model.decoder.contract((B, h), z)
         ref = B[:, 0][None] + torch.einsum("bk,fki->bfi", z, B[:, 1:])
+        rest = (torch.eye(3).reshape(9) - model.jac_mean) / model.jac_std
+        assert torch.allclose(B[:, 0], rest.expand(len(B), 9))  # z = 0 is the neutral by construction
         assert torch.allclose(Jn, ref, atol=1e-6)  # residual output layer starts at zero
         a, b = model.decoder.contract((B, h), z[:1]), model.decoder.contract((B, h), 2 * z[:1])
         c = model.decoder.contract((B, h), torch.zeros(1, Z_E))

@@ -277,3 +277,31 @@ def test_ablation_arms_are_valid_configs_and_paper_stays_paper(tmp_path):
     assert (paper.jac_subset, paper.max_time_s, paper.time_schedule, paper.decoder_out_scale, paper.amp) == \
         (0, None, False, 1.0, False)
     assert paper.lr == 1e-4 and paper.epochs == 300 and paper.lr_decay == 0.75
+
+
+@pytest.mark.slow  # ~20 s: prepares two identities and evaluates
+def test_basis_objective_trains_bases_encoder_and_full_steps(tmp_path, tiny_data):
+    """objective 'basis': L_b (logged as L_g) every step, the encoder every enc_every-th step, the
+    Poisson solve (L_v, L_n) every full_every-th step; the model evaluates with ABS rows."""
+    from nfrtool.evaluate import METHODS_ABS, evaluate
+
+    out = tmp_path / "run"
+    small = dict(width=16, k_eig=16, image_size=32, dec_width=32, dec_depth=3, groups=4, n_freq=3,
+                 local_features=8, residual_width=16)
+    s = train(TrainConfig.from_preset("basis", out=str(out), data=[str(tiny_data)], steps=6, threads=1,
+                                      progress=False, model=small, basis_pool=2, basis_triangles=256,
+                                      full_every=3, enc_every=2, augment=0.0, val_every=6, val_samples=4))
+    rows = list(csv.DictReader(open(out / "log.csv")))
+    assert len(rows) == 6 and s["steps"] == 6
+    assert [float(r["L_v"]) > 0 for r in rows] == [True, False, False, True, False, False]
+    assert [float(r["L_enc"]) > 0 for r in rows] == [True, False, True, False, True, False]
+    assert all(float(r["L_g"]) > 0 for r in rows)
+    model = load_model(out / "model.pt", device="cpu")
+    assert model.is_basis and model.meta["train"]["objective"] == "basis"
+    r = evaluate(model, tiny_data, max_samples=4, baseline=False, progress=False)
+    for name in METHODS_ABS:
+        assert name in r["results"] and np.isfinite(r["results"][name]["mean"])
+    assert "code_motion_abs" in r
+    with pytest.raises(Exception, match="objective"):
+        train(TrainConfig.from_preset("tiny", out=str(tmp_path / "x"), data=[str(tiny_data)], steps=1, threads=1,
+                                      progress=False, objective="magic"))
