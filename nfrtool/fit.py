@@ -205,9 +205,13 @@ class FitParams:
     mesh's rim vertices lie farther than ``rim_fit_tol`` (median, units) from the model's
     surface (where the model fits the lips that closely, closest points are already right).
     ``corner_tol``: a
-    mesh loop is an opening only when both its corners lie within this fraction of the
-    template opening's width of the fitted template's corners (a slit cut part-way along
-    closed lips is not the mouth).
+    mesh loop is an opening only when neither of its corners lies more than this fraction of the
+    template opening's width *inside* the fitted template's corner along the left-right axis (a
+    slit cut part-way along closed lips is not the mouth); ``corner_off_tol``: nor more than this
+    fraction off that axis (up-down, depth). Corners *outside* the template's are bounded by
+    ``width_ratio`` only: a mouth or eye wider than ICT's is still that opening (the ARKit face
+    mesh's eyes are 1.2x ICT's, an artist's head's mouth 1.37x; without their labels the
+    eyelids or lips were not kept apart).
     """
 
     side_radius: float = 0.35
@@ -221,6 +225,7 @@ class FitParams:
     rim_tol: float = 0.04
     rim_fit_tol: float = 0.01
     corner_tol: float = 0.15
+    corner_off_tol: float = 0.35
     rigid_iters: int = 6
     rigid_wide_iters: int = 2
     rigid_wide: float = 2.0
@@ -342,9 +347,11 @@ def find_openings(vertices: np.ndarray, faces: np.ndarray, template_X: np.ndarra
         if best is None:
             continue
         up, lo, w = _split_loop(vertices, loops[best], ax, ay)
-        corners = vertices[[up[0], up[-1]]]
-        t_corners = template_X[[to.upper[0], to.upper[-1]]]
-        if np.linalg.norm(corners - t_corners, axis=1).max() > params.corner_tol * tw:
+        dc = vertices[[up[0], up[-1]]] - template_X[[to.upper[0], to.upper[-1]]]  # (2, 3): -x, +x corner
+        along = dc @ ax
+        inward = np.array([along[0], -along[1]])  # > 0: the mesh's corner lies inside the template's
+        off = np.linalg.norm(dc - along[:, None] * ax[None], axis=1)
+        if inward.max() > params.corner_tol * tw or off.max() > params.corner_off_tol * tw:
             continue
         used.add(best)
         out.append(Opening(to.name, loops[best], up, lo, w, to.labels))

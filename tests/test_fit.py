@@ -137,3 +137,27 @@ def test_retarget_between_identities(rigs, sequence):
     nothing = np.linalg.norm(tgt[None] - gt, axis=-1).mean()
     assert 10 * err < 0.10, 10 * err  # measured 0.049 mm mean (README crosstopo: 0.031 mm)
     assert err < 0.085 * nothing, (err, nothing)  # measured 0.042 of doing nothing (1.17 mm)
+
+
+def _scaled_loop(v, opening, factor):
+    """Vertices with one opening's rim scaled along x about its centre (a wider or narrower eye/mouth)."""
+    out = v.copy()
+    c = v[opening.loop, 0].mean()
+    out[opening.loop, 0] = c + factor * (v[opening.loop, 0] - c)
+    return out
+
+
+def test_find_openings_wider_accepted_partial_rejected():
+    """An opening wider than the template's (corners outside its corners) is still that opening; a
+    narrower one (a slit cut part-way along closed lips: corners inside) is not."""
+    from nfrtool.procedural import grid_face
+
+    v, f = grid_face(n=48)
+    tops = F._template_openings(v, f)
+    for o in tops:
+        wide = F.find_openings(_scaled_loop(v, o, 1.4), f, v, tops, np.eye(3))  # corners 0.2 x width outside
+        assert o.name in [x.name for x in wide], o.name
+        narrow = F.find_openings(_scaled_loop(v, o, 0.6), f, v, tops, np.eye(3))  # corners 0.2 x width inside
+        assert o.name not in [x.name for x in narrow], o.name
+        others = sorted(x.name for x in narrow)
+        assert others == sorted(t.name for t in tops if t.name != o.name)
