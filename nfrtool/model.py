@@ -38,7 +38,7 @@ from .geometry import PoissonSolver, face_centroids, face_normals, vertex_normal
 
 __all__ = ["ModelConfig", "PRESETS", "preset", "ImageEncoder", "NFR", "PreparedMesh", "prepare_mesh", "mesh_features",
            "default_device", "save_checkpoint", "load_checkpoint", "load_model", "count_parameters",
-           "flops_per_frame", "BasisDecoder", "positional_encoding", "fit_codes", "CodeFitParams", "Z_E", "Z_I", "C_IMG", "torch_vertex_normals", "DevicePoissonSolver"]
+           "flops_per_frame", "BasisDecoder", "FeatureGrid", "GRID_BOX_DM", "positional_encoding", "fit_codes", "CodeFitParams", "Z_E", "Z_I", "C_IMG", "torch_vertex_normals", "DevicePoissonSolver"]
 
 Z_E = 128  #: expression code size (first 53 = z_FACS)
 Z_I = 100  #: identity code size
@@ -64,6 +64,9 @@ class ModelConfig:
     n_freq: int = 6  #: basis decoder: Fourier frequencies of the centroid positional encoding
     local_features: int = 32  #: basis decoder: per-triangle DiffusionNet features of the neutral (0 = off)
     residual_width: int = 64  #: basis decoder: width of the non-linear residual on the codes (0 = off)
+    grid_levels: int = 3  #: basis decoder: levels of the canonical-space feature grid (0 = off)
+    grid_base: int = 16  #: basis decoder: resolution of the coarsest level (doubling per level)
+    grid_channels: int = 8  #: basis decoder: features per level
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
@@ -86,7 +89,7 @@ PRESETS: dict[str, ModelConfig] = {
     "paper": ModelConfig(),
     # rig-structured decoder (per-triangle bases x z_e), trained on the rig's exact Jacobian bases
     "basis": ModelConfig(width=64, n_blocks_e=4, n_blocks_i=2, k_eig=64, image_size=128, dec_width=256,
-                         dec_depth=5, groups=16, decoder="basis"),
+                         dec_depth=4, groups=16, decoder="basis"),
 }
 
 
@@ -156,6 +159,33 @@ class JacobianDecoder(nn.Module):
         return self.out(h).reshape(B, F, 9)
 
 
+#: the canonical-frame box (decimetres, ICT FaceKit's frame: +y up, +z forward) the basis decoder's
+#: feature grid covers: the face, jaw and chin; positions outside read the grid's border
+GRID_BOX_DM = ((-1.1, -1.6, -0.4), (1.1, 1.1, 1.5))
+
+
+class FeatureGrid(nn.Module):
+    """Multi-resolution dense 3D feature grids over :data:`GRID_BOX_DM`, trilinearly interpolated:
+    (N, 3) canonical positions (dm) -> (N, levels x channels). Grids fit a localised field (the
+    rig's per-triangle bases) in far fewer steps than an MLP on positional encodings alone."""
+
+    def __init__(self, levels: int = 3, base: int = 16, channels: int = 8):
+        super().__init__()
+        self.grids = nn.ParameterList([nn.Parameter(torch.randn(1, channels, r, r, r) * 1e-2)
+                                       for r in (base * 2 ** k for k in range(levels))])
+        lo, hi = (torch.tensor(b, dtype=torch.float32) for b in GRID_BOX_DM)
+        self.register_buffer("lo", lo)
+        self.register_buffer("hi", hi)
+        self.out_features = levels * channels
+
+    def forward(self, p: torch.Tensor) -> torch.Tensor:
+        import torch.nn.functional as Fn
+
+        u = (2 * (p - self.lo) / (self.hi - self.lo) - 1).clamp(-1, 1)
+        u = u[:, [2, 1, 0]][None, :, None, None, :]  # grid_sample's (x, y, z) index (W, H, D)
+        return torch.cat([Fn.grid_sample(g, u, align_corners=True)[0, :, :, 0, 0].T for g in self.grids], dim=-1)
+
+
 def positional_encoding(x: torch.Tensor, n_freq: int) -> torch.Tensor:
     """(…, D) -> (…, 2 D n_freq) [sin, cos](2^k pi x), k < n_freq (x in decimetres)."""
     if n_freq <= 0:
@@ -169,7 +199,8 @@ class BasisDecoder(nn.Module):
     """Rig-structured Jacobian decoder: J_n(f) = b_0(f) + sum_k z_k b_k(f) + r(f, z).
 
     The bases b_0..b_K (K = ``n_code`` = |z_e|) of triangle f come from an MLP over the triangle's
-    input (centroid, its positional encoding, normal, local DiffusionNet features) and the identity
+    input (canonical centroid, its positional encoding and feature-grid features, normal, local
+    DiffusionNet features) and the identity
     codes (c_i, z_i): computed once per neutral, every frame is then a contraction with z_e
     (:meth:`bases`, :meth:`contract`). ``r`` is a small non-linear residual on (trunk features, z_e)
     whose output layer starts at zero. Units: normalised Jacobians (see ``NFR.jac_mean/jac_std``).
@@ -180,16 +211,9 @@ class BasisDecoder(nn.Module):
         super().__init__()
         if depth < 2:
             raise UsageError("decoder depth must be >= 2")
-        g = max(1, min(groups, width))
-        while width % g:
-            g -= 1
         self.n_tri, self.n_id, self.n_code = n_tri, n_id, n_code
         self.first = nn.Linear(n_tri + n_id, width)
-        self.norms = nn.ModuleList([nn.GroupNorm(g, width)])
-        self.hidden = nn.ModuleList()
-        for _ in range(depth - 2):
-            self.hidden.append(nn.Linear(width, width))
-            self.norms.append(nn.GroupNorm(g, width))
+        self.hidden = nn.ModuleList(nn.Linear(width, width) for _ in range(depth - 2))  # no norms: fits faster
         self.out = nn.Linear(width, (1 + n_code) * 9)
         with torch.no_grad():  # bases start small: the first steps do not fight a random rig
             self.out.weight.mul_(0.1)
@@ -206,9 +230,9 @@ class BasisDecoder(nn.Module):
         """tri (F, n_tri), id_codes (n_id,) or (1, n_id) -> (bases (F, 1+K, 9), trunk features (F, width))."""
         W = self.first.weight
         h = tri @ W[:, : self.n_tri].T + (id_codes.reshape(1, -1) @ W[:, self.n_tri:].T) + self.first.bias
-        h = torch.relu(self.norms[0](h))
-        for lin, norm in zip(self.hidden, self.norms[1:]):
-            h = torch.relu(norm(lin(h)))
+        h = torch.relu(h)
+        for lin in self.hidden:
+            h = torch.relu(lin(h))
         return self.out(h).reshape(len(tri), 1 + self.n_code, 9), h
 
     def contract(self, bases: tuple[torch.Tensor, torch.Tensor], z: torch.Tensor) -> torch.Tensor:
@@ -231,11 +255,12 @@ class NFR(nn.Module):
         self.cnn = ImageEncoder(cfg.image_channels) if cfg.use_image else None
         self.dn_i = DiffusionNet(6 + C_IMG, Z_I, width=cfg.width, n_block=cfg.n_blocks_i, outputs_at="global_mean")
         self.dn_e = DiffusionNet(6 + C_IMG, Z_E, width=cfg.width, n_block=cfg.n_blocks_e, outputs_at="global_mean")
-        self.dn_f = None
+        self.dn_f = self.grid = None
         if cfg.decoder == "basis":
             if cfg.local_features:
                 self.dn_f = DiffusionNet(6, cfg.local_features, width=cfg.width, n_block=2, outputs_at="faces")
-            n_tri = 6 + 6 * cfg.n_freq + cfg.local_features
+            self.grid = FeatureGrid(cfg.grid_levels, cfg.grid_base, cfg.grid_channels) if cfg.grid_levels else None
+            n_tri = 6 + 6 * cfg.n_freq + cfg.local_features + (self.grid.out_features if self.grid is not None else 0)
             self.decoder = BasisDecoder(n_tri, C_IMG + Z_I, Z_E, cfg.dec_width, cfg.dec_depth, cfg.groups,
                                         cfg.residual_width)
         elif cfg.decoder == "mlp":
@@ -294,12 +319,18 @@ class NFR(nn.Module):
 
     def triangle_input(self, mesh: PreparedMesh) -> torch.Tensor:
         """Per-triangle decoder input of a prepared neutral: (F, 6) [centroid, normal] for the MLP
-        decoder; for the basis decoder also the centroid's positional encoding and the local
-        DiffusionNet features (F, 6 + 6 n_freq + local_features)."""
+        decoder; for the basis decoder [canonical centroid, normal, its positional encoding, grid
+        features, local DiffusionNet features] (the position is where the mesh stands in the
+        canonical frame: standardized meshes, not re-centred ones)."""
         if not self.is_basis:
             return mesh.tri
         tri = mesh.tri.to(self.device)
-        parts = [tri, positional_encoding(tri[:, :3], self.config.n_freq)]
+        # canonical-frame centroids (the mesh was centred by prepare_mesh: add its offset back)
+        off = torch.as_tensor(np.asarray(mesh.offset, np.float32) * POSITION_SCALE, device=self.device)
+        p = tri[:, :3] + off
+        parts = [p, tri[:, 3:], positional_encoding(p, self.config.n_freq)]
+        if self.grid is not None:
+            parts.append(self.grid(p))
         if self.dn_f is not None:
             parts.append(self.dn_f(mesh.vfeat.to(self.device), mesh.ops))
         return torch.cat(parts, dim=-1)
@@ -661,7 +692,7 @@ def load_model(path: str | Path, device: str | torch.device | None = None) -> NF
 
 def count_parameters(model: NFR) -> dict[str, int]:
     parts = {"image_cnn": model.cnn, "identity_encoder": model.dn_i, "expression_encoder": model.dn_e,
-             "decoder": model.decoder, "local_features": model.dn_f}
+             "decoder": model.decoder, "local_features": model.dn_f, "feature_grid": model.grid}
     out = {k: (sum(p.numel() for p in m.parameters()) if m is not None else 0) for k, m in parts.items()}
     out["total"] = sum(out.values())
     return out

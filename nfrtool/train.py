@@ -82,8 +82,8 @@ TRAIN_PRESETS: dict[str, dict] = {
                   dataset_sizes=dict(n_random_ids=8, n_random_aus=256, n_real_ids=22, n_real_frames=200)),
     # basis: the rig-structured decoder supervised by the rig's exact per-triangle Jacobian bases
     # (objective "basis", see _loop_basis); minutes to an hour on 2 CPU cores
-    "basis": dict(objective="basis", steps=3000, warmup_steps=0, batch_size=4, lr=1e-3, lr_decay=0.5,
-                  lr_decay_every=1000, ckpt_every=100, val_every=500, val_samples=32, augment=0.3,
+    "basis": dict(objective="basis", steps=6000, warmup_steps=0, batch_size=4, lr=2e-3, lr_decay=0.5,
+                  lr_decay_every=1500, ckpt_every=100, val_every=500, val_samples=32, augment=0.3,
                   dataset_sizes=dict(n_random_ids=4, n_random_aus=64, n_real_ids=8, n_real_frames=200)),
     # paper: 300 epochs (100 warm-up), lr 1e-4 x0.75 every 100 epochs; steps derived from epochs
     "paper": dict(epochs=300, warmup_epochs=100, lr_decay_epochs=100, batch_size=8, lr=1e-4, ckpt_every=2000,
@@ -144,6 +144,7 @@ class TrainConfig:
     basis_pool: int = 64  #: basis objective: distinct random training identities (each prepared once)
     basis_triangles: int = 2048  #: basis objective: random triangles whose 54 bases are supervised per step
     lambda_b: float = 1.0  #: basis objective: weight of the basis loss L_b
+    grid_lr_mult: float = 30.0  #: learning-rate multiplier of the basis decoder's feature grid
     enc_every: int = 1  #: basis objective: train the expression encoder (L_enc) every enc_every-th step
 
     @classmethod
@@ -536,7 +537,10 @@ def _setup(cfg: TrainConfig) -> _Run:
     if cfg.decoder_out_scale != 1.0:
         with torch.no_grad():
             model.decoder.out.weight.mul_(float(cfg.decoder_out_scale))
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    grid = list(model.grid.parameters()) if model.grid is not None else []
+    rest = [p for p in model.parameters() if all(p is not g for g in grid)]
+    groups = [{"params": rest, "lr_mult": 1.0}] + ([{"params": grid, "lr_mult": cfg.grid_lr_mult}] if grid else [])
+    optimizer = torch.optim.Adam(groups, lr=cfg.lr)
     val_items = data.val_items
     if len(val_items) > cfg.val_samples:
         val_rng = np.random.default_rng(cfg.seed + 1)
@@ -641,7 +645,7 @@ def _loop(run: _Run, step_fn=None) -> tuple[list[float], list[tuple[int, float]]
                 sched = int(run.steps * min(1.0, elapsed / float(cfg.max_time_s)))
             lr = cfg.lr * cfg.lr_decay ** (sched // max(1, run.decay_every))
             for g in optimizer.param_groups:
-                g["lr"] = lr
+                g["lr"] = lr * g.get("lr_mult", 1.0)
             res, stage, n_samples = step_fn(run, step, sched)
             optimizer.zero_grad(set_to_none=True)
             res["loss"].backward()
@@ -726,8 +730,7 @@ def _basis_subject(run: _Run, i: int, aug: int | None) -> _BasisSubject:
 
         a = Augmenter(run.cfg.seed + 15485863 + 7919 * i)(shapes, faces, index=int(aug))
         shapes, faces = a.shapes, a.faces
-    shapes = shapes - shapes[0].mean(axis=0)
-    src = run.data.source(key, shapes[0], faces)
+    src = run.data.source(key, shapes[0], faces)  # canonical positions (prepare_mesh keeps the offset)
     J = src.jop(shapes).reshape(len(shapes), len(faces), 9)  # (54, F, 9)
     std = run.model.jac_std.cpu().numpy().astype(np.float64)
     T = np.zeros((len(faces), 1 + N_AU, 9), np.float32)  # the extra entries' targets (zero) are implicit
