@@ -26,7 +26,8 @@ from ..geometry import JacobianOperator, PoissonSolver
 from ..progress import info, progress_bar
 from . import CODE_SIZE
 
-__all__ = ["TransferParams", "TransferBackend", "TransferTarget", "EdgeSolver", "transfer_frames", "estimate_neutral"]
+__all__ = ["TransferParams", "TransferBackend", "TransferTarget", "EdgeSolver", "transfer_frames", "estimate_neutral",
+           "neutral_from_rest", "project_to_hull"]
 
 
 @dataclass(frozen=True)
@@ -39,8 +40,15 @@ class TransferParams:
     solver: ``edges`` (:class:`EdgeSolver`, Sumner & Popovic's form) or ``gradients``
     (:class:`nfrtool.geometry.PoissonSolver`); rig_explains_cm: with no source neutral, motion the ICT rig fits to within this median
     residual (cm) is carried by the rig's weights instead (:meth:`TransferBackend.rig_explains`); neutral_frames: at most this many frames (evenly spaced) estimate a missing source
-    neutral; rest_scale (cm), rest_power: in that estimate each vertex weighs the frames by
-    1 / (rest_scale^2 + |rig displacement there|^2)^rest_power (frames where it rests count most).
+    neutral (:func:`estimate_neutral`); rest_scale (cm), rest_power: in that estimate each vertex
+    weighs the frames by 1 / (rest_scale^2 + |rig displacement there|^2)^rest_power (frames where
+    it rests count most); still_frames: the rig is fitted again to this many stillest frames (least
+    rig displacement), whose identity is less bent by strong expressions; rest_shrink_cm: of
+    that refit's displacement d a vertex subtracts |d|^2 / (|d|^2 + rest_shrink_cm^2) (small,
+    unreliable displacements are not subtracted); rig_error_cm: the error assumed of the refit's
+    estimate when each vertex mixes it with its stillest frames as they are (error: the rig's
+    displacement there) by inverse variance; hull_min_frames: with at least this many frames the
+    estimate is projected onto the frames' affine hull (what the frames never move along goes).
     """
 
     registration: RegistrationParams = field(default_factory=RegistrationParams)
@@ -55,6 +63,10 @@ class TransferParams:
     neutral_frames: int = 24
     rest_scale: float = 0.05
     rest_power: float = 2.0
+    still_frames: int = 4
+    rest_shrink_cm: float = 0.05
+    rig_error_cm: float = 0.15
+    hull_min_frames: int = 8
 
 
 class EdgeSolver:
@@ -311,15 +323,78 @@ def _trajectory_embedding(frames: np.ndarray, posed: np.ndarray, tfaces: np.ndar
 _LAST_FIT = [None]
 
 
+def _rig_displacements(ef, frames: np.ndarray, rig) -> np.ndarray:
+    """The rig's expression displacement (n, V, 3) at each vertex's tracked template point, for
+    a joint fit ``ef`` (:class:`nfrtool.fit.ExpressionFit`) of ``frames`` (n, V, 3) (canonical, cm)."""
+    W = np.asarray(ef.weights)
+    s, R, t = ef.scale, np.asarray(ef.rotation), np.asarray(ef.translation)
+    base = rig.neutral + np.tensordot(ef.identity, rig.identity, 1)  # (Vt, 3) rig space
+    posed = s * (base[None] + np.tensordot(W, rig.expression, 1)) @ R.T + t  # (n, Vt, 3)
+    neutral_t = s * base @ R.T + t
+    tri, bary = _trajectory_embedding(frames, posed, rig.faces)
+    idx = rig.faces[tri]
+    return np.einsum("vk,nvkd->nvd", bary, posed[:, idx] - neutral_t[idx])
+
+
+def _rest_weights(disp: np.ndarray, params: TransferParams) -> np.ndarray:
+    """Per vertex, the frames' weights (n, V) (sum 1 over frames) favouring those where the rig
+    displacement ``disp`` (n, V, 3) cm is small."""
+    w = 1.0 / (params.rest_scale ** 2 + (disp ** 2).sum(-1)) ** params.rest_power
+    return w / w.sum(axis=0)
+
+
+def project_to_hull(estimate: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """``estimate`` (V, 3) projected orthogonally onto the affine hull of ``frames`` (n, V, 3):
+    mean frame + span of the frames' differences (the motion the frames show). A neutral of
+    linear blendshape motion lies (nearly) in that hull; error along directions no frame moves
+    in is removed."""
+    F = np.asarray(frames, np.float64)
+    mu = F.mean(axis=0)
+    X = (F - mu).reshape(len(F), -1)
+    _, S, Vt = np.linalg.svd(X, full_matrices=False)
+    P = Vt[S > S[0] * 1e-9] if len(S) and S[0] > 0 else Vt[:0]
+    e = (np.asarray(estimate, np.float64) - mu).reshape(-1)
+    return mu + (P.T @ (P @ e)).reshape(mu.shape)
+
+
+def neutral_from_rest(frames: np.ndarray, disp: np.ndarray, still: np.ndarray, still_disp: np.ndarray,
+                      params: TransferParams = TransferParams()) -> np.ndarray:
+    """A neutral (V, 3) from frames (n, V, 3) and a rig's displacements ``disp`` (n, V, 3) there,
+    plus ``still`` (m, V, 3): the stillest frames with their own fit's displacements ``still_disp``.
+
+    Per vertex, two estimates mixed by inverse variance: its stillest frames as they are (error
+    variance: the rig's squared displacement in them) and the still frames minus their (shrunk)
+    displacement (error ``params.rig_error_cm``); then, with at least ``params.hull_min_frames``
+    frames, projected onto the frames' affine hull (:func:`project_to_hull`). All cm.
+    """
+    F = np.asarray(frames, np.float64)
+    w = _rest_weights(disp, params)
+    raw = np.einsum("nv,nvd->vd", w, F)
+    raw_var = (w * (disp ** 2).sum(-1)).sum(axis=0)  # (V,) cm^2
+    w2 = _rest_weights(still_disp, params)
+    m2 = (still_disp ** 2).sum(-1)
+    keep = m2 / (m2 + params.rest_shrink_cm ** 2)
+    rig_est = np.einsum("nv,nvd->vd", w2, still - keep[..., None] * still_disp)
+    a = params.rig_error_cm ** 2 / (params.rig_error_cm ** 2 + raw_var)  # share of the frames as they are
+    est = a[:, None] * raw + (1.0 - a[:, None]) * rig_est
+    if len(F) >= params.hull_min_frames:
+        est = project_to_hull(est, F)
+    return est
+
+
 def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: TransferParams = TransferParams(),
                      fit=None) -> tuple[np.ndarray, dict]:
     """A source neutral (V, 3) from expression frames (N, V, 3) of one subject (canonical, cm).
 
     The ICT rig is fitted jointly to (at most ``params.neutral_frames`` of) the frames (shared
-    identity and pose, per-frame weights); each vertex gets one template point (its trajectory
-    against the posed rig's), and neutral = frame - rig displacement at that point, averaged
-    over the frames with weights favouring the less expressive ones. ``fit``: an
-    :class:`nfrtool.fit.ExpressionFit` of those frames already made. Returns (neutral, info).
+    identity and pose, per-frame weights; each vertex gets one template point, its trajectory
+    against the posed rig's); the rig's displacements there rank the frames by stillness and the
+    rig is fitted again to the ``params.still_frames`` stillest (an identity less bent by strong
+    expressions, whose shapes are not the artist's). :func:`neutral_from_rest` mixes, per vertex,
+    the frames where it rests as they are with those frames minus the refit's displacement, then
+    keeps only what lies in the frames' affine hull. ``fit``: an :class:`nfrtool.fit.ExpressionFit`
+    of those frames already made. Returns (neutral, info); info's ``weights`` and
+    ``rig_residual_cm`` are the first fit's.
     """
     from ..fit import fit_expressions
 
@@ -330,18 +405,18 @@ def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: Transfe
     ef = fit if fit is not None else fit_expressions(Fs, faces, rig)
     _LAST_FIT[0] = ef
     W = np.asarray(ef.weights)
-    s, R, t = ef.scale, np.asarray(ef.rotation), np.asarray(ef.translation)
-    base = rig.neutral + np.tensordot(ef.identity, rig.identity, 1)  # (Vt, 3) rig space
-    posed = s * (base[None] + np.tensordot(W, rig.expression, 1)) @ R.T + t  # (n, Vt, 3)
-    neutral_t = s * base @ R.T + t
-    tri, bary = _trajectory_embedding(Fs, posed, rig.faces)
-    idx = rig.faces[tri]
-    disp = np.einsum("vk,nvkd->nvd", bary, posed[:, idx] - neutral_t[idx])  # (n, V, 3)
-    # per vertex, the frames where the rig says it is at rest count most
-    w = 1.0 / (params.rest_scale ** 2 + (disp ** 2).sum(-1)) ** params.rest_power  # (n, V)
-    est = np.einsum("nv,nvd->vd", w / w.sum(axis=0), Fs - disp)
+    disp = _rig_displacements(ef, Fs, rig)  # (n, V, 3)
+    motion = np.sqrt((disp ** 2).sum(-1)).mean(axis=1)  # (n,) cm
+    still = np.sort(np.argsort(motion, kind="stable")[:max(int(params.still_frames), 1)])
+    if len(still) < len(sub) and np.median(ef.residual) > params.rig_explains_cm:  # (rig-made motion: exact already)
+        ef2 = fit_expressions(Fs[still], faces, rig)
+        still_disp = _rig_displacements(ef2, Fs[still], rig)
+    else:
+        still_disp = disp[still]
+    est = neutral_from_rest(Fs, disp, Fs[still], still_disp, params)
     return est, {"frames": len(sub), "weights_sum_mean": float(W.sum(axis=1).mean()),
-                 "rig_residual_cm": float(np.median(ef.residual)), "frame_ids": sub, "weights": W}
+                 "rig_residual_cm": float(np.median(ef.residual)), "frame_ids": sub, "weights": W,
+                 "still_frames": sub[still]}
 
 
 class TransferBackend:
