@@ -1057,11 +1057,17 @@ def mesh_to_template(fit: NeutralFit, vertices: np.ndarray,
 
 def relax_stretch(vertices: np.ndarray, faces: np.ndarray, deltas: np.ndarray, limit: float = 2.5,
                   rings: int = 1, n_iter: int = 4, reference: np.ndarray | None = None,
-                  reference_factor: float = 1.5, mask: np.ndarray | None = None) -> np.ndarray:
+                  reference_factor: float = 1.5, mask: np.ndarray | None = None,
+                  edge_power: float = 2.0) -> np.ndarray:
     """Smooth displacements where they stretch edges: deltas (K, V, 3) on the mesh (vertices
     (V, 3), faces (F, 3)); for each shape, the vertices of edges stretched beyond ``limit`` x
-    their rest length (grown by ``rings`` rings) get the harmonic (uniform-Laplacian)
-    interpolation of the displacements around them, ``n_iter`` times. Elsewhere unchanged.
+    their rest length (grown by ``rings`` rings) get the harmonic interpolation of the
+    displacements around them, ``n_iter`` times. Elsewhere unchanged. The Laplacian weighs each
+    edge by 1 / rest length ** ``edge_power``: with 2 the interpolation minimises the squared
+    change of length *relative* to each edge's own, the quantity the stretch check counts (0 =
+    uniform weights, which on a mesh with a few tiny triangles at the mouth corners spread the
+    far neighbours' motion over those and stretched them more: an artist's head, jawOpen 9 -> 15
+    edges over 3x; with 2: 0; the ARKit face mesh's jawOpen 6 -> 0, worst ratio 8.3 -> 2.6).
     ``reference`` (V, 3): where each vertex sits on the source of the displacements (e.g.
     its fitted-template point); then only edges stretched ``reference_factor`` x more than
     the same displacements stretch the reference segment are smoothed (a blink that closes
@@ -1073,8 +1079,12 @@ def relax_stretch(vertices: np.ndarray, faces: np.ndarray, deltas: np.ndarray, l
     out = np.array(deltas, np.float64, copy=True)
     V = len(P)
     e, _ = edges_with_counts(np.asarray(faces, np.int64))
-    A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(V, V)).tocsr()
-    L = (sp.diags(np.asarray(A.sum(axis=1)).reshape(-1)) - A).tocsr()
+    ij = (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])
+    A = sp.coo_matrix((np.ones(2 * len(e)), ij), shape=(V, V)).tocsr()
+    le = np.linalg.norm(P[e[:, 0]] - P[e[:, 1]], axis=1)
+    we = 1.0 / np.maximum(le, 1e-9 * max(float(le.max(initial=0.0)), 1e-300)) ** edge_power
+    Wm = sp.coo_matrix((np.r_[we, we], ij), shape=(V, V)).tocsr()
+    L = (sp.diags(np.asarray(Wm.sum(axis=1)).reshape(-1)) - Wm).tocsr()
     for k in range(len(out)):
         for _ in range(n_iter):
             st = edge_stretch(P, P + out[k], faces, limit)

@@ -161,3 +161,27 @@ def test_find_openings_wider_accepted_partial_rejected():
         assert o.name not in [x.name for x in narrow], o.name
         others = sorted(x.name for x in narrow)
         assert others == sorted(t.name for t in tops if t.name != o.name)
+
+
+def test_relax_stretch_weighs_edges_by_length():
+    """A step in the displacements across a band of tiny triangles (as at a mouth corner): the
+    length-weighted relaxation removes every stretched edge; uniform weights spread the far
+    neighbours' motion over the tiny edges and stretch them more."""
+    from nfrtool.geometry import edge_stretch
+    from nfrtool.procedural import grid_face
+
+    v, f = grid_face(n=48)
+    x = v[:, 0] / np.abs(v[:, 0]).max()
+    w = v.copy()
+    w[:, 0] = np.sign(x) * np.abs(x) ** 3 * np.abs(v[:, 0]).max()  # edges shrink towards x = 0
+    D = np.zeros((1, len(v), 3))
+    D[0, x > 0, 2] = 0.3
+    mask = np.ones(len(v), bool)
+    before = edge_stretch(w, w + D[0], f).count
+    uniform = F.relax_stretch(w, f, D, limit=2.5, mask=mask, edge_power=0.0)
+    weighted = F.relax_stretch(w, f, D, limit=2.5, mask=mask)
+    assert before > 20  # measured 69
+    assert edge_stretch(w, w + uniform[0], f).count > before  # measured 120 (worst 415x)
+    st = edge_stretch(w, w + weighted[0], f)
+    assert st.count == 0 and st.worst < 2.6, (st.count, st.worst)  # measured 0, worst 2.49
+    assert np.abs(weighted[0][np.abs(x) > 0.5] - D[0][np.abs(x) > 0.5]).max() < 1e-12  # far away: untouched
