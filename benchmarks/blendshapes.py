@@ -16,6 +16,14 @@ pairs such as ``browInnerUp_L`` + ``_R`` summed):
   ours <= 1.5 x the artist's + 2 for jawOpen, mouthFunnel, mouthPucker, eyeBlinkLeft/Right.
 
 Prints a table, the median / mean error, how many shapes beat doing nothing, and the gate.
+
+``--ceiling`` also prints what *no* carrying of ICT's shapes one-to-one can beat, measured against the
+artist's targets (oracles, for judging a goal; never used by nfrtool): each of our shapes at its best
+amplitude (one scale per shape), and the best non-negative mixture of all 53 of our shapes per artist
+shape (L1, iteratively reweighted). ARKit face mesh: 0.556 and 0.477 (ours 0.607): the remaining
+error is where ICT's shapes differ from this artist's, not how they are carried.
+
+``--no-targets`` (any mesh, e.g. another wild head): only the edges stretched beyond 3x per shape.
 """
 from __future__ import annotations
 
@@ -53,6 +61,32 @@ def read_targets(path: Path, n_vertices: int) -> dict[str, np.ndarray]:
     return out
 
 
+def ceiling(nv: np.ndarray, shapes: np.ndarray, targets: dict, col: dict, n_iter: int = 15) -> dict:
+    """Oracle medians of the relative error: (``scale``) each of our shapes (or split pair) at its best
+    amplitude in [0, 3]; (``mix``) the best non-negative combination of all our shapes (K, V, 3), L1
+    in the per-vertex distance by iteratively reweighted least squares."""
+    from scipy.optimize import nnls
+
+    B = (shapes - nv).reshape(len(shapes), -1).T  # (3V, K)
+    e_scale, e_mix = [], []
+    for name, art in targets.items():
+        ict = arkit_to_ict_names(name)
+        g = art - nv
+        den = float(np.linalg.norm(g, axis=1).sum())
+        if not ict or den == 0:
+            continue
+        ours = sum(shapes[col[n]] - nv for n in ict)
+        e_scale.append(min(np.linalg.norm(s * ours - g, axis=1).sum() / den for s in np.linspace(0, 3, 121)))
+        wv = np.ones(len(g))
+        for _ in range(n_iter):
+            sw = np.repeat(np.sqrt(wv), 3)
+            w, _ = nnls(B * sw[:, None], g.reshape(-1) * sw)
+            r = np.linalg.norm((B @ w).reshape(-1, 3) - g, axis=1)
+            wv = 1.0 / np.maximum(r, 1e-4 * r.max())
+        e_mix.append(r.sum() / den)
+    return {"scale": float(np.median(e_scale)), "mix": float(np.median(e_mix))}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("neutral", nargs="?", default=str(WILD / "arkit_reference_neutral.obj"))
@@ -61,6 +95,8 @@ def main(argv=None) -> int:
     ap.add_argument("--method", default="rig")
     ap.add_argument("--threshold", type=float, default=3.0)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--ceiling", action="store_true", help="oracle bounds against the artist's targets")
+    ap.add_argument("--no-targets", action="store_true", help="stretch counts only (a mesh without targets)")
     a = ap.parse_args(argv)
     mesh = read_mesh(a.neutral)
     t0 = time.perf_counter()
@@ -71,6 +107,13 @@ def main(argv=None) -> int:
     dt = time.perf_counter() - t0
     col = {n: i for i, n in enumerate(AU_NAMES)}
     nv = mesh.vertices
+    if a.no_targets:
+        st = edge_stretch(nv, shapes, mesh.faces, a.threshold)
+        for k in np.argsort(-st.count):
+            if st.count[k]:
+                print(f"{AU_NAMES[k]:22s} {int(st.count[k]):5d} edges > {a.threshold:g}x (worst {st.worst[k]:.1f})")
+        print(f"{int(st.count.sum())} edges > {a.threshold:g}x over {len(shapes)} shapes; {dt:.0f} s")
+        return 0
     rows = []
     for name, art in sorted(read_targets(Path(a.targets), len(nv)).items()):
         ict = arkit_to_ict_names(name)
@@ -96,6 +139,10 @@ def main(argv=None) -> int:
     print(f"median {summary['median']:.3f}, mean {summary['mean']:.3f}, {summary['better']}/{len(err)} better "
           f"than doing nothing; stretch gate {'pass' if all(gate.values()) else 'FAIL'} "
           f"({', '.join(k for k, v in gate.items() if not v) or 'all of ' + ', '.join(gate)}); {dt:.0f} s")
+    if a.ceiling:
+        summary["ceiling"] = ceiling(nv, shapes, read_targets(Path(a.targets), len(nv)), col)
+        print("ceiling (oracles against the artist's targets): best amplitude per shape median {scale:.3f}, "
+              "best non-negative mixture of all {n} shapes median {mix:.3f}".format(n=len(shapes), **summary["ceiling"]))
     if a.json:
         Path(a.json).write_text(json.dumps({"rows": rows, **summary}, indent=1))
     return 0 if all(gate.values()) else 1
