@@ -122,3 +122,51 @@ def test_second_rig_fit_is_cached(facekit_dir, tmp_path, monkeypatch):
         t.append(time.perf_counter() - t0)
     assert (tmp_path / "bs0" / "jawOpen.obj").read_bytes() == (tmp_path / "bs1" / "jawOpen.obj").read_bytes()
     assert t[1] < 0.3 * t[0], t
+
+
+def _artist_motion(n_frames: int = 16, n_shapes: int = 8, seed: int = 0):
+    """A grid face (cm), n_shapes smooth local non-ICT blendshapes (3-8 mm peak, random
+    directions) and sparse non-negative weights (n_frames, n_shapes); shape 0 never at rest."""
+    from test_correspond import grid
+
+    rng = np.random.default_rng(seed)
+    v, f = grid(24)
+    ext = v.max(0) - v.min(0)
+    D = np.zeros((n_shapes, len(v), 3))
+    for k in range(n_shapes):
+        c, r = v[rng.integers(len(v))], (0.1 + 0.15 * rng.random()) * ext[:2].max()
+        d = rng.normal(size=3)
+        D[k] = np.exp(-((v - c) ** 2).sum(1) / r ** 2)[:, None] * d * (0.3 + 0.5 * rng.random()) / np.linalg.norm(d)
+    W = rng.random((n_frames, n_shapes)) * (rng.random((n_frames, n_shapes)) < 0.5)
+    W[:, 0] = np.maximum(W[:, 0], 0.2)
+    return v, f, v[None] + np.einsum("nk,kvd->nvd", W, D)
+
+
+def test_hull_projection_removes_what_the_frames_never_move_along():
+    from nfrtool.backends.transfer import project_to_hull
+
+    v, _, F = _artist_motion()
+    e = v + 0.05 * np.random.default_rng(1).normal(size=v.shape)  # 0.8 mm of noise
+    mm = 10 * np.linalg.norm(project_to_hull(e, F) - v, axis=1).mean()
+    assert mm < 0.12  # measured 0.056 mm (the neutral of linear motion lies in the frames' hull)
+
+
+@pytest.mark.parametrize("amplitude", [1.0, 1.3])
+def test_neutral_from_rest_recovers_artist_neutral(amplitude):
+    """Known answer: frames of non-ICT blendshapes with non-negative weights, and a 'rig' whose
+    displacements carry a constant offset in every frame (an identity it cannot fit, as the ICT
+    rig on an artist's mesh) and amplitude errors: the estimate recovers the neutral, the old one
+    (frame minus rig displacement at rest) keeps the offset."""
+    from nfrtool.backends.transfer import TransferParams, _rest_weights, neutral_from_rest
+
+    v, _, F = _artist_motion()
+    rng = np.random.default_rng(1)
+    c = v[rng.integers(len(v))]
+    bias = 0.15 * np.exp(-((v - c) ** 2).sum(1) / 16.0)[:, None] * np.array([0.0, -0.6, -0.8])
+    disp = (F - v) * amplitude + bias[None] + 0.005 * rng.normal(size=F.shape)
+    still = np.argsort(np.sqrt((disp ** 2).sum(-1)).mean(1))[:4]
+    est = neutral_from_rest(F, disp, F[still], disp[still])
+    old = np.einsum("nv,nvd->vd", _rest_weights(disp, TransferParams()), F - disp)
+    err, err_old = (10 * np.linalg.norm(x - v, axis=1).mean() for x in (est, old))
+    assert err < 0.3  # measured 0.157 / 0.126 mm (old: 0.251 / 0.311 mm)
+    assert err < 0.7 * err_old
