@@ -76,8 +76,11 @@ class RigTarget:
     def blendshapes(self) -> np.ndarray:
         """(53, V, 3) exported blendshapes: the deltas less ICT's sub-millimetre far-field motion
         (:func:`nfrtool.fit.noise_floor`, ``BLENDSHAPE_FLOOR_CM``; ARKit face mesh vs its artist's
-        targets: median 0.685 -> 0.604, 43 -> 46 of 51 better than nothing). ``deform`` keeps the
-        exact deltas (a floor costs the ICT cross-topology retarget 0.03 -> 0.33 mm)."""
+        targets: median 0.685 -> 0.604, 43 -> 46 of 51 better than nothing; 0.606, 47/51 with the
+        eyelids kept apart). ``deform`` keeps the exact deltas (a floor costs the ICT cross-topology
+        retarget 0.03 -> 0.33 mm). What is left is ICT's shapes against an artist's, not how they are
+        carried: no carrying of each ICT shape onto its ARKit namesake beats 0.556 there, even at the
+        best amplitude per shape (``benchmarks/blendshapes.py --ceiling``)."""
         from ..fit import noise_floor
 
         return noise_floor(self.deltas, BLENDSHAPE_FLOOR_CM)
