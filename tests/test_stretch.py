@@ -116,7 +116,7 @@ def test_arkit_face_mesh_no_spikes(facekit_dir, wild_dir):
         art = np.array([[float(x) for x in ln.split()[1:4]] for ln in txt.splitlines() if ln.startswith("v ")])
         ours = nv + sum(shapes[col[n]] - nv for n in arkit_to_ict_names(name))
         a, o = edge_stretch(nv, art, mesh.faces), edge_stretch(nv, ours, mesh.faces)
-        # measured 03:50 UTC: jawOpen 6 (artist 16), funnel 0 (2), pucker 0 (0), blinks 2, 2 (6, 6)
+        # measured 05:50 UTC: jawOpen 0 (artist 16), funnel 0 (2), pucker 0 (0), blinks 0, 0 (6, 6)
         assert o.count <= 1.5 * a.count + 2, (name, int(o.count), int(a.count), float(o.worst))
 
 

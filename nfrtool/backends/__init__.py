@@ -132,7 +132,7 @@ def register(info: BackendInfo) -> None:
 #:   ICT retarget 0.031 mm (ICT-made motion is recognised and carried by the rig's weights; rig
 #:   0.031, nfr 3.19, doing nothing 3.22);
 #: * encode: rig — the same fit reads the weights (nfr's AU error 0.082 is worse than zeros, 0.054);
-#: * rig / animate / blendshapes: rig — ARKit face-mesh blendshapes median 0.607, 46/51 better than
+#: * rig / animate / blendshapes: rig — ARKit face-mesh blendshapes median 0.606, 47/51 better than
 #:   nothing (nfr 1.17, nothing 1.0); transfer delegates these to the rig.
 #:
 #: ``auto`` runs the first available entry; an explicit ``--model`` means nfr.
