@@ -43,7 +43,8 @@ class TransferParams:
     neutral (:func:`estimate_neutral`); rest_scale (cm), rest_power: in that estimate each vertex
     weighs the frames by 1 / (rest_scale^2 + |rig displacement there|^2)^rest_power (frames where
     it rests count most); still_frames: the rig is fitted again to this many stillest frames (least
-    rig displacement), whose identity is less bent by strong expressions; rest_shrink_cm: of
+    rig displacement), whose identity is less bent by strong expressions (starting from the first
+    fit's identity and pose, ``still_track`` tracked Gauss-Newton steps); rest_shrink_cm: of
     that refit's displacement d a vertex subtracts |d|^2 / (|d|^2 + rest_shrink_cm^2) (small,
     unreliable displacements are not subtracted); rig_error_cm: the error assumed of the refit's
     estimate when each vertex mixes it with its stillest frames as they are (error: the rig's
@@ -64,6 +65,7 @@ class TransferParams:
     rest_scale: float = 0.05
     rest_power: float = 2.0
     still_frames: int = 4
+    still_track: int = 3
     rest_shrink_cm: float = 0.05
     rig_error_cm: float = 0.15
     hull_min_frames: int = 8
@@ -396,7 +398,7 @@ def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: Transfe
     of those frames already made. Returns (neutral, info); info's ``weights`` and
     ``rig_residual_cm`` are the first fit's.
     """
-    from ..fit import fit_expressions
+    from ..fit import NeutralFit, fit_expressions
 
     Fr = np.asarray(frames, np.float64)
     sub = np.unique(np.linspace(0, len(Fr) - 1, min(len(Fr), params.neutral_frames)).round().astype(int))
@@ -409,7 +411,9 @@ def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: Transfe
     motion = np.sqrt((disp ** 2).sum(-1)).mean(axis=1)  # (n,) cm
     still = np.sort(np.argsort(motion, kind="stable")[:max(int(params.still_frames), 1)])
     if len(still) < len(sub) and np.median(ef.residual) > params.rig_explains_cm:  # (rig-made motion: exact already)
-        ef2 = fit_expressions(Fs[still], faces, rig)
+        start = NeutralFit(ef.scale, np.asarray(ef.rotation), np.asarray(ef.translation), np.asarray(ef.identity),
+                           np.zeros(rig.expression.shape[0]), None, None, None, None, None, None)
+        ef2 = fit_expressions(Fs[still], faces, rig, neutral_fit=start, n_track=params.still_track)
         still_disp = _rig_displacements(ef2, Fs[still], rig)
     else:
         still_disp = disp[still]
