@@ -167,7 +167,7 @@ def arkit_key(name: str) -> str:
 
 
 #: bounds of the realmotion-style case (~2x measured; 1.0 = doing nothing)
-REALMOTION_NO_NEUTRAL = 0.7  # measured 0.450 (worst frame 0.587; the rig back end: 0.585)
+REALMOTION_NO_NEUTRAL = 0.7  # measured 0.439 (worst frame 0.557; 4 frames: too few for the hull step; the rig back end: 0.585)
 REALMOTION_WITH_NEUTRAL = 0.08  # measured 0.041 (worst frame 0.044), cosine 0.999
 
 
