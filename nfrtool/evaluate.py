@@ -205,6 +205,7 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
         b = ds.batch(idx)
         mesh = prepare_mesh(b["neutral"][0], ds.faces, renderer=renderer, k=model.config.k_eig,
                             device=model.device)
+        mesh.template_points = rig.neutral  # the basis decoder's place on the mean face (same template)
         with torch.no_grad():
             z = model.encode_expression_mesh(mesh, b["expression"], renderer)
             bases = model.bases(mesh) if abs_on else None

@@ -319,15 +319,19 @@ class NFR(nn.Module):
 
     def triangle_input(self, mesh: PreparedMesh) -> torch.Tensor:
         """Per-triangle decoder input of a prepared neutral: (F, 6) [centroid, normal] for the MLP
-        decoder; for the basis decoder [canonical centroid, normal, its positional encoding, grid
-        features, local DiffusionNet features] (the position is where the mesh stands in the
-        canonical frame: standardized meshes, not re-centred ones)."""
+        decoder; for the basis decoder [position, normal, the position's encoding and grid
+        features, local DiffusionNet features], the position being the triangle's place on the
+        mean ICT face (``mesh.template_points``) or else its canonical-frame centroid."""
         if not self.is_basis:
             return mesh.tri
         tri = mesh.tri.to(self.device)
-        # canonical-frame centroids (the mesh was centred by prepare_mesh: add its offset back)
-        off = torch.as_tensor(np.asarray(mesh.offset, np.float32) * POSITION_SCALE, device=self.device)
-        p = tri[:, :3] + off
+        tp = getattr(mesh, "template_points", None)
+        if tp is not None:  # the triangle's place on the mean ICT face (identity and pose factored out)
+            c = np.asarray(tp, np.float64)[mesh.faces].mean(axis=1) * POSITION_SCALE
+            p = torch.as_tensor(c, dtype=torch.float32, device=self.device)
+        else:  # canonical-frame centroids (the mesh was centred by prepare_mesh: add its offset back)
+            off = torch.as_tensor(np.asarray(mesh.offset, np.float32) * POSITION_SCALE, device=self.device)
+            p = tri[:, :3] + off
         parts = [p, tri[:, 3:], positional_encoding(p, self.config.n_freq)]
         if self.grid is not None:
             parts.append(self.grid(p))
@@ -505,7 +509,9 @@ class PreparedMesh:
     vertices (V,3) float64 centred, cm; offset (3,) the subtracted mean; faces (F,3) int64;
     ops: DiffusionNet operators (torch, on the model's device); vfeat (V,6) / tri (F,6) float32
     tensors [position, normal]; image (C,H,W) tensor or None; solver: :class:`PoissonSolver` or
-    None; faces_t (F,3) int64 tensor. ``mesh["key"]`` still works (the old dict interface).
+    None; faces_t (F,3) int64 tensor; template_points (V,3) or None: where each vertex sits on
+    the mean ICT neutral (canonical frame, cm; a dense fit to the ICT template gives it), read by the
+    basis decoder instead of the mesh's own positions. ``mesh["key"]`` still works.
     """
 
     vertices: np.ndarray
@@ -517,6 +523,7 @@ class PreparedMesh:
     image: torch.Tensor | None
     solver: PoissonSolver | None
     faces_t: torch.Tensor
+    template_points: np.ndarray | None = None  #: (V, 3) cm: each vertex's point on the mean ICT face (basis decoder)
 
     def __getitem__(self, key: str):
         return getattr(self, key)

@@ -303,6 +303,8 @@ class _Data:
             neutral, expression, faces = a.shapes[0], a.shapes[1:], a.faces
             key = (di, ident, "aug", int(aug))
         src = self.source(key, neutral, faces)
+        if self.model_cfg.decoder == "basis":  # its place on the mean ICT face (see model.triangle_input)
+            src.mesh.template_points = ds.rig.neutral if aug is None else ds.rig.neutral[a.kept_vertices]
         batch = self._frames(src, expression, [("ict",) + key + (int(g),) for g in gidx])
         z = np.zeros((len(items), Z_E), np.float32)
         z[:, :N_AU] = b["aus"]
@@ -725,12 +727,14 @@ def _basis_subject(run: _Run, i: int, aug: int | None) -> _BasisSubject:
     neutral = rig.evaluate(idw, None)
     shapes = np.concatenate([neutral[None], neutral[None] + rig.expression])  # (54, V, 3)
     faces = rig.faces
+    template = rig.neutral  # the mean face: every identity's template points
     if aug is not None:
         from .augment import Augmenter
 
         a = Augmenter(run.cfg.seed + 15485863 + 7919 * i)(shapes, faces, index=int(aug))
-        shapes, faces = a.shapes, a.faces
-    src = run.data.source(key, shapes[0], faces)  # canonical positions (prepare_mesh keeps the offset)
+        shapes, faces, template = a.shapes, a.faces, template[a.kept_vertices]
+    src = run.data.source(key, shapes[0], faces)
+    src.mesh.template_points = template
     J = src.jop(shapes).reshape(len(shapes), len(faces), 9)  # (54, F, 9)
     std = run.model.jac_std.cpu().numpy().astype(np.float64)
     T = np.zeros((len(faces), 1 + N_AU, 9), np.float32)  # the extra entries' targets (zero) are implicit

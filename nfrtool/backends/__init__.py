@@ -76,7 +76,7 @@ class BackendInfo:
 def _nfr(model=None, facekit=None, device=None):
     from .nfr import NFRBackend
 
-    return NFRBackend(model, device=device)
+    return NFRBackend(model, device=device, facekit=facekit)
 
 
 def _rig(model=None, facekit=None, device=None):

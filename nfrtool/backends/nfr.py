@@ -21,7 +21,7 @@ class NFRBackend:
 
     name = "nfr"
 
-    def __init__(self, model_path: str | Path | None = None, device=None):
+    def __init__(self, model_path: str | Path | None = None, device=None, facekit=None):
         from ..model import load_model
 
         path = Path(model_path) if model_path else PACKAGE_MODEL
@@ -31,6 +31,9 @@ class NFRBackend:
         self.path = path
         self.k = getattr(self.model.config, "k_eig", 128)
         self._renderer = None  # (no global torch.set_grad_enabled(False): it leaked into training in the same process)
+        self.facekit = facekit
+        self._rig = None  # the ICT rig whose dense fit places a basis model's meshes on the mean face
+        self._warned = False
 
     @property
     def renderer(self):
@@ -43,7 +46,37 @@ class NFRBackend:
     def _prepare(self, vertices, faces, solver=True):
         from ..model import prepare_mesh
 
-        return prepare_mesh(vertices, faces, renderer=self.renderer, k=self.k, device=self.model.device, solver=solver)
+        mesh = prepare_mesh(vertices, faces, renderer=self.renderer, k=self.k, device=self.model.device, solver=solver)
+        if self.model.is_basis:
+            mesh.template_points = self.template_points(np.asarray(vertices, np.float64), faces)
+        return mesh
+
+    def template_points(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
+        """Where each vertex (V, 3) sits on the mean ICT face (canonical cm), from the dense ICT fit
+        (cached by content, as the rig back end's); None without the FaceKit (the basis decoder then
+        reads canonical positions, which carry the identity's proportions: less accurate)."""
+        from ..errors import UsageError as _Usage
+        from ..fitcache import fit_neutral_cached
+
+        if self._rig is None:
+            try:
+                from .rig import RigBackend
+
+                self._rig = RigBackend(self.facekit).rig
+            except _Usage:
+                self._rig = False
+        if self._rig is False:
+            if not self._warned:
+                from ..progress import info
+
+                info("no ICT FaceKit: the NFR basis decoder reads canonical positions instead of a dense fit to "
+                     "the ICT template (less accurate; pass --facekit)")
+                self._warned = True
+            return None
+        rig = self._rig
+        fit = fit_neutral_cached(vertices, faces, rig)
+        tri = rig.faces[np.asarray(fit.triangle)]
+        return np.einsum("vk,vkd->vd", np.asarray(fit.bary), rig.neutral[tri])
 
     def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16, neutral=None) -> np.ndarray:
         """Expression codes (N, CODE_SIZE) of canonical frames (N, V, 3) sharing ``faces``.
