@@ -267,3 +267,22 @@ def test_basis_checkpoint_round_trip(tmp_path, meshes):
         assert torch.equal(model.reconstruct(meshes[0], z), back.reconstruct(meshes[0], z))
     with pytest.raises(Exception, match="unknown decoder"):
         NFR(preset("tiny", decoder="cubic"))
+
+
+def test_basis_decoder_reads_template_points_when_given(meshes):
+    """With ``template_points`` the position input is each triangle's place on the mean face, not
+    the mesh's own (so an identity's proportions do not move the field); without, the canonical
+    centroid (the centred mesh plus its offset)."""
+    import copy
+
+    model = _basis().eval()
+    mesh = copy.copy(meshes[0])
+    with torch.no_grad():
+        plain = model.triangle_input(mesh)
+        cen = mesh.vertices[mesh.faces].mean(axis=1) + mesh.offset
+        assert np.allclose(plain[:, :3].numpy(), 0.1 * cen, atol=1e-5)
+        mesh.template_points = mesh.vertices * 1.3 + 2.0
+        placed = model.triangle_input(mesh)
+        assert np.allclose(placed[:, :3].numpy(), 0.1 * mesh.template_points[mesh.faces].mean(axis=1), atol=1e-5)
+        assert torch.allclose(placed[:, 3:6], plain[:, 3:6])  # normals are the mesh's own
+        assert not torch.allclose(model.bases(mesh)[0], model.bases(meshes[0])[0])

@@ -43,29 +43,41 @@ class NFRBackend:
             self._renderer = Renderer(size=self.model.config.image_size)
         return self._renderer
 
-    def _prepare(self, vertices, faces, solver=True):
+    def _prepare(self, vertices, faces, solver=True, place=True):
         from ..model import prepare_mesh
 
         mesh = prepare_mesh(vertices, faces, renderer=self.renderer, k=self.k, device=self.model.device, solver=solver)
-        if self.model.is_basis:
+        if self.model.is_basis and place:
             mesh.template_points = self.template_points(np.asarray(vertices, np.float64), faces)
         return mesh
 
-    def template_points(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
-        """Where each vertex (V, 3) sits on the mean ICT face (canonical cm), from the dense ICT fit
-        (cached by content, as the rig back end's); None without the FaceKit (the basis decoder then
-        reads canonical positions, which carry the identity's proportions: less accurate)."""
-        from ..errors import UsageError as _Usage
-        from ..fitcache import fit_neutral_cached
+    def estimate_neutral(self, frames: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
+        """The frames' (N, V, 3) neutral as the transfer back end estimates it (an ICT-rig fit of the
+        frames, see :func:`nfrtool.backends.transfer.estimate_neutral`), or None without the FaceKit."""
+        if self._rig_or_none() is None:
+            return None
+        from .transfer import estimate_neutral
 
+        est, _ = estimate_neutral(frames, faces, self._rig)
+        return est
+
+    def _rig_or_none(self):
         if self._rig is None:
             try:
                 from .rig import RigBackend
 
                 self._rig = RigBackend(self.facekit).rig
-            except _Usage:
+            except UsageError:
                 self._rig = False
-        if self._rig is False:
+        return self._rig or None
+
+    def template_points(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
+        """Where each vertex (V, 3) sits on the mean ICT face (canonical cm), from the dense ICT fit
+        (cached by content, as the rig back end's); None without the FaceKit (the basis decoder then
+        reads canonical positions, which carry the identity's proportions: less accurate)."""
+        from ..fitcache import fit_neutral_cached
+
+        if self._rig_or_none() is None:
             if not self._warned:
                 from ..progress import info
 
@@ -81,11 +93,14 @@ class NFRBackend:
     def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16, neutral=None) -> np.ndarray:
         """Expression codes (N, CODE_SIZE) of canonical frames (N, V, 3) sharing ``faces``.
 
-        A basis-decoder model given the frames' ``neutral`` (V, 3) fits the codes by analysis by
-        synthesis through its decoder (:func:`nfrtool.model.fit_codes`); otherwise NFR's
-        expression encoder reads each frame on its own."""
+        A basis-decoder model fits the codes by analysis by synthesis through its decoder
+        (:func:`nfrtool.model.fit_codes`) relative to the frames' ``neutral`` (V, 3), estimated from
+        the frames when not given and the FaceKit is there (:meth:`estimate_neutral`); otherwise
+        NFR's expression encoder reads each frame on its own."""
         import torch
 
+        if neutral is None and self.model.is_basis:
+            neutral = self.estimate_neutral(np.asarray(frames, np.float64), faces)
         if neutral is not None and self.model.is_basis:
             from ..model import fit_codes
 
@@ -98,7 +113,7 @@ class NFRBackend:
                 out.append(fit_codes(self.model, mesh, np.asarray(frames[s:s + batch], np.float64), bases=bases))
             return np.concatenate(out)
 
-        mesh = self._prepare(frames[0], faces, solver=False)
+        mesh = self._prepare(frames[0], faces, solver=False, place=False)
         out = []
         for s in progress_bar(range(0, len(frames), batch), desc="encode", total=(len(frames) + batch - 1) // batch):
             with torch.no_grad():
