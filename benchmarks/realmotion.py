@@ -7,7 +7,7 @@ recordings, and pymeshlab):
     python benchmarks/realmotion.py WORK build [--frames 12]       # the cases below
     python benchmarks/realmotion.py WORK run [--method transfer] [--no-neutral] [--only case3]
     python benchmarks/realmotion.py WORK score                      # per case + overall (1.0 = doing nothing)
-    python benchmarks/realmotion.py WORK speed [--frames 1000] [--vertices 10000]
+    python benchmarks/realmotion.py WORK speed [--frames 1000] [--vertices 10000] [--no-neutral]
 
 Kind (as the shared tool): source = the ARKit face mesh driven by real Live Link frames through its
 own targets (not ICT's); target = the same face with other proportions, in another triangulation;
@@ -22,7 +22,8 @@ decimation to a denser mesh). ``run`` calls ``nfrtool retarget`` per case exactl
 ``speed``: a ``--frames`` long sequence (the ROM recording, looped) onto a ``--vertices`` target;
 preparation by step (standardization of source and target, correspondence, factorisation) and per
 frame (Jacobians + map, Poisson solve, back to the user frame, OBJ write), wall and CPU seconds and
-the machine's load average (the machine may be shared).
+the machine's load average (the machine may be shared); with ``--no-neutral`` the source neutral
+is estimated from the frames (one more preparation step) instead of given.
 """
 from __future__ import annotations
 
@@ -160,11 +161,12 @@ def score(work: Path) -> dict:
     return res
 
 
-def speed(work: Path, n_frames: int, n_vertices: int) -> dict:
-    """The speed table (see the module docstring)."""
+def speed(work: Path, n_frames: int, n_vertices: int, estimate: bool = False) -> dict:
+    """The speed table (see the module docstring); ``estimate``: the source neutral is estimated
+    from the frames (``retarget`` without ``--source-neutral``) instead of given."""
     import pymeshlab
 
-    from nfrtool.backends.transfer import EdgeSolver, TransferParams, transfer_frames
+    from nfrtool.backends.transfer import EdgeSolver, TransferBackend, TransferParams, transfer_frames
     from nfrtool.correspond import correspond
     from nfrtool.geometry import PoissonSolver
     from nfrtool.io import Mesh, write_mesh
@@ -195,7 +197,9 @@ def speed(work: Path, n_frames: int, n_vertices: int) -> dict:
 
     load0 = os.getloadavg()
     sp, canon = timed("standardize source (first frame) + map frames", lambda: prepare_sequence(src, frames, True, "auto", None))
-    neutral = sp.to_canonical(v0)
+    est_row = "estimate the source neutral (rig fits of the frames)"
+    neutral = timed(est_row, lambda: TransferBackend().estimate_neutral(canon, sp.faces)) if estimate \
+        else sp.to_canonical(v0)
     tp = timed("standardize target", lambda: prepare(tgt, True, "auto", None))
     dc = timed("correspondence (registration + maps)", lambda: correspond(neutral, sp.faces, tp.vertices, tp.faces))
     solver_cls = EdgeSolver if TransferParams().solver == "edges" else PoissonSolver  # what the back end uses
@@ -209,7 +213,7 @@ def speed(work: Path, n_frames: int, n_vertices: int) -> dict:
     timed("write 20 OBJ frames", lambda: [write_mesh(out / f"f{i:04d}.obj", tgt.with_vertices(user[i])) for i in range(20)])
     load1 = os.getloadavg()
     prep = ["standardize source (first frame) + map frames", "standardize target", "correspondence (registration + maps)",
-            "Poisson factorisation"]
+            "Poisson factorisation"] + ([est_row] if estimate else [])
     print(f"speed: {n_frames} frames of the ARKit face mesh ({len(v0)} vertices) onto a {len(tv)}-vertex target; "
           f"load average {load0[0]:.1f} -> {load1[0]:.1f} on {os.cpu_count()} cores")
     print(f"{'step':52s} {'wall s':>9s} {'cpu s':>9s}")
@@ -242,7 +246,7 @@ def main() -> None:
     elif a.what == "score":
         score(a.work)
     else:
-        res = speed(a.work, a.frames or 1000, a.vertices)
+        res = speed(a.work, a.frames or 1000, a.vertices, estimate=a.no_neutral)
         (a.work / "speed.json").write_text(json.dumps(res, indent=1, default=str))
 
 

@@ -7,9 +7,10 @@ neutral, Sumner & Popovic 2004) are carried to the target's triangles and one Po
 least-squares solve per frame (factorised once, frames batched) gives the target frame.
 
 The source neutral is the one given (``retarget --source-neutral``) or estimated from the
-frames (:meth:`TransferBackend.estimate_neutral`: the ICT rig fitted jointly to the frames,
-its identity-only neutral carried to the source topology through each vertex's tracked
-template point, plus the part of the frames the rig does not explain). ``encode`` (``--codes``)
+frames (:func:`estimate_neutral`: the ICT rig fitted jointly to the frames ranks them by
+stillness per vertex and is fitted again to the stillest; each vertex mixes its stillest frames
+as they are with those frames minus the refit's displacement, and the result keeps only what lies
+in the frames' affine hull, where the neutral of linear blendshape motion lies). ``encode`` (``--codes``)
 and ``target().deform`` / ``blendshapes`` (rig / animate / blendshapes) are the ICT-rig fit's.
 """
 from __future__ import annotations
