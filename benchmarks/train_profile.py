@@ -164,8 +164,9 @@ ARMS: dict[str, dict] = {
     "noimage": {"model": {"use_image": False}},  # no renders, no CNN (not the paper's encoder input)
     "combo": {"jac_subset": 1024, "full_every": 4, "lr": 2e-3, "decoder_out_scale": 0.01},
     # the rig-structured decoder (preset basis) trained on the rig's exact bases (objective basis)
-    "basis": {"_preset": "basis", "objective": "basis", "lr": 1e-3, "warmup_steps": 0, "batch_size": 4,
-              "enc_every": 2, "full_every": 8, "augment": 0.3, "augment_pool": 2, "basis_pool": 48},
+    "basis": {"_preset": "basis", "objective": "basis", "lr": 2e-3, "warmup_steps": 0, "batch_size": 4,
+              "enc_every": 4, "full_every": 0, "augment": 0.25, "augment_pool": 2, "basis_pool": 64,
+              "clip_grad": 10.0},
 }
 
 

@@ -82,8 +82,10 @@ TRAIN_PRESETS: dict[str, dict] = {
                   dataset_sizes=dict(n_random_ids=8, n_random_aus=256, n_real_ids=22, n_real_frames=200)),
     # basis: the rig-structured decoder supervised by the rig's exact per-triangle Jacobian bases
     # (objective "basis", see _loop_basis); minutes to an hour on 2 CPU cores
-    "basis": dict(objective="basis", steps=6000, warmup_steps=0, batch_size=4, lr=2e-3, lr_decay=0.5,
-                  lr_decay_every=1500, ckpt_every=100, val_every=500, val_samples=32, augment=0.3,
+    # (no Poisson steps: measured, L_v steps every 8th step kept the bases from learning at all)
+    "basis": dict(objective="basis", steps=8000, warmup_steps=0, batch_size=4, lr=2e-3, lr_decay=0.5,
+                  lr_decay_every=2000, ckpt_every=100, val_every=2000, val_samples=32, augment=0.25,
+                  augment_pool=2, basis_pool=64, enc_every=4, full_every=0, clip_grad=10.0,
                   dataset_sizes=dict(n_random_ids=4, n_random_aus=64, n_real_ids=8, n_real_frames=200)),
     # paper: 300 epochs (100 warm-up), lr 1e-4 x0.75 every 100 epochs; steps derived from epochs
     "paper": dict(epochs=300, warmup_epochs=100, lr_decay_epochs=100, batch_size=8, lr=1e-4, ckpt_every=2000,
@@ -764,8 +766,8 @@ def _basis_step(run: _Run, step: int, sched: int) -> tuple[dict, int, int]:
       against the rig's exact bases (all 1 + 128: the 75 extra entries' targets are zero);
     * L_enc: the expression encoder on ``batch_size`` frames of that identity (AU vectors from the
       training data or random), as the paper's L_enc;
-    * every ``full_every``-th step also L_v + L_n: the frames decoded from their true codes through
-      all triangles' bases and the Poisson solve.
+    * every ``full_every``-th step (0: never, the preset's choice) also L_v + L_n: the frames
+      decoded from their true codes through all triangles' bases and the Poisson solve.
     L = lambda_b L_b + lambda_e L_enc + lambda_v L_v + lambda_n L_n.
     """
     from .data import random_aus
@@ -777,7 +779,7 @@ def _basis_step(run: _Run, step: int, sched: int) -> tuple[dict, int, int]:
     z_i, c_i = model.identity(mesh)
     tri_in = model.triangle_input(mesh)
     F = len(mesh.faces)
-    full = step % max(1, cfg.full_every) == 0
+    full = cfg.full_every > 0 and step % cfg.full_every == 0
     idx = torch.randint(F, (min(F, int(cfg.basis_triangles)),), device=run.device)
     if full:
         bases = model.bases_from(tri_in, z_i, c_i)
