@@ -241,6 +241,10 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
     if abs_on:
         motion_abs = code_motion(apreds[METHODS_ABS[1]], aus)
     warning = motion_warning(motion)
+    if abs_on and warning and not motion_abs.get("static", True):
+        warning = (f"the expression encoder DN_e's codes barely move (spread ratio {motion['ratio']:.3f}); the "
+                   f"analysis-by-synthesis codes do ({motion_abs['ratio']:.3f}): the nfr back end uses those "
+                   "whenever the source neutral is given or can be estimated (ICT FaceKit)")
     if heatmaps:
         _heatmap_sheet(heatmaps, gt, preds[METHODS[2]], ds.faces, n_heatmaps)
     title = f"Inverse rigging on {Path(data).name} ({split}{', ' + dataset if dataset else ''}, {len(gt)} frames)"

@@ -118,6 +118,10 @@ def eval_cmd(model_path, data, split, dataset, max_samples, facekit, no_baseline
     if m.get("ratio") is not None:
         click.echo(f"code motion (NFR AUs, predicted/true spread over {m['n_frames']} frames): {m['ratio']:.3f}, "
                    f"correlation {m['corr']:.2f}" + (" — STATIC" if m["static"] else ""))
+    ma = r.get("code_motion_abs") or {}
+    if ma.get("ratio") is not None:
+        click.echo(f"code motion (analysis-by-synthesis AUs): {ma['ratio']:.3f}, correlation {ma['corr']:.2f}"
+                   + (" — STATIC" if ma["static"] else ""))
     for w in r["warnings"]:
         progress.warn(w)
     write_json_report(json_path, r)
