@@ -395,9 +395,10 @@ def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: Transfe
     rig is fitted again to the ``params.still_frames`` stillest (an identity less bent by strong
     expressions, whose shapes are not the artist's). :func:`neutral_from_rest` mixes, per vertex,
     the frames where it rests as they are with those frames minus the refit's displacement, then
-    keeps only what lies in the frames' affine hull. ``fit``: an :class:`nfrtool.fit.ExpressionFit`
-    of those frames already made. Returns (neutral, info); info's ``weights`` and
-    ``rig_residual_cm`` are the first fit's.
+    keeps only what lies in the frames' affine hull. Motion the rig fits to within
+    ``params.rig_explains_cm`` (ICT-made) is exact: each frame minus its rig displacement.
+    ``fit``: an :class:`nfrtool.fit.ExpressionFit` of those frames already made. Returns
+    (neutral, info); info's ``weights`` and ``rig_residual_cm`` are the first fit's.
     """
     from ..fit import NeutralFit, fit_expressions
 
@@ -411,14 +412,16 @@ def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: Transfe
     disp = _rig_displacements(ef, Fs, rig)  # (n, V, 3)
     motion = np.sqrt((disp ** 2).sum(-1)).mean(axis=1)  # (n,) cm
     still = np.sort(np.argsort(motion, kind="stable")[:max(int(params.still_frames), 1)])
-    if len(still) < len(sub) and np.median(ef.residual) > params.rig_explains_cm:  # (rig-made motion: exact already)
-        start = NeutralFit(ef.scale, np.asarray(ef.rotation), np.asarray(ef.translation), np.asarray(ef.identity),
-                           np.zeros(rig.expression.shape[0]), None, None, None, None, None, None)
-        ef2 = fit_expressions(Fs[still], faces, rig, neutral_fit=start, n_track=params.still_track)
-        still_disp = _rig_displacements(ef2, Fs[still], rig)
+    if np.median(ef.residual) <= params.rig_explains_cm:  # rig-made motion: its displacements are exact
+        est = np.einsum("nv,nvd->vd", _rest_weights(disp, params), Fs - disp)
     else:
         still_disp = disp[still]
-    est = neutral_from_rest(Fs, disp, Fs[still], still_disp, params)
+        if len(still) < len(sub):
+            start = NeutralFit(ef.scale, np.asarray(ef.rotation), np.asarray(ef.translation), np.asarray(ef.identity),
+                               np.zeros(rig.expression.shape[0]), None, None, None, None, None, None)
+            ef2 = fit_expressions(Fs[still], faces, rig, neutral_fit=start, n_track=params.still_track)
+            still_disp = _rig_displacements(ef2, Fs[still], rig)
+        est = neutral_from_rest(Fs, disp, Fs[still], still_disp, params)
     return est, {"frames": len(sub), "weights_sum_mean": float(W.sum(axis=1).mean()),
                  "rig_residual_cm": float(np.median(ef.residual)), "frame_ids": sub, "weights": W,
                  "still_frames": sub[still]}
