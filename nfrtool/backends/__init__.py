@@ -128,7 +128,7 @@ def register(info: BackendInfo) -> None:
 #: (README, "Measured quality"; re-measure when a back end changes):
 #:
 #: * retarget: transfer — real (non-ICT) motion, ``../shared/tools/realmotion.py``, relative error
-#:   0.058 with ``--source-neutral`` and 0.50 without (rig 1.08, doing nothing 1.0); cross-topology
+#:   0.058 with ``--source-neutral`` and 0.25 without (rig 1.08, doing nothing 1.0); cross-topology
 #:   ICT retarget 0.031 mm (ICT-made motion is recognised and carried by the rig's weights; rig
 #:   0.031, nfr 3.19, doing nothing 3.22);
 #: * encode: rig — the same fit reads the weights (nfr's AU error 0.082 is worse than zeros, 0.054);
