@@ -165,5 +165,11 @@ class NFRTarget:
         return out
 
     def blendshapes(self) -> np.ndarray:
-        """(53, V, 3) displacements of the 53 named shapes at weight 1."""
-        return self.deform(np.eye(N_AU)) - self.vertices
+        """(53, V, 3) displacements of the 53 named shapes at weight 1, less far-field motion under
+        the rig back end's floor (``BLENDSHAPE_FLOOR_CM``: the Poisson solve spreads the decoder's
+        small Jacobian errors over the whole face; ARKit face mesh vs its artist's targets with the
+        basis model: median 1.27 -> 0.88)."""
+        from ..fit import noise_floor
+        from .rig import BLENDSHAPE_FLOOR_CM
+
+        return noise_floor(self.deform(np.eye(N_AU)) - self.vertices, BLENDSHAPE_FLOOR_CM)
