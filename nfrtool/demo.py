@@ -91,7 +91,7 @@ def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36, mode
                     "target_vertices": len(tgt_v), "method": "deformation transfer (Sumner & Popovic 2004)",
                     "transfer_seconds": round(t_transfer, 3), "outputs": str(out_dir)}
     rows = [(frames, src_f, "source"), (out, tgt_f, "deformation transfer")]
-    out_nfr = _nfr_stage(out_dir, frames, src_f, tgt_mesh, weights, report, model, out_mesh, to_user) \
+    out_nfr = _nfr_stage(out_dir, frames, src_f, tgt_mesh, weights, report, model, out_mesh, to_user, src_v) \
         if use_model else None
     if out_nfr is not None:
         rows.append((out_nfr, tgt_f, "NFR (neural model)"))
@@ -134,8 +134,9 @@ def _stats(e: np.ndarray) -> dict:
 
 
 def _nfr_stage(out_dir: Path, frames: np.ndarray, src_f: np.ndarray, tgt_mesh: Mesh, weights: np.ndarray,
-               report: dict, model, out_mesh: Mesh, to_user) -> np.ndarray | None:
-    """Encode the source frames and decode them on the target with the NFR model, if any."""
+               report: dict, model, out_mesh: Mesh, to_user, src_neutral: np.ndarray | None = None) -> np.ndarray | None:
+    """Encode the source frames and decode them on the target with the NFR model, if any (a
+    basis-decoder model reads the codes by analysis by synthesis against ``src_neutral``)."""
     from .backends.nfr import NFRBackend
     from .core.paths import PACKAGE_MODEL
     from .evaluate import code_motion
@@ -145,7 +146,7 @@ def _nfr_stage(out_dir: Path, frames: np.ndarray, src_f: np.ndarray, tgt_mesh: M
         return None
     t1 = time.perf_counter()
     backend = NFRBackend(model)
-    codes = backend.encode(frames, src_f)
+    codes = backend.encode(frames, src_f, neutral=src_neutral)
     tgt = backend.target(tgt_mesh.vertices, tgt_mesh.faces)
     out = tgt.deform(codes)
     dt = time.perf_counter() - t1
