@@ -244,6 +244,8 @@ class _Data:
             self.renderer = Renderer(model_cfg.image_size)
         self.datasets = [ICTDataset(p, facekit=cfg.facekit, cache_dir=cfg.cache_dir) for p in cfg.data]
         self.sources: dict = {}
+        self.basis_subjects: dict = {}  # basis objective: (pool index, augmentation) -> _BasisSubject
+        self._au_pool: np.ndarray | None = None  # basis objective: the training AU vectors
         self._images: dict = {}
         # groups: identity key -> list of (dataset index, local index into ds.split(...))
         self.train_groups = self._groups("train")
@@ -721,7 +723,7 @@ def _basis_subject(run: _Run, i: int, aug: int | None) -> _BasisSubject:
     from .data import train_identities
 
     key = ("basis", i, aug)
-    cache = run.data.sources.setdefault("_basis", {})
+    cache = run.data.basis_subjects
     if key in cache:
         return cache[key]
     rig = run.data.datasets[0].rig
@@ -749,14 +751,13 @@ def _basis_subject(run: _Run, i: int, aug: int | None) -> _BasisSubject:
 
 def _au_pool(run: _Run) -> np.ndarray:
     """Training AU vectors of the datasets (real ARKit and random), (N, 53)."""
-    pool = run.data.sources.get("_aus")
-    if pool is None:
+    if run.data._au_pool is None:
         rows = []
         for ds in run.data.datasets:
             tr = ds.split("train")
             rows.append(tr._shared["samples"]["aus"][tr.indices].astype(np.float64))
-        pool = run.data.sources["_aus"] = np.concatenate(rows)
-    return pool
+        run.data._au_pool = np.concatenate(rows)
+    return run.data._au_pool
 
 
 def _basis_step(run: _Run, step: int, sched: int) -> tuple[dict, int, int]:
