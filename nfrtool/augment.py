@@ -12,9 +12,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 
-from .errors import MeshError
-from .geometry import connected_components, face_areas, face_centroids
+from .errors import MeshError, NfrError
+from .geometry import connected_components, edges_with_counts, face_areas, face_centroids
 
 MASKS = ("none", "ellipse", "box", "cut_back", "cut_neck")
 
@@ -139,6 +140,84 @@ def _largest_component(x: np.ndarray, f: np.ndarray, keep: np.ndarray) -> np.nda
     out = keep.copy()
     out[np.flatnonzero(keep)] = lab[sub[:, 0]] == int(np.argmax(area))
     return out
+
+
+@dataclass
+class Retriangulation:
+    """The same surfaces on another triangulation.
+
+    shapes (S, V', 3); faces (F', 3) into them; ``weights`` (V', V) sparse: each new vertex as a
+    fixed (barycentric) combination of input vertices, so ``weights @ x`` carries any per-vertex
+    quantity of the input (positions of any shape, template points) onto the new vertices.
+    """
+
+    shapes: np.ndarray
+    faces: np.ndarray
+    weights: sp.csr_matrix
+    params: dict = field(default_factory=dict)
+
+
+def midpoint_subdivision(n_vertices: int, faces: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+    """Linear 1-to-4 subdivision: ((V + E, V) sparse vertex map, (4F, 3) faces). The surface is unchanged."""
+    f = np.asarray(faces, np.int64)
+    edges, _ = edges_with_counts(f)  # (E, 2) sorted pairs
+    E = len(edges)
+    key = edges[:, 0] * n_vertices + edges[:, 1]
+    order = np.argsort(key)
+    skey = key[order]
+
+    def mid(a, b):
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        return n_vertices + order[np.searchsorted(skey, lo * n_vertices + hi)]
+
+    a, b, c = f[:, 0], f[:, 1], f[:, 2]
+    ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+    sub = np.concatenate([np.stack([a, ab, ca], 1), np.stack([ab, b, bc], 1),
+                          np.stack([ca, bc, c], 1), np.stack([ab, bc, ca], 1)])
+    rows = np.concatenate([np.arange(n_vertices), np.repeat(n_vertices + np.arange(E), 2)])
+    cols = np.concatenate([np.arange(n_vertices), edges.reshape(-1)])
+    vals = np.concatenate([np.ones(n_vertices), np.full(2 * E, 0.5)])
+    W = sp.csr_matrix((vals, (rows, cols)), shape=(n_vertices + E, n_vertices))
+    return W, sub
+
+
+def retriangulate(shapes, faces: np.ndarray, ratio: float = 1.5, min_angle_deg: float = 12.0) -> Retriangulation:
+    """A new triangulation of the first shape's surface with about ``ratio`` x its faces
+    (0 < ratio < 4): linear 1-to-4 subdivision (exact surface), then quadric decimation that keeps
+    vertex ids, so every new vertex is an input vertex or an edge midpoint and all shapes follow
+    exactly. Boundaries (holes, eye and mouth openings) are kept; flipped faces are repaired and
+    slivers below ``min_angle_deg`` improved by edge flips (:mod:`nfrtool.remesh`). Deterministic.
+    """
+    from .geometry import vertex_normals
+    from .remesh import decimate_keep_ids, improve_slivers, repair_flips
+
+    S = np.asarray(shapes, np.float64)
+    if S.ndim == 2:
+        S = S[None]
+    if S.ndim != 3 or S.shape[2] != 3:
+        raise MeshError(f"shapes must be (V,3) or (S,V,3), got {S.shape}")
+    if not 0.0 < ratio < 4.0:
+        raise MeshError(f"retriangulation ratio must be in (0, 4), got {ratio}")
+    f = np.asarray(faces, np.int64)
+    W, sub = midpoint_subdivision(S.shape[1], f)
+    pts = np.asarray(W @ S[0])
+    target = max(4, int(round(ratio * len(f))))
+    for attempt in range(4):  # a rare decimation whose bookkeeping fails: nudge the face count
+        try:
+            kept, nf = decimate_keep_ids(pts, sub, target + 11 * attempt)
+            break
+        except NfrError:
+            if attempt == 3:
+                raise
+    v, ref = pts[kept], vertex_normals(pts, sub)[kept]
+    nf = improve_slivers(v, repair_flips(v, nf, ref), ref, min_angle_deg=min_angle_deg)
+    used = np.unique(nf)  # drop vertices no face references any more
+    remap = np.full(len(kept), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    nf, kept = remap[nf], kept[used]
+    Wk = W[kept].tocsr()
+    out = np.stack([np.asarray(Wk @ s) for s in S])
+    return Retriangulation(out, nf, Wk, {"ratio": float(ratio), "faces": int(len(nf)), "vertices": int(len(kept))})
 
 
 def augment_many(shapes, faces, n: int, seed: int = 0, **kw) -> list[Augmentation]:

@@ -24,9 +24,18 @@ def decimate_keep_ids(points: np.ndarray, tris: np.ndarray, target_faces: int) -
             points, tris, target_count=target_faces, return_collapses=True)
     removed = np.unique(np.asarray(collapses)[:, 1]) if len(collapses) else np.zeros(0, np.int64)
     kept = np.setdiff1d(np.arange(len(points)), removed)
+    if len(kept) == len(pts) + 1:
+        # now and then a survivor loses all its faces and is dropped from the output unrecorded; the
+        # output keeps the survivors' order, so find the one dropped by aligning the (slightly moved)
+        # output positions with the survivors before and after each candidate gap
+        pts = np.asarray(pts, np.float64)
+        d0 = np.linalg.norm(pts - points[kept[:-1]], axis=1)
+        d1 = np.linalg.norm(pts - points[kept[1:]], axis=1)
+        cost = np.concatenate([[0.0], np.cumsum(d0)]) + np.concatenate([np.cumsum(d1[::-1])[::-1], [0.0]])
+        kept = np.delete(kept, int(np.argmin(cost)))
     if len(kept) != len(pts):
         raise NfrError(f"decimation bookkeeping failed ({len(kept)} surviving vertices, {len(pts)} output)")
-    return kept, np.asarray(faces, np.int64)
+    return np.asarray(kept, np.int64), np.asarray(faces, np.int64)
 
 
 def normal_agreement(v: np.ndarray, f: np.ndarray, ref: np.ndarray) -> np.ndarray:

@@ -148,6 +148,9 @@ class TrainConfig:
     lambda_b: float = 1.0  #: basis objective: weight of the basis loss L_b
     grid_lr_mult: float = 30.0  #: learning-rate multiplier of the basis decoder's feature grid
     enc_every: int = 1  #: basis objective: train the expression encoder (L_enc) every enc_every-th step
+    retriangulate: float = 0.0  #: basis objective: probability that a pool identity comes on its own new triangulation
+    retriangulate_ratio: list = field(default_factory=lambda: [0.6, 3.0])  #: its face count / the template's (uniform)
+    init: str | None = None  #: checkpoint whose weights (and model config) the run starts from (fine-tuning)
 
     @classmethod
     def from_preset(cls, preset: str = "tiny", **overrides) -> TrainConfig:
@@ -524,7 +527,14 @@ def _setup(cfg: TrainConfig) -> _Run:
             _build_data_if_needed(cfg, out)
     if cfg.preset not in PRESETS:
         raise UsageError(f"unknown preset {cfg.preset!r}")
-    model_cfg = ModelConfig.from_dict({**PRESETS[cfg.preset].as_dict(), **cfg.model})
+    init_doc = None
+    if cfg.init:
+        init_doc = load_checkpoint(cfg.init)
+        model_cfg = init_doc["config"]
+        if cfg.model:
+            model_cfg = ModelConfig.from_dict({**model_cfg.as_dict(), **cfg.model})
+    else:
+        model_cfg = ModelConfig.from_dict({**PRESETS[cfg.preset].as_dict(), **cfg.model})
 
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     rng = np.random.default_rng(cfg.seed if rank == 0 else (cfg.seed, rank))
@@ -540,7 +550,14 @@ def _setup(cfg: TrainConfig) -> _Run:
     if cfg.stage2_steps and not data.scans:
         info("stage 2 skipped: no scan sequences given")
     model = NFR(model_cfg).to(device)
-    if cfg.decoder_out_scale != 1.0:
+    if init_doc is not None:
+        try:
+            model.load_state_dict(init_doc["model"])
+        except RuntimeError as exc:
+            raise UsageError(f"{cfg.init}: its weights do not fit the model config "
+                             f"({str(exc).strip().splitlines()[0]})") from None
+        info(f"starting from the weights of {cfg.init} (step {init_doc['step']})")
+    if cfg.decoder_out_scale != 1.0 and init_doc is None:
         with torch.no_grad():
             model.decoder.out.weight.mul_(float(cfg.decoder_out_scale))
     grid = list(model.grid.parameters()) if model.grid is not None else []
@@ -574,7 +591,7 @@ def _resume(run: _Run) -> None:
         if "torch_rng" in doc.get("extra", {}):
             torch.set_rng_state(doc["extra"]["torch_rng"])
         info(f"resuming from step {run.start}")
-    else:
+    elif not cfg.init:  # a fine-tuned model keeps its checkpoint's normalisation
         mean, std = run.data.jacobian_stats(np.random.default_rng(cfg.seed))  # same on every rank
         run.model.set_jacobian_stats(mean, std)
 
@@ -716,13 +733,15 @@ class _BasisSubject:
         self.src, self.shapes, self.targets, self.aug = src, shapes, targets, aug
 
 
-def _basis_subject(run: _Run, i: int, aug: int | None) -> _BasisSubject:
-    """Identity ``i`` of the pool (N(0,1) on the training modes, seeded by i), augmented by ``aug``:
-    neutral + the rig's 53 shapes, and the target bases in normalised units, (F, 1 + 128, 9):
+def _basis_subject(run: _Run, i: int, aug: int | None, retri: bool = False) -> _BasisSubject:
+    """Identity ``i`` of the pool (N(0,1) on the training modes, seeded by i), on its own new
+    triangulation when ``retri`` (:func:`nfrtool.augment.retriangulate`, ratio seeded by i),
+    augmented by ``aug``: neutral + the rig's 53 shapes, and the target bases in normalised units,
+    (F, 1 + 128, 9):
     b_0 = norm(J(neutral)), b_k = (J(neutral + delta_k) - J(neutral)) / std: (F, 54, 9) (zero beyond)."""
     from .data import train_identities
 
-    key = ("basis", i, aug)
+    key = ("basis", i, aug, bool(retri))
     cache = run.data.basis_subjects
     if key in cache:
         return cache[key]
@@ -732,6 +751,13 @@ def _basis_subject(run: _Run, i: int, aug: int | None) -> _BasisSubject:
     shapes = np.concatenate([neutral[None], neutral[None] + rig.expression])  # (54, V, 3)
     faces = rig.faces
     template = rig.neutral  # the mean face: every identity's template points
+    if retri:
+        from .augment import retriangulate
+
+        lo, hi = (float(r) for r in run.cfg.retriangulate_ratio)
+        ratio = float(np.random.default_rng((run.cfg.seed, 7127, i)).uniform(lo, hi))
+        r = retriangulate(shapes, faces, ratio)
+        shapes, faces, template = r.shapes, r.faces, np.asarray(r.weights @ template)
     if aug is not None:
         from .augment import Augmenter
 
@@ -775,7 +801,9 @@ def _basis_step(run: _Run, step: int, sched: int) -> tuple[dict, int, int]:
 
     cfg, model, rng = run.cfg, run.model, run.rng
     aug = int(rng.integers(max(1, cfg.augment_pool))) if cfg.augment > 0 and rng.random() < cfg.augment else None
-    subj = _basis_subject(run, int(rng.integers(max(1, cfg.basis_pool))), aug)
+    retri = cfg.retriangulate > 0 and rng.random() < cfg.retriangulate
+    aug = None if retri else aug  # a new triangulation is augmentation enough (and bounds the pool's cost)
+    subj = _basis_subject(run, int(rng.integers(max(1, cfg.basis_pool))), aug, retri)
     mesh = subj.src.mesh
     z_i, c_i = model.identity(mesh)
     tri_in = model.triangle_input(mesh)

@@ -72,3 +72,47 @@ def test_cli(tmp_path, facekit_dir, pair):
     assert len(list((tmp_path / "o").glob("n_aug*.obj"))) == 3
     r = CliRunner().invoke(augment_cmd, [str(tmp_path / "missing.obj"), "-o", str(tmp_path / "o2")])
     assert r.exit_code == 1 and "missing.obj" in r.output
+
+
+def test_midpoint_subdivision_keeps_the_surface():
+    from nfrtool.augment import midpoint_subdivision
+    from nfrtool.geometry import face_areas
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.5]], float)
+    f = np.array([[0, 1, 2], [1, 3, 2]])
+    W, sub = midpoint_subdivision(len(v), f)
+    assert W.shape == (4 + 5, 4) and sub.shape == (8, 3)
+    x = W @ v
+    assert np.isclose(face_areas(x, sub).sum(), face_areas(v, f).sum())
+    assert np.allclose(np.asarray(W.sum(1)).ravel(), 1.0)
+    # the shared edge (1, 2) has one midpoint, used by both triangles' children
+    m = np.flatnonzero(np.all(np.isclose(x, [0.5, 0.5, 0]), axis=1))
+    assert len(m) == 1 and np.sum(sub == m[0]) == 6
+
+
+def test_retriangulate_carries_every_shape(pair):
+    """A new triangulation of the same surface: face count near ratio x input, boundaries kept,
+    each shape's new vertices the same barycentric combination of its input vertices, so the
+    rig's deformation lives on exactly (jawOpen's Jacobians stay finite and follow)."""
+    from nfrtool.augment import retriangulate
+    from nfrtool.geometry import boundary_loops, face_areas
+
+    n, e, f = pair
+    small = np.all(f < 3000, axis=1)  # a patch keeps the test quick
+    used = np.unique(f[small])
+    remap = np.full(len(n), -1)
+    remap[used] = np.arange(len(used))
+    nv, ev, fv = n[used], e[used], remap[f[small]]
+    r = retriangulate(np.stack([nv, ev]), fv, ratio=1.7)
+    assert abs(len(r.faces) / len(fv) - 1.7) < 0.1
+    assert r.shapes.shape == (2, r.weights.shape[0], 3) and r.weights.shape[1] == len(nv)
+    assert np.allclose(r.weights @ ev, r.shapes[1]) and np.allclose(r.weights @ nv, r.shapes[0])
+    assert len(boundary_loops(r.faces)) == len(boundary_loops(fv))
+    assert abs(face_areas(r.shapes[0], r.faces).sum() / face_areas(nv, fv).sum() - 1) < 0.01
+    assert not np.array_equal(np.sort(r.faces, axis=1)[:10], np.sort(fv, axis=1)[:10])
+    J = deformation_jacobians(r.shapes[0], r.faces, r.shapes[1])
+    assert np.isfinite(J).all()
+    r2 = retriangulate(np.stack([nv, ev]), fv, ratio=1.7)
+    assert np.array_equal(r.faces, r2.faces)
+    with pytest.raises(Exception, match="ratio"):
+        retriangulate(nv, fv, ratio=5)

@@ -305,3 +305,34 @@ def test_basis_objective_trains_bases_encoder_and_full_steps(tmp_path, tiny_data
     with pytest.raises(Exception, match="objective"):
         train(TrainConfig.from_preset("tiny", out=str(tmp_path / "x"), data=[str(tiny_data)], steps=1, threads=1,
                                       progress=False, objective="magic"))
+
+
+def test_basis_fine_tune_from_init_on_retriangulated_identities(tmp_path, tiny_data):
+    """--init starts from a checkpoint's weights and config (its normalisation kept); retriangulate 1
+    trains only on identities on their own new triangulations (subjects cached per triangulation)."""
+    small = dict(width=16, k_eig=16, image_size=32, dec_width=32, dec_depth=3, groups=4, n_freq=3,
+                 local_features=8, residual_width=16)
+    base = dict(data=[str(tiny_data)], threads=1, progress=False, basis_pool=1, basis_triangles=128,
+                full_every=0, enc_every=0, augment=0.0, val_every=100, val_samples=2)
+    train(TrainConfig.from_preset("basis", out=str(tmp_path / "a"), steps=2, model=small, **base))
+    first = load_model(tmp_path / "a" / "model.pt", device="cpu")
+    cfg = TrainConfig.from_preset("basis", out=str(tmp_path / "b"), steps=2, init=str(tmp_path / "a" / "model.pt"),
+                                  retriangulate=1.0, retriangulate_ratio=[1.4, 1.6], **base)
+    from nfrtool.train import _basis_subject, _resume, _setup
+
+    run = _setup(cfg)
+    _resume(run)
+    assert run.model.config.dec_width == 32
+    for k, v in first.state_dict().items():
+        assert torch.equal(v, run.model.state_dict()[k]), k
+    subj = _basis_subject(run, 0, None, True)
+    low = _basis_subject(run, 0, None, False)
+    assert 1.3 < len(subj.src.mesh.faces) / len(low.src.mesh.faces) < 1.7
+    assert subj.targets.shape[0] == len(subj.src.mesh.faces) and torch.isfinite(subj.targets).all()
+    assert subj.src.mesh.template_points.shape == (len(subj.shapes[0]), 3)
+    assert _basis_subject(run, 0, None, True) is subj
+    s = train(cfg)
+    assert s["steps"] == 2
+    with pytest.raises(Exception, match="weights do not fit"):
+        train(TrainConfig.from_preset("basis", out=str(tmp_path / "c"), steps=1, init=str(tmp_path / "a" / "model.pt"),
+                                      **(base | {"model": {"dec_width": 64}})))
