@@ -509,3 +509,20 @@ def export_shape(facekit: str | Path, out: str | Path, template: str = "full", i
     rig = load_template_rig(facekit, template, cache_dir=cache_dir, progress=progress)
     verts = rig.evaluate(wi, we)
     return write_mesh(out, rig.mesh(verts))
+
+
+def load_fit_rig(facekit: str | Path | None = None) -> ICTRig:
+    """The full rig restricted to the ``high`` template: what dense fits (rig back end, template
+    points of the basis decoder) run against. ``facekit`` as :func:`nfrtool.core.paths.facekit_candidates`;
+    :class:`UsageError` when no candidate holds the FaceKit."""
+    from .core.paths import facekit_candidates
+
+    for c in facekit_candidates(facekit):
+        try:
+            full = load_rig(c)
+            break
+        except NfrError:
+            continue
+    else:
+        raise UsageError("this needs the ICT FaceKit: pass --facekit DIR or set NFRTOOL_FACEKIT")
+    return full.restrict(make_template(full, "high"))

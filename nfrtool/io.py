@@ -255,6 +255,44 @@ def read_mesh(path: str | Path, check: bool = True) -> Mesh:
     return mesh
 
 
+def read_blendshape_set(path: str | Path, n_vertices: int) -> dict[str, np.ndarray]:
+    """Named target shapes (name -> (V, 3)) from a folder or a zip of ``<name>.obj``/``.ply``...
+    (one per shape; ``neutral`` skipped). Every target must have ``n_vertices`` vertices (the
+    neutral's); :class:`MeshError` naming the file otherwise, or when there is none."""
+    import tempfile
+    import zipfile
+
+    path = Path(path)
+    if not path.exists():
+        raise MeshError("no such blendshape folder or zip", path)
+    out: dict[str, np.ndarray] = {}
+
+    def take(name: str, p: Path, shown: str) -> None:
+        if Path(name).stem.lower() == "neutral" or Path(name).suffix.lower() not in MESH_SUFFIXES:
+            return
+        v = read_mesh(p, check=False).vertices
+        if v.shape != (n_vertices, 3):
+            raise MeshError(f"target {Path(name).stem} has {len(v)} vertices, the neutral {n_vertices}", shown)
+        out[Path(name).stem] = v
+
+    if path.is_dir():
+        for p in sorted(path.iterdir(), key=natural_key):
+            take(p.name, p, str(p))
+    elif zipfile.is_zipfile(path):
+        with zipfile.ZipFile(path) as z, tempfile.TemporaryDirectory() as tmp:
+            for n in sorted(z.namelist(), key=natural_key):
+                if n.endswith("/"):
+                    continue
+                p = Path(tmp) / Path(n).name
+                p.write_bytes(z.read(n))
+                take(n, p, f"{path}:{n}")
+    else:
+        raise MeshError("not a folder or zip of blendshape targets", path)
+    if not out:
+        raise MeshError("no blendshape targets found", path)
+    return out
+
+
 #: largest share of non-manifold edges (shared by 3+ triangles) a mesh may have and still count as a surface
 MAX_NON_MANIFOLD = 0.05
 

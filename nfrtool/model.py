@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from .aus import N_AU
 from .core.fs import atomic_path
 from .diffusionnet import DiffusionNet, Operators, compute_operators
 from .errors import NfrError, UsageError
@@ -420,13 +421,15 @@ class NFR(nn.Module):
 @dataclass(frozen=True)
 class CodeFitParams:
     """Analysis-by-synthesis encoder (:func:`fit_codes`): ``n_fit`` code entries fitted (the FACS
-    part), bounded to [lower, upper]; ``ridge``: Tikhonov weight relative to the Gram matrix's mean
-    diagonal (keeps rarely-moving shapes from absorbing noise)."""
+    part), bounded to [lower, upper], then ``n_extra`` extra entries (the ARKit residual bases a
+    stage-2 rig step trained; same bounds); ``ridge``: Tikhonov weight relative to the Gram matrix's
+    mean diagonal (keeps rarely-moving shapes from absorbing noise)."""
 
     n_fit: int = 53
     lower: float = 0.0
     upper: float = 1.0
     ridge: float = 1e-4
+    n_extra: int | None = None  #: extra entries fitted after the FACS part, same bounds (None: the model's stage-2 rig extras)
 
 
 def fit_codes(model: NFR, mesh: PreparedMesh, frames: np.ndarray, identity=None, bases=None,
@@ -455,8 +458,12 @@ def fit_codes(model: NFR, mesh: PreparedMesh, frames: np.ndarray, identity=None,
     std = model.jac_std.cpu().double().numpy()
     J = JacobianOperator(mesh.vertices, mesh.faces)(X - X.mean(axis=1, keepdims=True))
     R = (J.reshape(len(X), len(mesh.faces), 9) - mean) / std - B[None, :, 0]  # (N, F, 9)
-    n = int(params.n_fit)
-    A = B[:, 1:1 + n]  # (F, n, 9)
+    n_x = params.n_extra if params.n_extra is not None else int((getattr(model, "meta", None) or {})
+                                                                .get("train", {}).get("rig_extras", 0) or 0)
+    n_x = max(0, min(int(n_x), Z_E - N_AU))
+    cols = np.r_[np.arange(int(params.n_fit)), N_AU + np.arange(n_x)]
+    n = len(cols)
+    A = B[:, 1 + cols]  # (F, n, 9)
     w = face_areas(mesh.vertices, mesh.faces)
     w = w / max(float(w.mean()), 1e-30)
     G = np.einsum("fki,fli,f->kl", A, A, w)
@@ -465,11 +472,11 @@ def fit_codes(model: NFR, mesh: PreparedMesh, frames: np.ndarray, identity=None,
     L = cholesky(G, lower=True)
     z = np.zeros((len(X), Z_E))
     if np.isinf(params.lower) and np.isinf(params.upper):
-        z[:, :n] = np.linalg.solve(G, h.T).T
+        z[:, cols] = np.linalg.solve(G, h.T).T
         return z
     for i in range(len(X)):
         rhs = solve_triangular(L, h[i], lower=True)
-        z[i, :n] = np.clip(lsq_linear(L.T, rhs, bounds=(params.lower, params.upper), method="bvls").x,
+        z[i, cols] = np.clip(lsq_linear(L.T, rhs, bounds=(params.lower, params.upper), method="bvls").x,
                            params.lower, params.upper)
     return z
 

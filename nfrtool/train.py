@@ -151,6 +151,11 @@ class TrainConfig:
     retriangulate: float = 0.0  #: basis objective: probability that a pool identity comes on its own new triangulation
     retriangulate_ratio: list = field(default_factory=lambda: [0.6, 3.0])  #: its face count / the template's (uniform)
     init: str | None = None  #: checkpoint whose weights (and model config) the run starts from (fine-tuning)
+    rigs: list = field(default_factory=list)  #: basis objective, stage 2: artist rigs, [{neutral, targets}] (see _rig_step)
+    rig_every: int = 2  #: with rigs: every rig_every-th step is a rig step
+    rig_triangles: int = 2048  #: rig step: random triangles supervised
+    lambda_r: float = 1.0  #: rig step: weight of the extra bases' loss L_r
+    rig_extras: int = 0  #: code entries after the FACS part that carry the rigs' ARKit residuals (set from rigs)
 
     @classmethod
     def from_preset(cls, preset: str = "tiny", **overrides) -> TrainConfig:
@@ -527,6 +532,15 @@ def _setup(cfg: TrainConfig) -> _Run:
             _build_data_if_needed(cfg, out)
     if cfg.preset not in PRESETS:
         raise UsageError(f"unknown preset {cfg.preset!r}")
+    if cfg.rigs:
+        from .aus import ARKIT_NAMES
+
+        bad = [r for r in cfg.rigs if not isinstance(r, dict) or set(r) != {"neutral", "targets"}]
+        if bad:
+            raise UsageError(f"rigs entries need exactly the keys neutral and targets, not {bad[0]!r}")
+        if cfg.objective != "basis":
+            raise UsageError("rigs (stage 2 on artist rigs) need the basis objective (--preset basis)")
+        cfg.rig_extras = len(ARKIT_NAMES)
     init_doc = None
     if cfg.init:
         init_doc = load_checkpoint(cfg.init)
@@ -800,6 +814,8 @@ def _basis_step(run: _Run, step: int, sched: int) -> tuple[dict, int, int]:
     from .data import random_aus
 
     cfg, model, rng = run.cfg, run.model, run.rng
+    if cfg.rigs and step % max(1, cfg.rig_every) == 0:
+        return _rig_step(run, step)
     aug = int(rng.integers(max(1, cfg.augment_pool))) if cfg.augment > 0 and rng.random() < cfg.augment else None
     retri = cfg.retriangulate > 0 and rng.random() < cfg.retriangulate
     aug = None if retri else aug  # a new triangulation is augmentation enough (and bounds the pool's cost)
@@ -817,7 +833,10 @@ def _basis_step(run: _Run, step: int, sched: int) -> tuple[dict, int, int]:
         Bp = model.bases_from(tri_in[idx], z_i, c_i)[0]
     # mean over the 53 supervised bases (b_0 is the rest Jacobian by construction), plus the
     # extra entries' bases pulled to zero
-    L_b = (Bp[:, 1:1 + N_AU] - subj.targets[idx, 1:]).square().mean() + Bp[:, 1 + N_AU:].square().mean()
+    free = 1 + N_AU + int(cfg.rig_extras)  # the rigs' extra entries are theirs (_rig_step): not pulled to zero
+    L_b = (Bp[:, 1:1 + N_AU] - subj.targets[idx, 1:1 + N_AU]).square().mean()
+    if Bp.shape[1] > free:
+        L_b = L_b + Bp[:, free:].square().mean() * (Bp.shape[1] - free) / (Bp.shape[1] - 1 - N_AU)
     zero = torch.zeros((), device=run.device)
     L_v = L_n = L_enc = zero
     if not full and (cfg.lambda_e <= 0 or step % max(1, cfg.enc_every)):
@@ -838,6 +857,88 @@ def _basis_step(run: _Run, step: int, sched: int) -> tuple[dict, int, int]:
         L_n = (torch_vertex_normals(X, mesh.faces_t) - batch["n_gt"]).square().sum(-1).mean()
     loss = cfg.lambda_b * L_b + cfg.lambda_e * L_enc + cfg.lambda_v * L_v + cfg.lambda_n * L_n
     return {"loss": loss, "L_v": L_v, "L_g": L_b, "L_n": L_n, "L_enc": L_enc}, 1, nb
+
+
+class _RigSubject:
+    """A stage-2 artist rig: prepared neutral, ARKit-name -> ICT map (A, 53), normalised target
+    Jacobian deltas (F, A, 9) and which of the A = 52 ARKit names the rig has (A,)."""
+
+    def __init__(self, src: _Source, to_ict: torch.Tensor, targets: torch.Tensor, present: torch.Tensor):
+        self.src, self.to_ict, self.targets, self.present = src, to_ict, targets, present
+
+
+def _rig_subject(run: _Run, r: int) -> _RigSubject:
+    """``cfg.rigs[r]`` ({neutral: mesh file, targets: folder or zip of ARKit-named meshes}) standardized
+    as a user's mesh would be, placed on the mean ICT face by the dense fit (as the nfr back end
+    does), with its targets' exact Jacobian deltas."""
+    from .aus import ARKIT_NAMES, AU_NAMES, arkit_to_ict_names
+    from .fitcache import fit_neutral_cached
+    from .frame import prepare
+    from .ict import load_fit_rig
+    from .io import read_blendshape_set, read_mesh
+
+    key = ("rig", r)
+    cache = run.data.basis_subjects
+    if key in cache:
+        return cache[key]
+    spec = run.cfg.rigs[r]
+    neutral = read_mesh(spec["neutral"])
+    targets = read_blendshape_set(spec["targets"], neutral.n_vertices)
+    cf = prepare(neutral, True, "auto", run.cfg.facekit)
+    if "fit_rig" not in cache:
+        cache["fit_rig"] = load_fit_rig(run.cfg.facekit)
+    frig = cache["fit_rig"]
+    fit = fit_neutral_cached(cf.vertices, cf.faces, frig)
+    src = run.data.source(key, cf.vertices, cf.faces)
+    src.mesh.template_points = np.einsum("vk,vkd->vd", np.asarray(fit.bary),
+                                         frig.neutral[frig.faces[np.asarray(fit.triangle)]])
+    col = {n.lower(): j for j, n in enumerate(ARKIT_NAMES)}
+    au = {n: j for j, n in enumerate(AU_NAMES)}
+    A, F = len(ARKIT_NAMES), len(cf.faces)
+    M = np.zeros((A, N_AU), np.float32)
+    for j, name in enumerate(ARKIT_NAMES):
+        for n in arkit_to_ict_names(name):
+            M[j, au[n]] = 1.0
+    std = run.model.jac_std.cpu().numpy().astype(np.float64)
+    J0 = src.jop(cf.vertices[None]).reshape(F, 9)
+    T = np.zeros((F, A, 9), np.float32)
+    present = np.zeros(A, bool)
+    for name, v in targets.items():
+        j = col.get(name.lower())
+        if j is None:
+            continue
+        T[:, j] = (src.jop(cf.to_canonical(v)[None]).reshape(F, 9) - J0) / std
+        present[j] = True
+    if not present.any():
+        raise NfrError("no target is named by an ARKit blendshape name", spec["targets"])
+    info(f"stage-2 rig {Path(spec['neutral']).name}: {int(present.sum())} ARKit targets")
+    subj = _RigSubject(src, torch.as_tensor(M, device=run.device), torch.as_tensor(T, device=run.device),
+                       torch.as_tensor(present, device=run.device))
+    cache[key] = subj
+    return subj
+
+
+def _rig_step(run: _Run, step: int) -> tuple[dict, int, int]:
+    """Stage 2 on an artist rig (paper: non-ICT motion): its ARKit targets' exact Jacobian deltas T_a
+    against the decoder's ICT bases for the same names (held fixed) plus one extra basis per ARKit
+    name: L_r = |sum_k M_ak sg(b_k) + b_{53+a} - T_a|^2 on ``rig_triangles`` random triangles (the
+    remaining extra entries pulled to zero). So a rig frame w decodes as the code [w M, w]: the
+    FACS part stays ICT's, the extras carry what the artist's shapes do beyond ICT's. Logged as L_g."""
+    cfg, model, rng = run.cfg, run.model, run.rng
+    subj = _rig_subject(run, int(rng.integers(len(cfg.rigs))))
+    mesh = subj.src.mesh
+    z_i, c_i = model.identity(mesh)
+    F = len(mesh.faces)
+    idx = torch.randint(F, (min(F, int(cfg.rig_triangles)),), device=run.device)
+    Bp = model.bases_from(model.triangle_input(mesh)[idx], z_i, c_i)[0]  # (n, 1 + 128, 9)
+    A = subj.to_ict.shape[0]
+    ict = torch.einsum("ak,nkd->nad", subj.to_ict, Bp[:, 1:1 + N_AU].detach())
+    ext = Bp[:, 1 + N_AU:1 + N_AU + A]
+    L_r = (ict + ext - subj.targets[idx])[:, subj.present].square().mean()
+    if Bp.shape[1] > 1 + N_AU + A:
+        L_r = L_r + Bp[:, 1 + N_AU + A:].square().mean()
+    zero = torch.zeros((), device=run.device)
+    return {"loss": cfg.lambda_r * L_r, "L_v": zero, "L_g": L_r, "L_n": zero, "L_enc": zero}, 2, 1
 
 
 def _metrics(val_hist: list[tuple[int, float]], prior: dict | None = None, motion: dict | None = None) -> dict:

@@ -251,6 +251,17 @@ def test_fit_codes_recovers_known_weights_from_exact_bases(meshes, monkeypatch):
     assert z.shape == (4, Z_E) and np.all(z[:, 53:] == 0)
     assert np.abs(z[:, :53] - w).max() < 0.05, np.abs(z[:, :53] - w).max()
     assert z.min() >= 0 and z.max() <= 1
+    # the stage-2 extras: the same deltas as extra bases 53..58 of a frame driven only through them
+    B2 = B.copy()
+    B2[:, 1:54] = 0
+    B2[:, 54:60] = B[:, 1:7]
+    w2 = rng.uniform(0.2, 0.9, (2, 6))
+    fr2 = V[None] + np.einsum("bk,kvd->bvd", w2, deltas[:6])
+    z2 = fit_codes(model, mesh, fr2, bases=(torch.as_tensor(B2), bases[1]), params=CodeFitParams(ridge=1e-8, n_extra=6))
+    assert np.abs(z2[:, 53:59] - w2).max() < 0.05 and np.all(z2[:, 59:] == 0)
+    model.meta = {"train": {"rig_extras": 6}}  # the default: the model's own stage-2 extras
+    z3 = fit_codes(model, mesh, fr2, bases=(torch.as_tensor(B2), bases[1]), params=CodeFitParams(ridge=1e-8))
+    assert np.allclose(z3, z2)
     with pytest.raises(Exception, match="do not match"):
         fit_codes(model, mesh, frames[:, :10], bases=bases)
     with pytest.raises(Exception, match="basis decoder"):

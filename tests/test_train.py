@@ -336,3 +336,41 @@ def test_basis_fine_tune_from_init_on_retriangulated_identities(tmp_path, tiny_d
     with pytest.raises(Exception, match="weights do not fit"):
         train(TrainConfig.from_preset("basis", out=str(tmp_path / "c"), steps=1, init=str(tmp_path / "a" / "model.pt"),
                                       **(base | {"model": {"dec_width": 64}})))
+
+
+@pytest.mark.slow  # standardizes and fits the ARKit face mesh (~20 s)
+def test_stage2_rig_steps_train_the_extra_bases(tmp_path, tiny_data, wild_dir, facekit_dir):
+    """--rig: every rig_every-th step supervises the extras on an artist rig (ARKit face mesh + its
+    51 targets); the model records 52 rig extras and fit_codes then fits them next to z_FACS."""
+    from nfrtool.aus import ARKIT_NAMES, AU_INDEX
+    from nfrtool.model import fit_codes
+    from nfrtool.train import _resume, _rig_subject, _setup
+
+    small = dict(width=16, k_eig=16, image_size=32, dec_width=32, dec_depth=3, groups=4, n_freq=3,
+                 local_features=8, residual_width=16)
+    rig = {"neutral": str(wild_dir / "arkit_reference_neutral.obj"),
+           "targets": str(wild_dir / "arkit_reference_blendshapes.zip")}
+    cfg = TrainConfig.from_preset("basis", out=str(tmp_path / "r"), data=[str(tiny_data)], steps=4, threads=1,
+                                  progress=False, model=small, basis_pool=1, basis_triangles=128, full_every=0,
+                                  enc_every=100, augment=0.0, val_every=100, val_samples=2, rigs=[rig],
+                                  rig_every=2, facekit=str(facekit_dir))
+    run = _setup(cfg)
+    _resume(run)
+    subj = _rig_subject(run, 0)
+    assert int(subj.present.sum()) == 51 and not bool(subj.present[ARKIT_NAMES.index("TongueOut")])
+    j = ARKIT_NAMES.index("JawOpen")
+    assert float(subj.to_ict[j, AU_INDEX["jawOpen"]]) == 1.0 and float(subj.to_ict[j].sum()) == 1.0
+    assert float(subj.to_ict[ARKIT_NAMES.index("BrowInnerUp")].sum()) == 2.0
+    assert subj.targets.shape == (len(subj.src.mesh.faces), 52, 9) and torch.isfinite(subj.targets).all()
+    assert subj.src.mesh.template_points.shape == subj.src.mesh.vertices.shape
+    s = train(cfg)
+    rows = list(csv.DictReader(open(tmp_path / "r" / "log.csv")))
+    assert [r["stage"] for r in rows].count("2") == 2 and s["steps"] == 4
+    model = load_model(tmp_path / "r" / "model.pt", device="cpu")
+    assert model.meta["train"]["rig_extras"] == 52
+    mesh = subj.src.mesh
+    z = fit_codes(model, mesh, mesh.vertices[None] + 0.0)
+    assert z.shape == (1, 128) and np.allclose(z[:, 53 + 52:], 0)
+    with pytest.raises(Exception, match="neutral and targets"):
+        train(TrainConfig.from_preset("basis", out=str(tmp_path / "x"), data=[str(tiny_data)], steps=1,
+                                      progress=False, rigs=[{"neutral": "a.obj"}]))

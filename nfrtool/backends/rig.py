@@ -10,8 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..aus import N_AU
-from ..core.paths import facekit_candidates
-from ..errors import NfrError, UsageError
+from ..errors import UsageError
 from ..progress import info
 from . import CODE_SIZE
 
@@ -22,18 +21,12 @@ class RigBackend:
     name = "rig"
 
     def __init__(self, facekit: str | Path | None = None):
-        from ..ict import load_rig, make_template
+        from ..ict import load_fit_rig
 
-        cands = facekit_candidates(facekit)
-        for c in cands:
-            try:
-                full = load_rig(c)
-                break
-            except NfrError:
-                continue
-        else:
-            raise UsageError("--method rig needs the ICT FaceKit: pass --facekit DIR or set NFRTOOL_FACEKIT")
-        self.rig = full.restrict(make_template(full, "high"))
+        try:
+            self.rig = load_fit_rig(facekit)
+        except UsageError:
+            raise UsageError("--method rig needs the ICT FaceKit: pass --facekit DIR or set NFRTOOL_FACEKIT") from None
 
     def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16,
                neutral: np.ndarray | None = None) -> np.ndarray:

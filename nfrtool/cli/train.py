@@ -58,6 +58,9 @@ def _no_leftovers_on_error(folder: str | Path):
 @click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.pt.")
 @click.option("--init", "init", type=InputPath("file"), default=None,
               help="Start from this checkpoint's weights and model config (fine-tuning; a fresh schedule).")
+@click.option("--rig", "rigs", nargs=2, multiple=True, type=InputPath("any"), metavar="NEUTRAL TARGETS",
+              help="Stage 2 of --preset basis: an artist rig (neutral mesh, folder or zip of ARKit-named target "
+                   "meshes) whose shapes beyond ICT's train the extra code entries (repeatable).")
 @click.option("--steps", type=click.IntRange(min=0), default=None, help="Stage-1 steps (overrides the preset).")
 @click.option("--stage2-steps", type=click.IntRange(min=0), default=None, help="Stage-2 steps (needs --scans).")
 @click.option("--batch-size", type=click.IntRange(min=1), default=None)
@@ -70,7 +73,7 @@ def _no_leftovers_on_error(folder: str | Path):
 @click.option("--ddp", is_flag=True, default=None,
               help="Data-parallel: implied under `torchrun --nproc_per_node N -m nfrtool.cli train ...`.")
 @json_option
-def train_cmd(preset, facekit, arkit, data, scans, out, config_file, resume, init, steps, stage2_steps, batch_size,
+def train_cmd(preset, facekit, arkit, data, scans, out, config_file, resume, init, rigs, steps, stage2_steps, batch_size,
               lr, seed, device, threads, augment, ddp, json_path):
     """Train NFR (stage 1 on ICT data, optional stage 2 with scan sequences)."""
     from ..aus import read_livelink
@@ -81,7 +84,8 @@ def train_cmd(preset, facekit, arkit, data, scans, out, config_file, resume, ini
     opts = load_config_file(config_file) if config_file else {}
     p = opts.pop("preset", preset)
     given = dict(facekit=facekit, arkit=list(arkit) or None, data=list(data) or None, scans=list(scans) or None,
-                 out=out, resume=resume or None, init=init, steps=steps, stage2_steps=stage2_steps, batch_size=batch_size,
+                 out=out, resume=resume or None, init=init,
+                 rigs=[{"neutral": str(n), "targets": str(t)} for n, t in rigs] or None, steps=steps, stage2_steps=stage2_steps, batch_size=batch_size,
                  lr=lr, seed=seed, device=device, threads=threads, augment=augment, ddp=ddp or None,
                  progress=progress.VERBOSITY > 0)
     opts.update({k: v for k, v in given.items() if v is not None})
