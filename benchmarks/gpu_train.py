@@ -60,6 +60,12 @@ class GpuRun:
     use_image: bool = True  #: the image CNN (needs OpenGL renders)
 
 
+#: the run per --preset: ``basis`` (default) is the configuration the packaged model was trained
+#: with (MODEL_CARD.md); ``small`` the best paper-decoder arm of the CPU ablation
+RUNS = {"basis": GpuRun(preset="basis", lr=2e-3, warmup_frac=0.0, batch_size=4, lr_decays=3, use_image=True),
+        "small": GpuRun()}
+
+
 def cuda_problem(device: str) -> str | None:
     """Why ``device`` cannot be used (one line), or None when it can."""
     import torch
@@ -117,10 +123,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ap.add_argument("--small-data", action="store_true", help="a tiny data set (tests)")
     ap.add_argument("--eval-samples", type=int, default=GpuRun.eval_samples)
-    ap.add_argument("--preset", default=GpuRun.preset, choices=("tiny", "small", "paper", "basis"))
-    ap.add_argument("--batch-size", type=int, default=GpuRun.batch_size)
+    ap.add_argument("--preset", default="basis", choices=("tiny", "small", "paper", "basis"))
+    ap.add_argument("--batch-size", type=int, default=None, help="default: the preset's run (RUNS)")
     ap.add_argument("--no-image", action="store_true", help="no image CNN (no OpenGL renders)")
-    ap.add_argument("--lr", type=float, default=GpuRun.lr)
+    ap.add_argument("--lr", type=float, default=None, help="default: the preset's run (RUNS)")
     a = ap.parse_args(argv)
 
     problem = cuda_problem(a.device)  # fail fast: before any data is built
@@ -151,7 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     from dataclasses import replace
 
-    run = replace(GpuRun(), preset=a.preset, batch_size=a.batch_size, lr=a.lr, use_image=not a.no_image)
+    base = RUNS.get(a.preset, GpuRun())
+    run = replace(base, preset=a.preset, batch_size=a.batch_size or base.batch_size, lr=a.lr or base.lr,
+                  use_image=base.use_image and not a.no_image)
     env = environment(a.device)
     write_json(a.out / "env.json", env)
     say(f"gpu_train: {json.dumps(env)}")

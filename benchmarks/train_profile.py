@@ -166,7 +166,7 @@ ARMS: dict[str, dict] = {
     # the rig-structured decoder (preset basis) trained on the rig's exact bases (objective basis)
     "basis": {"_preset": "basis", "objective": "basis", "lr": 2e-3, "warmup_steps": 0, "batch_size": 4,
               "enc_every": 4, "full_every": 0, "augment": 0.25, "augment_pool": 2, "basis_pool": 64,
-              "clip_grad": 10.0},
+              "clip_grad": 10.0, "retriangulate": 0.0},
 }
 
 

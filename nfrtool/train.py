@@ -82,10 +82,11 @@ TRAIN_PRESETS: dict[str, dict] = {
                   dataset_sizes=dict(n_random_ids=8, n_random_aus=256, n_real_ids=22, n_real_frames=200)),
     # basis: the rig-structured decoder supervised by the rig's exact per-triangle Jacobian bases
     # (objective "basis", see _loop_basis); minutes to an hour on 2 CPU cores
-    # (no Poisson steps: measured, L_v steps every 8th step kept the bases from learning at all)
+    # (no Poisson steps: measured, L_v steps every 8th step kept the bases from learning at all;
+    # half the identities on new triangulations: measured, high template 0.671 -> 0.502 mm)
     "basis": dict(objective="basis", steps=8000, warmup_steps=0, batch_size=4, lr=2e-3, lr_decay=0.5,
                   lr_decay_every=2000, ckpt_every=100, val_every=2000, val_samples=32, augment=0.25,
-                  augment_pool=2, basis_pool=64, enc_every=4, full_every=0, clip_grad=10.0,
+                  augment_pool=2, basis_pool=64, enc_every=4, full_every=0, clip_grad=10.0, retriangulate=0.5,
                   dataset_sizes=dict(n_random_ids=4, n_random_aus=64, n_real_ids=8, n_real_frames=200)),
     # paper: 300 epochs (100 warm-up), lr 1e-4 x0.75 every 100 epochs; steps derived from epochs
     "paper": dict(epochs=300, warmup_epochs=100, lr_decay_epochs=100, batch_size=8, lr=1e-4, ckpt_every=2000,
@@ -155,6 +156,7 @@ class TrainConfig:
     rig_every: int = 2  #: with rigs: every rig_every-th step is a rig step
     rig_triangles: int = 2048  #: rig step: random triangles supervised
     lambda_r: float = 1.0  #: rig step: weight of the extra bases' loss L_r
+    rig_huber: float = 1.0  #: rig step: L_r is quadratic below this deviation (normalised units), linear above
     rig_extras: int = 0  #: code entries after the FACS part that carry the rigs' ARKit residuals (set from rigs)
 
     @classmethod
@@ -921,7 +923,7 @@ def _rig_subject(run: _Run, r: int) -> _RigSubject:
 def _rig_step(run: _Run, step: int) -> tuple[dict, int, int]:
     """Stage 2 on an artist rig (paper: non-ICT motion): its ARKit targets' exact Jacobian deltas T_a
     against the decoder's ICT bases for the same names (held fixed) plus one extra basis per ARKit
-    name: L_r = |sum_k M_ak sg(b_k) + b_{53+a} - T_a|^2 on ``rig_triangles`` random triangles (the
+    name: L_r = huber(sum_k M_ak sg(b_k) + b_{53+a} - T_a) on ``rig_triangles`` random triangles (the
     remaining extra entries pulled to zero). So a rig frame w decodes as the code [w M, w]: the
     FACS part stays ICT's, the extras carry what the artist's shapes do beyond ICT's. Logged as L_g."""
     cfg, model, rng = run.cfg, run.model, run.rng
@@ -934,7 +936,10 @@ def _rig_step(run: _Run, step: int) -> tuple[dict, int, int]:
     A = subj.to_ict.shape[0]
     ict = torch.einsum("ak,nkd->nad", subj.to_ict, Bp[:, 1:1 + N_AU].detach())
     ext = Bp[:, 1 + N_AU:1 + N_AU + A]
-    L_r = (ict + ext - subj.targets[idx])[:, subj.present].square().mean()
+    # Huber, not squares: an artist's collapsed eyelid slivers and the decoder's out-of-distribution
+    # triangles reach 100x the typical delta, and squares of those wrecked the shared network (measured)
+    L_r = torch.nn.functional.smooth_l1_loss((ict + ext)[:, subj.present], subj.targets[idx][:, subj.present],
+                                             beta=float(cfg.rig_huber))
     if Bp.shape[1] > 1 + N_AU + A:
         L_r = L_r + Bp[:, 1 + N_AU + A:].square().mean()
     zero = torch.zeros((), device=run.device)

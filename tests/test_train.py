@@ -290,7 +290,8 @@ def test_basis_objective_trains_bases_encoder_and_full_steps(tmp_path, tiny_data
                  local_features=8, residual_width=16)
     s = train(TrainConfig.from_preset("basis", out=str(out), data=[str(tiny_data)], steps=6, threads=1,
                                       progress=False, model=small, basis_pool=2, basis_triangles=256,
-                                      full_every=3, enc_every=2, augment=0.0, val_every=6, val_samples=4))
+                                      full_every=3, enc_every=2, augment=0.0, retriangulate=0.0, val_every=6,
+                                      val_samples=4))
     rows = list(csv.DictReader(open(out / "log.csv")))
     assert len(rows) == 6 and s["steps"] == 6
     assert [float(r["L_v"]) > 0 for r in rows] == [True, False, False, True, False, False]
@@ -314,7 +315,7 @@ def test_basis_fine_tune_from_init_on_retriangulated_identities(tmp_path, tiny_d
                  local_features=8, residual_width=16)
     base = dict(data=[str(tiny_data)], threads=1, progress=False, basis_pool=1, basis_triangles=128,
                 full_every=0, enc_every=0, augment=0.0, val_every=100, val_samples=2)
-    train(TrainConfig.from_preset("basis", out=str(tmp_path / "a"), steps=2, model=small, **base))
+    train(TrainConfig.from_preset("basis", out=str(tmp_path / "a"), steps=2, model=small, retriangulate=0.0, **base))
     first = load_model(tmp_path / "a" / "model.pt", device="cpu")
     cfg = TrainConfig.from_preset("basis", out=str(tmp_path / "b"), steps=2, init=str(tmp_path / "a" / "model.pt"),
                                   retriangulate=1.0, retriangulate_ratio=[1.4, 1.6], **base)
@@ -352,7 +353,7 @@ def test_stage2_rig_steps_train_the_extra_bases(tmp_path, tiny_data, wild_dir, f
            "targets": str(wild_dir / "arkit_reference_blendshapes.zip")}
     cfg = TrainConfig.from_preset("basis", out=str(tmp_path / "r"), data=[str(tiny_data)], steps=4, threads=1,
                                   progress=False, model=small, basis_pool=1, basis_triangles=128, full_every=0,
-                                  enc_every=100, augment=0.0, val_every=100, val_samples=2, rigs=[rig],
+                                  enc_every=100, augment=0.0, retriangulate=0.0, val_every=100, val_samples=2, rigs=[rig],
                                   rig_every=2, facekit=str(facekit_dir))
     run = _setup(cfg)
     _resume(run)
@@ -374,3 +375,11 @@ def test_stage2_rig_steps_train_the_extra_bases(tmp_path, tiny_data, wild_dir, f
     with pytest.raises(Exception, match="neutral and targets"):
         train(TrainConfig.from_preset("basis", out=str(tmp_path / "x"), data=[str(tiny_data)], steps=1,
                                       progress=False, rigs=[{"neutral": "a.obj"}]))
+
+
+def test_gpu_script_default_run_is_the_packaged_models_configuration(tmp_path):
+    mod = _gpu_script()
+    cfg = mod.train_config(mod.RUNS["basis"], tmp_path / "run", tmp_path / "data", "cpu", False, 1, minutes=8)
+    assert cfg.objective == "basis" and cfg.lr == 2e-3 and cfg.warmup_steps == 0 and cfg.batch_size == 4
+    assert cfg.retriangulate == 0.5 and cfg.max_time_s == 480 and cfg.time_schedule is True
+    assert mod.RUNS["small"].preset == "small"
