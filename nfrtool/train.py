@@ -543,6 +543,10 @@ def _setup(cfg: TrainConfig) -> _Run:
         if cfg.objective != "basis":
             raise UsageError("rigs (stage 2 on artist rigs) need the basis objective (--preset basis)")
         cfg.rig_extras = len(ARKIT_NAMES)
+        from .io import read_blendshape_set, read_mesh
+
+        for r in cfg.rigs:  # a bad rig fails here, before any data is built
+            read_blendshape_set(r["targets"], read_mesh(r["neutral"]).n_vertices)
     init_doc = None
     if cfg.init:
         init_doc = load_checkpoint(cfg.init)

@@ -441,6 +441,8 @@ def _garbage_cases(c: Path, g: Path, o: str) -> dict[str, tuple[list[str], str, 
             f"demo-model-{f}": (["demo", "-o", o, *model(f)], f, problem),
             f"eval-model-{f}": (["eval", *model(f), "--data", str(c / "emptydir")], f, problem),
             f"info-{f}": (["info", str(g / f)], f, problem),
+            f"train-init-{f}": (["train", "--preset", "basis", "--init", str(g / f), "--data", str(c / "broken_dataset"),
+                                 "-o", o, "--steps", "1"], f, problem),
         }
     # --correspondence
     for f, problem in (("bin.txt", "binary"), ("empty.txt", "empty"), ("words.txt", "correspondence"),
@@ -459,6 +461,13 @@ def _garbage_cases(c: Path, g: Path, o: str) -> dict[str, tuple[list[str], str, 
             f"render-compare-{f}": (["render", src, "--compare", m, "-o", o + ".png"], f, problem),
             f"demo-target-{f}": (["demo", "-o", o, "--target", m, "--no-model"], f, problem),
         }
+    # stage-2 artist rigs (--rig NEUTRAL TARGETS)
+    for f, problem in (("bin.obj", "binary"), ("empty.obj", "empty")):
+        cases[f"train-rig-neutral-{f}"] = (["train", "--preset", "basis", "--rig", str(g / f), str(g),
+                                            "--data", str(c / "broken_dataset"), "-o", o, "--steps", "1"], f, problem)
+    cases["train-rig-targets-bin"] = (["train", "--preset", "basis", "--rig", tgt, str(g / "bin.obj"), "--data",
+                                       str(c / "broken_dataset"), "-o", o, "--steps", "1"], "bin.obj",
+                                      "not a folder or zip")
     # glTF for the viewer
     for f in ("bin.glb", "empty.glb"):
         cases[f"view-{f}"] = (["view", str(g / f), "-o", o + ".html"], f, "glTF")
