@@ -430,6 +430,7 @@ class CodeFitParams:
     upper: float = 1.0
     ridge: float = 1e-4
     n_extra: int | None = None  #: extra entries fitted after the FACS part, same bounds (None: the model's stage-2 rig extras)
+    ridge_extra: float = 1e-4  #: their Tikhonov weight (same scale as ``ridge``): larger keeps the motion in z_FACS
 
 
 def fit_codes(model: NFR, mesh: PreparedMesh, frames: np.ndarray, identity=None, bases=None,
@@ -467,7 +468,8 @@ def fit_codes(model: NFR, mesh: PreparedMesh, frames: np.ndarray, identity=None,
     w = face_areas(mesh.vertices, mesh.faces)
     w = w / max(float(w.mean()), 1e-30)
     G = np.einsum("fki,fli,f->kl", A, A, w)
-    G += params.ridge * max(float(np.trace(G)) / n, 1e-12) * np.eye(n)
+    lam = np.r_[np.full(int(params.n_fit), params.ridge), np.full(n_x, params.ridge_extra)]
+    G += max(float(np.trace(G)) / n, 1e-12) * np.diag(lam)
     h = np.einsum("fki,nfi,f->nk", A, R, w)
     L = cholesky(G, lower=True)
     z = np.zeros((len(X), Z_E))
