@@ -369,6 +369,12 @@ def test_stage2_rig_steps_train_the_extra_bases(tmp_path, tiny_data, wild_dir, f
     assert [r["stage"] for r in rows].count("2") == 2 and s["steps"] == 4
     model = load_model(tmp_path / "r" / "model.pt", device="cpu")
     assert model.meta["train"]["rig_extras"] == 52
+    from click.testing import CliRunner
+
+    from nfrtool.cli import cli
+
+    res = CliRunner().invoke(cli, ["info", str(tmp_path / "r" / "model.pt"), "--no-probe"])
+    assert res.exit_code == 0 and "stage 2 on 1 artist rig(s): 52 extra code entries" in res.output, res.output
     mesh = subj.src.mesh
     z = fit_codes(model, mesh, mesh.vertices[None] + 0.0)
     assert z.shape == (1, 128) and np.allclose(z[:, 53 + 52:], 0)

@@ -161,6 +161,16 @@ def info_cmd(model_path, n_faces, probe, facekit, json_path):
     if t:
         click.echo(f"trained: preset {t.get('preset')}, lr {t.get('lr')}, batch {t.get('batch_size')}, "
                    f"seed {t.get('seed')}, data {doc['meta'].get('data')}, created {doc['meta'].get('created')}")
+        extra = []
+        if t.get("init"):
+            extra.append(f"fine-tuned from {t['init']}")
+        if t.get("retriangulate"):
+            extra.append(f"{t['retriangulate']:.0%} of identities on new triangulations")
+        if t.get("rigs"):
+            extra.append(f"stage 2 on {len(t['rigs'])} artist rig(s): {t.get('rig_extras', 0)} extra code entries "
+                         f"({', '.join(Path(r['neutral']).name for r in t['rigs'])})")
+        if extra:
+            click.echo("training: " + "; ".join(extra))
     m = doc["meta"].get("metrics")
     click.echo("metrics: " + (", ".join(f"{k} {v}" for k, v in m.items()) if m else
                               "none stored (checkpoint written before nfrtool stored validation metrics)"))
