@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import MeshError, NfrError
+from .errors import MeshError
 from .geometry import connected_components, edges_with_counts, face_areas, face_centroids
 
 MASKS = ("none", "ellipse", "box", "cut_back", "cut_neck")
@@ -201,14 +201,7 @@ def retriangulate(shapes, faces: np.ndarray, ratio: float = 1.5, min_angle_deg: 
     f = np.asarray(faces, np.int64)
     W, sub = midpoint_subdivision(S.shape[1], f)
     pts = np.asarray(W @ S[0])
-    target = max(4, int(round(ratio * len(f))))
-    for attempt in range(4):  # a rare decimation whose bookkeeping fails: nudge the face count
-        try:
-            kept, nf = decimate_keep_ids(pts, sub, target + 11 * attempt)
-            break
-        except NfrError:
-            if attempt == 3:
-                raise
+    kept, nf = decimate_keep_ids(pts, sub, max(4, int(round(ratio * len(f)))))
     v, ref = pts[kept], vertex_normals(pts, sub)[kept]
     nf = improve_slivers(v, repair_flips(v, nf, ref), ref, min_angle_deg=min_angle_deg)
     used = np.unique(nf)  # drop vertices no face references any more

@@ -107,7 +107,7 @@ def shape_names(names: str = "ict") -> tuple[str, ...]:
     raise UsageError(f"unknown name set {names!r} (use {' or '.join(NAME_SETS)})")
 
 
-def _arkit_matrix() -> np.ndarray:
+def arkit_matrix() -> np.ndarray:
     """(52, 53) 0/1: which ICT shapes feed each ARKit shape (Live Link order)."""
     m = np.zeros((len(ARKIT_NAMES), N_AU))
     for j, a in enumerate(ARKIT_NAMES):
@@ -136,7 +136,7 @@ def shapes_for_names(deltas: np.ndarray, names: str = "ict", warn_tongue: bool =
         from .progress import warn
 
         warn("ARKit names: tongueOut is an empty shape (the ICT FaceKit has no tongue)")
-    return np.einsum("ak,k...->a...", _arkit_matrix(), d), ARKIT_SHAPE_NAMES
+    return np.einsum("ak,k...->a...", arkit_matrix(), d), ARKIT_SHAPE_NAMES
 
 
 def weights_for_names(weights: np.ndarray, names: str = "ict") -> np.ndarray:

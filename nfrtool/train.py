@@ -254,8 +254,9 @@ class _Data:
             self.renderer = Renderer(model_cfg.image_size)
         self.datasets = [ICTDataset(p, facekit=cfg.facekit, cache_dir=cfg.cache_dir) for p in cfg.data]
         self.sources: dict = {}
-        self.basis_subjects: dict = {}  # basis objective: (pool index, augmentation) -> _BasisSubject
+        self.basis_subjects: dict = {}  # basis objective: subject key -> _BasisSubject / _RigSubject
         self._au_pool: np.ndarray | None = None  # basis objective: the training AU vectors
+        self.fit_rig = None  # stage-2 rigs: the ICT rig their dense fits run against (ict.load_fit_rig)
         self._images: dict = {}
         # groups: identity key -> list of (dataset index, local index into ds.split(...))
         self.train_groups = self._groups("train")
@@ -877,7 +878,7 @@ def _rig_subject(run: _Run, r: int) -> _RigSubject:
     """``cfg.rigs[r]`` ({neutral: mesh file, targets: folder or zip of ARKit-named meshes}) standardized
     as a user's mesh would be, placed on the mean ICT face by the dense fit (as the nfr back end
     does), with its targets' exact Jacobian deltas."""
-    from .aus import ARKIT_NAMES, AU_NAMES, arkit_to_ict_names
+    from .aus import ARKIT_NAMES, arkit_matrix
     from .fitcache import fit_neutral_cached
     from .frame import prepare
     from .ict import load_fit_rig
@@ -891,20 +892,16 @@ def _rig_subject(run: _Run, r: int) -> _RigSubject:
     neutral = read_mesh(spec["neutral"])
     targets = read_blendshape_set(spec["targets"], neutral.n_vertices)
     cf = prepare(neutral, True, "auto", run.cfg.facekit)
-    if "fit_rig" not in cache:
-        cache["fit_rig"] = load_fit_rig(run.cfg.facekit)
-    frig = cache["fit_rig"]
+    if run.data.fit_rig is None:
+        run.data.fit_rig = load_fit_rig(run.cfg.facekit)
+    frig = run.data.fit_rig
     fit = fit_neutral_cached(cf.vertices, cf.faces, frig)
     src = run.data.source(key, cf.vertices, cf.faces)
     src.mesh.template_points = np.einsum("vk,vkd->vd", np.asarray(fit.bary),
                                          frig.neutral[frig.faces[np.asarray(fit.triangle)]])
     col = {n.lower(): j for j, n in enumerate(ARKIT_NAMES)}
-    au = {n: j for j, n in enumerate(AU_NAMES)}
     A, F = len(ARKIT_NAMES), len(cf.faces)
-    M = np.zeros((A, N_AU), np.float32)
-    for j, name in enumerate(ARKIT_NAMES):
-        for n in arkit_to_ict_names(name):
-            M[j, au[n]] = 1.0
+    M = arkit_matrix().astype(np.float32)  # (A, 53)
     std = run.model.jac_std.cpu().numpy().astype(np.float64)
     J0 = src.jop(cf.vertices[None]).reshape(F, 9)
     T = np.zeros((F, A, 9), np.float32)
