@@ -31,6 +31,7 @@ import numpy as np
 from .aus import AU_NAMES, N_AU
 from .core.fs import write_json
 from .errors import UsageError
+from .geometry import vertex_areas
 
 __all__ = ["vertex_errors_mm", "error_stats", "bounded_ls_inverse_rig", "evaluate_predictions",
            "markdown_table", "evaluate", "METHODS", "METHODS_ABS", "write_json", "MotionParams", "code_motion",
@@ -112,10 +113,20 @@ def vertex_errors_mm(pred: np.ndarray, gt: np.ndarray, unit_to_mm: float = CM_TO
     return np.linalg.norm(P - G, axis=-1) * unit_to_mm
 
 
-def error_stats(errors: np.ndarray) -> dict:
-    e = np.asarray(errors, np.float64).reshape(-1)
-    return {"mean": float(e.mean()), "std": float(e.std()), "median": float(np.median(e)),
-            "p90": float(np.percentile(e, 90)), "n": int(e.size)}
+def error_stats(errors: np.ndarray, vertex_weights: np.ndarray | None = None) -> dict:
+    """Mean, std, median, 90th percentile and count of per-vertex errors (B, V) (any units); with
+    ``vertex_weights`` (V,) (e.g. vertex areas) also ``mean_area``: the surface's mean error, which
+    does not depend on where a triangulation puts its vertices (a denser mouth weighs no more)."""
+    E = np.asarray(errors, np.float64)
+    e = E.reshape(-1)
+    out = {"mean": float(e.mean()), "std": float(e.std()), "median": float(np.median(e)),
+           "p90": float(np.percentile(e, 90)), "n": int(e.size)}
+    if vertex_weights is not None:
+        w = np.asarray(vertex_weights, np.float64).reshape(-1)
+        if E.ndim != 2 or E.shape[1] != len(w):
+            raise UsageError(f"vertex weights ({len(w)}) do not match the errors {E.shape}")
+        out["mean_area"] = float((E @ w).mean() / w.sum())
+    return out
 
 
 def bounded_ls_inverse_rig(basis: np.ndarray, neutral: np.ndarray, targets: np.ndarray,
@@ -139,11 +150,12 @@ def bounded_ls_inverse_rig(basis: np.ndarray, neutral: np.ndarray, targets: np.n
 
 
 def evaluate_predictions(gt: np.ndarray, preds: dict, aus_true: np.ndarray | None = None,
-                         aus_pred: dict | None = None) -> dict:
-    """{method: stats (+ au_mae)} from predicted vertices {method: (B,V,3)} and AUs {method: (B,53)}."""
+                         aus_pred: dict | None = None, vertex_weights: np.ndarray | None = None) -> dict:
+    """{method: stats (+ au_mae)} from predicted vertices {method: (B,V,3)} and AUs {method: (B,53)};
+    ``vertex_weights`` (V,) adds the area-weighted mean (:func:`error_stats`)."""
     out = {}
     for name, P in preds.items():
-        out[name] = error_stats(vertex_errors_mm(P, gt))
+        out[name] = error_stats(vertex_errors_mm(P, gt), vertex_weights)
         if aus_true is not None and aus_pred and name in aus_pred:
             out[name]["au_mae"] = float(np.mean(np.abs(np.asarray(aus_pred[name]) - np.asarray(aus_true))))
     return out
@@ -152,10 +164,15 @@ def evaluate_predictions(gt: np.ndarray, preds: dict, aus_true: np.ndarray | Non
 def markdown_table(results: dict, title: str | None = None) -> str:
     """The paper's layout: Method | Mean (mm) | Median (mm) | 90% (mm), plus AU MAE."""
     lines = [] if title is None else [f"**{title}**", ""]
-    lines += ["| Method | Mean (mm) | Median (mm) | 90% (mm) | AU MAE |", "|---|---|---|---|---|"]
+    area = any("mean_area" in r for r in results.values())
+    lines += ["| Method | Mean (mm) | Median (mm) | 90% (mm) | AU MAE |" + (" Area-weighted mean (mm) |" if area else ""),
+              "|---|---|---|---|---|" + ("---|" if area else "")]
     for name, r in results.items():
         au = f"{r['au_mae']:.4f}" if "au_mae" in r else "–"
-        lines.append(f"| {name} | {r['mean']:.3f} ± {r['std']:.3f} | {r['median']:.3f} | {r['p90']:.3f} | {au} |")
+        row = f"| {name} | {r['mean']:.3f} ± {r['std']:.3f} | {r['median']:.3f} | {r['p90']:.3f} | {au} |"
+        if area:
+            row += f" {r['mean_area']:.3f} |" if "mean_area" in r else " – |"
+        lines.append(row)
     return "\n".join(lines)
 
 
@@ -236,7 +253,7 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
     if abs_on:
         preds[METHODS_ABS[0]], apreds[METHODS_ABS[0]] = np.concatenate(P_abs_rig), np.concatenate(A_abs)
         preds[METHODS_ABS[1]], apreds[METHODS_ABS[1]] = np.concatenate(P_abs), np.concatenate(A_abs)
-    results = evaluate_predictions(gt, preds, aus, apreds)
+    results = evaluate_predictions(gt, preds, aus, apreds, vertex_weights=vertex_areas(rig.neutral, ds.faces))
     motion = code_motion(apreds[METHODS[2]], aus)
     if abs_on:
         motion_abs = code_motion(apreds[METHODS_ABS[1]], aus)

@@ -40,6 +40,7 @@ from .geometry import (
     face_normals,
     gradient_operator,
     similarity_transform,
+    vertex_areas,
     vertex_normals,
 )
 
@@ -1229,12 +1230,6 @@ class ExpressionFit:
         return iter((self.weights, self.identity, self.residual))
 
 
-def _vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V,) barycentric vertex areas (a third of the adjacent triangles' areas), units^2."""
-    a = face_areas(vertices, faces)
-    return np.bincount(faces.reshape(-1), np.repeat(a / 3.0, 3), minlength=len(vertices))
-
-
 def _embed_trajectories(traj: np.ndarray, X: np.ndarray, tf: np.ndarray, t_bmask: np.ndarray, k: int = 8):
     """Material correspondence of mesh vertices on the template, shared by all frames.
 
@@ -1295,7 +1290,7 @@ def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, *, fit
     Kid, Kex = rig.identity.shape[0], rig.expression.shape[0]
     Ball = np.concatenate([rig.identity, rig.expression])  # (K, Vt, 3)
     vi = np.arange(V) if max_points is None or V <= max_points else _subsample(V, max_points, 1)
-    area = _vertex_areas(Fr[0], faces)[vi]
+    area = vertex_areas(Fr[0], faces)[vi]
     area = area / max(area.sum(), 1e-300)
     P = Fr[:, vi]  # (N, v, 3)
     nvx = len(vi)

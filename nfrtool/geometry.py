@@ -42,6 +42,13 @@ def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(face_cross(vertices, faces), axis=-1)
 
 
+def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V,) barycentric vertex areas (a third of the adjacent triangles' areas), units^2."""
+    f = np.asarray(faces, np.int64)
+    a = face_areas(np.asarray(vertices, np.float64), f)
+    return np.bincount(f.reshape(-1), np.repeat(a / 3.0, 3), minlength=len(vertices))
+
+
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(…, F, 3) unit face normals; zero for degenerate faces."""
     c = face_cross(vertices, faces)
@@ -356,6 +363,10 @@ class PoissonSolver:
         X = self._center(X)
         return X[0] if single else X
 
+    def screened(self, weights: np.ndarray) -> ScreenedPoissonSolver:
+        """A :class:`ScreenedPoissonSolver` on this rest mesh with per-vertex ``weights`` (V,)."""
+        return ScreenedPoissonSolver(self, weights)
+
     # -- torch
     def torch_solve(self, J):
         """Differentiable solve: torch tensor (B,F,3,3) or (F,3,3) -> (B,V,3) or (V,3).
@@ -364,6 +375,46 @@ class PoissonSolver:
         Runs the sparse solve on the CPU; inputs on CUDA are moved and results moved back.
         """
         return _PoissonFunction.apply(J, self)
+
+
+class ScreenedPoissonSolver:
+    """Displacements from Jacobian changes, held still where ``weights`` say so; factorised once.
+
+    For Jacobian changes ``dJ`` (B, F, 3, 3) (deformed minus rest Jacobians of one rest mesh),
+    :meth:`solve` returns displacements D (B, V, 3) minimising
+    ``sum_f area_f |G_f D - dJ_f^T|^2 + sum_v weights_v |D_v|^2``. Unlike
+    :class:`PoissonSolver`'s zero-mean solve, the translation (and any slow drift the Jacobians'
+    small errors integrate to) is fixed by the weighted vertices staying put. ``weights`` (V,)
+    >= 0 in the rest mesh's area units (e.g. cm^2: vertex area x a rate in 1/cm^2); each connected
+    part needs some weight (``floor`` x its vertex areas is added everywhere). Vertices outside
+    every face do not move.
+    """
+
+    def __init__(self, poisson: PoissonSolver, weights: np.ndarray, floor: float = 1e-6):
+        w = np.asarray(weights, np.float64).reshape(-1)
+        if w.shape != (poisson.n_vertices,) or not np.all(np.isfinite(w)) or (w < 0).any():
+            raise ValueError("screening weights must be (V,) finite and >= 0")
+        self.poisson = poisson
+        self.n_vertices = poisson.n_vertices
+        va = vertex_areas(poisson.rest, poisson.faces)
+        self.weights = w + floor * va
+        ref = np.flatnonzero(poisson.referenced)
+        L = (poisson.GtW @ poisson.G).tocsc()[ref][:, ref]
+        self._ref = ref
+        self._lu, self.backend = _factorize((L + sp.diags(self.weights[ref])).tocsc())
+
+    def solve(self, dJ: np.ndarray) -> np.ndarray:
+        """Jacobian changes (F,3,3) or (B,F,3,3) -> displacements (V,3) or (B,V,3)."""
+        dJ = np.asarray(dJ, dtype=np.float64)
+        single = dJ.ndim == 3
+        if single:
+            dJ = dJ[None]
+        B = dJ.shape[0]
+        b = self.poisson.rhs(dJ)[self._ref]
+        D = np.zeros((self.n_vertices, 3 * B))
+        D[self._ref] = self._lu.solve(b) if self.backend == "superlu" else self._lu(b)
+        D = np.moveaxis(D.reshape(self.n_vertices, B, 3), 1, 0)
+        return D[0] if single else D
 
 
 def _torch_function():

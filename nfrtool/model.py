@@ -387,6 +387,16 @@ class NFR(nn.Module):
         ``return_normalised`` also returns the normalised Jacobians (B,F,9) (the L_g loss target).
         ``bases``: the basis decoder's :meth:`bases` of ``mesh`` when already computed.
         """
+        J, Jn = self.jacobians(mesh, z_e, identity, bases=bases)
+        if differentiable:
+            X = mesh.solver.torch_solve(J)
+        else:
+            X = mesh.solver.solve(J.detach().cpu().double().numpy())
+        return (X, Jn) if return_normalised else X
+
+    def jacobians(self, mesh: PreparedMesh, z_e: torch.Tensor, identity=None, *, bases=None):
+        """Codes z_e (B,128) -> (Jacobians (B,F,3,3), normalised Jacobians (B,F,9)) on ``mesh``
+        (the decoder half of :meth:`reconstruct`; ``identity`` and ``bases`` as there)."""
         if self.is_basis:
             if bases is None:
                 bases = self.bases(mesh, identity)
@@ -394,12 +404,7 @@ class NFR(nn.Module):
         else:
             z_i, c_i = identity if identity is not None else self.identity(mesh)
             Jn = self.decode_normalised(mesh.tri, z_e, z_i, c_i)
-        J = (Jn * self.jac_std + self.jac_mean).reshape(*Jn.shape[:-1], 3, 3)
-        if differentiable:
-            X = mesh.solver.torch_solve(J)
-        else:
-            X = mesh.solver.solve(J.detach().cpu().double().numpy())
-        return (X, Jn) if return_normalised else X
+        return (Jn * self.jac_std + self.jac_mean).reshape(*Jn.shape[:-1], 3, 3), Jn
 
     def forward(self, mesh: PreparedMesh, z_e: torch.Tensor) -> torch.Tensor:
         """Deform a prepared mesh (see :func:`prepare_mesh`) with codes z_e (B,128) -> vertices (B,V,3)."""

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from nfrtool.errors import UsageError
 from nfrtool.evaluate import (
     METHODS,
     NEUTRAL,
@@ -40,6 +41,23 @@ def test_error_units_and_stats():
     assert s["mean"] == 5.5 and s["median"] == 5.5 and s["p90"] == pytest.approx(9.1)
     table = markdown_table({"X": {**s, "au_mae": 0.5}})
     assert "| Method | Mean (mm) | Median (mm) | 90% (mm) | AU MAE |" in table and "| X | 5.500 ±" in table
+
+
+def test_area_weighted_mean_does_not_depend_on_vertex_density():
+    """Two samplings of one error field over a unit strip: 3 vertices crowd the left end, which
+    doubles the plain mean; weighted by each vertex's share of the length, both agree."""
+    def field(x):
+        return 1.0 + (x < 0.2)  # 2 mm on the left fifth, 1 mm elsewhere
+    even = np.linspace(0.05, 0.95, 10)
+    crowded = np.r_[np.linspace(0.01, 0.15, 30), np.linspace(0.25, 0.95, 8)]  # cells split at 0.2
+    share = lambda x: np.diff(np.r_[0.0, (x[1:] + x[:-1]) / 2, 1.0])  # noqa: E731  (length per vertex)
+    a, b = (error_stats(field(x)[None], share(x)) for x in (even, crowded))
+    assert b["mean"] > 1.4 * a["mean"]
+    assert a["mean_area"] == pytest.approx(1.2) and b["mean_area"] == pytest.approx(1.2)
+    table = markdown_table({"X": a})
+    assert "Area-weighted mean (mm) |" in table and "| 1.200 |" in table
+    with pytest.raises(UsageError):
+        error_stats(np.ones((1, 4)), np.ones(3))
 
 
 def test_bounded_ls_recovers_aus_on_rig_output(facekit_dir):

@@ -11,6 +11,7 @@ from nfrtool.errors import MeshError
 from nfrtool.geometry import (
     JacobianOperator,
     PoissonSolver,
+    ScreenedPoissonSolver,
     boundary_loops,
     deformation_jacobians,
     deformation_transfer,
@@ -19,6 +20,7 @@ from nfrtool.geometry import (
     face_normals,
     gradient_operator,
     validate_mesh,
+    vertex_areas,
     vertex_normals,
 )
 
@@ -104,6 +106,40 @@ def test_poisson_open_mesh_and_two_components():
     for sl in (slice(0, len(a.vertices)), slice(len(a.vertices), None)):
         ref = d[sl] - d[sl].mean(0)
         np.testing.assert_allclose(X[sl] - X[sl].mean(0), ref, atol=1e-8)
+
+
+def test_vertex_areas_sum_to_surface(sphere):
+    v, f = sphere
+    va = vertex_areas(v, f)
+    assert va.shape == (len(v),) and (va > 0).all()
+    np.testing.assert_allclose(va.sum(), face_areas(v, f).sum(), rtol=1e-12)
+
+
+def test_screened_poisson_holds_still_what_is_weighted(sphere):
+    """A deformation that leaves the weighted (lower) cap still is recovered exactly from its
+    Jacobian changes, translation included (the zero-mean solve loses it); no change -> no motion."""
+    v, f = sphere
+    cap = v[:, 2] < -5.0
+    bump = np.where(cap[:, None], 0.0, 1.0) * (v[:, 2:3] + 5.0).clip(0) ** 2 * [0.01, 0.02, 0.03]
+    d = v + bump
+    J0 = deformation_jacobians(v, f, v)
+    dJ = deformation_jacobians(v, f, d) - J0
+    poisson = PoissonSolver(v, f)
+    screen = poisson.screened(np.where(cap, 1.0, 0.0) * vertex_areas(v, f))
+    assert isinstance(screen, ScreenedPoissonSolver)
+    D = screen.solve(dJ)
+    np.testing.assert_allclose(D, bump, atol=1e-3 * np.abs(bump).max())  # the tiny floor
+    np.testing.assert_allclose(screen.solve(np.stack([dJ, 0 * dJ]))[1], 0.0, atol=1e-12)
+    zero_mean = poisson.solve(J0 + dJ) - poisson.solve(J0)
+    assert np.abs(zero_mean[cap]).max() > 0.1 * np.abs(bump).max()  # the paper's solve moves the cap
+
+
+def test_screened_poisson_rejects_bad_weights(sphere):
+    v, f = sphere
+    poisson = PoissonSolver(v, f)
+    for w in (np.ones(3), -np.ones(len(v)), np.full(len(v), np.nan)):
+        with pytest.raises(ValueError):
+            poisson.screened(w)
 
 
 def test_torch_gradcheck():

@@ -5,6 +5,7 @@ Jacobian decoder + Poisson solve on a prepared target.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,12 +17,30 @@ from ..progress import progress_bar
 from . import CODE_SIZE
 
 
+@dataclass(frozen=True)
+class NFRParams:
+    """Tunables of the NFR back end's solve on a target.
+
+    anchor (1/cm^2): weight, per unit vertex area, that holds still the vertices whose place on
+    the mean ICT face no ICT expression moves (a screened Poisson solve of the decoded Jacobian
+    changes, :class:`nfrtool.geometry.ScreenedPoissonSolver`); 0 gives the paper's zero-mean
+    solve, where the back of the head and the neck drift with the decoder's small Jacobian errors
+    (measured: ICT identity, 36 real frames, error without centring 1.86 -> 0.76 mm).
+    still_cm: a vertex's weight is ``exp(-(m / still_cm)^2)``, m the largest displacement (cm) of
+    any ICT expression at its place on the mean face (the dense fit's template point).
+    """
+
+    anchor: float = 1.0
+    still_cm: float = 0.05
+
+
 class NFRBackend:
     """The NFR network on canonical-frame meshes (cm)."""
 
     name = "nfr"
 
-    def __init__(self, model_path: str | Path | None = None, device=None, facekit=None):
+    def __init__(self, model_path: str | Path | None = None, device=None, facekit=None,
+                 params: NFRParams = NFRParams()):
         from ..model import load_model
 
         path = Path(model_path) if model_path else PACKAGE_MODEL
@@ -34,6 +53,8 @@ class NFRBackend:
         self.facekit = facekit
         self._rig = None  # the ICT rig whose dense fit places a basis model's meshes on the mean face
         self._warned = False
+        self.params = params
+        self._motion = None  # (Vt,) cm: the largest ICT expression displacement at each template vertex
 
     @property
     def renderer(self):
@@ -71,10 +92,9 @@ class NFRBackend:
                 self._rig = False
         return self._rig or None
 
-    def template_points(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
-        """Where each vertex (V, 3) sits on the mean ICT face (canonical cm), from the dense ICT fit
-        (cached by content, as the rig back end's); None without the FaceKit (the basis decoder then
-        reads canonical positions, which carry the identity's proportions: less accurate)."""
+    def _embedding(self, vertices: np.ndarray, faces: np.ndarray):
+        """(template corners (V, 3), barycentrics (V, 3)) of each vertex on the ICT template from
+        the dense ICT fit (cached by content, as the rig back end's); None without the FaceKit."""
         from ..fitcache import fit_neutral_cached
 
         if self._rig_or_none() is None:
@@ -85,10 +105,27 @@ class NFRBackend:
                      "the ICT template (less accurate; pass --facekit)")
                 self._warned = True
             return None
-        rig = self._rig
-        fit = fit_neutral_cached(vertices, faces, rig)
-        tri = rig.faces[np.asarray(fit.triangle)]
-        return np.einsum("vk,vkd->vd", np.asarray(fit.bary), rig.neutral[tri])
+        fit = fit_neutral_cached(vertices, faces, self._rig)
+        return self._rig.faces[np.asarray(fit.triangle)], np.asarray(fit.bary)
+
+    def template_points(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
+        """Where each vertex (V, 3) sits on the mean ICT face (canonical cm), from the dense ICT fit;
+        None without the FaceKit (the basis decoder then reads canonical positions, which carry the
+        identity's proportions: less accurate)."""
+        emb = self._embedding(vertices, faces)
+        if emb is None:
+            return None
+        return np.einsum("vk,vkd->vd", emb[1], self._rig.neutral[emb[0]])
+
+    def ict_motion(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
+        """(V,) cm: the largest displacement any ICT expression gives each vertex's place on the
+        mean face (0 where the face never moves: the back of the head); None without the FaceKit."""
+        emb = self._embedding(vertices, faces)
+        if emb is None:
+            return None
+        if self._motion is None:
+            self._motion = np.linalg.norm(np.asarray(self._rig.expression, np.float64), axis=-1).max(axis=0)
+        return np.einsum("vk,vk->v", emb[1], self._motion[emb[0]])
 
     def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16, neutral=None) -> np.ndarray:
         """Expression codes (N, CODE_SIZE) of canonical frames (N, V, 3) sharing ``faces``.
@@ -139,20 +176,33 @@ class NFRTarget:
             self.identity = m.identity(self.mesh)
             self.bases = m.bases(self.mesh, self.identity) if m.is_basis else None  # once per target
         self._zero = None
+        self.screen = None  # the stillness-anchored solve (NFRParams.anchor), factorised once
+        p = backend.params
+        if p.anchor > 0 and self.mesh.solver is not None:
+            from ..geometry import vertex_areas
+
+            motion = backend.ict_motion(self.vertices, np.asarray(faces))
+            still = np.zeros(len(self.vertices)) if motion is None else np.exp(-(motion / p.still_cm) ** 2)
+            self.screen = self.mesh.solver.screened(p.anchor * still * vertex_areas(self.vertices, faces))
 
     def _decode(self, z: np.ndarray) -> np.ndarray:
+        """Codes (B, CODE_SIZE) -> zero-mean vertices (B, V, 3), or with the stillness anchor the
+        Jacobians (B, F, 3, 3) float64."""
         import torch
 
         m = self.backend.model
         zt = torch.as_tensor(np.asarray(z, np.float32), device=m.device)
         with torch.no_grad():
+            if self.screen is not None:
+                return m.jacobians(self.mesh, zt, self.identity, bases=self.bases)[0].double().cpu().numpy()
             return m.reconstruct(self.mesh, zt, self.identity, differentiable=False, bases=self.bases)
 
     def deform(self, codes: np.ndarray, batch: int = 32) -> np.ndarray:
         """Codes (N, CODE_SIZE) or AU weights (N, 53) -> canonical vertices (N, V, 3).
 
-        Neutral-anchored: output = target + decode(z) - decode(0), so the decoder's
-        residual at the neutral face does not leak into the result.
+        Neutral-anchored: output = target + solve(decode(z) - decode(0)), so the decoder's
+        residual at the neutral face does not leak into the result; with ``NFRParams.anchor`` the
+        solve holds still what no ICT expression moves (else it keeps the mean).
         """
         z = np.atleast_2d(np.asarray(codes, np.float64))
         if z.shape[1] == N_AU:
@@ -161,7 +211,8 @@ class NFRTarget:
             self._zero = self._decode(np.zeros((1, z.shape[1])))[0]
         out = np.empty((len(z), *self.vertices.shape))
         for s in range(0, len(z), batch):
-            out[s:s + batch] = self.vertices + (self._decode(z[s:s + batch]) - self._zero)
+            d = self._decode(z[s:s + batch]) - self._zero
+            out[s:s + batch] = self.vertices + (self.screen.solve(d) if self.screen is not None else d)
         return out
 
     def blendshapes(self) -> np.ndarray:

@@ -1,0 +1,63 @@
+"""The nfr back end's solve on a target: the stillness anchor (NFRParams) against the zero-mean solve."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from nfrtool.backends.nfr import NFRBackend, NFRParams
+from nfrtool.model import NFR, preset, save_checkpoint
+from nfrtool.procedural import IDENTITIES, grid_face
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    torch.manual_seed(0)
+    p = tmp_path_factory.mktemp("model") / "tiny.pt"
+    save_checkpoint(p, NFR(preset("tiny", use_image=False)), step=0, meta={"note": "untrained"})
+    return p
+
+
+@pytest.fixture(scope="module")
+def face():
+    return grid_face(IDENTITIES["ada"], n=16)
+
+
+def _backend(model, params, still=None):
+    be = NFRBackend(model, device="cpu", params=params)
+    be._rig_or_none = lambda: None  # as without the FaceKit, whatever this machine has
+    if still is not None:  # stand-in for the dense ICT fit: the top rows never move in any expression
+        be.ict_motion = lambda v, f: np.where(still, 0.0, 1.0)
+    return be
+
+
+def test_anchor_holds_the_still_region_and_zero_codes_give_the_neutral(tiny_model, face):
+    v, f = face
+    still = v[:, 1] > np.percentile(v[:, 1], 75)
+    z = np.random.default_rng(0).uniform(0, 1, (3, 53))
+    anchored = _backend(tiny_model, NFRParams(anchor=100.0), still).target(v, f)
+    assert anchored.screen is not None
+    np.testing.assert_allclose(anchored.deform(np.zeros((1, 53)))[0], v, atol=1e-9)
+    free = _backend(tiny_model, NFRParams(anchor=0.0)).target(v, f)
+    assert free.screen is None
+    a, b = anchored.deform(z) - v, free.deform(z) - v
+    np.testing.assert_allclose(b.mean(axis=1), 0.0, atol=1e-6)  # the paper's solve keeps the mean
+    move = lambda d, m: np.linalg.norm(d[:, m], axis=-1).mean()  # noqa: E731
+    assert move(a, still) < 0.05 * move(a, ~still)  # the still region stays put ...
+    assert move(b, still) > 5 * move(a, still)  # ... where the zero-mean solve moves it
+    # the same deformation up to what the anchor fixes: relative motion inside the moving part agrees
+    da = a[:, ~still] - a[:, ~still].mean(axis=1, keepdims=True)
+    db = b[:, ~still] - b[:, ~still].mean(axis=1, keepdims=True)
+    assert np.linalg.norm(da - db) < 0.5 * np.linalg.norm(db)
+
+
+def test_without_the_facekit_the_anchor_only_fixes_translation(tiny_model, face):
+    v, f = face
+    t = _backend(tiny_model, NFRParams()).target(v, f)  # no FaceKit: ict_motion is None
+    z = np.random.default_rng(1).uniform(0, 1, (2, 53))
+    d = t.deform(z) - v
+    assert np.isfinite(d).all()
+    from nfrtool.geometry import vertex_areas
+
+    w = vertex_areas(v, f)
+    np.testing.assert_allclose((w[:, None] * d).sum(axis=1), 0.0, atol=1e-6 * np.abs(d).max() * w.sum())
