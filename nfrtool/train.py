@@ -147,6 +147,9 @@ class TrainConfig:
     basis_pool: int = 64  #: basis objective: distinct random training identities (each prepared once)
     basis_triangles: int = 2048  #: basis objective: random triangles whose 54 bases are supervised per step
     lambda_b: float = 1.0  #: basis objective: weight of the basis loss L_b
+    basis_vertex_every: int = 0  #: basis objective: every n-th step also L_bv, bases through the Poisson solve (0: never)
+    basis_vertex_k: int = 16  #: L_bv: random FACS bases solved per such step
+    lambda_bv: float = 100.0  #: weight of L_bv (cm^2: its per-vertex errors are about 0.03 cm)
     grid_lr_mult: float = 30.0  #: learning-rate multiplier of the basis decoder's feature grid
     enc_every: int = 1  #: basis objective: train the expression encoder (L_enc) every enc_every-th step
     retriangulate: float = 0.0  #: basis objective: probability that a pool identity comes on its own new triangulation
@@ -807,6 +810,21 @@ def _au_pool(run: _Run) -> np.ndarray:
     return run.data._au_pool
 
 
+def _basis_vertex_loss(model: NFR, subj: _BasisSubject, bases: torch.Tensor, ks: np.ndarray) -> torch.Tensor:
+    """L_bv: the FACS bases ``ks`` (indices into the 53) of all triangles, ``bases`` (F, 1+K, 9)
+    normalised, solved as displacements (a basis is a change of Jacobians: zero-mean Poisson solve
+    on the subject's neutral) against the rig's shapes there, both zero mean: mean over those
+    bases and the vertices of |x - delta|^2 (cm^2)."""
+    ks = np.asarray(ks, np.int64)
+    F = bases.shape[0]
+    kt = torch.as_tensor(1 + ks, device=bases.device)
+    dJ = (bases[:, kt] * model.jac_std).transpose(0, 1).reshape(len(ks), F, 3, 3)
+    X = subj.src.mesh.solver.torch_solve(dJ)  # (k, V, 3), zero mean
+    D = subj.shapes[1 + ks] - subj.shapes[0][None]
+    D = torch.as_tensor(D - D.mean(axis=1, keepdims=True), dtype=X.dtype, device=X.device)
+    return (X - D).square().sum(-1).mean()
+
+
 def _basis_step(run: _Run, step: int, sched: int) -> tuple[dict, int, int]:
     """One step of the basis objective (losses, stage, samples):
 
@@ -815,8 +833,12 @@ def _basis_step(run: _Run, step: int, sched: int) -> tuple[dict, int, int]:
     * L_enc: the expression encoder on ``batch_size`` frames of that identity (AU vectors from the
       training data or random), as the paper's L_enc;
     * every ``full_every``-th step (0: never, the preset's choice) also L_v + L_n: the frames
-      decoded from their true codes through all triangles' bases and the Poisson solve.
-    L = lambda_b L_b + lambda_e L_enc + lambda_v L_v + lambda_n L_n.
+      decoded from their true codes through all triangles' bases and the Poisson solve;
+    * every ``basis_vertex_every``-th step (0: never) also L_bv: ``basis_vertex_k`` random FACS
+      bases of all triangles solved as displacements (zero mean) against the rig's shapes (cm^2).
+      Small Jacobian errors that agree over a region integrate to drift no per-triangle loss sees
+      (measured: browDown's 0.24 mm shape decodes with 0.35 mm of error over half the face).
+    L = lambda_b L_b + lambda_e L_enc + lambda_v L_v + lambda_n L_n + lambda_bv L_bv.
     """
     from .data import random_aus
 
@@ -832,8 +854,9 @@ def _basis_step(run: _Run, step: int, sched: int) -> tuple[dict, int, int]:
     tri_in = model.triangle_input(mesh)
     F = len(mesh.faces)
     full = cfg.full_every > 0 and step % cfg.full_every == 0
+    bv = cfg.basis_vertex_every > 0 and step % cfg.basis_vertex_every == 0 and cfg.lambda_bv > 0
     idx = torch.randint(F, (min(F, int(cfg.basis_triangles)),), device=run.device)
-    if full:
+    if full or bv:
         bases = model.bases_from(tri_in, z_i, c_i)
         Bp = bases[0][idx]
     else:
@@ -845,9 +868,13 @@ def _basis_step(run: _Run, step: int, sched: int) -> tuple[dict, int, int]:
     if Bp.shape[1] > free:
         L_b = L_b + Bp[:, free:].square().mean() * (Bp.shape[1] - free) / (Bp.shape[1] - 1 - N_AU)
     zero = torch.zeros((), device=run.device)
-    L_v = L_n = L_enc = zero
-    if not full and (cfg.lambda_e <= 0 or step % max(1, cfg.enc_every)):
-        return {"loss": cfg.lambda_b * L_b, "L_v": L_v, "L_g": L_b, "L_n": L_n, "L_enc": L_enc}, 1, 1
+    L_v = L_n = L_enc = L_bv = zero
+    if bv:
+        ks = np.sort(rng.choice(N_AU, size=min(N_AU, max(1, int(cfg.basis_vertex_k))), replace=False))
+        L_bv = _basis_vertex_loss(model, subj, bases[0], ks)
+    if not full and (cfg.lambda_e <= 0 or step % max(1, cfg.enc_every)):  # (the log's L_v column carries L_bv)
+        return {"loss": cfg.lambda_b * L_b + cfg.lambda_bv * L_bv, "L_v": L_bv, "L_g": L_b, "L_n": L_n,
+                "L_enc": L_enc}, 1, 1
     nb = max(1, int(cfg.batch_size))
     aus = _au_pool(run)
     W = np.where(rng.random((nb, 1)) < 0.5, aus[rng.integers(len(aus), size=nb)], random_aus(rng, nb))
@@ -862,8 +889,8 @@ def _basis_step(run: _Run, step: int, sched: int) -> tuple[dict, int, int]:
         X = model.reconstruct(mesh, z_gt, bases=bases)
         L_v = (X - batch["v_gt"]).square().sum(-1).mean()
         L_n = (torch_vertex_normals(X, mesh.faces_t) - batch["n_gt"]).square().sum(-1).mean()
-    loss = cfg.lambda_b * L_b + cfg.lambda_e * L_enc + cfg.lambda_v * L_v + cfg.lambda_n * L_n
-    return {"loss": loss, "L_v": L_v, "L_g": L_b, "L_n": L_n, "L_enc": L_enc}, 1, nb
+    loss = cfg.lambda_b * L_b + cfg.lambda_e * L_enc + cfg.lambda_v * L_v + cfg.lambda_n * L_n + cfg.lambda_bv * L_bv
+    return {"loss": loss, "L_v": L_v + L_bv, "L_g": L_b, "L_n": L_n, "L_enc": L_enc}, 1, nb
 
 
 class _RigSubject:

@@ -339,6 +339,32 @@ def test_basis_fine_tune_from_init_on_retriangulated_identities(tmp_path, tiny_d
                                       **(base | {"model": {"dec_width": 64}})))
 
 
+def test_basis_vertex_loss_is_zero_for_the_rig_bases_and_logged_every_nth_step(tmp_path, tiny_data):
+    """L_bv solves bases as displacements: the rig's own target bases give (nearly) zero, a 10 %
+    scaling of them gives 1 % of the shapes' mean square; basis_vertex_every=2 logs it (in L_v)
+    on every 2nd step only, with gradients into the decoder."""
+    from nfrtool.train import _basis_subject, _basis_vertex_loss, _setup
+
+    small = dict(width=16, k_eig=16, image_size=32, dec_width=32, dec_depth=3, groups=4, n_freq=3,
+                 local_features=8, residual_width=16)
+    base = dict(data=[str(tiny_data)], threads=1, progress=False, model=small, basis_pool=1, basis_triangles=128,
+                full_every=0, enc_every=0, augment=0.0, retriangulate=0.0, val_every=100, val_samples=2)
+    run = _setup(TrainConfig.from_preset("basis", out=str(tmp_path / "a"), steps=1, **base))
+    subj = _basis_subject(run, 0, None, False)
+    ks = np.array([3, 26, 40])
+    T = subj.targets
+    D = subj.shapes[1 + ks] - subj.shapes[0][None]
+    ms = float(np.square(D - D.mean(axis=1, keepdims=True)).sum(-1).mean())
+    assert float(_basis_vertex_loss(run.model, subj, T, ks)) < 1e-8 * ms + 1e-12
+    scaled = T.clone()
+    scaled[:, 1:] *= 1.1
+    assert float(_basis_vertex_loss(run.model, subj, scaled, ks)) == pytest.approx(0.01 * ms, rel=1e-3)
+    out = tmp_path / "b"
+    train(TrainConfig.from_preset("basis", out=str(out), steps=4, basis_vertex_every=2, basis_vertex_k=4, **base))
+    rows = list(csv.DictReader(open(out / "log.csv")))
+    assert [float(r["L_v"]) > 0 for r in rows] == [True, False, True, False]  # steps 0 and 2 (logged 1-based)
+
+
 @pytest.mark.slow  # standardizes and fits the ARKit face mesh (~20 s)
 def test_stage2_rig_steps_train_the_extra_bases(tmp_path, tiny_data, wild_dir, facekit_dir):
     """--rig: every rig_every-th step supervises the extras on an artist rig (ARKit face mesh + its
