@@ -166,6 +166,9 @@ def info_cmd(model_path, n_faces, probe, facekit, json_path):
             extra.append(f"fine-tuned from {t['init']}")
         if t.get("retriangulate"):
             extra.append(f"{t['retriangulate']:.0%} of identities on new triangulations")
+        if t.get("basis_vertex_every"):
+            extra.append(f"L_bv (bases through the Poisson solve) every {t['basis_vertex_every']} steps, "
+                         f"{t.get('basis_vertex_k')} bases, weight {t.get('lambda_bv')}")
         if t.get("rigs"):
             extra.append(f"stage 2 on {len(t['rigs'])} artist rig(s): {t.get('rig_extras', 0)} extra code entries "
                          f"({', '.join(Path(r['neutral']).name for r in t['rigs'])})")
