@@ -302,6 +302,17 @@ def _factorize(A: sp.csc_matrix):
         return spla.splu(A, permc_spec="COLAMD", options={"SymmetricMode": True}), "superlu"
 
 
+def _factor_solve(lu, backend: str, b: np.ndarray) -> np.ndarray:
+    """Solve with a factor from :func:`_factorize`."""
+    return lu.solve(b) if backend == "superlu" else lu(b)
+
+
+def _as_batch(J: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Jacobians (F,3,3) or (B,F,3,3) as float64 (B,F,3,3), and whether one was given."""
+    J = np.asarray(J, dtype=np.float64)
+    return (J[None], True) if J.ndim == 3 else (J, False)
+
+
 class PoissonSolver:
     """Area-weighted least-squares Poisson solve on a fixed rest mesh, factorised once.
 
@@ -341,7 +352,7 @@ class PoissonSolver:
         return self.GtW @ flat
 
     def _solve_free(self, b_free: np.ndarray) -> np.ndarray:
-        return self._lu.solve(b_free) if self.backend == "superlu" else self._lu(b_free)
+        return _factor_solve(self._lu, self.backend, b_free)
 
     def _center(self, X: np.ndarray) -> np.ndarray:
         X = X - X[:, self.referenced].mean(axis=1, keepdims=True)
@@ -351,10 +362,7 @@ class PoissonSolver:
 
     def solve(self, J: np.ndarray) -> np.ndarray:
         """Jacobians (F,3,3) or (B,F,3,3) -> vertices (V,3) or (B,V,3), zero mean."""
-        J = np.asarray(J, dtype=np.float64)
-        single = J.ndim == 3
-        if single:
-            J = J[None]
+        J, single = _as_batch(J)
         B = J.shape[0]
         b = self.rhs(J)
         X = np.zeros((self.n_vertices, 3 * B))
@@ -405,14 +413,11 @@ class ScreenedPoissonSolver:
 
     def solve(self, dJ: np.ndarray) -> np.ndarray:
         """Jacobian changes (F,3,3) or (B,F,3,3) -> displacements (V,3) or (B,V,3)."""
-        dJ = np.asarray(dJ, dtype=np.float64)
-        single = dJ.ndim == 3
-        if single:
-            dJ = dJ[None]
+        dJ, single = _as_batch(dJ)
         B = dJ.shape[0]
         b = self.poisson.rhs(dJ)[self._ref]
         D = np.zeros((self.n_vertices, 3 * B))
-        D[self._ref] = self._lu.solve(b) if self.backend == "superlu" else self._lu(b)
+        D[self._ref] = _factor_solve(self._lu, self.backend, b)
         D = np.moveaxis(D.reshape(self.n_vertices, B, 3), 1, 0)
         return D[0] if single else D
 
