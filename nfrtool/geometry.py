@@ -332,7 +332,7 @@ class PoissonSolver:
         self.areas = face_areas(self.rest, self.faces)
         w = np.repeat(self.areas, 3)
         self.GtW = (self.G.T @ sp.diags(w)).tocsr()
-        L = (self.GtW @ self.G).tocsc()
+        self.laplacian = L = (self.GtW @ self.G).tocsc()  #: (V, V) G^T W G
         ncomp, labels = connected_components(self.faces, V)
         self.referenced = labels >= 0
         pinned = np.zeros(V, bool)
@@ -407,7 +407,7 @@ class ScreenedPoissonSolver:
         va = vertex_areas(poisson.rest, poisson.faces)
         self.weights = w + floor * va
         ref = np.flatnonzero(poisson.referenced)
-        L = (poisson.GtW @ poisson.G).tocsc()[ref][:, ref]
+        L = poisson.laplacian[ref][:, ref]
         self._ref = ref
         self._lu, self.backend = _factorize((L + sp.diags(self.weights[ref])).tocsc())
 

@@ -591,7 +591,7 @@ class DevicePoissonSolver:
         self.base = solver
         dev = torch.device(device)
         free = solver.free
-        L = (solver.GtW @ solver.G).tocsr()[free][:, free].toarray()
+        L = solver.laplacian.tocsr()[free][:, free].toarray()
         self.chol = torch.linalg.cholesky(torch.as_tensor(L, dtype=torch.float64, device=dev))
         gtw = sp.coo_matrix(solver.GtW[free])
         self.gtw = torch.sparse_coo_tensor(np.vstack([gtw.row, gtw.col]), gtw.data, gtw.shape,

@@ -924,8 +924,7 @@ def _rig_subject(run: _Run, r: int) -> _RigSubject:
     frig = run.data.fit_rig
     fit = fit_neutral_cached(cf.vertices, cf.faces, frig)
     src = run.data.source(key, cf.vertices, cf.faces)
-    src.mesh.template_points = np.einsum("vk,vkd->vd", np.asarray(fit.bary),
-                                         frig.neutral[frig.faces[np.asarray(fit.triangle)]])
+    src.mesh.template_points = fit.transfer(frig.neutral)
     col = {n.lower(): j for j, n in enumerate(ARKIT_NAMES)}
     A, F = len(ARKIT_NAMES), len(cf.faces)
     M = arkit_matrix().astype(np.float32)  # (A, 53)

@@ -55,6 +55,7 @@ class NFRBackend:
         self._warned = False
         self.params = params
         self._motion = None  # (Vt,) cm: the largest ICT expression displacement at each template vertex
+        self._last_fit = None  # (content key, NeutralFit) of the last mesh fitted
 
     @property
     def renderer(self):
@@ -92,9 +93,12 @@ class NFRBackend:
                 self._rig = False
         return self._rig or None
 
-    def _embedding(self, vertices: np.ndarray, faces: np.ndarray):
-        """(template corners (V, 3), barycentrics (V, 3)) of each vertex on the ICT template from
-        the dense ICT fit (cached by content, as the rig back end's); None without the FaceKit."""
+    def _dense_fit(self, vertices: np.ndarray, faces: np.ndarray):
+        """The dense ICT fit (:class:`nfrtool.fit.NeutralFit`) of a canonical mesh, cached by
+        content (as the rig back end's) and the last one kept in memory (a target asks twice:
+        template points and ICT motion); None without the FaceKit."""
+        import hashlib
+
         from ..fitcache import fit_neutral_cached
 
         if self._rig_or_none() is None:
@@ -105,27 +109,28 @@ class NFRBackend:
                      "the ICT template (less accurate; pass --facekit)")
                 self._warned = True
             return None
-        fit = fit_neutral_cached(vertices, faces, self._rig)
-        return self._rig.faces[np.asarray(fit.triangle)], np.asarray(fit.bary)
+        v, f = np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces, np.int64)
+        key = hashlib.blake2b(v.tobytes() + f.tobytes() + str(v.shape).encode(), digest_size=16).digest()
+        if self._last_fit is None or self._last_fit[0] != key:
+            self._last_fit = (key, fit_neutral_cached(v, f, self._rig))
+        return self._last_fit[1]
 
     def template_points(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
         """Where each vertex (V, 3) sits on the mean ICT face (canonical cm), from the dense ICT fit;
         None without the FaceKit (the basis decoder then reads canonical positions, which carry the
         identity's proportions: less accurate)."""
-        emb = self._embedding(vertices, faces)
-        if emb is None:
-            return None
-        return np.einsum("vk,vkd->vd", emb[1], self._rig.neutral[emb[0]])
+        fit = self._dense_fit(vertices, faces)
+        return None if fit is None else fit.transfer(self._rig.neutral)
 
     def ict_motion(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
         """(V,) cm: the largest displacement any ICT expression gives each vertex's place on the
         mean face (0 where the face never moves: the back of the head); None without the FaceKit."""
-        emb = self._embedding(vertices, faces)
-        if emb is None:
+        fit = self._dense_fit(vertices, faces)
+        if fit is None:
             return None
         if self._motion is None:
             self._motion = np.linalg.norm(np.asarray(self._rig.expression, np.float64), axis=-1).max(axis=0)
-        return np.einsum("vk,vk->v", emb[1], self._motion[emb[0]])
+        return fit.transfer(self._motion[:, None])[:, 0]
 
     def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16, neutral=None) -> np.ndarray:
         """Expression codes (N, CODE_SIZE) of canonical frames (N, V, 3) sharing ``faces``.
