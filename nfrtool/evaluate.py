@@ -190,7 +190,7 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
     import torch
 
     from .data import ICTDataset
-    from .model import NFR, fit_codes, load_model, prepare_mesh
+    from .model import NFR, code_fit_weights, fit_codes, load_model, prepare_mesh
     from .progress import progress_bar
 
     if not isinstance(model, NFR):
@@ -215,6 +215,7 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
     basis = rig.expression
     gts, P_nfr, P_rig, P_ls, A_true, A_nfr, A_ls, P_0 = [], [], [], [], [], [], [], []
     abs_on = bool(getattr(model, "is_basis", False))
+    tmpl_areas = vertex_areas(rig.neutral, ds.faces)  # the template's density (code-fit weights)
     P_abs, P_abs_rig, A_abs = [], [], []
     groups = [local[ident == k] for k in np.unique(ident)]
     chunks = [g[s:s + batch_size] for g in groups for s in range(0, len(g), batch_size)]
@@ -228,7 +229,8 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
             bases = model.bases(mesh) if abs_on else None
             X = model.reconstruct(mesh, z, bases=bases).cpu().numpy()
             if abs_on:
-                za = fit_codes(model, mesh, b["expression"] - b["neutral"][0].mean(axis=0), bases=bases)
+                za = fit_codes(model, mesh, b["expression"] - b["neutral"][0].mean(axis=0), bases=bases,
+                               vertex_weights=code_fit_weights(vertex_areas(b["neutral"][0], ds.faces), tmpl_areas))
                 P_abs.append(model.reconstruct(mesh, torch.as_tensor(za, dtype=torch.float32), bases=bases).cpu().numpy())
                 A_abs.append(za[:, :N_AU])
                 P_abs_rig.append(rig.evaluate(b["identity"], za[:, :N_AU]))

@@ -221,8 +221,10 @@ def test_positional_encoding_known_values():
     assert positional_encoding(x, 0).shape == (1, 0)
 
 
-def test_fit_codes_recovers_known_weights_from_exact_bases(meshes, monkeypatch):
-    """Analysis by synthesis with bases equal to a rig's exact Jacobian deltas recovers its weights."""
+@pytest.mark.parametrize("space", ["vertex", "jacobian"])
+def test_fit_codes_recovers_known_weights_from_exact_bases(meshes, monkeypatch, space):
+    """Analysis by synthesis with bases equal to a rig's exact Jacobian deltas recovers its weights
+    (in either space)."""
     from nfrtool.geometry import JacobianOperator
     from nfrtool.model import CodeFitParams, fit_codes
 
@@ -247,7 +249,7 @@ def test_fit_codes_recovers_known_weights_from_exact_bases(meshes, monkeypatch):
     w = np.zeros((4, 53))
     w[:, rng.choice(53, 6, replace=False)] = rng.uniform(0.2, 0.9, (4, 6))
     frames = V[None] + np.einsum("bk,kvd->bvd", w, deltas) + np.array([1.0, -2.0, 0.5])  # translation: no effect
-    z = fit_codes(model, mesh, frames, bases=bases, params=CodeFitParams(ridge=1e-8))
+    z = fit_codes(model, mesh, frames, bases=bases, params=CodeFitParams(ridge=1e-8, space=space))
     assert z.shape == (4, Z_E) and np.all(z[:, 53:] == 0)
     assert np.abs(z[:, :53] - w).max() < 0.05, np.abs(z[:, :53] - w).max()
     assert z.min() >= 0 and z.max() <= 1
@@ -257,16 +259,56 @@ def test_fit_codes_recovers_known_weights_from_exact_bases(meshes, monkeypatch):
     B2[:, 54:60] = B[:, 1:7]
     w2 = rng.uniform(0.2, 0.9, (2, 6))
     fr2 = V[None] + np.einsum("bk,kvd->bvd", w2, deltas[:6])
-    z2 = fit_codes(model, mesh, fr2, bases=(torch.as_tensor(B2), bases[1]), params=CodeFitParams(ridge=1e-8, n_extra=6))
+    z2 = fit_codes(model, mesh, fr2, bases=(torch.as_tensor(B2), bases[1]), params=CodeFitParams(ridge=1e-8, n_extra=6, space=space))
     assert np.abs(z2[:, 53:59] - w2).max() < 0.05 and np.all(z2[:, 59:] == 0)
     model.meta = {"train": {"rig_extras": 6}}  # the default: the model's own stage-2 extras
-    z3 = fit_codes(model, mesh, fr2, bases=(torch.as_tensor(B2), bases[1]), params=CodeFitParams(ridge=1e-8))
+    z3 = fit_codes(model, mesh, fr2, bases=(torch.as_tensor(B2), bases[1]), params=CodeFitParams(ridge=1e-8, space=space))
     assert np.allclose(z3, z2)
     with pytest.raises(Exception, match="do not match"):
         fit_codes(model, mesh, frames[:, :10], bases=bases)
     with pytest.raises(Exception, match="basis decoder"):
         fit_codes(_tiny(), mesh, frames)
 
+
+
+def test_vertex_space_code_fit_sees_what_the_solve_integrates(meshes):
+    """Bases that no deformation has exactly (per-triangle noise on the Jacobians): frames decoded
+    from them through the Poisson solve give back their weights in vertex space (the fit's defining
+    property), not in Jacobian space (it cannot see what the solve integrates)."""
+    from nfrtool.model import CodeFitParams, fit_codes
+
+    model = _basis().eval()
+    mesh = meshes[0]
+    F = len(mesh.faces)
+    rng = np.random.default_rng(3)
+    std, mean = model.jac_std.numpy(), model.jac_mean.numpy()
+    B = np.zeros((F, 1 + Z_E, 9), np.float32)
+    B[:, 0] = (np.eye(3).reshape(9) - mean) / std
+    B[:, 1:54] = rng.normal(0, 0.05, (F, 53, 9)) / std + rng.normal(0, 0.1, (1, 53, 9)) / std
+    bases = (torch.as_tensor(B), torch.zeros(F, 32))
+    w = np.zeros((3, 53))
+    w[:, rng.choice(53, 5, replace=False)] = rng.uniform(0.2, 0.8, (3, 5))
+    zt = torch.as_tensor(np.c_[w, np.zeros((3, Z_E - 53))], dtype=torch.float32)
+    with torch.no_grad():
+        frames = model.reconstruct(mesh, zt, bases=bases, differentiable=False)
+    frames = np.asarray(frames, np.float64)
+    zv = fit_codes(model, mesh, frames, bases=bases, params=CodeFitParams(ridge=1e-8, n_extra=0))
+    zj = fit_codes(model, mesh, frames, bases=bases, params=CodeFitParams(ridge=1e-8, n_extra=0, space="jacobian"))
+    ev, ej = np.abs(zv[:, :53] - w).max(), np.abs(zj[:, :53] - w).max()
+    assert ev < 0.02 < ej, (ev, ej)
+    with pytest.raises(Exception, match="vertex weights"):
+        fit_codes(model, mesh, frames, bases=bases, vertex_weights=np.zeros(len(mesh.vertices)))
+    with pytest.raises(Exception, match="code-fit space"):
+        fit_codes(model, mesh, frames, bases=bases, params=CodeFitParams(space="pixels"))
+
+
+def test_code_fit_weights_are_area_times_root_template_density():
+    from nfrtool.model import code_fit_weights
+
+    a = np.array([1.0, 2.0, 4.0])
+    assert np.allclose(code_fit_weights(a), a)
+    assert np.allclose(code_fit_weights(a, np.array([1.0, 4.0, 16.0])), [1.0, 1.0, 1.0])
+    assert np.allclose(code_fit_weights(a, np.full(3, 4.0)), a / 2)
 
 def test_basis_checkpoint_round_trip(tmp_path, meshes):
     model = _basis().eval()

@@ -55,6 +55,7 @@ class NFRBackend:
         self._warned = False
         self.params = params
         self._motion = None  # (Vt,) cm: the largest ICT expression displacement at each template vertex
+        self._template_areas = None  # (Vt,) cm^2: the ICT template's vertex areas (code-fit weights)
         self._last_fit = None  # (content key, NeutralFit) of the last mesh fitted
 
     @property
@@ -132,6 +133,21 @@ class NFRBackend:
             self._motion = np.linalg.norm(np.asarray(self._rig.expression, np.float64), axis=-1).max(axis=0)
         return fit.transfer(self._motion[:, None])[:, 0]
 
+    def code_weights(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+        """(V,) weights of the vertex-space code fit on a canonical neutral
+        (:func:`nfrtool.model.code_fit_weights`: areas x sqrt of the ICT template's density there,
+        through the dense fit; plain areas without the FaceKit)."""
+        from ..geometry import vertex_areas
+        from ..model import code_fit_weights
+
+        areas = vertex_areas(vertices, faces)
+        fit = self._dense_fit(vertices, faces)
+        if fit is None:
+            return code_fit_weights(areas)
+        if self._template_areas is None:
+            self._template_areas = vertex_areas(self._rig.neutral, self._rig.faces)
+        return code_fit_weights(areas, fit.transfer(self._template_areas[:, None])[:, 0])
+
     def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16, neutral=None) -> np.ndarray:
         """Expression codes (N, CODE_SIZE) of canonical frames (N, V, 3) sharing ``faces``.
 
@@ -146,13 +162,16 @@ class NFRBackend:
         if neutral is not None and self.model.is_basis:
             from ..model import fit_codes
 
-            mesh = self._prepare(np.asarray(neutral, np.float64), faces, solver=False)
+            neutral = np.asarray(neutral, np.float64)
+            mesh = self._prepare(neutral, faces)  # the vertex-space fit solves
+            weights = self.code_weights(neutral, faces)
             with torch.no_grad():
                 bases = self.model.bases(mesh)
             out = []
             for s in progress_bar(range(0, len(frames), batch), desc="encode",
                                   total=(len(frames) + batch - 1) // batch):
-                out.append(fit_codes(self.model, mesh, np.asarray(frames[s:s + batch], np.float64), bases=bases))
+                out.append(fit_codes(self.model, mesh, np.asarray(frames[s:s + batch], np.float64), bases=bases,
+                                     vertex_weights=weights))
             return np.concatenate(out)
 
         mesh = self._prepare(frames[0], faces, solver=False, place=False)
