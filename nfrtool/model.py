@@ -430,13 +430,25 @@ class CodeFitParams:
     stage-2 rig step trained; same bounds); ``ridge``: Tikhonov weight relative to the Gram matrix's
     mean diagonal (keeps rarely-moving shapes from absorbing noise).
 
-    ``space``: what the decoded codes must match. ``'vertex'`` (default): the frames' vertices,
-    through the same zero-mean Poisson solve the decoder's output goes through, weighted per vertex
-    (area by default). Small Jacobian errors of the decoder that agree over a region integrate to
-    drift the per-triangle fit does not see; the vertex fit sees it and the codes make up for it
-    consistently (cross-topology retarget with the shipped model: 0.60-0.69 mm -> 0.38-0.40,
-    as good as the true weights). ``'jacobian'``: the per-triangle Jacobians (no solve; the
-    earlier encoder)."""
+    ``jacobian_share``: what the decoded codes must match, a blend of two least squares, each
+    scaled by its Gram matrix's mean diagonal: the frames' *vertices* through the same zero-mean
+    Poisson solve the decoder's output goes through, weighted per vertex (0: only these), and the
+    frames' per-triangle *Jacobians*, area-weighted (1: only these; the earlier encoder). Small
+    Jacobian errors of the decoder that agree over a region integrate to drift the per-triangle
+    fit does not see; the vertex term sees it and the codes make up for it, a little of the Jacobian
+    term keeps them close to the named weights. Measured with the shipped model (ICT eval, low
+    template, 60 frames; crosstopo: ``tools/crosstopo.py`` frames, 3 cases):
+
+    ==============  =============  ========  =============
+    jacobian_share  NFR mean (mm)  AU error  crosstopo (mm)
+    ==============  =============  ========  =============
+    0               0.218          0.0218    0.375
+    0.1             0.219          0.0162    0.388
+    0.25            0.223          0.0146    0.415
+    0.5             0.231          0.0153    0.46
+    1               0.271          0.0194    0.64
+    ==============  =============  ========  =============
+    """
 
     n_fit: int = 53
     lower: float = 0.0
@@ -444,7 +456,7 @@ class CodeFitParams:
     ridge: float = 1e-4
     n_extra: int | None = None  #: extra entries fitted after the FACS part, same bounds (None: the model's stage-2 rig extras)
     ridge_extra: float = 1e-4  #: their Tikhonov weight (same scale as ``ridge``): larger keeps the motion in z_FACS
-    space: str = "vertex"  #: 'vertex' (through the Poisson solve) or 'jacobian' (per triangle)
+    jacobian_share: float = 0.1  #: 0: vertices through the solve only, 1: per-triangle Jacobians only
 
 
 def code_fit_weights(areas: np.ndarray, template_areas: np.ndarray | None = None) -> np.ndarray:
@@ -466,10 +478,11 @@ def fit_codes(model: NFR, mesh: PreparedMesh, frames: np.ndarray, identity=None,
     """Codes (N, 128) of expression frames (N, V, 3) (cm, same topology and frame as ``mesh``, the
     frames' prepared *neutral*) by analysis by synthesis through the basis decoder: the bounded
     least squares z_FACS whose decoded shape (b_0 + sum_k z_k b_k) best matches the frames (the
-    residual head is left out; the other code entries are zero). ``params.space`` says in what: the
-    vertices through the zero-mean Poisson solve (translation has no effect), weighted by
-    ``vertex_weights`` (V,) (None: vertex areas), or the per-triangle Jacobians relative to the
-    neutral, area-weighted. Needs ``model.is_basis``."""
+    residual head is left out; the other code entries are zero; translation has no effect).
+    ``params.jacobian_share`` blends the two measures of the match (:class:`CodeFitParams`): the
+    vertices through the zero-mean Poisson solve, weighted by ``vertex_weights`` (V,) (None: vertex
+    areas), and the per-triangle Jacobians relative to the neutral, area-weighted. Needs
+    ``model.is_basis``."""
     from scipy.linalg import cholesky, solve_triangular
     from scipy.optimize import lsq_linear
 
@@ -477,8 +490,9 @@ def fit_codes(model: NFR, mesh: PreparedMesh, frames: np.ndarray, identity=None,
 
     if not model.is_basis:
         raise UsageError("analysis-by-synthesis encoding needs a model with the basis decoder")
-    if params.space not in ("vertex", "jacobian"):
-        raise UsageError(f"unknown code-fit space {params.space!r} (use 'vertex' or 'jacobian')")
+    share = float(params.jacobian_share)
+    if not 0.0 <= share <= 1.0:
+        raise UsageError(f"jacobian_share must be in [0, 1], got {share}")
     X = np.asarray(frames, np.float64)
     if X.ndim == 2:
         X = X[None]
@@ -495,25 +509,29 @@ def fit_codes(model: NFR, mesh: PreparedMesh, frames: np.ndarray, identity=None,
     cols = np.r_[np.arange(int(params.n_fit)), N_AU + np.arange(n_x)]
     n = len(cols)
     F = len(mesh.faces)
-    if params.space == "vertex":
+    G, h = np.zeros((n, n)), np.zeros((len(X), n))
+    if share < 1.0:  # vertices: each basis solved as a displacement (b_0, the rest Jacobian, solves to the neutral)
         solver = mesh.solver if mesh.solver is not None else PoissonSolver(mesh.vertices, mesh.faces)
-        # each basis solved as a displacement: b_0 is the rest Jacobian, whose solve is the neutral
         P = solver.solve((B[:, 1 + cols] * std).transpose(1, 0, 2).reshape(n, F, 3, 3))  # (n, V, 3)
         D = (X - X.mean(axis=1, keepdims=True)) - (mesh.vertices - mesh.vertices.mean(axis=0))[None]
         w = vertex_areas(mesh.vertices, mesh.faces) if vertex_weights is None else np.asarray(vertex_weights, np.float64)
         if w.shape != (len(mesh.vertices),) or not np.all(np.isfinite(w)) or w.min() < 0 or w.max() <= 0:
             raise UsageError(f"vertex weights must be ({len(mesh.vertices)},) finite, >= 0, not all zero")
         w = w / float(w.mean())
-        G = np.einsum("kvd,lvd,v->kl", P, P, w)
-        h = np.einsum("kvd,nvd,v->nk", P, D, w)
-    else:
+        Gv = np.einsum("kvd,lvd,v->kl", P, P, w)
+        s_v = (1.0 - share) / max(float(np.trace(Gv)) / n, 1e-30)
+        G += s_v * Gv
+        h += s_v * np.einsum("kvd,nvd,v->nk", P, D, w)
+    if share > 0.0:  # per-triangle Jacobians relative to the neutral
         J = JacobianOperator(mesh.vertices, mesh.faces)(X - X.mean(axis=1, keepdims=True))
         R = (J.reshape(len(X), F, 9) - mean) / std - B[None, :, 0]  # (N, F, 9)
         A = B[:, 1 + cols]  # (F, n, 9)
-        w = face_areas(mesh.vertices, mesh.faces)
-        w = w / max(float(w.mean()), 1e-30)
-        G = np.einsum("fki,fli,f->kl", A, A, w)
-        h = np.einsum("fki,nfi,f->nk", A, R, w)
+        a = face_areas(mesh.vertices, mesh.faces)
+        a = a / max(float(a.mean()), 1e-30)
+        Gj = np.einsum("fki,fli,f->kl", A, A, a)
+        s_j = share / max(float(np.trace(Gj)) / n, 1e-30)
+        G += s_j * Gj
+        h += s_j * np.einsum("fki,nfi,f->nk", A, R, a)
     lam = np.r_[np.full(int(params.n_fit), params.ridge), np.full(n_x, params.ridge_extra)]
     G = G + max(float(np.trace(G)) / n, 1e-12) * np.diag(lam)
     L = cholesky(G, lower=True)

@@ -221,10 +221,10 @@ def test_positional_encoding_known_values():
     assert positional_encoding(x, 0).shape == (1, 0)
 
 
-@pytest.mark.parametrize("space", ["vertex", "jacobian"])
-def test_fit_codes_recovers_known_weights_from_exact_bases(meshes, monkeypatch, space):
+@pytest.mark.parametrize("share", [0.0, 0.5, 1.0])
+def test_fit_codes_recovers_known_weights_from_exact_bases(meshes, monkeypatch, share):
     """Analysis by synthesis with bases equal to a rig's exact Jacobian deltas recovers its weights
-    (in either space)."""
+    (in either measure, vertices or Jacobians, and blends of them)."""
     from nfrtool.geometry import JacobianOperator
     from nfrtool.model import CodeFitParams, fit_codes
 
@@ -249,7 +249,7 @@ def test_fit_codes_recovers_known_weights_from_exact_bases(meshes, monkeypatch, 
     w = np.zeros((4, 53))
     w[:, rng.choice(53, 6, replace=False)] = rng.uniform(0.2, 0.9, (4, 6))
     frames = V[None] + np.einsum("bk,kvd->bvd", w, deltas) + np.array([1.0, -2.0, 0.5])  # translation: no effect
-    z = fit_codes(model, mesh, frames, bases=bases, params=CodeFitParams(ridge=1e-8, space=space))
+    z = fit_codes(model, mesh, frames, bases=bases, params=CodeFitParams(ridge=1e-8, jacobian_share=share))
     assert z.shape == (4, Z_E) and np.all(z[:, 53:] == 0)
     assert np.abs(z[:, :53] - w).max() < 0.05, np.abs(z[:, :53] - w).max()
     assert z.min() >= 0 and z.max() <= 1
@@ -259,10 +259,10 @@ def test_fit_codes_recovers_known_weights_from_exact_bases(meshes, monkeypatch, 
     B2[:, 54:60] = B[:, 1:7]
     w2 = rng.uniform(0.2, 0.9, (2, 6))
     fr2 = V[None] + np.einsum("bk,kvd->bvd", w2, deltas[:6])
-    z2 = fit_codes(model, mesh, fr2, bases=(torch.as_tensor(B2), bases[1]), params=CodeFitParams(ridge=1e-8, n_extra=6, space=space))
+    z2 = fit_codes(model, mesh, fr2, bases=(torch.as_tensor(B2), bases[1]), params=CodeFitParams(ridge=1e-8, n_extra=6, jacobian_share=share))
     assert np.abs(z2[:, 53:59] - w2).max() < 0.05 and np.all(z2[:, 59:] == 0)
     model.meta = {"train": {"rig_extras": 6}}  # the default: the model's own stage-2 extras
-    z3 = fit_codes(model, mesh, fr2, bases=(torch.as_tensor(B2), bases[1]), params=CodeFitParams(ridge=1e-8, space=space))
+    z3 = fit_codes(model, mesh, fr2, bases=(torch.as_tensor(B2), bases[1]), params=CodeFitParams(ridge=1e-8, jacobian_share=share))
     assert np.allclose(z3, z2)
     with pytest.raises(Exception, match="do not match"):
         fit_codes(model, mesh, frames[:, :10], bases=bases)
@@ -292,14 +292,15 @@ def test_vertex_space_code_fit_sees_what_the_solve_integrates(meshes):
     with torch.no_grad():
         frames = model.reconstruct(mesh, zt, bases=bases, differentiable=False)
     frames = np.asarray(frames, np.float64)
-    zv = fit_codes(model, mesh, frames, bases=bases, params=CodeFitParams(ridge=1e-8, n_extra=0))
-    zj = fit_codes(model, mesh, frames, bases=bases, params=CodeFitParams(ridge=1e-8, n_extra=0, space="jacobian"))
+    zv = fit_codes(model, mesh, frames, bases=bases, params=CodeFitParams(ridge=1e-8, n_extra=0, jacobian_share=0.0))
+    zj = fit_codes(model, mesh, frames, bases=bases, params=CodeFitParams(ridge=1e-8, n_extra=0, jacobian_share=1.0))
     ev, ej = np.abs(zv[:, :53] - w).max(), np.abs(zj[:, :53] - w).max()
     assert ev < 0.02 < ej, (ev, ej)
     with pytest.raises(Exception, match="vertex weights"):
-        fit_codes(model, mesh, frames, bases=bases, vertex_weights=np.zeros(len(mesh.vertices)))
-    with pytest.raises(Exception, match="code-fit space"):
-        fit_codes(model, mesh, frames, bases=bases, params=CodeFitParams(space="pixels"))
+        fit_codes(model, mesh, frames, bases=bases, vertex_weights=np.zeros(len(mesh.vertices)),
+                  params=CodeFitParams(jacobian_share=0.0))
+    with pytest.raises(Exception, match="jacobian_share"):
+        fit_codes(model, mesh, frames, bases=bases, params=CodeFitParams(jacobian_share=1.5))
 
 
 def test_code_fit_weights_are_area_times_root_template_density():
