@@ -58,11 +58,14 @@ class GpuRun:
     real_ids: int = 22
     real_frames: int = 400
     use_image: bool = True  #: the image CNN (needs OpenGL renders)
+    retriangulate: float = 0.0  #: basis objective: share of pool identities on a new triangulation
+    basis_vertex_every: int = 0  #: basis objective: L_bv (bases through the Poisson solve) every N-th step (0: off)
 
 
 #: the run per --preset: ``basis`` (default) is the configuration the packaged model was trained
 #: with (MODEL_CARD.md); ``small`` the best paper-decoder arm of the CPU ablation
-RUNS = {"basis": GpuRun(preset="basis", lr=2e-3, warmup_frac=0.0, batch_size=4, lr_decays=3, use_image=True),
+RUNS = {"basis": GpuRun(preset="basis", lr=2e-3, warmup_frac=0.0, batch_size=4, lr_decays=3, use_image=True,
+                        retriangulate=0.5, basis_vertex_every=2),
         "small": GpuRun()}
 
 
@@ -108,6 +111,7 @@ def train_config(run: GpuRun, out: Path, data: Path, device: str, amp: bool, thr
         steps=n, warmup_steps=int(run.warmup_frac * n), lr=run.lr, lr_decay_every=max(1, n // (run.lr_decays + 1)),
         batch_size=run.batch_size, max_time_s=60.0 * minutes, time_schedule=True,
         ckpt_every=max(1, n // 20), val_every=max(1, n // 10), progress=True,
+        retriangulate=run.retriangulate, basis_vertex_every=run.basis_vertex_every,
         model={} if run.use_image else {"use_image": False})
 
 
