@@ -8,7 +8,8 @@ reported as mean ± std, median and 90th percentile. Methods:
 * **Ours (ICT rig)**: the ICT rig evaluated with the true identity and the predicted z_FACS.
 * With a basis-decoder model also **Ours (NFR, analysis-by-synthesis)** and its ICT-rig row: the
   codes fitted through the decoder (:func:`nfrtool.model.fit_codes`: bounded least squares of
-  z_FACS on the frame's Jacobians relative to the neutral) instead of read by DN_e.
+  z_FACS whose decoded vertices, through the Poisson solve, and Jacobians best match the frame's,
+  relative to the neutral) instead of read by DN_e.
 * **Seol (bounded LS, true rig)**: a stand-in for Seol et al. 2011 that knows the true rig
   and identity: ``scipy.optimize.lsq_linear`` of the expression displacement on the 53
   blendshapes with bounds [0, 1] (an upper bound on what optimisation-based inverse rigging

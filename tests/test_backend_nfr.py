@@ -61,3 +61,24 @@ def test_without_the_facekit_the_anchor_only_fixes_translation(tiny_model, face)
 
     w = vertex_areas(v, f)
     np.testing.assert_allclose((w[:, None] * d).sum(axis=1), 0.0, atol=1e-6 * np.abs(d).max() * w.sum())
+
+
+def test_code_weights_are_areas_without_the_facekit_and_follow_the_template_density_with_it(tiny_model, face):
+    from types import SimpleNamespace
+
+    from nfrtool.geometry import vertex_areas
+
+    v, f = face
+    be = _backend(tiny_model, NFRParams())
+    np.testing.assert_allclose(be.code_weights(v, f), vertex_areas(v, f))  # no FaceKit: plain areas
+    # stand-in dense fit onto a 'template' that is 4x as dense on the left half of the face
+    left = v[:, 0] < np.median(v[:, 0])
+    dens = np.where(left, 4.0, 1.0)
+    rig = SimpleNamespace(neutral=v, faces=f)
+    be._rig = rig
+    be._dense_fit = lambda vv, ff: SimpleNamespace(transfer=lambda x: x / dens[:, None])
+    be._rig_or_none = lambda: rig
+    w = be.code_weights(v, f)
+    a = vertex_areas(v, f)  # the template's areas at each vertex: a / dens; the weight: a / sqrt(a / dens)
+    np.testing.assert_allclose(w, np.sqrt(a * dens), rtol=1e-9)
+    assert w[left].sum() / w[~left].sum() > 1.8 * a[left].sum() / a[~left].sum()  # the dense half counts ~2x

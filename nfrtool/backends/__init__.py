@@ -130,10 +130,10 @@ def register(info: BackendInfo) -> None:
 #: * retarget: transfer — real (non-ICT) motion, ``../shared/tools/realmotion.py``, relative error
 #:   0.058 with ``--source-neutral`` and 0.25 without (rig 0.58, nfr 0.42, doing nothing 1.0); cross-topology
 #:   ICT retarget 0.031 mm (ICT-made motion is recognised and carried by the rig's weights; rig
-#:   0.031, nfr 0.64, doing nothing 3.22);
-#: * encode: rig — the same fit reads the weights (nfr by analysis by synthesis: AU error 0.0172 on ICT
-#:   test meshes, zeros 0.054; on crosstopo's sources 0.057 against 0.177 for zeros with the previous
-#:   model, the rig's fit exact);
+#:   0.031, nfr 0.39, doing nothing 3.22);
+#: * encode: rig — the same fit reads the weights (nfr by analysis by synthesis through the Poisson
+#:   solve: AU error 0.0149 on ICT test meshes, zeros 0.054; on crosstopo's sources 0.040-0.044
+#:   against 0.177 for zeros, the rig's fit exact);
 #: * rig / animate / blendshapes: rig — ARKit face-mesh blendshapes median 0.606, 47/51 better than
 #:   nothing (nfr 0.67, nothing 1.0); transfer delegates these to the rig.
 #:
