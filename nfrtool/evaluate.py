@@ -181,12 +181,14 @@ def markdown_table(results: dict, title: str | None = None) -> str:
 def evaluate(model, data: str | Path, split: str = "test", max_samples: int | None = None,
              facekit: str | Path | None = None, dataset: str | None = None, batch_size: int = 8,
              seed: int = 0, baseline: bool = True, progress: bool = True,
-             heatmaps: str | Path | None = None, n_heatmaps: int = 4) -> dict:
+             heatmaps: str | Path | None = None, n_heatmaps: int = 4, keep_predictions: bool = False) -> dict:
     """Evaluate a model (NFR instance or checkpoint path) on a dataset folder's split.
 
     Returns {"split", "n_frames", "results": {method: stats}, "table": markdown}.
     ``dataset``: restrict to 'random_au' or 'real_au'. ``max_samples``: evenly spaced subset.
     ``heatmaps``: PNG sheet of the per-vertex NFR error (mm) on ``n_heatmaps`` evenly spaced frames.
+    ``keep_predictions``: also return ``ground_truth`` (N, V, 3) cm, ``predictions`` {method: (N, V, 3)}
+    and ``vertex_ids`` (V,), the template's ICT vertex ids (per-vertex comparisons across templates).
     """
     import torch
 
@@ -271,7 +273,9 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
     return {"split": split, "dataset": dataset, "n_frames": int(len(gt)), "results": results,
             "table": markdown_table(results, title), "code_motion": motion,
             "warnings": [warning] if warning else [], "model_meta": getattr(model, "meta", {}).get("train", {}),
-            **({"code_motion_abs": motion_abs} if abs_on else {})}
+            **({"code_motion_abs": motion_abs} if abs_on else {}),
+            **({"ground_truth": gt, "predictions": preds, "vertex_ids": np.asarray(ds.template.vertex_ids)}
+               if keep_predictions else {})}
 
 
 #: probe performance: frames and seed of the random sparse AU vectors on the ICT rig

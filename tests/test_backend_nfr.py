@@ -82,3 +82,19 @@ def test_code_weights_are_areas_without_the_facekit_and_follow_the_template_dens
     a = vertex_areas(v, f)  # the template's areas at each vertex: a / dens; the weight: a / sqrt(a / dens)
     np.testing.assert_allclose(w, np.sqrt(a * dens), rtol=1e-9)
     assert w[left].sum() / w[~left].sum() > 1.8 * a[left].sum() / a[~left].sum()  # the dense half counts ~2x
+
+
+def test_a_static_encoder_is_said_when_its_codes_are_read(tmp_path, face, capsys):
+    """Without a neutral (and without the FaceKit) the codes come from DN_e: a model whose training
+    measured them static says so on stderr; one that did not stays quiet."""
+    v, f = face
+    torch.manual_seed(0)
+    frames = np.stack([v, v + 0.01])
+    for static in (True, False):
+        p = tmp_path / f"m{static}.pt"
+        save_checkpoint(p, NFR(preset("tiny", use_image=False)), step=0,
+                        meta={"metrics": {"codes_static": static, "code_motion_ratio": 0.005}})
+        z = _backend(p, NFRParams()).encode(frames, f)
+        assert z.shape == (2, 128)
+        err = capsys.readouterr().err
+        assert ("DN_e" in err and "--source-neutral" in err and "0.5 %" in err) is static, err

@@ -90,6 +90,10 @@ def test_evaluate_end_to_end(tmp_path, facekit_dir, arkit_csv):
         assert np.isfinite(r["results"][m]["mean"]) and r["results"][m]["mean"] > 0
     json.dumps(r)
     assert "Ours (NFR)" in r["table"]
+    k = evaluate(tmp_path / "m.pt", tmp_path / "d", split="test", max_samples=3, progress=False, keep_predictions=True)
+    assert k["ground_truth"].shape == k["predictions"][NEUTRAL].shape == (3, len(k["vertex_ids"]), 3)
+    err = vertex_errors_mm(k["predictions"][METHODS[2]], k["ground_truth"])
+    assert np.isclose(err.mean(), k["results"][METHODS[2]]["mean"])  # the table's figure, from what is kept
 
 
 def test_heatmap_sheet(tmp_path):

@@ -108,7 +108,9 @@ def _has_facekit(model, facekit) -> bool:
 #: every back end, by ``--method`` name
 REGISTRY: dict[str, BackendInfo] = {
     "nfr": BackendInfo("nfr", _nfr, _has_model, "an NFR checkpoint (--model, default the packaged one)",
-                       "the neural model: DiffusionNet + CNN encoders, Jacobian decoder, Poisson solve"),
+                       "the neural model: Jacobian decoder + Poisson solve; codes fitted through the decoder "
+                       "against the source's neutral (given, or estimated with the FaceKit), else read by its "
+                       "DiffusionNet + CNN encoder"),
     "rig": BackendInfo("rig", _rig, _has_facekit, "the ICT FaceKit (--facekit / $NFRTOOL_FACEKIT)",
                        "ICT-rig fitting: inverse rig by bounded least squares, ICT's displacements carried over"),
     # auto takes it only with the FaceKit (standardization and a missing source neutral need it);

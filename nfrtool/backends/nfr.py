@@ -174,6 +174,14 @@ class NFRBackend:
                                      vertex_weights=weights))
             return np.concatenate(out)
 
+        metrics = (getattr(self.model, "meta", None) or {}).get("metrics") or {}
+        if metrics.get("codes_static"):
+            from ..progress import warn
+
+            warn(f"this model's expression encoder (DN_e) reads nearly the same codes for every frame (spread "
+                 f"{100 * float(metrics.get('code_motion_ratio', 0.0)):.2g} % of the true one, measured at training): "
+                 "give the source's neutral (retarget --source-neutral, encode --neutral) or the ICT FaceKit "
+                 "(--facekit) for codes fitted through the decoder")
         mesh = self._prepare(frames[0], faces, solver=False, place=False)
         out = []
         for s in progress_bar(range(0, len(frames), batch), desc="encode", total=(len(frames) + batch - 1) // batch):

@@ -405,7 +405,7 @@ def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: Transfe
     Fr = np.asarray(frames, np.float64)
     sub = np.unique(np.linspace(0, len(Fr) - 1, min(len(Fr), params.neutral_frames)).round().astype(int))
     Fs = Fr[sub]
-    info(f"estimating the source neutral from {len(sub)} frame(s) (ICT rig fit; pass --source-neutral to skip)")
+    info(f"estimating the source neutral from {len(sub)} frame(s) (ICT rig fit; give the neutral to skip: retarget --source-neutral, encode --neutral)")
     ef = fit if fit is not None else fit_expressions(Fs, faces, rig)
     _LAST_FIT[0] = ef
     W = np.asarray(ef.weights)
