@@ -503,7 +503,8 @@ def read_sequence(paths: list[Path], progress: bool = False) -> tuple[Mesh, np.n
     first = read_mesh(paths[0])
     frames = np.empty((len(paths), first.n_vertices, 3))
     frames[0] = first.vertices
-    for i, p in enumerate(progress_bar(paths[1:], desc="reading", disable=not progress), start=1):
+    for i, p in enumerate(progress_bar(paths[1:], desc="reading", disable=not progress, total=len(paths), initial=1),
+                          start=1):
         m = read_mesh(p, check=False)  # the topology checks were done on the first frame
         if m.n_vertices != first.n_vertices or m.n_faces != first.n_faces or not np.array_equal(m.faces, first.faces):
             read_mesh(p)  # a broken frame says what is broken rather than "topology differs"

@@ -100,6 +100,14 @@ def augment_files(paths: list[Path], out_dir: str | Path, count: int = 10, seed:
             "summary": f"wrote {count} augmentations of {len(paths)} shape(s) to {out}"}
 
 
+def _labels(paths: list[Path]) -> list[str]:
+    """Sheet labels: the file names, with their folder where two names would read the same."""
+    stems = [Path(p).stem for p in paths]
+    if len(set(stems)) == len(stems):
+        return stems
+    return [f"{Path(p).parent.name}/{Path(p).stem}" for p in paths]
+
+
 def render_files(paths: list[Path], out: str | Path, *, view: str = "both", compare=None, vmax: float | None = None,
                  cols: int | None = None, fps: float = 24.0, size: int = 256) -> dict:
     """Previews (PNG contact sheet), a distance heatmap (``compare``) or an animation (.gif/.mp4)."""
@@ -122,14 +130,14 @@ def render_files(paths: list[Path], out: str | Path, *, view: str = "both", comp
     views = ("front", "side") if view == "both" else (view,)
     try:
         first, frames = read_sequence(paths)
-        groups = [(frames, first.faces, [p.stem for p in paths])]
+        groups = [(frames, first.faces, _labels(paths))]
     except NfrError:
         if out_p.suffix.lower() != ".png":
             raise
         groups = []  # unrelated meshes: one preview each
-        for p in paths:
+        for p, name in zip(paths, _labels(paths)):
             m = read_mesh(p)
-            groups.append(([m.vertices], m.faces, [p.stem]))
+            groups.append(([m.vertices], m.faces, [name]))
     images, labels = [], []
     for frames_, faces_, names in progress_bar(groups, desc="render"):
         images += preview_images(list(frames_), faces_, views=views, size=size)

@@ -28,3 +28,12 @@ def test_standardize_files_reports_and_sheet_shows_the_cut(facekit_dir, tmp_path
     before, after = im[:, : w // 2], im[:, w // 2:]
     red = lambda a: ((a[..., 0] > 80) & (a[..., 0] > 2 * a[..., 1]) & (a[..., 0] > 2 * a[..., 2])).sum()  # noqa: E731
     assert red(after) > 100 and red(before) == 0, (red(before), red(after))  # measured 0 / 193 red pixels
+
+
+def test_sheet_labels_name_the_folder_only_where_two_files_share_a_name():
+    from pathlib import Path
+
+    from nfrtool.jobs import _labels
+
+    assert _labels([Path("a/f0.obj"), Path("a/f1.obj")]) == ["f0", "f1"]
+    assert _labels([Path("out/frame003.obj"), Path("gt/frame003.obj")]) == ["out/frame003", "gt/frame003"]
