@@ -84,8 +84,18 @@ def code_motion(aus_pred: np.ndarray, aus_true: np.ndarray, params: MotionParams
             "static": bool(ratio < params.min_ratio), "per_au": per}
 
 
-def motion_warning(motion: dict, what: str = "the model") -> str | None:
-    """One line when ``motion`` (from :func:`code_motion`) says the codes barely move, else None."""
+def static_note(basis: bool) -> str:
+    """What static expression codes mean for ``--method nfr`` (``basis``: a basis-decoder model,
+    whose back end fits the codes through the decoder when it can)."""
+    if basis:
+        return ("--method nfr fits the codes through the decoder instead whenever the source's neutral is given "
+                "or the ICT FaceKit can estimate it; without either it gives a nearly static face")
+    return "--method nfr will give a nearly static face"
+
+
+def motion_warning(motion: dict, what: str = "the model", basis: bool = False) -> str | None:
+    """One line when ``motion`` (from :func:`code_motion`) says the codes barely move, else None
+    (``basis``: the model has the basis decoder, whose back end fits codes through it)."""
     if not motion or not motion.get("static"):
         return None
     per = motion.get("per_au") or {}
@@ -97,7 +107,7 @@ def motion_warning(motion: dict, what: str = "the model") -> str | None:
               f"{a['mean_true']:.3f} ± {a['std_true']:.3f}")
     return (f"{what}'s expression codes barely move: predicted AU spread is {100 * motion['ratio']:.2g} % of the "
             f"true spread (median over {motion['n_active']} moving AUs, {motion['n_frames']} frames){ex}; "
-            f"--method nfr will give a nearly static face")
+            + static_note(basis))
 
 
 def vertex_errors_mm(pred: np.ndarray, gt: np.ndarray, unit_to_mm: float = CM_TO_MM, center: bool = True) -> np.ndarray:

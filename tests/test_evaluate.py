@@ -131,6 +131,9 @@ def test_constant_codes_are_flagged_and_moving_codes_are_not():
     assert m["static"] is True and m["ratio"] < 0.01
     w = motion_warning(m)
     assert w is not None and "barely move" in w and "7 moving AUs" in w and "\n" not in w
+    assert w.endswith("nearly static face") and "through the decoder" not in w
+    wb = motion_warning(m, basis=True)  # a basis-decoder model's back end fits codes through its decoder
+    assert "through the decoder" in wb and "without either" in wb and "\n" not in wb
     moving = 0.8 * true + rng.normal(scale=0.02, size=true.shape)
     m = code_motion(moving, true)
     assert m["static"] is False and 0.7 < m["ratio"] < 0.95 and m["corr"] > 0.95

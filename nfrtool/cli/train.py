@@ -184,7 +184,7 @@ def info_cmd(model_path, n_faces, probe, facekit, json_path):
 def _code_motion_report(model, metrics: dict, probe: bool | None, facekit) -> dict:
     """Print (and return) whether the model's codes move: training's stored check, or the probe."""
     from ..core.paths import resolve_facekit
-    from ..evaluate import motion_probe, motion_warning
+    from ..evaluate import motion_probe, motion_warning, static_note
 
     stored = metrics.get("code_motion_ratio")
     if stored is not None and not probe:
@@ -195,7 +195,7 @@ def _code_motion_report(model, metrics: dict, probe: bool | None, facekit) -> di
         if static:
             progress.warn(f"the model's expression codes barely move: predicted AU spread is "
                           f"{100 * stored:.2g} % of the true spread on validation frames; "
-                          f"--method nfr will give a nearly static face")
+                          + static_note(bool(getattr(model, "is_basis", False))))
         return {"source": "checkpoint", "ratio": stored, "static": static}
     if probe is False:
         return {"source": None}
@@ -206,7 +206,7 @@ def _code_motion_report(model, metrics: dict, probe: bool | None, facekit) -> di
         return {"source": "probe", "error": str(exc)}
     click.echo(f"code motion (probe: {r['probe']}): predicted/true AU spread {r['ratio']:.3f}, "
                f"correlation {r['corr']:.2f}" + (" — STATIC" if r["static"] else ""))
-    w = motion_warning(r)
+    w = motion_warning(r, basis=bool(getattr(model, "is_basis", False)))
     if w:
         progress.warn(w)
     return {"source": "probe", **r}
