@@ -228,7 +228,7 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
     basis = rig.expression
     gts, P_nfr, P_rig, P_ls, A_true, A_nfr, A_ls, P_0 = [], [], [], [], [], [], [], []
     abs_on = bool(getattr(model, "is_basis", False))
-    tmpl_areas = vertex_areas(rig.neutral, ds.faces)  # the template's density (code-fit weights)
+    tmpl_areas = vertex_areas(rig.neutral, ds.faces)  # the template's: area-weighted means, code-fit weights
     P_abs, P_abs_rig, A_abs = [], [], []
     groups = [local[ident == k] for k in np.unique(ident)]
     chunks = [g[s:s + batch_size] for g in groups for s in range(0, len(g), batch_size)]
@@ -268,7 +268,7 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
     if abs_on:
         preds[METHODS_ABS[0]], apreds[METHODS_ABS[0]] = np.concatenate(P_abs_rig), np.concatenate(A_abs)
         preds[METHODS_ABS[1]], apreds[METHODS_ABS[1]] = np.concatenate(P_abs), np.concatenate(A_abs)
-    results = evaluate_predictions(gt, preds, aus, apreds, vertex_weights=vertex_areas(rig.neutral, ds.faces))
+    results = evaluate_predictions(gt, preds, aus, apreds, vertex_weights=tmpl_areas)
     motion = code_motion(apreds[METHODS[2]], aus)
     if abs_on:
         motion_abs = code_motion(apreds[METHODS_ABS[1]], aus)

@@ -39,7 +39,7 @@ from .geometry import PoissonSolver, face_centroids, face_normals, vertex_normal
 
 __all__ = ["ModelConfig", "PRESETS", "preset", "ImageEncoder", "NFR", "PreparedMesh", "prepare_mesh", "mesh_features",
            "default_device", "save_checkpoint", "load_checkpoint", "load_model", "count_parameters",
-           "flops_per_frame", "BasisDecoder", "FeatureGrid", "GRID_BOX_DM", "positional_encoding", "fit_codes", "CodeFitParams", "Z_E", "Z_I", "C_IMG", "torch_vertex_normals", "DevicePoissonSolver"]
+           "flops_per_frame", "BasisDecoder", "FeatureGrid", "GRID_BOX_DM", "positional_encoding", "fit_codes", "CodeFitter", "CodeFitParams", "code_fit_weights", "Z_E", "Z_I", "C_IMG", "torch_vertex_normals", "DevicePoissonSolver"]
 
 Z_E = 128  #: expression code size (first 53 = z_FACS)
 Z_I = 100  #: identity code size
@@ -473,6 +473,88 @@ def code_fit_weights(areas: np.ndarray, template_areas: np.ndarray | None = None
     return a / np.sqrt(np.maximum(t, 1e-12 * max(float(t.max()), 1e-30)))
 
 
+class CodeFitter:
+    """The analysis-by-synthesis encoder prepared once per neutral (see :func:`fit_codes`): the
+    bases solved as displacements, the Gram matrix and its factor. Calling it with frames
+    (N, V, 3) returns their codes (N, 128); a sequence's batches share all of it."""
+
+    def __init__(self, model: NFR, mesh: PreparedMesh, identity=None, bases=None,
+                 params: CodeFitParams = CodeFitParams(), vertex_weights: np.ndarray | None = None):
+        from scipy.linalg import cholesky
+
+        from .geometry import JacobianOperator, face_areas, vertex_areas
+
+        if not model.is_basis:
+            raise UsageError("analysis-by-synthesis encoding needs a model with the basis decoder")
+        share = float(params.jacobian_share)
+        if not 0.0 <= share <= 1.0:
+            raise UsageError(f"jacobian_share must be in [0, 1], got {share}")
+        with torch.no_grad():
+            Bk, _ = bases if bases is not None else model.bases(mesh, identity)
+        B = Bk.detach().cpu().double().numpy()  # (F, 1+K, 9)
+        self.mesh, self.params = mesh, params
+        self.mean = model.jac_mean.cpu().double().numpy()
+        self.std = model.jac_std.cpu().double().numpy()
+        n_x = params.n_extra if params.n_extra is not None else int((getattr(model, "meta", None) or {})
+                                                                    .get("train", {}).get("rig_extras", 0) or 0)
+        n_x = max(0, min(int(n_x), Z_E - N_AU))
+        self.cols = cols = np.r_[np.arange(int(params.n_fit)), N_AU + np.arange(n_x)]
+        n, F = len(cols), len(mesh.faces)
+        G = np.zeros((n, n))
+        self.P = self.s_v = self.jop = None
+        if share < 1.0:  # vertices: each basis solved as a displacement (b_0, the rest Jacobian, solves to the neutral)
+            solver = mesh.solver if mesh.solver is not None else PoissonSolver(mesh.vertices, mesh.faces)
+            self.P = solver.solve((B[:, 1 + cols] * self.std).transpose(1, 0, 2).reshape(n, F, 3, 3))  # (n, V, 3)
+            w = vertex_areas(mesh.vertices, mesh.faces) if vertex_weights is None else np.asarray(vertex_weights, np.float64)
+            if w.shape != (len(mesh.vertices),) or not np.all(np.isfinite(w)) or w.min() < 0 or w.max() <= 0:
+                raise UsageError(f"vertex weights must be ({len(mesh.vertices)},) finite, >= 0, not all zero")
+            self.w = w / float(w.mean())
+            Gv = np.einsum("kvd,lvd,v->kl", self.P, self.P, self.w)
+            self.s_v = (1.0 - share) / max(float(np.trace(Gv)) / n, 1e-30)
+            G += self.s_v * Gv
+        if share > 0.0:  # per-triangle Jacobians relative to the neutral
+            self.jop = JacobianOperator(mesh.vertices, mesh.faces)
+            self.b0 = B[:, 0]
+            self.A = B[:, 1 + cols]  # (F, n, 9)
+            a = face_areas(mesh.vertices, mesh.faces)
+            self.a = a / max(float(a.mean()), 1e-30)
+            Gj = np.einsum("fki,fli,f->kl", self.A, self.A, self.a)
+            self.s_j = share / max(float(np.trace(Gj)) / n, 1e-30)
+            G += self.s_j * Gj
+        lam = np.r_[np.full(int(params.n_fit), params.ridge), np.full(n_x, params.ridge_extra)]
+        self.G = G + max(float(np.trace(G)) / n, 1e-12) * np.diag(lam)
+        self.L = cholesky(self.G, lower=True)
+
+    def __call__(self, frames: np.ndarray) -> np.ndarray:
+        """Codes (N, 128) of frames (N, V, 3) or (V, 3), cm, in the neutral's topology and frame."""
+        from scipy.linalg import solve_triangular
+        from scipy.optimize import lsq_linear
+
+        mesh, params, cols = self.mesh, self.params, self.cols
+        X = np.asarray(frames, np.float64)
+        if X.ndim == 2:
+            X = X[None]
+        if X.shape[1:] != mesh.vertices.shape:
+            raise NfrError(f"frames {X.shape[1:]} do not match the neutral's {mesh.vertices.shape}")
+        Xc = X - X.mean(axis=1, keepdims=True)
+        h = np.zeros((len(X), len(cols)))
+        if self.P is not None:
+            D = Xc - (mesh.vertices - mesh.vertices.mean(axis=0))[None]
+            h += self.s_v * np.einsum("kvd,nvd,v->nk", self.P, D, self.w)
+        if self.jop is not None:
+            R = (self.jop(Xc).reshape(len(X), len(mesh.faces), 9) - self.mean) / self.std - self.b0[None]  # (N, F, 9)
+            h += self.s_j * np.einsum("fki,nfi,f->nk", self.A, R, self.a)
+        z = np.zeros((len(X), Z_E))
+        if np.isinf(params.lower) and np.isinf(params.upper):
+            z[:, cols] = np.linalg.solve(self.G, h.T).T
+            return z
+        for i in range(len(X)):
+            rhs = solve_triangular(self.L, h[i], lower=True)
+            z[i, cols] = np.clip(lsq_linear(self.L.T, rhs, bounds=(params.lower, params.upper), method="bvls").x,
+                               params.lower, params.upper)
+        return z
+
+
 def fit_codes(model: NFR, mesh: PreparedMesh, frames: np.ndarray, identity=None, bases=None,
               params: CodeFitParams = CodeFitParams(), vertex_weights: np.ndarray | None = None) -> np.ndarray:
     """Codes (N, 128) of expression frames (N, V, 3) (cm, same topology and frame as ``mesh``, the
@@ -482,68 +564,8 @@ def fit_codes(model: NFR, mesh: PreparedMesh, frames: np.ndarray, identity=None,
     ``params.jacobian_share`` blends the two measures of the match (:class:`CodeFitParams`): the
     vertices through the zero-mean Poisson solve, weighted by ``vertex_weights`` (V,) (None: vertex
     areas), and the per-triangle Jacobians relative to the neutral, area-weighted. Needs
-    ``model.is_basis``."""
-    from scipy.linalg import cholesky, solve_triangular
-    from scipy.optimize import lsq_linear
-
-    from .geometry import JacobianOperator, face_areas, vertex_areas
-
-    if not model.is_basis:
-        raise UsageError("analysis-by-synthesis encoding needs a model with the basis decoder")
-    share = float(params.jacobian_share)
-    if not 0.0 <= share <= 1.0:
-        raise UsageError(f"jacobian_share must be in [0, 1], got {share}")
-    X = np.asarray(frames, np.float64)
-    if X.ndim == 2:
-        X = X[None]
-    if X.shape[1:] != mesh.vertices.shape:
-        raise NfrError(f"frames {X.shape[1:]} do not match the neutral's {mesh.vertices.shape}")
-    with torch.no_grad():
-        Bk, _ = bases if bases is not None else model.bases(mesh, identity)
-    B = Bk.detach().cpu().double().numpy()  # (F, 1+K, 9)
-    mean = model.jac_mean.cpu().double().numpy()
-    std = model.jac_std.cpu().double().numpy()
-    n_x = params.n_extra if params.n_extra is not None else int((getattr(model, "meta", None) or {})
-                                                                .get("train", {}).get("rig_extras", 0) or 0)
-    n_x = max(0, min(int(n_x), Z_E - N_AU))
-    cols = np.r_[np.arange(int(params.n_fit)), N_AU + np.arange(n_x)]
-    n = len(cols)
-    F = len(mesh.faces)
-    G, h = np.zeros((n, n)), np.zeros((len(X), n))
-    if share < 1.0:  # vertices: each basis solved as a displacement (b_0, the rest Jacobian, solves to the neutral)
-        solver = mesh.solver if mesh.solver is not None else PoissonSolver(mesh.vertices, mesh.faces)
-        P = solver.solve((B[:, 1 + cols] * std).transpose(1, 0, 2).reshape(n, F, 3, 3))  # (n, V, 3)
-        D = (X - X.mean(axis=1, keepdims=True)) - (mesh.vertices - mesh.vertices.mean(axis=0))[None]
-        w = vertex_areas(mesh.vertices, mesh.faces) if vertex_weights is None else np.asarray(vertex_weights, np.float64)
-        if w.shape != (len(mesh.vertices),) or not np.all(np.isfinite(w)) or w.min() < 0 or w.max() <= 0:
-            raise UsageError(f"vertex weights must be ({len(mesh.vertices)},) finite, >= 0, not all zero")
-        w = w / float(w.mean())
-        Gv = np.einsum("kvd,lvd,v->kl", P, P, w)
-        s_v = (1.0 - share) / max(float(np.trace(Gv)) / n, 1e-30)
-        G += s_v * Gv
-        h += s_v * np.einsum("kvd,nvd,v->nk", P, D, w)
-    if share > 0.0:  # per-triangle Jacobians relative to the neutral
-        J = JacobianOperator(mesh.vertices, mesh.faces)(X - X.mean(axis=1, keepdims=True))
-        R = (J.reshape(len(X), F, 9) - mean) / std - B[None, :, 0]  # (N, F, 9)
-        A = B[:, 1 + cols]  # (F, n, 9)
-        a = face_areas(mesh.vertices, mesh.faces)
-        a = a / max(float(a.mean()), 1e-30)
-        Gj = np.einsum("fki,fli,f->kl", A, A, a)
-        s_j = share / max(float(np.trace(Gj)) / n, 1e-30)
-        G += s_j * Gj
-        h += s_j * np.einsum("fki,nfi,f->nk", A, R, a)
-    lam = np.r_[np.full(int(params.n_fit), params.ridge), np.full(n_x, params.ridge_extra)]
-    G = G + max(float(np.trace(G)) / n, 1e-12) * np.diag(lam)
-    L = cholesky(G, lower=True)
-    z = np.zeros((len(X), Z_E))
-    if np.isinf(params.lower) and np.isinf(params.upper):
-        z[:, cols] = np.linalg.solve(G, h.T).T
-        return z
-    for i in range(len(X)):
-        rhs = solve_triangular(L, h[i], lower=True)
-        z[i, cols] = np.clip(lsq_linear(L.T, rhs, bounds=(params.lower, params.upper), method="bvls").x,
-                           params.lower, params.upper)
-    return z
+    ``model.is_basis``. For many batches of one neutral, build a :class:`CodeFitter` once."""
+    return CodeFitter(model, mesh, identity, bases, params, vertex_weights)(frames)
 
 
 def torch_vertex_normals(V: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:

@@ -296,6 +296,10 @@ def test_vertex_space_code_fit_sees_what_the_solve_integrates(meshes):
     zj = fit_codes(model, mesh, frames, bases=bases, params=CodeFitParams(ridge=1e-8, n_extra=0, jacobian_share=1.0))
     ev, ej = np.abs(zv[:, :53] - w).max(), np.abs(zj[:, :53] - w).max()
     assert ev < 0.02 < ej, (ev, ej)
+    from nfrtool.model import CodeFitter
+
+    fitter = CodeFitter(model, mesh, bases=bases, params=CodeFitParams(ridge=1e-8, n_extra=0, jacobian_share=0.0))
+    np.testing.assert_allclose(np.concatenate([fitter(frames[:2]), fitter(frames[2])]), zv)  # prepared once, batches alike
     with pytest.raises(Exception, match="vertex weights"):
         fit_codes(model, mesh, frames, bases=bases, vertex_weights=np.zeros(len(mesh.vertices)),
                   params=CodeFitParams(jacobian_share=0.0))

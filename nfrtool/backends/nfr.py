@@ -98,9 +98,7 @@ class NFRBackend:
         """The dense ICT fit (:class:`nfrtool.fit.NeutralFit`) of a canonical mesh, cached by
         content (as the rig back end's) and the last one kept in memory (a target asks twice:
         template points and ICT motion); None without the FaceKit."""
-        import hashlib
-
-        from ..fitcache import fit_neutral_cached
+        from ..fitcache import cache_key, fit_neutral_cached
 
         if self._rig_or_none() is None:
             if not self._warned:
@@ -110,8 +108,8 @@ class NFRBackend:
                      "the ICT template (less accurate; pass --facekit)")
                 self._warned = True
             return None
-        v, f = np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces, np.int64)
-        key = hashlib.blake2b(v.tobytes() + f.tobytes() + str(v.shape).encode(), digest_size=16).digest()
+        v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+        key = cache_key("nfr-dense-fit", [v, f], {})
         if self._last_fit is None or self._last_fit[0] != key:
             self._last_fit = (key, fit_neutral_cached(v, f, self._rig))
         return self._last_fit[1]
@@ -160,18 +158,15 @@ class NFRBackend:
         if neutral is None and self.model.is_basis:
             neutral = self.estimate_neutral(np.asarray(frames, np.float64), faces)
         if neutral is not None and self.model.is_basis:
-            from ..model import fit_codes
+            from ..model import CodeFitter
 
             neutral = np.asarray(neutral, np.float64)
             mesh = self._prepare(neutral, faces)  # the vertex-space fit solves
-            weights = self.code_weights(neutral, faces)
-            with torch.no_grad():
-                bases = self.model.bases(mesh)
+            fitter = CodeFitter(self.model, mesh, vertex_weights=self.code_weights(neutral, faces))  # once per sequence
             out = []
             for s in progress_bar(range(0, len(frames), batch), desc="encode",
                                   total=(len(frames) + batch - 1) // batch):
-                out.append(fit_codes(self.model, mesh, np.asarray(frames[s:s + batch], np.float64), bases=bases,
-                                     vertex_weights=weights))
+                out.append(fitter(np.asarray(frames[s:s + batch], np.float64)))
             return np.concatenate(out)
 
         metrics = (getattr(self.model, "meta", None) or {}).get("metrics") or {}
