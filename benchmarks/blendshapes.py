@@ -36,11 +36,11 @@ from pathlib import Path
 
 import numpy as np
 
-from nfrtool.aus import AU_NAMES, arkit_to_ict_names
 from nfrtool.backends import make_backend
-from nfrtool.frame import prepare
-from nfrtool.geometry import edge_stretch
-from nfrtool.io import read_mesh
+from nfrtool.exchange.mesh import read_mesh
+from nfrtool.exchange.names import AU_NAMES, arkit_to_ict_names
+from nfrtool.geometry.mesh import edge_stretch
+from nfrtool.standardize.frame import prepare
 
 WILD = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "wild"
 GATED = ("jawOpen", "mouthFunnel", "mouthPucker", "eyeBlinkLeft", "eyeBlinkRight")

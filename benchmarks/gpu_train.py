@@ -102,7 +102,7 @@ def environment(device: str) -> dict:
 def train_config(run: GpuRun, out: Path, data: Path, device: str, amp: bool, threads: int | None,
                  minutes: float | None = None, steps: int | None = None):
     """The :class:`~nfrtool.train.TrainConfig` of the run (time-scheduled, budget ``minutes``)."""
-    from nfrtool.train import TrainConfig
+    from nfrtool.nn.train.config import TrainConfig
 
     minutes = run.minutes if minutes is None else minutes
     n = steps or run.nominal_steps
@@ -154,9 +154,9 @@ def main(argv: list[str] | None = None) -> int:
         log.flush()
 
     from nfrtool.core.fs import write_json
-    from nfrtool.data import build_dataset
-    from nfrtool.evaluate import evaluate
-    from nfrtool.train import train
+    from nfrtool.nn.data import build_dataset
+    from nfrtool.nn.evaluate import evaluate
+    from nfrtool.nn.train.loop import train
 
     t0 = time.perf_counter()
     from dataclasses import replace

@@ -27,9 +27,9 @@ def _default_facekit() -> Path:
 
 
 def main() -> None:
-    from nfrtool import progress
-    from nfrtool.data import ICTDataset, build_dataset
-    from nfrtool.ict import load_rig, make_template
+    from nfrtool.core import progress
+    from nfrtool.faces.ict import load_rig, make_template
+    from nfrtool.nn.data import ICTDataset, build_dataset
 
     progress.VERBOSITY = 0
     facekit = Path(sys.argv[1]) if len(sys.argv) > 1 else _default_facekit()

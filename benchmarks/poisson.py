@@ -10,7 +10,8 @@ import time
 
 import numpy as np
 
-from nfrtool.geometry import JacobianOperator, PoissonSolver
+from nfrtool.geometry.operators import JacobianOperator
+from nfrtool.geometry.poisson import PoissonSolver
 
 
 def mesh_with(n_vertices: int):

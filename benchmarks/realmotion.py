@@ -167,10 +167,10 @@ def speed(work: Path, n_frames: int, n_vertices: int, estimate: bool = False) ->
     import pymeshlab
 
     from nfrtool.backends.transfer import EdgeSolver, TransferBackend, TransferParams, transfer_frames
-    from nfrtool.correspond import correspond
-    from nfrtool.geometry import PoissonSolver
-    from nfrtool.io import Mesh, write_mesh
-    from nfrtool.retarget import prepare, prepare_sequence
+    from nfrtool.exchange.mesh import Mesh, write_mesh
+    from nfrtool.geometry.poisson import PoissonSolver
+    from nfrtool.jobs.retarget import prepare, prepare_sequence
+    from nfrtool.rigfit.correspond import correspond
 
     work.mkdir(parents=True, exist_ok=True)
     v0, f0 = read_tri(rm.WILD / "arkit_reference_neutral.obj")

@@ -29,7 +29,7 @@ def main() -> None:
     args = ap.parse_args()
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source tree
-    from nfrtool.render import Renderer
+    from nfrtool.geometry.render import Renderer
 
     V, F = face_like_grid()
     t0 = time.perf_counter()

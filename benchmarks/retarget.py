@@ -38,12 +38,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import nfrtool.model as nmodel
-from nfrtool import progress
-from nfrtool.geometry import JacobianOperator, PoissonSolver, deformation_transfer
-from nfrtool.io import Mesh, write_mesh
-from nfrtool.procedural import IDENTITIES, delaunay_face, expression_offsets, grid_face, keyframed_performance
-from nfrtool.retarget import PACKAGE_MODEL, NFRBackend, prepare_sequence
+import nfrtool.nn.checkpoint as nckpt
+import nfrtool.nn.inputs as ninputs
+import nfrtool.nn.model as nmodel
+from nfrtool.core import progress
+from nfrtool.exchange.mesh import Mesh, write_mesh
+from nfrtool.faces.procedural import IDENTITIES, delaunay_face, expression_offsets, grid_face, keyframed_performance
+from nfrtool.geometry.operators import JacobianOperator
+from nfrtool.geometry.poisson import PoissonSolver, deformation_transfer
+from nfrtool.jobs.retarget import PACKAGE_MODEL, NFRBackend, prepare_sequence
 
 SIZES = (3700, 10000, 40000)
 
@@ -75,7 +78,7 @@ def make_model(path: str | None, workdir: Path) -> tuple[Path, str]:
     torch.manual_seed(0)
     m = nmodel.NFR(nmodel.preset("small"))
     p = workdir / "small-untrained.pt"
-    nmodel.save_checkpoint(p, m, meta={"note": "freshly initialised, benchmark only"})
+    nckpt.save_checkpoint(p, m, meta={"note": "freshly initialised, benchmark only"})
     return p, "fresh 'small' preset (untrained)"
 
 
@@ -118,9 +121,9 @@ def run(frames: int, model_path: str | None, sizes=SIZES, source_n: int = 48, ba
 
     # time the one-time parts inside prepare_mesh (operators cold: no on-disk cache)
     t_ops, t_poisson, t_render, t_id = Timer(), Timer(), Timer(), Timer()
-    real_ops, real_poisson = nmodel.compute_operators, nmodel.PoissonSolver
-    nmodel.compute_operators = t_ops.wrap(lambda V, F, k=128, cache_dir=None: real_ops(V, F, k=k, use_cache=False))
-    nmodel.PoissonSolver = t_poisson.wrap(real_poisson)
+    real_ops, real_poisson = ninputs.compute_operators, ninputs.PoissonSolver
+    ninputs.compute_operators = t_ops.wrap(lambda V, F, k=128, cache_dir=None: real_ops(V, F, k=k, use_cache=False))
+    ninputs.PoissonSolver = t_poisson.wrap(real_poisson)
     if backend.renderer is not None:
         backend.renderer.render_features = t_render.wrap(backend.renderer.render_features)
     real_identity = backend.model.identity_code
@@ -159,7 +162,7 @@ def run(frames: int, model_path: str | None, sizes=SIZES, source_n: int = 48, ba
             write_mesh(work / "frame.obj", Mesh(tv, tf).with_vertices(user[-1]))  # a later frame of the sequence
             t_write = time.perf_counter() - t
 
-            fl = nmodel.flops_per_frame(backend.model, len(tf), len(tv))
+            fl = nckpt.flops_per_frame(backend.model, len(tf), len(tv))
             # classical deformation transfer on the same mesh (source: another identity, same triangulation)
             src_n = tv * [1.08, 0.95, 0.9]
             nd = min(frames, dt_frames or frames)
@@ -186,7 +189,7 @@ def run(frames: int, model_path: str | None, sizes=SIZES, source_n: int = 48, ba
             })
             print(f"  done {len(tv)} vertices", file=sys.stderr, flush=True)
     finally:
-        nmodel.compute_operators, nmodel.PoissonSolver = real_ops, real_poisson
+        ninputs.compute_operators, ninputs.PoissonSolver = real_ops, real_poisson
         backend.model.identity_code = real_identity
 
     return {

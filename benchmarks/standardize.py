@@ -65,8 +65,9 @@ def timed(fn, *args, **kw):
 
 def main():
     from nfrtool.core.paths import resolve_facekit
-    from nfrtool.io import Mesh, read_mesh
-    from nfrtool.standardize import ict_template, standardize_mesh
+    from nfrtool.exchange.mesh import Mesh, read_mesh
+    from nfrtool.standardize.pipeline import standardize_mesh
+    from nfrtool.standardize.template import ict_template
 
     ap = argparse.ArgumentParser()
     ap.add_argument("facekit", nargs="?", default=None)

@@ -29,8 +29,10 @@ def matmul_gflops(n: int = 1024, reps: int = 5, device="cpu") -> float:
 
 
 def main() -> None:
-    from nfrtool.model import NFR, default_device, flops_per_frame, prepare_mesh, preset, torch_vertex_normals
-    from nfrtool.procedural import grid_face
+    from nfrtool.faces.procedural import grid_face
+    from nfrtool.nn.checkpoint import flops_per_frame
+    from nfrtool.nn.inputs import default_device, prepare_mesh, torch_vertex_normals
+    from nfrtool.nn.model import NFR, preset
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--preset", default="tiny")

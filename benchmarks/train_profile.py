@@ -4,7 +4,7 @@
     python benchmarks/train_profile.py --data DATA --ablate [ARM ...] --budget-cpu 240 -o OUT
 
 DATA: a dataset folder from ``nfrtool data ict``. Each preset builds its model and the training
-data pipeline (``nfrtool.train._Data``), takes ``--warmup`` steps (prepares the identities) and
+data pipeline (``nfrtool.train.Data``), takes ``--warmup`` steps (prepares the identities) and
 then times ``--steps`` steps phase by phase, the same computation as ``train._step_losses``:
 
 * data: the batch (frames evaluated from the rig, features, normals, target Jacobians, renders;
@@ -41,16 +41,18 @@ def profile_preset(preset: str, data: Path, steps: int = 5, warmup: int = 2, bat
     """{phase: (cpu_s, wall_s)} medians per step, plus ``batch`` and ``faces``."""
     import torch
 
-    from nfrtool.aus import N_AU
-    from nfrtool.model import NFR, PRESETS, ModelConfig, torch_vertex_normals
-    from nfrtool.train import TrainConfig, _Data, _sample
+    from nfrtool.exchange.names import N_AU
+    from nfrtool.nn.inputs import torch_vertex_normals
+    from nfrtool.nn.model import NFR, PRESETS, ModelConfig
+    from nfrtool.nn.train.config import TrainConfig
+    from nfrtool.nn.train.setup import Data, sample
 
     over = {} if use_image is None else {"use_image": use_image}
     cfg = TrainConfig.from_preset(preset, data=[str(data)], model=over, **({"batch_size": batch_size} if batch_size else {}))
     mc = ModelConfig.from_dict({**PRESETS[preset].as_dict(), **over})
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
-    d = _Data(cfg, mc, torch.device("cpu"), rng)
+    d = Data(cfg, mc, torch.device("cpu"), rng)
     model = NFR(mc)
     model.set_jacobian_stats(*d.jacobian_stats(np.random.default_rng(seed), n=16))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -62,7 +64,7 @@ def profile_preset(preset: str, data: Path, steps: int = 5, warmup: int = 2, bat
 
     faces = 0
     for it in range(warmup + steps):
-        items = _sample(d.train_groups, cfg.batch_size, rng)
+        items = sample(d.train_groups, cfg.batch_size, rng)
         t0 = now()
         batch = d.ict_batch(items)
         t1 = now()
@@ -197,7 +199,7 @@ def ablate(data: Path, out: Path, arms: list[str], budget_cpu_s: float, preset: 
     import subprocess
     import sys
 
-    from nfrtool.evaluate import METHODS_ABS
+    from nfrtool.nn.evaluate import METHODS_ABS
 
     out.mkdir(parents=True, exist_ok=True)
     procs = []

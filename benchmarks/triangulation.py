@@ -20,7 +20,7 @@ import numpy as np
 def compare(low: dict, high: dict, method: str) -> dict:
     """Mean errors (mm) of ``method`` in two :func:`nfrtool.evaluate.evaluate` results (made with
     ``keep_predictions``) on the vertex ids both templates share."""
-    from nfrtool.evaluate import NEUTRAL, vertex_errors_mm
+    from nfrtool.nn.evaluate import NEUTRAL, vertex_errors_mm
 
     common, a, b = np.intersect1d(low["vertex_ids"], high["vertex_ids"], return_indices=True)
     out = {"common_vertices": int(len(common))}
@@ -36,7 +36,7 @@ def compare(low: dict, high: dict, method: str) -> dict:
 
 def main(argv=None) -> int:
     from nfrtool.core.paths import PACKAGE_MODEL
-    from nfrtool.evaluate import METHODS, METHODS_ABS, evaluate
+    from nfrtool.nn.evaluate import METHODS, METHODS_ABS, evaluate
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("low")

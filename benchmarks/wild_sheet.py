@@ -19,7 +19,7 @@ MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
 
 def loop_colors(n_vertices: int, faces: np.ndarray) -> np.ndarray:
     """(V, 3) albedo: grey, boundary-loop vertices and their neighbours red."""
-    from nfrtool.geometry import boundary_loops
+    from nfrtool.geometry.mesh import boundary_loops
 
     col = np.full((n_vertices, 3), 0.8)
     on = np.zeros(n_vertices, bool)
@@ -32,11 +32,12 @@ def loop_colors(n_vertices: int, faces: np.ndarray) -> np.ndarray:
 
 
 def main() -> None:
+    from nfrtool.core.errors import NfrError
     from nfrtool.core.paths import resolve_facekit
-    from nfrtool.errors import NfrError
-    from nfrtool.io import read_mesh
-    from nfrtool.render import Renderer, contact_sheet, save_png
-    from nfrtool.standardize import ict_template, standardize_mesh
+    from nfrtool.exchange.mesh import read_mesh
+    from nfrtool.geometry.render import Renderer, contact_sheet, save_png
+    from nfrtool.standardize.pipeline import standardize_mesh
+    from nfrtool.standardize.template import ict_template
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--wild", default=str(REPO.parent / "shared" / "data" / "wild"))

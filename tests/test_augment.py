@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from nfrtool.augment import Augmenter, augment_many
-from nfrtool.geometry import deformation_jacobians
-from nfrtool.io import read_mesh
+from nfrtool.exchange.mesh import read_mesh
+from nfrtool.faces.augment import Augmenter, augment_many
+from nfrtool.geometry.operators import deformation_jacobians
 
 pytestmark = pytest.mark.facekit
 
@@ -63,7 +63,7 @@ def test_pair_consistency(pair):
 
 def test_cli(tmp_path, facekit_dir, pair):
     from nfrtool.cli.standardize import augment_cmd
-    from nfrtool.io import write_mesh
+    from nfrtool.exchange.mesh import write_mesh
 
     n, e, f = pair
     write_mesh(tmp_path / "n.obj", vertices=n, faces=f)
@@ -75,8 +75,8 @@ def test_cli(tmp_path, facekit_dir, pair):
 
 
 def test_midpoint_subdivision_keeps_the_surface():
-    from nfrtool.augment import midpoint_subdivision
-    from nfrtool.geometry import face_areas
+    from nfrtool.faces.augment import midpoint_subdivision
+    from nfrtool.geometry.mesh import face_areas
 
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.5]], float)
     f = np.array([[0, 1, 2], [1, 3, 2]])
@@ -94,8 +94,8 @@ def test_retriangulate_carries_every_shape(pair):
     """A new triangulation of the same surface: face count near ratio x input, boundaries kept,
     each shape's new vertices the same barycentric combination of its input vertices, so the
     rig's deformation lives on exactly (jawOpen's Jacobians stay finite and follow)."""
-    from nfrtool.augment import retriangulate
-    from nfrtool.geometry import boundary_loops, face_areas
+    from nfrtool.faces.augment import retriangulate
+    from nfrtool.geometry.mesh import boundary_loops, face_areas
 
     n, e, f = pair
     small = np.all(f < 3000, axis=1)  # a patch keeps the test quick

@@ -6,19 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from nfrtool.aus import (
-    ARKIT_NAMES,
-    AU_INDEX,
-    AU_NAMES,
-    arkit_to_ict,
-    ict_to_arkit,
-    parse_assignments,
-    read_livelink,
-    read_weights,
-    write_livelink,
-    write_weights,
-)
-from nfrtool.errors import NfrError, UsageError
+from nfrtool.core.errors import NfrError, UsageError
+from nfrtool.exchange.names import ARKIT_NAMES, AU_INDEX, AU_NAMES, arkit_to_ict, ict_to_arkit
+from nfrtool.exchange.weights import parse_assignments, read_livelink, read_weights, write_livelink, write_weights
 
 
 def test_names_match_ict_json(facekit_dir):
@@ -104,8 +94,9 @@ def test_bad_weights_file(tmp_path):
 def test_set_suggestions_and_tongue_out(capsys):
     import pytest
 
-    from nfrtool.aus import AU_INDEX, parse_assignments
-    from nfrtool.errors import UsageError
+    from nfrtool.core.errors import UsageError
+    from nfrtool.exchange.names import AU_INDEX
+    from nfrtool.exchange.weights import parse_assignments
 
     with pytest.raises(UsageError, match="did you mean jawOpen"):
         parse_assignments(["jawOpn=1"])

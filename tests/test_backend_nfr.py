@@ -6,8 +6,9 @@ import pytest
 import torch
 
 from nfrtool.backends.nfr import NFRBackend, NFRParams
-from nfrtool.model import NFR, preset, save_checkpoint
-from nfrtool.procedural import IDENTITIES, grid_face
+from nfrtool.faces.procedural import IDENTITIES, grid_face
+from nfrtool.nn.checkpoint import save_checkpoint
+from nfrtool.nn.model import NFR, preset
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +58,7 @@ def test_without_the_facekit_the_anchor_only_fixes_translation(tiny_model, face)
     z = np.random.default_rng(1).uniform(0, 1, (2, 53))
     d = t.deform(z) - v
     assert np.isfinite(d).all()
-    from nfrtool.geometry import vertex_areas
+    from nfrtool.geometry.mesh import vertex_areas
 
     w = vertex_areas(v, f)
     np.testing.assert_allclose((w[:, None] * d).sum(axis=1), 0.0, atol=1e-6 * np.abs(d).max() * w.sum())
@@ -66,7 +67,7 @@ def test_without_the_facekit_the_anchor_only_fixes_translation(tiny_model, face)
 def test_code_weights_are_areas_without_the_facekit_and_follow_the_template_density_with_it(tiny_model, face):
     from types import SimpleNamespace
 
-    from nfrtool.geometry import vertex_areas
+    from nfrtool.geometry.mesh import vertex_areas
 
     v, f = face
     be = _backend(tiny_model, NFRParams())

@@ -9,17 +9,17 @@ from click.testing import CliRunner
 from test_correspond import dela, grid, warp
 
 from nfrtool.backends import REGISTRY, make_backend
-from nfrtool.fit import closest_points
-from nfrtool.geometry import deformation_transfer
-from nfrtool.io import Mesh, read_mesh, write_mesh
-from nfrtool.procedural import IDENTITIES, expression_offsets
-from nfrtool.retarget import retarget_arrays
+from nfrtool.exchange.mesh import Mesh, read_mesh, write_mesh
+from nfrtool.faces.procedural import IDENTITIES, expression_offsets
+from nfrtool.geometry.poisson import deformation_transfer
+from nfrtool.geometry.proximity import closest_points
+from nfrtool.jobs.retarget import retarget_arrays
 
 
 def motion(rest: np.ndarray, n: int = 6, seed: int = 0) -> np.ndarray:
     """Frames (n, V, 3) of 'real' motion: the procedural rig's shapes plus a smooth non-rig field
     (a lopsided lip/cheek movement no blendshape set contains)."""
-    from nfrtool.aus import AU_INDEX, N_AU
+    from nfrtool.exchange.names import AU_INDEX, N_AU
 
     rng = np.random.default_rng(seed)
     out = []
@@ -89,7 +89,7 @@ def test_cli_retarget_transfer(case, tmp_path):
 
 
 def test_memo_roundtrip_and_keys(tmp_path, monkeypatch):
-    from nfrtool import fitcache
+    from nfrtool.core import cache as fitcache
 
     monkeypatch.setenv("NFRTOOL_CACHE", str(tmp_path))
     a = np.arange(12.0).reshape(4, 3)
@@ -109,7 +109,7 @@ def test_memo_roundtrip_and_keys(tmp_path, monkeypatch):
 @pytest.mark.facekit
 def test_second_rig_fit_is_cached(facekit_dir, tmp_path, monkeypatch):
     """blendshapes on a target fitted before: seconds instead of the fit, identical output."""
-    from nfrtool.retarget import blendshapes
+    from nfrtool.jobs.retarget import blendshapes
 
     monkeypatch.setenv("NFRTOOL_CACHE", str(tmp_path / "cache"))
     sv, sf = grid(30)

@@ -6,7 +6,7 @@ import dataclasses
 import pytest
 
 from nfrtool import backends as B
-from nfrtool.errors import UsageError
+from nfrtool.core.errors import UsageError
 
 
 def _only(monkeypatch, **available: bool):

@@ -9,8 +9,8 @@ from click.testing import CliRunner
 
 from nfrtool import __version__
 from nfrtool.cli import cli
-from nfrtool.io import read_mesh, write_mesh
-from nfrtool.procedural import IDENTITIES, expression_offsets, grid_face, keyframed_performance
+from nfrtool.exchange.mesh import read_mesh, write_mesh
+from nfrtool.faces.procedural import IDENTITIES, expression_offsets, grid_face, keyframed_performance
 
 GOOD = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 3\nf 2 4 3\n"
 
@@ -163,7 +163,7 @@ def test_demo_runs(tmp_path):
     assert rep["error_mm"]["mean"] < 0.5 * rep["doing_nothing_mm"]["mean"]
     assert (tmp_path / "demo" / "weights.csv").exists()
     assert len(list((tmp_path / "demo" / "retargeted").iterdir())) == rep["frames"]
-    from nfrtool.retarget import PACKAGE_MODEL
+    from nfrtool.jobs.retarget import PACKAGE_MODEL
 
     if PACKAGE_MODEL.exists():  # the packaged model runs too and is scored
         assert len(list((tmp_path / "demo" / "retargeted_nfr").iterdir())) == rep["frames"]

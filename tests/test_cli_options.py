@@ -68,8 +68,8 @@ def test_facekit_env_var_is_read(args, tmp_path, monkeypatch):
     (fake / "FaceXModel").mkdir(parents=True)
     monkeypatch.setenv("NFRTOOL_FACEKIT", str(fake))
     if args[0] == "eval":  # eval reads the FaceKit after the dataset: check the value reaches the library
-        import nfrtool.evaluate as E
-        from nfrtool.errors import NfrError
+        import nfrtool.nn.evaluate as E
+        from nfrtool.core.errors import NfrError
 
         def evaluate(*a, facekit=None, **k):
             raise NfrError("the FaceKit eval was given", facekit)
@@ -98,7 +98,7 @@ def test_front_up_on_every_standardizing_command(name):
 @pytest.mark.parametrize("name,func", [("retarget", "retarget"), ("encode", "encode"), ("rig", "rig_frames"),
                                        ("blendshapes", "blendshapes")])
 def test_front_up_reach_the_library(name, func, tmp_path, monkeypatch):
-    import nfrtool.retarget as R
+    import nfrtool.jobs.retarget as R
 
     seen = {}
     monkeypatch.setattr(R, func, lambda *a, **k: seen.update(k) or {"summary": "ok"})

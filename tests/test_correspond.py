@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 from nfrtool.backends.transfer import transfer_frames
-from nfrtool.correspond import correspond, register
-from nfrtool.fit import closest_points
-from nfrtool.geometry import PoissonSolver
-from nfrtool.procedural import IDENTITIES, _height, delaunay_face, grid_face
+from nfrtool.faces.procedural import IDENTITIES, _height, delaunay_face, grid_face
+from nfrtool.geometry.poisson import PoissonSolver
+from nfrtool.geometry.proximity import closest_points
+from nfrtool.rigfit.correspond import correspond, register
 
 
 def uncentred(v: np.ndarray, params=IDENTITIES["ada"]) -> np.ndarray:

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from nfrtool.aus import AU_NAMES
-from nfrtool.data import ICTDataset, build_dataset, load_scan_sequence, random_aus, read_multiface_tracked
-from nfrtool.errors import MeshError, NfrError
-from nfrtool.ict import load_rig, make_template
-from nfrtool.io import Mesh, read_mesh, write_mesh
+from nfrtool.core.errors import MeshError, NfrError
+from nfrtool.exchange.mesh import Mesh, read_mesh, write_mesh
+from nfrtool.exchange.names import AU_NAMES
+from nfrtool.faces.ict import load_rig, make_template
+from nfrtool.nn.data import ICTDataset, build_dataset, load_scan_sequence, random_aus, read_multiface_tracked
 
 SIZES = dict(n_random_ids=8, n_random_aus=10, n_real_ids=4, n_real_frames=30)
 
@@ -88,7 +88,7 @@ def test_split_views(ds):
 
 
 def test_real_au_values_from_csv(ds, arkit_csv):
-    from nfrtool.aus import read_livelink
+    from nfrtool.exchange.weights import read_livelink
 
     w, _ = read_livelink(arkit_csv)
     z = ds._shared["samples"]

@@ -6,7 +6,7 @@ import pytest
 import torch
 import trimesh
 
-from nfrtool.diffusionnet import DiffusionNet, Operators, compute_operators
+from nfrtool.nn.diffusionnet import DiffusionNet, Operators, compute_operators
 
 K = 32
 

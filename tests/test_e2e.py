@@ -29,7 +29,7 @@ import scipy.sparse.linalg as spla
 from click.testing import CliRunner
 
 from nfrtool.cli import cli
-from nfrtool.io import read_mesh, write_mesh
+from nfrtool.exchange.mesh import read_mesh, write_mesh
 
 pytestmark = [pytest.mark.slow, pytest.mark.facekit]
 
@@ -80,7 +80,7 @@ def resample(v: np.ndarray, f: np.ndarray, n_faces: int):
     """A new triangulation of surface (v, f) (quadric decimation) -> faces, and (tri, bary) on (v, f)."""
     import pymeshlab
 
-    from nfrtool.fit import closest_points
+    from nfrtool.geometry.proximity import closest_points
 
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(v, f))
@@ -173,7 +173,7 @@ REALMOTION_WITH_NEUTRAL = 0.08  # measured 0.041 (worst frame 0.044), cosine 0.9
 
 @pytest.fixture(scope="module")
 def ict(facekit_dir):
-    from nfrtool.ict import load_rig, make_template
+    from nfrtool.faces.ict import load_rig, make_template
 
     full = load_rig(facekit_dir, progress=False)
     return full, full.restrict(make_template(full, "high"))
@@ -239,7 +239,7 @@ def test_retarget_crosstopo_default_path(crosstopo, facekit_dir):
 
 
 def test_encode_known_weights(crosstopo, facekit_dir):
-    from nfrtool.aus import read_weights
+    from nfrtool.exchange.weights import read_weights
 
     d, W, gt, tgt = crosstopo
     _run("encode", d / "src", "-o", d / "w.csv", "--facekit", facekit_dir)
@@ -401,7 +401,7 @@ def ict_head(ict, tmp_path_factory):
 
 
 def _region(name: str) -> slice:
-    from nfrtool.ict import REGIONS
+    from nfrtool.faces.ict import REGIONS
 
     return slice(*REGIONS[name])
 

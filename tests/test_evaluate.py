@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from nfrtool.errors import UsageError
-from nfrtool.evaluate import (
+from nfrtool.core.errors import UsageError
+from nfrtool.nn.evaluate import (
     METHODS,
     NEUTRAL,
     bounded_ls_inverse_rig,
@@ -61,7 +61,7 @@ def test_area_weighted_mean_does_not_depend_on_vertex_density():
 
 
 def test_bounded_ls_recovers_aus_on_rig_output(facekit_dir):
-    from nfrtool.ict import load_template_rig
+    from nfrtool.faces.ict import load_template_rig
 
     rig = load_template_rig(facekit_dir, "low", progress=False)
     rng = np.random.default_rng(1)
@@ -76,8 +76,9 @@ def test_bounded_ls_recovers_aus_on_rig_output(facekit_dir):
 
 
 def test_evaluate_end_to_end(tmp_path, facekit_dir, arkit_csv):
-    from nfrtool.data import build_dataset
-    from nfrtool.model import NFR, preset, save_checkpoint
+    from nfrtool.nn.checkpoint import save_checkpoint
+    from nfrtool.nn.data import build_dataset
+    from nfrtool.nn.model import NFR, preset
 
     build_dataset(facekit_dir, tmp_path / "d", [arkit_csv], n_random_ids=3, n_random_aus=2, n_real_ids=1,
                   n_real_frames=10, seed=0)
@@ -100,8 +101,8 @@ def test_heatmap_sheet(tmp_path):
     """The error sheet: one row (front + side) per picked frame, a real PNG."""
     from PIL import Image
 
-    from nfrtool.evaluate import _heatmap_sheet
-    from nfrtool.procedural import IDENTITIES, delaunay_face
+    from nfrtool.faces.procedural import IDENTITIES, delaunay_face
+    from nfrtool.nn.evaluate import _heatmap_sheet
 
     v, f = delaunay_face(IDENTITIES["bo"])
     gt = np.stack([v, v + 0.1])
@@ -114,14 +115,14 @@ def test_heatmap_sheet(tmp_path):
 # --------------------------------------------------------------------------- code motion (honest output)
 
 def _performance():
-    from nfrtool.procedural import keyframed_performance
+    from nfrtool.faces.procedural import keyframed_performance
 
     return keyframed_performance(36)  # 7 AUs move (blink, smile, jaw, brows)
 
 
 def test_constant_codes_are_flagged_and_moving_codes_are_not():
-    from nfrtool.aus import AU_INDEX
-    from nfrtool.evaluate import code_motion, motion_warning
+    from nfrtool.exchange.names import AU_INDEX
+    from nfrtool.nn.evaluate import code_motion, motion_warning
 
     true = _performance()
     rng = np.random.default_rng(0)
@@ -148,7 +149,8 @@ def test_constant_codes_are_flagged_and_moving_codes_are_not():
 
 def _constant_code_model(tmp_path, value=0.035):
     """A tiny NFR whose expression encoder outputs ``value`` whatever the mesh (last layer zeroed)."""
-    from nfrtool.model import NFR, preset, save_checkpoint
+    from nfrtool.nn.checkpoint import save_checkpoint
+    from nfrtool.nn.model import NFR, preset
 
     torch.manual_seed(0)
     model = NFR(preset("tiny", use_image=False, k_eig=16))
@@ -161,8 +163,8 @@ def _constant_code_model(tmp_path, value=0.035):
 def test_probe_flags_constant_code_model_and_passes_an_oracle(tmp_path, monkeypatch):
     """The built-in probe (procedural faces): constant codes -> static; an encoder that reads the
     true weights off the geometry (least squares on the procedural expressions) -> not static."""
-    from nfrtool.evaluate import motion_probe
-    from nfrtool.procedural import expression_offsets, grid_face
+    from nfrtool.faces.procedural import expression_offsets, grid_face
+    from nfrtool.nn.evaluate import motion_probe
 
     model, _ = _constant_code_model(tmp_path)
     m = motion_probe(model)
@@ -189,8 +191,8 @@ def test_eval_and_info_report_static_codes(tmp_path, facekit_dir, arkit_csv):
     from click.testing import CliRunner
 
     from nfrtool.cli import cli
-    from nfrtool.data import build_dataset
-    from nfrtool.model import load_checkpoint, save_checkpoint
+    from nfrtool.nn.checkpoint import load_checkpoint, save_checkpoint
+    from nfrtool.nn.data import build_dataset
 
     build_dataset(facekit_dir, tmp_path / "d", [arkit_csv], n_random_ids=3, n_random_aus=4, n_real_ids=1,
                   n_real_frames=10, seed=0)

@@ -4,8 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nfrtool import fit as F
-from nfrtool.ict import REGIONS, load_rig, make_template
+from nfrtool.faces.ict import REGIONS, load_rig, make_template
+from nfrtool.geometry.proximity import closest_points
+from nfrtool.rigfit.blendshapes import blendshape_deltas, relax_stretch
+from nfrtool.rigfit.expressions import fit_expressions, retarget_with_rig
+from nfrtool.rigfit.neutral import fit_neutral
+from nfrtool.rigfit.openings import find_openings, openings_of_template
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +30,7 @@ def _resample(high, n_faces: int, seed: int = 0):
                                                 preservenormal=True)
     m = ms.current_mesh()
     v, f = m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64)
-    c = F.closest_points(high.neutral, high.faces, v)
+    c = closest_points(high.neutral, high.faces, v)
     return f, high.faces[c.triangle], c.bary
 
 
@@ -41,7 +45,7 @@ def _identity(seed: int, sigma: float = 0.8) -> np.ndarray:
 def test_closest_points_exact():
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
     f = np.array([[0, 1, 2]])
-    c = F.closest_points(v, f, np.array([[0.2, 0.2, 1.0], [2.0, -1.0, 0.0]]))
+    c = closest_points(v, f, np.array([[0.2, 0.2, 1.0], [2.0, -1.0, 0.0]]))
     assert np.allclose(c.point, [[0.2, 0.2, 0], [1, 0, 0]])
     assert np.allclose(c.distance, [1.0, np.sqrt(2)])
     assert c.on_boundary.tolist() == [False, True]
@@ -54,14 +58,14 @@ def test_fit_neutral_recovers_identity(rigs):
     f, idx, bary = _resample(high, 9000, 0)
     P = _apply(high.evaluate(wid), idx, bary)
     P = P + np.array([0.3, -0.4, 0.2])  # a small offset the similarity has to find
-    nf = F.fit_neutral(P, f, low)
+    nf = fit_neutral(P, f, low)
     gt = low.evaluate(wid) + np.array([0.3, -0.4, 0.2])
     face = low.vertex_ids < REGIONS["face"][1]
     err_mm = 10 * np.linalg.norm(nf.model_vertices - gt, axis=1)
     assert err_mm[face].mean() < 0.5, err_mm[face].mean()  # ~0.32
     assert abs(nf.scale - 1) < 0.01
     # the refined template lies on the surface and every input vertex finds it
-    assert 10 * np.median(F.closest_points(P, f, nf.vertices).distance) < 0.1
+    assert 10 * np.median(closest_points(P, f, nf.vertices).distance) < 0.1
     assert 10 * np.median(nf.distance) < 0.1
     assert nf.triangle.shape == (len(P),) and np.allclose(nf.bary.sum(1), 1)
     # transfer of a per-template quantity (positions) reproduces the input
@@ -70,12 +74,12 @@ def test_fit_neutral_recovers_identity(rigs):
 
 def test_blendshape_deltas_on_template_itself(rigs):
     full, low, high = rigs
-    nf = F.fit_neutral(low.neutral, low.faces, low, n_iter=6)
-    D = F.blendshape_deltas(nf, low, low.neutral, low.faces)
+    nf = fit_neutral(low.neutral, low.faces, low, n_iter=6)
+    D = blendshape_deltas(nf, low, low.neutral, low.faces)
     assert D.shape == low.expression.shape
     rel = np.abs(D - low.expression).sum() / np.abs(low.expression).sum()
     assert rel < 0.1, rel
-    Db = F.blendshape_deltas(nf, low, low.neutral, low.faces, method="blend")
+    Db = blendshape_deltas(nf, low, low.neutral, low.faces, method="blend")
     relb = np.linalg.norm(Db - low.expression, axis=-1).sum() / np.linalg.norm(low.expression, axis=-1).sum()
     assert relb < 0.35, relb
 
@@ -99,7 +103,7 @@ def sequence(rigs):
 def test_fit_expressions_recovers_weights(rigs, sequence):
     full, low, high = rigs
     frames, f, W, wid = sequence
-    ef = F.fit_expressions(frames, f, low)
+    ef = fit_expressions(frames, f, low)
     weights, identity, residual = ef
     assert weights.shape == (6, 53) and weights.min() >= 0 and weights.max() <= 1
     # no neutral given: identity, pose and weights from the frames alone (vertex-tracked)
@@ -117,8 +121,8 @@ def test_fit_expressions_with_known_neutral(rigs, sequence):
     full, low, high = rigs
     frames, f, W, wid = sequence
     f0, idx, bary = _resample(high, 8000, 1)
-    nf = F.fit_neutral(_apply(high.evaluate(wid), idx, bary), f0, low)
-    ef = F.fit_expressions(frames, f, low, neutral_fit=nf, fit_identity=False)
+    nf = fit_neutral(_apply(high.evaluate(wid), idx, bary), f0, low)
+    ef = fit_expressions(frames, f, low, neutral_fit=nf, fit_identity=False)
     mae = np.abs(ef.weights - W).mean()
     assert mae < 0.013, mae  # measured 0.0065
 
@@ -131,7 +135,7 @@ def test_retarget_between_identities(rigs, sequence):
     f2, idx2, bary2 = _resample(high, 11000, 2)
     tgt = _apply(high.evaluate(wid_b), idx2, bary2)
     gt = _apply(high.evaluate(np.tile(wid_b, (len(W), 1)), W), idx2, bary2)
-    out = F.retarget_with_rig(frames, f, tgt, f2, low)
+    out = retarget_with_rig(frames, f, tgt, f2, low)
     assert out.shape == gt.shape
     err = np.linalg.norm(out - gt, axis=-1).mean()
     nothing = np.linalg.norm(tgt[None] - gt, axis=-1).mean()
@@ -150,14 +154,14 @@ def _scaled_loop(v, opening, factor):
 def test_find_openings_wider_accepted_partial_rejected():
     """An opening wider than the template's (corners outside its corners) is still that opening; a
     narrower one (a slit cut part-way along closed lips: corners inside) is not."""
-    from nfrtool.procedural import grid_face
+    from nfrtool.faces.procedural import grid_face
 
     v, f = grid_face(n=48)
-    tops = F._template_openings(v, f)
+    tops = openings_of_template(v, f)
     for o in tops:
-        wide = F.find_openings(_scaled_loop(v, o, 1.4), f, v, tops, np.eye(3))  # corners 0.2 x width outside
+        wide = find_openings(_scaled_loop(v, o, 1.4), f, v, tops, np.eye(3))  # corners 0.2 x width outside
         assert o.name in [x.name for x in wide], o.name
-        narrow = F.find_openings(_scaled_loop(v, o, 0.6), f, v, tops, np.eye(3))  # corners 0.2 x width inside
+        narrow = find_openings(_scaled_loop(v, o, 0.6), f, v, tops, np.eye(3))  # corners 0.2 x width inside
         assert o.name not in [x.name for x in narrow], o.name
         others = sorted(x.name for x in narrow)
         assert others == sorted(t.name for t in tops if t.name != o.name)
@@ -167,8 +171,8 @@ def test_relax_stretch_weighs_edges_by_length():
     """A step in the displacements across a band of tiny triangles (as at a mouth corner): the
     length-weighted relaxation removes every stretched edge; uniform weights spread the far
     neighbours' motion over the tiny edges and stretch them more."""
-    from nfrtool.geometry import edge_stretch
-    from nfrtool.procedural import grid_face
+    from nfrtool.faces.procedural import grid_face
+    from nfrtool.geometry.mesh import edge_stretch
 
     v, f = grid_face(n=48)
     x = v[:, 0] / np.abs(v[:, 0]).max()
@@ -178,8 +182,8 @@ def test_relax_stretch_weighs_edges_by_length():
     D[0, x > 0, 2] = 0.3
     mask = np.ones(len(v), bool)
     before = edge_stretch(w, w + D[0], f).count
-    uniform = F.relax_stretch(w, f, D, limit=2.5, mask=mask, edge_power=0.0)
-    weighted = F.relax_stretch(w, f, D, limit=2.5, mask=mask)
+    uniform = relax_stretch(w, f, D, limit=2.5, mask=mask, edge_power=0.0)
+    weighted = relax_stretch(w, f, D, limit=2.5, mask=mask)
     assert before > 20  # measured 69
     assert edge_stretch(w, w + uniform[0], f).count > before  # measured 120 (worst 415x)
     st = edge_stretch(w, w + weighted[0], f)

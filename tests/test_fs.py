@@ -9,9 +9,9 @@ import subprocess
 import numpy as np
 import pytest
 
-from nfrtool.aus import write_weights
 from nfrtool.core import fs
-from nfrtool.io import Mesh, write_mesh
+from nfrtool.exchange.mesh import Mesh, write_mesh
+from nfrtool.exchange.weights import write_weights
 
 
 def _mode(p) -> int:

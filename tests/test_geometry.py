@@ -7,22 +7,18 @@ import torch
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from nfrtool.errors import MeshError
-from nfrtool.geometry import (
-    JacobianOperator,
-    PoissonSolver,
-    ScreenedPoissonSolver,
+from nfrtool.core.errors import MeshError
+from nfrtool.geometry.mesh import (
     boundary_loops,
-    deformation_jacobians,
-    deformation_transfer,
     face_areas,
     face_centroids,
     face_normals,
-    gradient_operator,
     validate_mesh,
     vertex_areas,
     vertex_normals,
 )
+from nfrtool.geometry.operators import JacobianOperator, deformation_jacobians, gradient_operator
+from nfrtool.geometry.poisson import PoissonSolver, ScreenedPoissonSolver, deformation_transfer
 
 
 @pytest.fixture(scope="module")
@@ -199,7 +195,7 @@ def test_boundary_loops_of_open_cylinder():
 def test_similarity_transform_recovers_known_motion():
     from scipy.spatial.transform import Rotation
 
-    from nfrtool.geometry import rigid_fit_batched, similarity_transform
+    from nfrtool.geometry.align import rigid_fit_batched, similarity_transform
 
     rng = np.random.default_rng(3)
     P = rng.normal(size=(50, 3))

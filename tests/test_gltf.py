@@ -14,7 +14,9 @@ import subprocess
 import numpy as np
 import pytest
 
-from nfrtool.aus import (
+from nfrtool.exchange.gltf import gltf_layout, read_glb, read_glb_targets, write_glb
+from nfrtool.exchange.mesh import Mesh, read_mesh, write_mesh
+from nfrtool.exchange.names import (
     ARKIT_SHAPE_NAMES,
     AU_INDEX,
     AU_NAMES,
@@ -22,16 +24,14 @@ from nfrtool.aus import (
     arkit_to_ict,
     ict_to_arkit,
     ict_to_arkit_name,
-    read_weights,
     shapes_for_names,
     weights_for_names,
     weights_from_names,
-    write_weights,
 )
-from nfrtool.geometry import vertex_normals
-from nfrtool.gltf import gltf_layout, read_glb, read_glb_targets, write_glb, write_rig_file
-from nfrtool.io import Mesh, read_mesh, write_mesh
-from nfrtool.procedural import IDENTITIES, expression_offsets, grid_face
+from nfrtool.exchange.rigfile import write_rig_file
+from nfrtool.exchange.weights import read_weights, write_weights
+from nfrtool.faces.procedural import IDENTITIES, expression_offsets, grid_face
+from nfrtool.geometry.mesh import vertex_normals
 
 _VALIDATE_JS = """
 const fs = require('fs');
@@ -217,7 +217,7 @@ def test_rig_file_arkit_pose(tmp_path):
 
 
 def _blender_check_script():
-    from nfrtool.fbx import NUMPY_SHIM
+    from nfrtool.exchange.fbx import NUMPY_SHIM
 
     return NUMPY_SHIM + r"""
 import sys, json
@@ -245,7 +245,7 @@ json.dump({"smooth": all(p.use_smooth for p in me.polygons), "uv": [u.name for u
 @pytest.mark.skipif(shutil.which("blender") is None, reason="Blender not installed (apt-get install blender)")
 def test_blender_imports_arkit_shape_keys(tmp_path):
     """Blender's glTF importer: ARKit-named shape keys equal to the shapes, smooth, with UVs; FBX keeps them."""
-    from nfrtool.fbx import run_blender
+    from nfrtool.exchange.fbx import run_blender
 
     m = _face()
     d = _deltas(m.vertices)
@@ -277,8 +277,9 @@ def tiny(tmp_path_factory):
     """An untrained tiny NFR checkpoint (plumbing) and a procedural target + source frames."""
     import torch
 
-    from nfrtool.model import NFR, preset, save_checkpoint
-    from nfrtool.procedural import delaunay_face, keyframed_performance
+    from nfrtool.faces.procedural import delaunay_face, keyframed_performance
+    from nfrtool.nn.checkpoint import save_checkpoint
+    from nfrtool.nn.model import NFR, preset
 
     d = tmp_path_factory.mktemp("cli")
     torch.manual_seed(0)
@@ -321,7 +322,7 @@ def test_blendshapes_names_and_formats(tiny, tmp_path):
         np.testing.assert_allclose(v + d[names.index(name)], shape, atol=1e-5)
     assert not d[names.index("tongueOut")].any()
     pytest.importorskip("pxr")
-    from nfrtool.usd import read_usd
+    from nfrtool.exchange.usd import read_usd
 
     c = read_usd(usda)
     assert c.names == list(ARKIT_SHAPE_NAMES)
@@ -337,7 +338,7 @@ def test_blendshapes_names_and_formats(tiny, tmp_path):
 
 @pytest.mark.slow
 def test_animate_rig_retarget_write_one_file(tiny, tmp_path):
-    from nfrtool.aus import ARKIT_NAMES
+    from nfrtool.exchange.names import ARKIT_NAMES
 
     # a 60 fps Live Link take of 9 frames: jaw opening
     rows = ["Timecode,BlendShapeCount," + ",".join(ARKIT_NAMES)]

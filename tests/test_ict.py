@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from nfrtool.aus import AU_NAMES
-from nfrtool.errors import NfrError, UsageError
-from nfrtool.geometry import boundary_loops, validate_mesh
-from nfrtool.ict import (
+from nfrtool.core.errors import NfrError, UsageError
+from nfrtool.exchange.mesh import read_mesh, read_vertices
+from nfrtool.exchange.names import AU_NAMES
+from nfrtool.faces.ict import (
     LANDMARKS_68,
     REGIONS,
     ICTRig,
@@ -21,7 +21,7 @@ from nfrtool.ict import (
     make_template,
     template_landmarks,
 )
-from nfrtool.io import read_mesh, read_vertices
+from nfrtool.geometry.mesh import boundary_loops, validate_mesh
 
 
 @pytest.fixture(scope="module")

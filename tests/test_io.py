@@ -8,17 +8,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from nfrtool.errors import MeshError, NfrError, UsageError
-from nfrtool.io import (
-    guess_units,
-    natural_key,
-    output_paths,
-    read_mesh,
-    read_sequence,
-    resolve_inputs,
-    units_scale,
-    write_mesh,
-)
+from nfrtool.core.errors import MeshError, NfrError, UsageError
+from nfrtool.core.paths import natural_key
+from nfrtool.exchange.mesh import read_mesh, write_mesh
+from nfrtool.exchange.sequence import output_paths, read_sequence, resolve_inputs
+from nfrtool.exchange.units import guess_units, units_scale
 
 QUAD_OBJ = """# two quads sharing an edge, with uvs and normals
 v 0 0 0
@@ -157,7 +151,7 @@ def test_guess_units(height, unit):
 
 
 def test_check_files_reports_every_bad_file(tmp_path):
-    from nfrtool.io import check_files
+    from nfrtool.exchange.sequence import check_files
 
     (tmp_path / "good.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
     (tmp_path / "bin.obj").write_bytes(b"garbage\x00\x01")
@@ -171,7 +165,7 @@ def test_check_files_reports_every_bad_file(tmp_path):
 @pytest.mark.skipif(not Path("/proc/self").exists(), reason="needs Linux /proc")
 def test_check_writable_probes_folders_permission_bits_do_not_tell():
     """As root /proc looks writable to os.access, yet no file can be created there."""
-    from nfrtool.io import check_writable
+    from nfrtool.exchange.sequence import check_writable
 
     with pytest.raises(NfrError, match="cannot write here"):
         check_writable([Path("/proc/x.obj")], kind="file")

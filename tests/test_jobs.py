@@ -5,15 +5,15 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from nfrtool.io import Mesh, write_mesh
+from nfrtool.exchange.mesh import Mesh, write_mesh
 
 pytestmark = [pytest.mark.facekit, pytest.mark.gl]
 
 
 def test_standardize_files_reports_and_sheet_shows_the_cut(facekit_dir, tmp_path):
     """Written and failed inputs are reported; the sheet's 'after' panel draws the cut rims in red."""
-    from nfrtool.jobs import standardize_files
-    from nfrtool.standardize import ict_template
+    from nfrtool.jobs.files import standardize_files
+    from nfrtool.standardize.template import ict_template
 
     tpl = ict_template(facekit_dir)
     write_mesh(tmp_path / "head.obj", Mesh(tpl.vertices + tpl.offset, tpl.faces))
@@ -33,7 +33,7 @@ def test_standardize_files_reports_and_sheet_shows_the_cut(facekit_dir, tmp_path
 def test_sheet_labels_name_the_folder_only_where_two_files_share_a_name():
     from pathlib import Path
 
-    from nfrtool.jobs import _labels
+    from nfrtool.jobs.files import _labels
 
     assert _labels([Path("a/f0.obj"), Path("a/f1.obj")]) == ["f0", "f1"]
     assert _labels([Path("out/frame003.obj"), Path("gt/frame003.obj")]) == ["out/frame003", "gt/frame003"]

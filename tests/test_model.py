@@ -7,21 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from nfrtool.model import (
-    C_IMG,
-    NFR,
-    Z_E,
-    Z_I,
-    ImageEncoder,
-    count_parameters,
-    flops_per_frame,
-    load_checkpoint,
-    load_model,
-    prepare_mesh,
-    preset,
-    save_checkpoint,
-)
-from nfrtool.procedural import delaunay_face, grid_face
+from nfrtool.faces.procedural import delaunay_face, grid_face
+from nfrtool.nn.checkpoint import count_parameters, flops_per_frame, load_checkpoint, load_model, save_checkpoint
+from nfrtool.nn.inputs import prepare_mesh
+from nfrtool.nn.model import C_IMG, NFR, Z_E, Z_I, ImageEncoder, preset
 
 torch.set_num_threads(1)
 
@@ -148,9 +137,10 @@ def test_reconstruct_is_the_one_forward_pass(meshes):
 
 def test_device_poisson_solver_matches_the_sparse_one():
     """DevicePoissonSolver (dense Cholesky in torch, the GPU path) = PoissonSolver: values and gradients."""
-    from nfrtool.geometry import JacobianOperator, PoissonSolver
-    from nfrtool.model import DevicePoissonSolver
-    from nfrtool.procedural import grid_face
+    from nfrtool.faces.procedural import grid_face
+    from nfrtool.geometry.operators import JacobianOperator
+    from nfrtool.geometry.poisson import PoissonSolver
+    from nfrtool.nn.solver import DevicePoissonSolver
 
     v, f = grid_face(n=20)
     sparse = PoissonSolver(v, f)
@@ -182,7 +172,7 @@ def _basis(**kw):
 
 def test_basis_decoder_is_affine_in_the_codes_and_matches_reconstruct(meshes):
     """J_n(z) = b_0 + sum_k z_k b_k (+ a residual that starts at zero): affine in z, one forward."""
-    from nfrtool.model import BasisDecoder
+    from nfrtool.nn.model import BasisDecoder
 
     model = _basis().eval()
     assert model.is_basis and isinstance(model.decoder, BasisDecoder)
@@ -211,7 +201,7 @@ def test_basis_decoder_is_affine_in_the_codes_and_matches_reconstruct(meshes):
 
 
 def test_positional_encoding_known_values():
-    from nfrtool.model import positional_encoding
+    from nfrtool.nn.model import positional_encoding
 
     x = torch.tensor([[0.25, 0.0, -0.5]])
     pe = positional_encoding(x, 2)
@@ -225,8 +215,8 @@ def test_positional_encoding_known_values():
 def test_fit_codes_recovers_known_weights_from_exact_bases(meshes, monkeypatch, share):
     """Analysis by synthesis with bases equal to a rig's exact Jacobian deltas recovers its weights
     (in either measure, vertices or Jacobians, and blends of them)."""
-    from nfrtool.geometry import JacobianOperator
-    from nfrtool.model import CodeFitParams, fit_codes
+    from nfrtool.geometry.operators import JacobianOperator
+    from nfrtool.nn.codefit import CodeFitParams, fit_codes
 
     model = _basis().eval()
     mesh = meshes[0]
@@ -275,7 +265,7 @@ def test_vertex_space_code_fit_sees_what_the_solve_integrates(meshes):
     """Bases that no deformation has exactly (per-triangle noise on the Jacobians): frames decoded
     from them through the Poisson solve give back their weights in vertex space (the fit's defining
     property), not in Jacobian space (it cannot see what the solve integrates)."""
-    from nfrtool.model import CodeFitParams, fit_codes
+    from nfrtool.nn.codefit import CodeFitParams, fit_codes
 
     model = _basis().eval()
     mesh = meshes[0]
@@ -296,7 +286,7 @@ def test_vertex_space_code_fit_sees_what_the_solve_integrates(meshes):
     zj = fit_codes(model, mesh, frames, bases=bases, params=CodeFitParams(ridge=1e-8, n_extra=0, jacobian_share=1.0))
     ev, ej = np.abs(zv[:, :53] - w).max(), np.abs(zj[:, :53] - w).max()
     assert ev < 0.02 < ej, (ev, ej)
-    from nfrtool.model import CodeFitter
+    from nfrtool.nn.codefit import CodeFitter
 
     fitter = CodeFitter(model, mesh, bases=bases, params=CodeFitParams(ridge=1e-8, n_extra=0, jacobian_share=0.0))
     np.testing.assert_allclose(np.concatenate([fitter(frames[:2]), fitter(frames[2])]), zv)  # prepared once, batches alike
@@ -308,7 +298,7 @@ def test_vertex_space_code_fit_sees_what_the_solve_integrates(meshes):
 
 
 def test_code_fit_weights_are_area_times_root_template_density():
-    from nfrtool.model import code_fit_weights
+    from nfrtool.nn.codefit import code_fit_weights
 
     a = np.array([1.0, 2.0, 4.0])
     assert np.allclose(code_fit_weights(a), a)

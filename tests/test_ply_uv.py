@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from nfrtool.io import Mesh, read_mesh, write_mesh
+from nfrtool.exchange.mesh import Mesh, read_mesh, write_mesh
 
 
 def _quad_grid(n: int = 4):

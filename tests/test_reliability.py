@@ -21,11 +21,13 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from nfrtool.aus import write_livelink, write_weights
 from nfrtool.cli import cli
-from nfrtool.io import read_mesh, resolve_inputs, write_mesh
-from nfrtool.model import NFR, preset, save_checkpoint
-from nfrtool.procedural import IDENTITIES, delaunay_face, expression_offsets, grid_face, keyframed_performance
+from nfrtool.exchange.mesh import read_mesh, write_mesh
+from nfrtool.exchange.sequence import resolve_inputs
+from nfrtool.exchange.weights import write_livelink, write_weights
+from nfrtool.faces.procedural import IDENTITIES, delaunay_face, expression_offsets, grid_face, keyframed_performance
+from nfrtool.nn.checkpoint import save_checkpoint
+from nfrtool.nn.model import NFR, preset
 
 # --------------------------------------------------------------------------- the corpus
 
@@ -589,8 +591,8 @@ def test_output_of_the_wrong_kind(case, corpus, work):
 
 def test_retarget_library_checks_outputs_before_writing(corpus, tmp_path):
     """The job function itself (not only the CLI) plans every output first: --codes under a file writes no mesh."""
-    from nfrtool.errors import NfrError
-    from nfrtool.retarget import retarget
+    from nfrtool.core.errors import NfrError
+    from nfrtool.jobs.retarget import retarget
 
     (tmp_path / "blocker").write_text("a file")
     with pytest.raises(NfrError, match="blocker"):
@@ -705,7 +707,7 @@ def _resume_check(make_args, full: Path, part: Path, report: Path):
 
 
 def test_resume_retarget(six, corpus, tmp_path, monkeypatch):
-    from nfrtool.retarget import NFRBackend
+    from nfrtool.jobs.retarget import NFRBackend
 
     encoded = []
     real = NFRBackend.encode
@@ -735,7 +737,7 @@ def test_commands_leave_torch_grad_mode_alone(six, corpus, tmp_path):
 
 def test_killed_write_leaves_no_file_skip_existing_would_accept(six, corpus, tmp_path, monkeypatch):
     """A run killed inside a write leaves no half-written output under the output's name."""
-    import nfrtool.io as nio
+    import nfrtool.exchange.mesh as nio
 
     out = tmp_path / "out"
     real = nio.MESH_WRITERS[".obj"]

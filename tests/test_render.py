@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from nfrtool.errors import NfrError
-from nfrtool.render import BOX_SIZE, CAMERA_DISTANCE, Renderer, contact_sheet, heatmap_colors, save_png
+from nfrtool.core.errors import NfrError
+from nfrtool.geometry.render import BOX_SIZE, CAMERA_DISTANCE, Renderer, contact_sheet, heatmap_colors, save_png
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +41,7 @@ def _sphere(radius: float = 8.0, center=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np
 
 
 def test_import_does_not_touch_opengl():
-    code = "import sys, nfrtool.render; assert 'OpenGL' not in sys.modules and 'pyrender' not in sys.modules"
+    code = "import sys, nfrtool.geometry.render; assert 'OpenGL' not in sys.modules and 'pyrender' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
@@ -163,8 +163,8 @@ def test_contact_sheet_and_png(tmp_path):
 def test_no_gl_platform_is_a_clear_error():
     code = (
         "import os; os.environ.pop('PYOPENGL_PLATFORM', None)\n"
-        "import nfrtool.render as R\n"
-        "from nfrtool.errors import NfrError\n"
+        "import nfrtool.geometry.render as R\n"
+        "from nfrtool.core.errors import NfrError\n"
         "R._egl_usable = lambda: False; R._osmesa_usable = lambda: False\n"
         "try:\n    R.Renderer(32)\nexcept NfrError as e:\n    assert 'libosmesa6' in str(e) and 'libegl1' in str(e), e\n"
         "else:\n    raise SystemExit('no error')\n"

@@ -13,13 +13,15 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from nfrtool.aus import AU_INDEX, AU_NAMES, read_weights, write_weights
 from nfrtool.cli import cli
-from nfrtool.gltf import read_glb_targets
-from nfrtool.io import Mesh, read_mesh, write_mesh
-from nfrtool.model import NFR, preset, save_checkpoint
-from nfrtool.procedural import IDENTITIES, delaunay_face, expression_offsets, grid_face, keyframed_performance
-from nfrtool.retarget import Prepared
+from nfrtool.exchange.gltf import read_glb_targets
+from nfrtool.exchange.mesh import Mesh, read_mesh, write_mesh
+from nfrtool.exchange.names import AU_INDEX, AU_NAMES
+from nfrtool.exchange.weights import read_weights, write_weights
+from nfrtool.faces.procedural import IDENTITIES, delaunay_face, expression_offsets, grid_face, keyframed_performance
+from nfrtool.jobs.retarget import Prepared
+from nfrtool.nn.checkpoint import save_checkpoint
+from nfrtool.nn.model import NFR, preset
 
 
 @pytest.fixture(scope="module")
@@ -153,7 +155,7 @@ def test_auto_method_policy(tiny_model, tmp_path, monkeypatch, facekit_dir):
 
     import nfrtool.backends as B
     from nfrtool.backends.nfr import NFRBackend
-    from nfrtool.errors import UsageError
+    from nfrtool.core.errors import UsageError
 
     assert isinstance(B.make_backend("auto", tiny_model, command="retarget"), NFRBackend)
     assert B.auto_choice("retarget", None, facekit_dir) == B.AUTO_PREFERENCE["retarget"][0] == "transfer"
@@ -177,7 +179,7 @@ def test_blendshapes_default_output_folder(tmp_path, tiny_model, faces_dir, monk
 def test_set_aside_parts_move_rigidly():
     """A set-aside part with faces (an 'eyeball') moves rigidly even when the kept surface
     next to it deforms non-rigidly (a 'lid' sliding over half of it)."""
-    from nfrtool.procedural import grid_face
+    from nfrtool.faces.procedural import grid_face
 
     v, f = grid_face(n=12)
     # a closed tetrahedron-ish part behind the surface
@@ -209,7 +211,7 @@ def test_neutral_options(tmp_path, tiny_model, faces_dir):
 
 def test_cut_rims_follow_vertex_by_vertex():
     """Set-aside faces attached to the kept surface (a cut opening's rim) are not rigid."""
-    from nfrtool.procedural import grid_face
+    from nfrtool.faces.procedural import grid_face
 
     v, f = grid_face(n=12)
     user = Mesh(v, f)
@@ -278,9 +280,9 @@ def test_rig_target_deform_is_linear_in_the_deltas():
 
 def test_source_standardization_is_computed_on_the_given_neutral(tmp_path):
     """With --source-neutral the source's transform comes from the neutral, not the (expressive) first frame."""
-    from nfrtool.io import Mesh, write_mesh
-    from nfrtool.procedural import grid_face
-    from nfrtool.retarget import _prepare_source
+    from nfrtool.exchange.mesh import Mesh, write_mesh
+    from nfrtool.faces.procedural import grid_face
+    from nfrtool.jobs.retarget import _prepare_source
 
     v, f = grid_face(n=12)
     write_mesh(tmp_path / "neutral.obj", Mesh(v, f))

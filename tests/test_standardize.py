@@ -9,10 +9,12 @@ from click.testing import CliRunner
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from nfrtool.errors import MeshError, UsageError
-from nfrtool.geometry import boundary_loops, face_centroids
-from nfrtool.io import Mesh, read_mesh, write_mesh
-from nfrtool.standardize import ict_template, parse_axis, standardize_mesh, standardize_sequence
+from nfrtool.core.errors import MeshError, UsageError
+from nfrtool.exchange.mesh import Mesh, read_mesh, write_mesh
+from nfrtool.geometry.mesh import boundary_loops, face_centroids
+from nfrtool.standardize.pipeline import standardize_mesh, standardize_sequence
+from nfrtool.standardize.report import parse_axis
+from nfrtool.standardize.template import ict_template
 
 WILD = ["flamefitting_scan.obj", "coma_template.obj", "meshtalk_face_template.obj", "biwi_template_faceformer.ply",
         "mediapipe_canonical_face_model.obj", "walt_head.obj", "leeperrysmith_head.obj", "arkit_reference_neutral.obj"]
@@ -166,7 +168,8 @@ def test_uvs_are_carried(ict_mesh, ict_result, tmp_path):
 def test_explicit_units_are_never_overridden_silently(facekit_dir):
     """Explicit --units are used as given: a cm head declared as mm (10x too small) is not silently
     rescaled but refused naming --units; a plausible one fitted far from scale 1 is warned about."""
-    from nfrtool.standardize import ict_template, standardize_mesh
+    from nfrtool.standardize.pipeline import standardize_mesh
+    from nfrtool.standardize.template import ict_template
 
     tpl = ict_template(facekit_dir)
     m = Mesh(tpl.vertices + tpl.offset, tpl.faces)

@@ -11,9 +11,18 @@ import zipfile
 import numpy as np
 import pytest
 
-from nfrtool import fit as F
-from nfrtool.geometry import edge_stretch
-from nfrtool.procedural import grid_face
+from nfrtool.faces.procedural import grid_face
+from nfrtool.geometry.mesh import edge_stretch
+from nfrtool.geometry.proximity import Surface
+from nfrtool.rigfit.blendshapes import noise_floor, relax_stretch
+from nfrtool.rigfit.openings import (
+    OPENING_LABELS,
+    find_openings,
+    openings_of_template,
+    query_sided,
+    rim_correspondence,
+    side_labels,
+)
 
 
 def test_edge_stretch_counts_and_worst():
@@ -36,7 +45,7 @@ def face():
 
 def test_openings_split_at_corners(face):
     v, f = face
-    tops = F._template_openings(v, f)
+    tops = openings_of_template(v, f)
     assert sorted(o.name for o in tops) == ["eye_neg_x", "eye_pos_x", "mouth"]
     for o in tops:
         # both sides run from the -x corner to the +x corner; the upper side lies higher
@@ -45,31 +54,31 @@ def test_openings_split_at_corners(face):
         assert v[o.upper[1:-1], 1].mean() > v[o.lower[1:-1], 1].mean()
         assert len(o.upper) + len(o.lower) == len(o.loop) + 2
     # the same mesh, moved a little, finds the same loops
-    found = F.find_openings(v + [0.1, 0.0, 0.0], f, v, tops, np.eye(3))
+    found = find_openings(v + [0.1, 0.0, 0.0], f, v, tops, np.eye(3))
     assert [o.name for o in found] == [o.name for o in tops]
     assert all(np.array_equal(a.loop, b.loop) for a, b in zip(found, tops))
 
 
 def test_side_labels_and_sided_queries(face):
     v, f = face
-    tops = F._template_openings(v, f)
-    lab = F.side_labels(v, f, tops)
+    tops = openings_of_template(v, f)
+    lab = side_labels(v, f, tops)
     mouth = next(o for o in tops if o.name == "mouth")
-    up, lo = F.OPENING_LABELS["mouth"]
+    up, lo = OPENING_LABELS["mouth"]
     assert (lab[mouth.upper[2:-2]] == up).all() and (lab[mouth.lower[2:-2]] == lo).all()
     assert (lab == up).sum() > len(mouth.upper) and (lab == lo).sum() > len(mouth.lower)
     # a point of the upper rim pushed below the slit still lands on the upper lip
     i = mouth.upper[len(mouth.upper) // 2]
     j = mouth.lower[len(mouth.lower) // 2]
     q = v[j][None] + [0.0, -0.05, 0.0]
-    surf = F._Surface(v, f)
-    free = F._query_sided(surf, q, np.array([0]), lab)
-    sided = F._query_sided(surf, q, np.array([up]), lab)
+    surf = Surface(v, f)
+    free = query_sided(surf, q, np.array([0]), lab)
+    sided = query_sided(surf, q, np.array([up]), lab)
     assert (lab[f[free.triangle[0]]] == lo).any()
     assert not (lab[f[sided.triangle[0]]] == lo).any()
     assert np.linalg.norm(sided.point[0] - v[i]) < np.linalg.norm(sided.point[0] - v[j]) + 1.0
     # rims onto themselves: every rim vertex lands on itself
-    rv, rt, rb = F.rim_correspondence(v, f, tops, v, tops)
+    rv, rt, rb = rim_correspondence(v, f, tops, v, tops)
     assert len(np.unique(rv)) == sum(len(o.loop) for o in tops)  # corners come once per side
     pts = np.einsum("nk,nkd->nd", rb, v[f[rt]])
     assert np.abs(pts - v[rv]).max() < 1e-9
@@ -81,9 +90,9 @@ def test_relax_stretch_only_inside_mask(face):
     k = np.argmin(np.linalg.norm(v - v.mean(0), axis=1))
     D[0, k] = [0, 0, 3.0]  # one spike
     far = np.ones(len(v), bool)
-    out = F.relax_stretch(v, f, D, limit=2.5, mask=far)
+    out = relax_stretch(v, f, D, limit=2.5, mask=far)
     assert edge_stretch(v, v + out[0], f).count == 0
-    none = F.relax_stretch(v, f, D, limit=2.5, mask=np.zeros(len(v), bool))
+    none = relax_stretch(v, f, D, limit=2.5, mask=np.zeros(len(v), bool))
     assert np.array_equal(none, D)
 
 
@@ -94,10 +103,10 @@ _GATED = ("jawOpen", "mouthFunnel", "mouthPucker", "eyeBlinkLeft", "eyeBlinkRigh
 @pytest.mark.facekit
 def test_arkit_face_mesh_no_spikes(facekit_dir, wild_dir):
     """Our rig's blendshapes on the ARKit face mesh against the artist's: no spikes."""
-    from nfrtool.aus import arkit_to_ict_names
     from nfrtool.backends.rig import RigBackend
-    from nfrtool.frame import prepare
-    from nfrtool.io import read_mesh
+    from nfrtool.exchange.mesh import read_mesh
+    from nfrtool.exchange.names import arkit_to_ict_names
+    from nfrtool.standardize.frame import prepare
 
     neutral = wild_dir / "arkit_reference_neutral.obj"
     targets = wild_dir / "arkit_reference_blendshapes.zip"
@@ -106,7 +115,7 @@ def test_arkit_face_mesh_no_spikes(facekit_dir, wild_dir):
     backend = RigBackend(facekit_dir)
     deltas = backend.target(tp.vertices, tp.faces).blendshapes()
     shapes = tp.to_user(tp.vertices[None] + deltas)
-    from nfrtool.aus import AU_NAMES
+    from nfrtool.exchange.names import AU_NAMES
 
     col = {n: i for i, n in enumerate(AU_NAMES)}
     z = zipfile.ZipFile(targets)
@@ -122,7 +131,7 @@ def test_arkit_face_mesh_no_spikes(facekit_dir, wild_dir):
 
 def test_noise_floor_shrinks_lengths():
     d = np.array([[[0.0, 0.0, 0.01], [0.0, 0.3, 0.4], [0.0, 0.0, 0.0]]])
-    out = F.noise_floor(d, 0.03)
+    out = noise_floor(d, 0.03)
     assert np.allclose(out[0, 0], 0.0) and np.allclose(out[0, 2], 0.0)
     assert np.isclose(np.linalg.norm(out[0, 1]), 0.47) and np.allclose(out[0, 1] / 0.47, d[0, 1] / 0.5)
-    assert np.array_equal(F.noise_floor(d, 0.0), d)
+    assert np.array_equal(noise_floor(d, 0.0), d)

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from nfrtool.model import load_model
-from nfrtool.train import TRAIN_PRESETS, TrainConfig, range_penalty, train
+from nfrtool.nn.checkpoint import load_model
+from nfrtool.nn.train.config import TRAIN_PRESETS, TrainConfig, range_penalty
+from nfrtool.nn.train.loop import train
 
 torch.set_num_threads(1)
 
@@ -20,7 +21,7 @@ def test_range_penalty():
 
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory, facekit_dir, arkit_csv):
-    from nfrtool.data import build_dataset
+    from nfrtool.nn.data import build_dataset
 
     out = tmp_path_factory.mktemp("nfr-data") / "ict"
     build_dataset(facekit_dir, out, [arkit_csv], seed=0, **TRAIN_PRESETS["tiny"]["dataset_sizes"])
@@ -65,9 +66,9 @@ def test_resume_continues(tiny_run, tiny_data):
 
 @pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_stage2_with_generated_scans(tmp_path, tiny_data):
-    from nfrtool.aus import AU_INDEX, N_AU
-    from nfrtool.io import write_mesh
-    from nfrtool.procedural import expression_offsets, grid_face
+    from nfrtool.exchange.mesh import write_mesh
+    from nfrtool.exchange.names import AU_INDEX, N_AU
+    from nfrtool.faces.procedural import expression_offsets, grid_face
 
     V, F = grid_face(n=20)
     scan = tmp_path / "scan"
@@ -109,12 +110,12 @@ def test_augmented_batches_and_gloo_world_size_1(tmp_path, tiny_data, monkeypatc
 def test_augmented_batch_is_consistent(tiny_data):
     """An augmented batch: the neutral and every frame share the augmented faces, and the
     ground-truth Jacobians are those between them."""
-    from nfrtool.model import PRESETS, ModelConfig
-    from nfrtool.train import _Data
+    from nfrtool.nn.model import PRESETS, ModelConfig
+    from nfrtool.nn.train.setup import Data
 
     cfg = TrainConfig.from_preset("tiny", data=[str(tiny_data)], augment=1.0)
     mc = ModelConfig.from_dict({**PRESETS["tiny"].as_dict(), "use_image": False})
-    data = _Data(cfg, mc, torch.device("cpu"), np.random.default_rng(0))
+    data = Data(cfg, mc, torch.device("cpu"), np.random.default_rng(0))
     items = next(iter(data.train_groups.values()))[:3]
     plain = data.ict_batch(items)
     aug = data.ict_batch(items, aug=1)
@@ -165,7 +166,7 @@ def _gpu_script():
 
 
 def test_device_selection_amp_and_solver_flags():
-    from nfrtool.train import use_amp, use_device_solver
+    from nfrtool.nn.train.config import use_amp, use_device_solver
 
     cpu, cuda = torch.device("cpu"), torch.device("cuda", 0)
     cfg = TrainConfig.from_preset("tiny", amp=True)
@@ -199,7 +200,7 @@ def test_gpu_script_runs_its_code_path_on_cpu(tmp_path, facekit_dir, arkit_csv, 
     if not all((arkit / n).is_file() for n in mod.ARKIT_FILES):
         pytest.skip("the model card's ARKit recordings are not beside the test one")
     out = tmp_path / "gpu"
-    import nfrtool.train as T
+    import nfrtool.nn.train.config as T
 
     orig = T.TrainConfig.from_preset
 
@@ -260,7 +261,7 @@ def test_ablation_arms_are_valid_configs_and_paper_stays_paper(tmp_path):
     import sys
     from pathlib import Path
 
-    from nfrtool.train import load_config_file
+    from nfrtool.nn.train.config import load_config_file
 
     path = Path(__file__).resolve().parents[1] / "benchmarks" / "train_profile.py"
     spec = importlib.util.spec_from_file_location("train_profile", path)
@@ -283,7 +284,7 @@ def test_ablation_arms_are_valid_configs_and_paper_stays_paper(tmp_path):
 def test_basis_objective_trains_bases_encoder_and_full_steps(tmp_path, tiny_data):
     """objective 'basis': L_b (logged as L_g) every step, the encoder every enc_every-th step, the
     Poisson solve (L_v, L_n) every full_every-th step; the model evaluates with ABS rows."""
-    from nfrtool.evaluate import METHODS_ABS, evaluate
+    from nfrtool.nn.evaluate import METHODS_ABS, evaluate
 
     out = tmp_path / "run"
     small = dict(width=16, k_eig=16, image_size=32, dec_width=32, dec_depth=3, groups=4, n_freq=3,
@@ -319,10 +320,11 @@ def test_basis_fine_tune_from_init_on_retriangulated_identities(tmp_path, tiny_d
     first = load_model(tmp_path / "a" / "model.pt", device="cpu")
     cfg = TrainConfig.from_preset("basis", out=str(tmp_path / "b"), steps=2, init=str(tmp_path / "a" / "model.pt"),
                                   retriangulate=1.0, retriangulate_ratio=[1.4, 1.6], **base)
-    from nfrtool.train import _basis_subject, _resume, _setup
+    from nfrtool.nn.train.basis import _basis_subject
+    from nfrtool.nn.train.setup import resume_run, setup_run
 
-    run = _setup(cfg)
-    _resume(run)
+    run = setup_run(cfg)
+    resume_run(run)
     assert run.model.config.dec_width == 32
     for k, v in first.state_dict().items():
         assert torch.equal(v, run.model.state_dict()[k]), k
@@ -343,13 +345,14 @@ def test_basis_vertex_loss_is_zero_for_the_rig_bases_and_logged_every_nth_step(t
     """L_bv solves bases as displacements: the rig's own target bases give (nearly) zero, a 10 %
     scaling of them gives 1 % of the shapes' mean square; basis_vertex_every=2 logs it (in L_v)
     on every 2nd step only, with gradients into the decoder."""
-    from nfrtool.train import _basis_subject, _basis_vertex_loss, _setup
+    from nfrtool.nn.train.basis import _basis_subject, _basis_vertex_loss
+    from nfrtool.nn.train.setup import setup_run
 
     small = dict(width=16, k_eig=16, image_size=32, dec_width=32, dec_depth=3, groups=4, n_freq=3,
                  local_features=8, residual_width=16)
     base = dict(data=[str(tiny_data)], threads=1, progress=False, model=small, basis_pool=1, basis_triangles=128,
                 full_every=0, enc_every=0, augment=0.0, retriangulate=0.0, val_every=100, val_samples=2)
-    run = _setup(TrainConfig.from_preset("basis", out=str(tmp_path / "a"), steps=1, **base))
+    run = setup_run(TrainConfig.from_preset("basis", out=str(tmp_path / "a"), steps=1, **base))
     subj = _basis_subject(run, 0, None, False)
     ks = np.array([3, 26, 40])
     T = subj.targets
@@ -369,9 +372,10 @@ def test_basis_vertex_loss_is_zero_for_the_rig_bases_and_logged_every_nth_step(t
 def test_stage2_rig_steps_train_the_extra_bases(tmp_path, tiny_data, wild_dir, facekit_dir):
     """--rig: every rig_every-th step supervises the extras on an artist rig (ARKit face mesh + its
     51 targets); the model records 52 rig extras and fit_codes then fits them next to z_FACS."""
-    from nfrtool.aus import ARKIT_NAMES, AU_INDEX
-    from nfrtool.model import fit_codes
-    from nfrtool.train import _resume, _rig_subject, _setup
+    from nfrtool.exchange.names import ARKIT_NAMES, AU_INDEX
+    from nfrtool.nn.codefit import fit_codes
+    from nfrtool.nn.train.basis import _rig_subject
+    from nfrtool.nn.train.setup import resume_run, setup_run
 
     small = dict(width=16, k_eig=16, image_size=32, dec_width=32, dec_depth=3, groups=4, n_freq=3,
                  local_features=8, residual_width=16)
@@ -381,8 +385,8 @@ def test_stage2_rig_steps_train_the_extra_bases(tmp_path, tiny_data, wild_dir, f
                                   progress=False, model=small, basis_pool=1, basis_triangles=128, full_every=0,
                                   enc_every=100, augment=0.0, retriangulate=0.0, val_every=100, val_samples=2, rigs=[rig],
                                   rig_every=2, facekit=str(facekit_dir))
-    run = _setup(cfg)
-    _resume(run)
+    run = setup_run(cfg)
+    resume_run(run)
     subj = _rig_subject(run, 0)
     assert int(subj.present.sum()) == 51 and not bool(subj.present[ARKIT_NAMES.index("TongueOut")])
     j = ARKIT_NAMES.index("JawOpen")

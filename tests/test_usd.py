@@ -6,11 +6,11 @@ import pytest
 
 pytest.importorskip("pxr", reason="usd-core not installed (pip install 'nfrtool[usd]')")
 
-from nfrtool.aus import ARKIT_SHAPE_NAMES, AU_INDEX, AU_NAMES, N_AU, shapes_for_names  # noqa: E402
-from nfrtool.gltf import write_rig_file  # noqa: E402
-from nfrtool.io import Mesh  # noqa: E402
-from nfrtool.procedural import IDENTITIES, expression_offsets, grid_face  # noqa: E402
-from nfrtool.usd import read_usd, write_usd  # noqa: E402
+from nfrtool.exchange.mesh import Mesh  # noqa: E402
+from nfrtool.exchange.names import ARKIT_SHAPE_NAMES, AU_INDEX, AU_NAMES, N_AU, shapes_for_names  # noqa: E402
+from nfrtool.exchange.rigfile import write_rig_file
+from nfrtool.exchange.usd import read_usd, write_usd  # noqa: E402
+from nfrtool.faces.procedural import IDENTITIES, expression_offsets, grid_face  # noqa: E402
 
 
 def _face():

@@ -9,11 +9,11 @@ import subprocess
 import numpy as np
 import pytest
 
-from nfrtool.aus import AU_NAMES, N_AU
-from nfrtool.gltf import write_glb
-from nfrtool.io import Mesh
-from nfrtool.procedural import IDENTITIES, expression_offsets, grid_face
-from nfrtool.viewer import THREE_VERSION, write_viewer
+from nfrtool.exchange.gltf import write_glb
+from nfrtool.exchange.mesh import Mesh
+from nfrtool.exchange.names import AU_NAMES, N_AU
+from nfrtool.exchange.viewer import THREE_VERSION, write_viewer
+from nfrtool.faces.procedural import IDENTITIES, expression_offsets, grid_face
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 

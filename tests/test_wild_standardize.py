@@ -14,10 +14,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from nfrtool.errors import MeshError
-from nfrtool.geometry import boundary_loops
-from nfrtool.io import Mesh, read_mesh, write_mesh
-from nfrtool.standardize import _CUBE, ict_template, standardize_mesh
+from nfrtool.core.errors import MeshError
+from nfrtool.exchange.mesh import Mesh, read_mesh, write_mesh
+from nfrtool.geometry.mesh import boundary_loops
+from nfrtool.standardize.pipeline import standardize_mesh
+from nfrtool.standardize.pose import CUBE_ROTATIONS
+from nfrtool.standardize.template import ict_template
 
 pytestmark = pytest.mark.facekit
 
@@ -120,7 +122,7 @@ def test_avatar_head(avatar, avatar_ref, tip_tpl):
 
 def _rotated(avatar, k, scale=1.0, shift=(0.0, 0.0, 0.0)):
     mesh, _ = avatar
-    R = _CUBE[k]
+    R = CUBE_ROTATIONS[k]
     return Mesh(mesh.vertices @ R.T * scale + np.asarray(shift), mesh.faces), R
 
 
@@ -134,8 +136,8 @@ def _same_place(out, rep, ref):
 
 
 # identity, turned 180 degrees about up (the reported failure), lying on its back, upside down
-QUICK_ROTATIONS = [0, next(i for i, R in enumerate(_CUBE) if np.allclose(R, np.diag([-1, 1, -1]))),
-                   next(i for i, R in enumerate(_CUBE) if np.allclose(R @ [0, 1, 0], [0, 0, 1])
+QUICK_ROTATIONS = [0, next(i for i, R in enumerate(CUBE_ROTATIONS) if np.allclose(R, np.diag([-1, 1, -1]))),
+                   next(i for i, R in enumerate(CUBE_ROTATIONS) if np.allclose(R @ [0, 1, 0], [0, 0, 1])
                         and np.allclose(R @ [0, 0, 1], [0, -1, 0]))]
 
 

@@ -24,38 +24,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
 
-import numpy as np
-
-from ..core.paths import PACKAGE_MODEL
-from ..errors import UsageError
-
-#: length of an expression code: 53 named AU weights + 75 learned entries (paper: 128)
-CODE_SIZE = 128
-
-
-class Target(Protocol):
-    """A neutral target prepared once by a back end (canonical frame, cm)."""
-
-    def deform(self, codes: np.ndarray, batch: int = ...) -> np.ndarray:
-        """Codes (N, CODE_SIZE) or AU weights (N, 53) -> vertices (N, V, 3)."""
-
-    def blendshapes(self) -> np.ndarray:
-        """(53, V, 3) displacements of the 53 named shapes at weight 1."""
-
-
-class Backend(Protocol):
-    """What every retarget back end offers (see the module docstring)."""
-
-    name: str
-
-    def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16,
-               neutral: np.ndarray | None = None) -> np.ndarray:
-        """Codes (N, CODE_SIZE) of canonical frames (N, V, 3) sharing ``faces``."""
-
-    def target(self, vertices: np.ndarray, faces: np.ndarray) -> Target:
-        """A neutral target (V, 3), (F, 3) prepared for :meth:`Target.deform`."""
+from nfrtool.backends.base import Backend
+from nfrtool.core.errors import UsageError
+from nfrtool.core.paths import PACKAGE_MODEL
 
 
 @dataclass(frozen=True)
@@ -74,19 +46,19 @@ class BackendInfo:
 
 
 def _nfr(model=None, facekit=None, device=None):
-    from .nfr import NFRBackend
+    from nfrtool.backends.nfr import NFRBackend
 
     return NFRBackend(model, device=device, facekit=facekit)
 
 
 def _rig(model=None, facekit=None, device=None):
-    from .rig import RigBackend
+    from nfrtool.backends.rig import RigBackend
 
     return RigBackend(facekit)
 
 
 def _transfer(model=None, facekit=None, device=None):
-    from .transfer import TransferBackend
+    from nfrtool.backends.transfer import TransferBackend
 
     return TransferBackend(facekit)
 
@@ -96,8 +68,8 @@ def _has_model(model, facekit) -> bool:
 
 
 def _has_facekit(model, facekit) -> bool:
-    from ..core.paths import resolve_facekit
-    from ..errors import NfrError
+    from nfrtool.core.errors import NfrError
+    from nfrtool.core.paths import resolve_facekit
 
     try:
         return resolve_facekit(facekit) is not None

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..aus import N_AU
-from ..core.paths import PACKAGE_MODEL
-from ..errors import UsageError
-from ..progress import progress_bar
-from . import CODE_SIZE
+from nfrtool.backends.base import CODE_SIZE
+from nfrtool.core.errors import UsageError
+from nfrtool.core.paths import PACKAGE_MODEL
+from nfrtool.core.progress import progress_bar
+from nfrtool.exchange.names import N_AU
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,7 @@ class NFRBackend:
 
     def __init__(self, model_path: str | Path | None = None, device=None, facekit=None,
                  params: NFRParams = NFRParams()):
-        from ..model import load_model
+        from nfrtool.nn.checkpoint import load_model
 
         path = Path(model_path) if model_path else PACKAGE_MODEL
         if not path.exists():
@@ -61,13 +61,13 @@ class NFRBackend:
     @property
     def renderer(self):
         if self._renderer is None and self.model.cnn is not None:
-            from ..render import Renderer
+            from nfrtool.geometry.render import Renderer
 
             self._renderer = Renderer(size=self.model.config.image_size)
         return self._renderer
 
     def _prepare(self, vertices, faces, solver=True, place=True):
-        from ..model import prepare_mesh
+        from nfrtool.nn.inputs import prepare_mesh
 
         mesh = prepare_mesh(vertices, faces, renderer=self.renderer, k=self.k, device=self.model.device, solver=solver)
         if self.model.is_basis and place:
@@ -79,7 +79,7 @@ class NFRBackend:
         frames, see :func:`nfrtool.backends.transfer.estimate_neutral`), or None without the FaceKit."""
         if self._rig_or_none() is None:
             return None
-        from .transfer import estimate_neutral
+        from nfrtool.backends.transfer import estimate_neutral
 
         est, _ = estimate_neutral(frames, faces, self._rig)
         return est
@@ -87,7 +87,7 @@ class NFRBackend:
     def _rig_or_none(self):
         if self._rig is None:
             try:
-                from .rig import RigBackend
+                from nfrtool.backends.rig import RigBackend
 
                 self._rig = RigBackend(self.facekit).rig
             except UsageError:
@@ -98,11 +98,12 @@ class NFRBackend:
         """The dense ICT fit (:class:`nfrtool.fit.NeutralFit`) of a canonical mesh, cached by
         content (as the rig back end's) and the last one kept in memory (a target asks twice:
         template points and ICT motion); None without the FaceKit."""
-        from ..fitcache import cache_key, fit_neutral_cached
+        from nfrtool.core.cache import cache_key
+        from nfrtool.rigfit.fitcache import fit_neutral_cached
 
         if self._rig_or_none() is None:
             if not self._warned:
-                from ..progress import info
+                from nfrtool.core.progress import info
 
                 info("no ICT FaceKit: the NFR basis decoder reads canonical positions instead of a dense fit to "
                      "the ICT template (less accurate; pass --facekit)")
@@ -135,8 +136,8 @@ class NFRBackend:
         """(V,) weights of the vertex-space code fit on a canonical neutral
         (:func:`nfrtool.model.code_fit_weights`: areas x sqrt of the ICT template's density there,
         through the dense fit; plain areas without the FaceKit)."""
-        from ..geometry import vertex_areas
-        from ..model import code_fit_weights
+        from nfrtool.geometry.mesh import vertex_areas
+        from nfrtool.nn.codefit import code_fit_weights
 
         areas = vertex_areas(vertices, faces)
         fit = self._dense_fit(vertices, faces)
@@ -158,7 +159,7 @@ class NFRBackend:
         if neutral is None and self.model.is_basis:
             neutral = self.estimate_neutral(np.asarray(frames, np.float64), faces)
         if neutral is not None and self.model.is_basis:
-            from ..model import CodeFitter
+            from nfrtool.nn.codefit import CodeFitter
 
             neutral = np.asarray(neutral, np.float64)
             mesh = self._prepare(neutral, faces)  # the vertex-space fit solves
@@ -171,7 +172,7 @@ class NFRBackend:
 
         metrics = (getattr(self.model, "meta", None) or {}).get("metrics") or {}
         if metrics.get("codes_static"):
-            from ..progress import warn
+            from nfrtool.core.progress import warn
 
             warn(f"this model's expression encoder (DN_e) reads nearly the same codes for every frame (spread "
                  f"{100 * float(metrics.get('code_motion_ratio', 0.0)):.2g} % of the true one, measured at training): "
@@ -206,7 +207,7 @@ class NFRTarget:
         self.screen = None  # the stillness-anchored solve (NFRParams.anchor), factorised once
         p = backend.params
         if p.anchor > 0 and self.mesh.solver is not None:
-            from ..geometry import vertex_areas
+            from nfrtool.geometry.mesh import vertex_areas
 
             motion = backend.ict_motion(self.vertices, np.asarray(faces))
             still = np.zeros(len(self.vertices)) if motion is None else np.exp(-(motion / p.still_cm) ** 2)
@@ -247,7 +248,7 @@ class NFRTarget:
         the rig back end's floor (``BLENDSHAPE_FLOOR_CM``: the Poisson solve spreads the decoder's
         small Jacobian errors over the whole face; ARKit face mesh vs its artist's targets with the
         basis model: median 1.27 -> 0.88)."""
-        from ..fit import noise_floor
-        from .rig import BLENDSHAPE_FLOOR_CM
+        from nfrtool.backends.rig import BLENDSHAPE_FLOOR_CM
+        from nfrtool.rigfit.blendshapes import noise_floor
 
         return noise_floor(self.deform(np.eye(N_AU)) - self.vertices, BLENDSHAPE_FLOOR_CM)

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..aus import N_AU
-from ..errors import UsageError
-from ..progress import info
-from . import CODE_SIZE
+from nfrtool.backends.base import CODE_SIZE
+from nfrtool.core.errors import UsageError
+from nfrtool.core.progress import info
+from nfrtool.exchange.names import N_AU
 
 
 class RigBackend:
@@ -21,7 +21,7 @@ class RigBackend:
     name = "rig"
 
     def __init__(self, facekit: str | Path | None = None):
-        from ..ict import load_fit_rig
+        from nfrtool.faces.ict import load_fit_rig
 
         try:
             self.rig = load_fit_rig(facekit)
@@ -33,7 +33,8 @@ class RigBackend:
         """Codes (N, CODE_SIZE) (53 weights, zeros after) of canonical frames (N, V, 3). With the
         subject's ``neutral`` (V, 3) identity and pose come from it (far more reliable for one
         or a few frames); without, they are estimated jointly from all frames (one subject)."""
-        from ..fit import fit_expressions, fit_neutral
+        from nfrtool.rigfit.expressions import fit_expressions
+        from nfrtool.rigfit.neutral import fit_neutral
 
         info(f"fitting the ICT rig to {len(frames)} frame(s) (inverse rig)")
         if neutral is not None:
@@ -55,7 +56,7 @@ class RigTarget:
     """A neutral target fitted once: its (53, V, 3) blendshape displacements."""
 
     def __init__(self, backend: RigBackend, vertices: np.ndarray, faces: np.ndarray):
-        from ..fitcache import blendshape_deltas_cached, fit_neutral_cached
+        from nfrtool.rigfit.fitcache import blendshape_deltas_cached, fit_neutral_cached
 
         self.vertices = np.asarray(vertices, np.float64)
         info(f"fitting the ICT rig to the target ({len(self.vertices)} vertices)")
@@ -74,6 +75,6 @@ class RigTarget:
         retarget 0.03 -> 0.33 mm). What is left is ICT's shapes against an artist's, not how they are
         carried: no carrying of each ICT shape onto its ARKit namesake beats 0.556 there, even at the
         best amplitude per shape (``benchmarks/blendshapes.py --ceiling``)."""
-        from ..fit import noise_floor
+        from nfrtool.rigfit.blendshapes import noise_floor
 
         return noise_floor(self.deltas, BLENDSHAPE_FLOOR_CM)

@@ -22,10 +22,11 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from ..correspond import DenseCorrespondence, RegistrationParams, correspond
-from ..geometry import JacobianOperator, PoissonSolver
-from ..progress import info, progress_bar
-from . import CODE_SIZE
+from nfrtool.backends.base import CODE_SIZE
+from nfrtool.core.progress import info, progress_bar
+from nfrtool.geometry.operators import JacobianOperator
+from nfrtool.geometry.poisson import PoissonSolver
+from nfrtool.rigfit.correspond import DenseCorrespondence, RegistrationParams, correspond
 
 __all__ = ["TransferParams", "TransferBackend", "TransferTarget", "EdgeSolver", "transfer_frames", "estimate_neutral",
            "neutral_from_rest", "project_to_hull"]
@@ -86,7 +87,7 @@ class EdgeSolver:
     def __init__(self, rest_vertices: np.ndarray, faces: np.ndarray, reg: float = 1e-10):
         import scipy.sparse.linalg as spla
 
-        from ..geometry import connected_components, face_areas
+        from nfrtool.geometry.mesh import connected_components, face_areas
 
         self.rest = np.asarray(rest_vertices, np.float64)
         self.faces = np.asarray(faces, np.int64)
@@ -161,15 +162,15 @@ class TransferTarget:
         if key not in self._corr:
             import dataclasses
 
-            from .. import fitcache
-            from ..correspond import register
+            from nfrtool.core import cache as fitcache
+            from nfrtool.rigfit.correspond import register
 
             t = time.perf_counter()
             prm = self.backend.params.registration
             sv = np.ascontiguousarray(src_neutral, np.float64)
             sf = np.ascontiguousarray(src_faces, np.int64)
             ck = fitcache.cache_key("register", [sv, sf, self.vertices, self.faces], dataclasses.asdict(prm),
-                                    modules=("nfrtool.correspond", "nfrtool.geometry"))
+                                    modules=("nfrtool.rigfit.correspond", "nfrtool.geometry"))
             doc = fitcache.memo("register", ck, lambda: dict(zip(("registered", "info"),
                                                                  register(sv, sf, self.vertices, self.faces,
                                                                           params=prm))))
@@ -400,7 +401,8 @@ def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: Transfe
     ``fit``: an :class:`nfrtool.fit.ExpressionFit` of those frames already made. Returns
     (neutral, info); info's ``weights`` and ``rig_residual_cm`` are the first fit's.
     """
-    from ..fit import NeutralFit, fit_expressions
+    from nfrtool.rigfit.expressions import fit_expressions
+    from nfrtool.rigfit.neutral import NeutralFit
 
     Fr = np.asarray(frames, np.float64)
     sub = np.unique(np.linspace(0, len(Fr) - 1, min(len(Fr), params.neutral_frames)).round().astype(int))
@@ -442,8 +444,8 @@ class TransferBackend:
     def rig_backend(self):
         """The ICT-rig back end (``--codes``, neutral estimation, weights -> shapes)."""
         if self._rig_backend is None:
-            from ..errors import UsageError
-            from .rig import RigBackend
+            from nfrtool.backends.rig import RigBackend
+            from nfrtool.core.errors import UsageError
 
             try:
                 self._rig_backend = RigBackend(self.facekit)

@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import click
 
-from .. import __version__, progress
-from .base import NfrCommand, NfrGroup, write_json_report  # noqa: F401  (public)
+from nfrtool import __version__
+from nfrtool.cli.base import NfrCommand, NfrGroup, write_json_report  # noqa: F401  (public)
+from nfrtool.core import progress
 
 
 @click.group(cls=NfrGroup, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110,
@@ -35,13 +36,13 @@ def cli(verbose: bool, quiet: bool) -> None:
 
 
 def _register_commands() -> None:
-    from .data import data_group
-    from .exchange import view_cmd
-    from .ict import ict_group
-    from .jobs import animate_cmd, blendshapes_cmd, encode_cmd, retarget_cmd, rig_cmd
-    from .meshes import aus_cmd, check_cmd, demo_cmd, render_cmd, transfer_cmd
-    from .standardize import augment_cmd, standardize_cmd
-    from .train import eval_cmd, info_cmd, train_cmd
+    from nfrtool.cli.data import data_group
+    from nfrtool.cli.exchange import view_cmd
+    from nfrtool.cli.ict import ict_group
+    from nfrtool.cli.jobs import animate_cmd, blendshapes_cmd, encode_cmd, retarget_cmd, rig_cmd
+    from nfrtool.cli.meshes import aus_cmd, check_cmd, demo_cmd, render_cmd, transfer_cmd
+    from nfrtool.cli.standardize import augment_cmd, standardize_cmd
+    from nfrtool.cli.train import eval_cmd, info_cmd, train_cmd
 
     for c in (demo_cmd, transfer_cmd, render_cmd, check_cmd, aus_cmd, standardize_cmd, augment_cmd, retarget_cmd,
               encode_cmd, rig_cmd, animate_cmd, blendshapes_cmd, train_cmd, eval_cmd, info_cmd, ict_group,

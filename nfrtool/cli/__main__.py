@@ -1,4 +1,4 @@
 """``python -m nfrtool.cli`` (and ``torchrun ... -m nfrtool.cli train``)."""
-from . import main
+from nfrtool.cli import main
 
 main()

@@ -15,8 +15,8 @@ from pathlib import Path
 import click
 import numpy as np
 
-from .. import progress
-from ..errors import NfrError, UsageError, click_error
+from nfrtool.core import progress
+from nfrtool.core.errors import NfrError, UsageError, click_error
 
 
 def _apply_policy(fn, *args):
@@ -83,7 +83,7 @@ def write_json_report(path: str | Path | None, report) -> None:
     """Write a machine-readable report (atomic, numpy-aware) when ``--json PATH`` was given."""
     if not path:
         return
-    from ..core.fs import write_json
+    from nfrtool.core.fs import write_json
 
     write_json(Path(path), report)
 

@@ -5,10 +5,10 @@ import json
 
 import click
 
-from .. import progress
-from .base import group, read_table
-from .ict import cache_option
-from .options import InputPath, arkit_option, facekit_option, out_option
+from nfrtool.cli.base import group, read_table
+from nfrtool.cli.ict import cache_option
+from nfrtool.cli.options import InputPath, arkit_option, facekit_option, out_option
+from nfrtool.core import progress
 
 
 @group("data")
@@ -33,8 +33,8 @@ def data_group() -> None:
 def ict_cmd(facekit, arkit, out, template, seed, paper_sizes, random_ids, random_aus, real_ids, real_frames,
             cache_dir):
     """Build ICT-Random-AU and ICT-Real-AU (coefficients only; shapes are evaluated on the fly)."""
-    from ..aus import read_livelink
-    from ..data import DEFAULT_SIZES, PAPER_SIZES, build_dataset
+    from nfrtool.exchange.weights import read_livelink
+    from nfrtool.nn.data import DEFAULT_SIZES, PAPER_SIZES, build_dataset
 
     sizes = dict(PAPER_SIZES if paper_sizes else DEFAULT_SIZES)
     for k, v in (("n_random_ids", random_ids), ("n_random_aus", random_aus), ("n_real_ids", real_ids),
@@ -59,7 +59,7 @@ def ict_cmd(facekit, arkit, out, template, seed, paper_sizes, random_ids, random
 def export_cmd(dataset, index, out, neutral, facekit, cache_dir):
     """Write sample INDEX of a dataset folder as a mesh (--facekit default: $NFRTOOL_FACEKIT, then the
     folder recorded in the dataset's manifest)."""
-    from ..data import ICTDataset
+    from nfrtool.nn.data import ICTDataset
 
     ds = ICTDataset(dataset, facekit=facekit, cache_dir=cache_dir)
     if not -len(ds) <= index < len(ds):

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import click
 
-from ..errors import UsageError
-from .base import command
-from .options import InputPath, out_option
+from nfrtool.cli.base import command
+from nfrtool.cli.options import InputPath, out_option
+from nfrtool.core.errors import UsageError
 
 #: one-file rig formats ``blendshapes --format`` writes
 RIG_FORMATS = ("glb", "usda", "usdc", "fbx")
@@ -39,7 +39,7 @@ def _split_formats(ctx, param, value) -> tuple[str, ...]:
             if f not in RIG_FORMATS:
                 raise click.BadParameter(f"{f!r}: use {', '.join(RIG_FORMATS)} (comma-separated or repeated)")
             if f == "fbx":
-                from ..fbx import find_blender
+                from nfrtool.exchange.fbx import find_blender
 
                 if find_blender() is None:
                     raise UsageError("--format fbx needs Blender (apt-get install blender, or set NFRTOOL_BLENDER); "
@@ -59,7 +59,7 @@ def check_rig_output(out) -> None:
     """A one-file output whose format cannot be written here is a usage error before any work."""
     suffix = Path(str(out)).suffix.lower()
     if suffix == ".fbx":
-        from ..fbx import find_blender
+        from nfrtool.exchange.fbx import find_blender
 
         if find_blender() is None:
             raise UsageError(f"{out}: FBX needs Blender (apt-get install blender, or set NFRTOOL_BLENDER); "
@@ -80,8 +80,8 @@ def view_cmd(glb, out, title):
     animated file. Opens from disk in any browser with WebGL (three.js is inlined; no network).
 
     The URL fragment sets weights or time: page.html#jawOpen=1, page.html#t=1.5, page.html#play."""
-    from .. import progress
-    from ..viewer import write_viewer
+    from nfrtool.core import progress
+    from nfrtool.exchange.viewer import write_viewer
 
     if Path(glb).suffix.lower() != ".glb":
         raise UsageError(f"{glb}: the viewer reads .glb files (write one with blendshapes, rig, animate or retarget)")

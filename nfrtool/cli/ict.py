@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import click
 
-from .. import progress
-from .base import group
-from .options import facekit_option, out_option
+from nfrtool.cli.base import group
+from nfrtool.cli.options import facekit_option, out_option
+from nfrtool.core import progress
 
 cache_option = click.option(
     "--cache-dir", type=click.Path(file_okay=False), default=None,
@@ -36,7 +36,7 @@ def export_cmd(facekit, template, identity, identity_weights, random_identity, a
 
     Identity options add up: --identity 3 --random-identity 1 gives N(0,1) weights plus 1 on mode 3.
     """
-    from ..ict import export_shape
+    from nfrtool.faces.ict import export_shape
 
     path = export_shape(facekit, out, template=template, identity=identity, identity_weights=identity_weights,
                         random_identity=random_identity, expression=list(assignments), cache_dir=cache_dir)

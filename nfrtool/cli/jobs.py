@@ -6,10 +6,10 @@ from pathlib import Path
 import click
 import numpy as np
 
-from ..errors import UsageError
-from .base import command, done, read_table
-from .exchange import check_rig_output, formats_option, fps_option, names_option
-from .options import InputPath, OutputPath, arkit_option, job_options, out_option
+from nfrtool.cli.base import command, done, read_table
+from nfrtool.cli.exchange import check_rig_output, formats_option, fps_option, names_option
+from nfrtool.cli.options import InputPath, OutputPath, arkit_option, job_options, out_option
+from nfrtool.core.errors import UsageError
 
 
 def _job(method, model, facekit, no_std: bool, units, front, up) -> dict:
@@ -36,7 +36,7 @@ def retarget_cmd(src, tgt, out, codes, skip_existing, batch, source_neutral, nam
     SRC: files, folders, globs, list files or `-` (paths on stdin); any topology.
     Output is in TGT's topology, frame and units.
     """
-    from ..retarget import retarget
+    from nfrtool.jobs.retarget import retarget
 
     check_rig_output(out)
     done(retarget(list(src), tgt, out, codes=codes, skip_existing=skip_existing, batch=batch,
@@ -60,7 +60,7 @@ def encode_cmd(meshes, out, extended, fmt, fps, neutral, names, json_path, **job
     Meshes of one topology are read as one subject (identity shared by all); without
     --neutral a single mesh's identity and expression can trade off, so give the neutral
     when you have it."""
-    from ..retarget import encode
+    from nfrtool.jobs.retarget import encode
 
     done(encode(list(meshes), out, extended=extended, fmt=fmt, fps=fps, neutral=neutral, names=names,
                 **_job(**job)), json_path)
@@ -79,8 +79,8 @@ def encode_cmd(meshes, out, extended, fmt, fps, neutral, names, json_path, **job
 @job_options
 def rig_cmd(tgt, assignments, weights, out, skip_existing, shape_names, fps, json_path, **job):
     """Pose a neutral face by blendshape weights (edit or animate any mesh)."""
-    from ..aus import parse_assignments, read_weights
-    from ..retarget import rig_frames
+    from nfrtool.exchange.weights import parse_assignments, read_weights
+    from nfrtool.jobs.retarget import rig_frames
 
     if weights and assignments:
         raise UsageError("give --set or --weights, not both")
@@ -90,7 +90,7 @@ def rig_cmd(tgt, assignments, weights, out, skip_existing, shape_names, fps, jso
     elif assignments:
         w, names = parse_assignments(assignments)[None], ["frame"]
         if (w < 0).any() or (w > 1).any():
-            from ..progress import warn
+            from nfrtool.core.progress import warn
 
             warn("weights outside [0, 1] extrapolate the rig: expect exaggerated shapes")
     else:
@@ -113,8 +113,8 @@ def rig_cmd(tgt, assignments, weights, out, skip_existing, shape_names, fps, jso
 @job_options
 def animate_cmd(tgt, arkit, out, every, start, end, skip_existing, names, fps, json_path, **job):
     """Drive a neutral face from a Live Link Face / ARKit recording."""
-    from ..aus import read_livelink
-    from ..retarget import rig_frames
+    from nfrtool.exchange.weights import read_livelink
+    from nfrtool.jobs.retarget import rig_frames
 
     w, timecodes = read_table(read_livelink, arkit)
     sel = np.arange(len(w))[start:end:every]
@@ -122,7 +122,7 @@ def animate_cmd(tgt, arkit, out, every, start, end, skip_existing, names, fps, j
         raise UsageError(f"--start/--end/--every select no frames (recording has {len(w)})")
     check_rig_output(out)
     if fps is None:
-        from ..aus import recording_fps
+        from nfrtool.exchange.weights import recording_fps
 
         fps = recording_fps(timecodes) / every
     done(rig_frames(tgt, w[sel], out, [f"frame_{i:05d}" for i in sel], skip_existing=skip_existing, names=names, fps=fps,
@@ -139,8 +139,8 @@ def animate_cmd(tgt, arkit, out, every, start, end, skip_existing, names, fps, j
 def blendshapes_cmd(tgt, out, no_glb, names, formats, json_path, **job):
     """Export the blendshapes of a neutral face: OBJs (ICT names unless --names arkit) + a .glb with ARKit-named
     morph targets (--format for USD/FBX too)."""
-    from ..io import check_writable
-    from ..retarget import blendshapes
+    from nfrtool.exchange.sequence import check_writable
+    from nfrtool.jobs.retarget import blendshapes
 
     if out is None:
         out = f"{Path(tgt).stem}_blendshapes"

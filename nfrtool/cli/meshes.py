@@ -5,9 +5,9 @@ from pathlib import Path
 
 import click
 
-from ..errors import NfrError, UsageError
-from .base import command, done, write_json_report
-from .options import InputPath, json_option, model_option, orientation_options, out_option
+from nfrtool.cli.base import command, done, write_json_report
+from nfrtool.cli.options import InputPath, json_option, model_option, orientation_options, out_option
+from nfrtool.core.errors import NfrError, UsageError
 
 
 @command("demo")
@@ -22,10 +22,10 @@ from .options import InputPath, json_option, model_option, orientation_options, 
 def demo_cmd(out_dir: str, target: str | None, model: str | None, no_model: bool, front: str | None, up: str | None,
              json_path: str | None) -> None:
     """Run the whole chain on built-in procedural faces (no data needed)."""
-    from ..demo import run_demo
+    from nfrtool.jobs.demo import run_demo
 
     if model and not no_model:  # a bad checkpoint fails before the demo writes anything
-        from ..model import load_checkpoint
+        from nfrtool.nn.checkpoint import load_checkpoint
 
         load_checkpoint(model)
     report = run_demo(Path(out_dir), target=Path(target) if target else None, model=model, use_model=not no_model,
@@ -49,7 +49,7 @@ def transfer_cmd(meshes: tuple[str, ...], out: str, correspondence: str | None, 
     list files or `-` (paths on stdin). Source and target share topology unless
     --correspondence is given.
     """
-    from ..transfer import transfer_files
+    from nfrtool.jobs.transfer import transfer_files
 
     if len(meshes) < 3:
         raise UsageError("transfer needs SRC_NEUTRAL SRC_POSED... TGT_NEUTRAL (at least 3 arguments)")
@@ -70,8 +70,8 @@ def transfer_cmd(meshes: tuple[str, ...], out: str, correspondence: str | None, 
 @click.option("--every", type=click.IntRange(min=1), default=1, show_default=True, help="Use every N-th mesh only.")
 def render_cmd(meshes, out, view, compare, vmax, cols, fps, size, every) -> None:
     """Shaded previews, distance heatmaps, contact sheets and GIF/MP4 of meshes."""
-    from ..io import resolve_inputs
-    from ..jobs import render_files
+    from nfrtool.exchange.sequence import resolve_inputs
+    from nfrtool.jobs.files import render_files
 
     render_files(resolve_inputs(meshes)[::every], out, view=view, compare=compare, vmax=vmax, cols=cols, fps=fps,
                  size=size)
@@ -84,7 +84,7 @@ def check_cmd(meshes: tuple[str, ...], json_path: str | None) -> None:
     """Validate meshes and report problems (NaNs, degenerate faces, non-manifold edges...).
 
     Every file is checked and reported; the exit code is 1 when any could not be read or used."""
-    from ..io import check_files, resolve_inputs
+    from nfrtool.exchange.sequence import check_files, resolve_inputs
 
     rows = check_files(resolve_inputs(meshes))
     if len(rows) == 1 and not rows[0]["ok"]:  # one mesh: one error line and no report, as every command
@@ -106,7 +106,7 @@ def check_cmd(meshes: tuple[str, ...], json_path: str | None) -> None:
 @click.option("--arkit", is_flag=True, help="Show the ARKit / Live Link Face name for each.")
 def aus_cmd(arkit: bool) -> None:
     """List the 53 blendshape (AU) names of the expression code, in order."""
-    from ..aus import ARKIT_NAMES, AU_NAMES, arkit_to_ict_names
+    from nfrtool.exchange.names import ARKIT_NAMES, AU_NAMES, arkit_to_ict_names
 
     back = {}
     for a in ARKIT_NAMES:

@@ -14,19 +14,19 @@ from pathlib import Path
 
 import click
 
-from ..errors import NfrError
+from nfrtool.core.errors import NfrError
 
 
 def methods() -> tuple[str, ...]:
     """The ``--method`` choices: ``auto`` and every back end of :data:`nfrtool.backends.REGISTRY`."""
-    from ..backends import method_names
+    from nfrtool.backends import method_names
 
     return method_names()
 
 
 def method_help() -> str:
     """``--method``'s help, from the registry's one-line helps."""
-    from ..backends import REGISTRY
+    from nfrtool.backends import REGISTRY
 
     parts = [f"{name}: {info.help}" for name, info in REGISTRY.items()]
     return ("; ".join(parts) + "; auto: the back end measured best for the command among those available "
@@ -81,7 +81,7 @@ class OutputPath(click.ParamType):
     def convert(self, value, param, ctx):
         if value is None:
             return value
-        from ..io import check_writable
+        from nfrtool.exchange.sequence import check_writable
 
         check_writable([value], kind=self.kind)
         return str(value)

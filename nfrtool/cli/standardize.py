@@ -6,8 +6,16 @@ from pathlib import Path
 
 import click
 
-from .base import command, write_json_report
-from .options import InputPath, OutputPath, facekit_option, json_option, orientation_options, out_option, units_option
+from nfrtool.cli.base import command, write_json_report
+from nfrtool.cli.options import (
+    InputPath,
+    OutputPath,
+    facekit_option,
+    json_option,
+    orientation_options,
+    out_option,
+    units_option,
+)
 
 
 @command("standardize")
@@ -29,8 +37,8 @@ def standardize_cmd(inputs, out_dir, units, front, up, cut_mask, no_cut, max_fac
     (cm, +z front, +y up, scaled to the ICT template) and cuts eye and mouth openings.
     Inputs that fail are named one per line; the others are still written (exit 1), and with
     several inputs the --json report lists what was written and what failed."""
-    from ..io import resolve_inputs
-    from ..jobs import standardize_files
+    from nfrtool.exchange.sequence import resolve_inputs
+    from nfrtool.jobs.files import standardize_files
 
     paths = resolve_inputs(list(inputs), stdin=sys.stdin)
     res = standardize_files(paths, out_dir, units=units, front=front, up=up, cut=not no_cut, cut_mask=cut_mask,
@@ -66,6 +74,6 @@ def augment_cmd(input_mesh, expressions, out_dir, count, seed):
 
     Writes OUT/<name>_augNNN.obj (and the same-topology EXPRESSIONS with the same cut and
     affine) plus a params JSON."""
-    from ..jobs import augment_files
+    from nfrtool.jobs.files import augment_files
 
     click.echo(augment_files([Path(input_mesh)] + [Path(e) for e in expressions], out_dir, count, seed)["summary"])

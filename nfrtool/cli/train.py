@@ -9,10 +9,18 @@ from pathlib import Path
 
 import click
 
-from .. import progress
-from ..errors import NfrError, UsageError
-from .base import command, read_table, write_json_report
-from .options import InputPath, OutputPath, arkit_option, facekit_option, json_option, model_option, out_option
+from nfrtool.cli.base import command, read_table, write_json_report
+from nfrtool.cli.options import (
+    InputPath,
+    OutputPath,
+    arkit_option,
+    facekit_option,
+    json_option,
+    model_option,
+    out_option,
+)
+from nfrtool.core import progress
+from nfrtool.core.errors import NfrError, UsageError
 
 
 @contextlib.contextmanager
@@ -76,8 +84,9 @@ def _no_leftovers_on_error(folder: str | Path):
 def train_cmd(preset, facekit, arkit, data, scans, out, config_file, resume, init, rigs, steps, stage2_steps, batch_size,
               lr, seed, device, threads, augment, ddp, json_path):
     """Train NFR (stage 1 on ICT data, optional stage 2 with scan sequences)."""
-    from ..aus import read_livelink
-    from ..train import TrainConfig, load_config_file, train
+    from nfrtool.exchange.weights import read_livelink
+    from nfrtool.nn.train.config import TrainConfig, load_config_file
+    from nfrtool.nn.train.loop import train
 
     for a in arkit:  # a bad recording fails before anything is built
         read_table(read_livelink, a)
@@ -109,8 +118,8 @@ def train_cmd(preset, facekit, arkit, data, scans, out, config_file, resume, ini
 @json_option
 def eval_cmd(model_path, data, split, dataset, max_samples, facekit, no_baseline, heatmaps, json_path):
     """Inverse-rigging errors (mm) of a trained model: NFR, ICT rig, bounded-LS baseline."""
-    from ..core.paths import PACKAGE_MODEL
-    from ..evaluate import evaluate
+    from nfrtool.core.paths import PACKAGE_MODEL
+    from nfrtool.nn.evaluate import evaluate
 
     path = model_path or PACKAGE_MODEL
     if not Path(path).exists():
@@ -144,7 +153,7 @@ def eval_cmd(model_path, data, split, dataset, max_samples, facekit, no_baseline
 @json_option
 def info_cmd(model_path, n_faces, probe, facekit, json_path):
     """Parameter counts, FLOPs per frame, training metadata and code motion of a checkpoint."""
-    from ..model import count_parameters, flops_per_frame, load_checkpoint, load_model
+    from nfrtool.nn.checkpoint import count_parameters, flops_per_frame, load_checkpoint, load_model
 
     doc = load_checkpoint(model_path)
     model = load_model(model_path, device="cpu")
@@ -183,8 +192,8 @@ def info_cmd(model_path, n_faces, probe, facekit, json_path):
 
 def _code_motion_report(model, metrics: dict, probe: bool | None, facekit) -> dict:
     """Print (and return) whether the model's codes move: training's stored check, or the probe."""
-    from ..core.paths import resolve_facekit
-    from ..evaluate import motion_probe, motion_warning, static_note
+    from nfrtool.core.paths import resolve_facekit
+    from nfrtool.nn.evaluate import motion_probe, motion_warning, static_note
 
     stored = metrics.get("code_motion_ratio")
     if stored is not None and not probe:

@@ -11,9 +11,11 @@ One resolver for each, used by every command and library function:
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
-from .errors import NfrError
+from nfrtool.core.errors import NfrError
+from nfrtool.core.fs import atomic_path, remove_stale_temps  # noqa: F401  (public re-export)
 
 #: environment variables nfrtool reads
 ENV_CACHE = "NFRTOOL_CACHE"
@@ -74,3 +76,10 @@ def resolve_facekit(explicit: str | Path | None = None) -> Path | None:
         except NfrError:
             continue
     return None
+
+
+# --------------------------------------------------------------------------- sequences
+
+def natural_key(s: str | Path) -> list:
+    """Sort key that puts ``f2`` before ``f10``."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", str(s))]

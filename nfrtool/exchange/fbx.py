@@ -1,0 +1,115 @@
+"""FBX through Blender: ``--format fbx`` / ``-o rig.fbx`` when Blender is installed (never required).
+
+FBX is a closed format with no maintained Python writer, so nfrtool writes its own .glb (named
+morph targets, normals, UVs, animation) and lets Blender convert it: Blender's glTF importer
+turns the morph targets into shape keys (names kept) and the weight animation into a shape-key
+action, and its FBX exporter writes those as FBX blend shapes and blend-shape channel curves —
+what Maya, MotionBuilder, Unity and Unreal import. By hand, the same route is::
+
+    blender -b --python-expr "import bpy; bpy.ops.import_scene.gltf(filepath='rig.glb'); \\
+        bpy.ops.export_scene.fbx(filepath='rig.fbx', bake_anim=True, add_leaf_bones=False)"
+
+Blender is found as ``$NFRTOOL_BLENDER`` or ``blender`` on the PATH. Blender 3.4's glTF add-on
+(Debian 12's ``blender`` package) still uses ``np.bool``, which NumPy 1.24 removed; the script
+below restores the alias before importing (:data:`NUMPY_SHIM`), so the system NumPy can stay.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from nfrtool.core.errors import NfrError, UsageError
+from nfrtool.core.fs import atomic_path
+from nfrtool.exchange.mesh import Mesh
+
+#: what the Blender scripts run first: Blender 3.4's glTF add-on uses ``np.bool`` (gone in NumPy 1.24)
+NUMPY_SHIM = "import numpy as np\nif not hasattr(np, 'bool'):\n    np.bool = bool\n"
+
+_GLB_TO_FBX = NUMPY_SHIM + r"""
+import sys
+import bpy
+src, dst, fps = sys.argv[sys.argv.index("--") + 1:][:3]
+fps = float(fps)
+bpy.ops.wm.read_factory_settings(use_empty=True)
+scene = bpy.context.scene
+scene.render.fps = max(1, round(fps))
+scene.render.fps_base = scene.render.fps / fps
+bpy.ops.import_scene.gltf(filepath=src)  # frames follow the scene's fps
+animated = False
+for ob in scene.objects:
+    keys = ob.data.shape_keys if ob.type == "MESH" else None
+    if keys and keys.animation_data and keys.animation_data.action:
+        lo, hi = keys.animation_data.action.frame_range
+        scene.frame_start, scene.frame_end = int(lo), int(hi)
+        animated = True
+bpy.ops.export_scene.fbx(filepath=dst, object_types={"MESH"}, bake_anim=animated, bake_anim_use_all_actions=False,
+                         bake_anim_use_nla_strips=False, bake_anim_simplify_factor=0.0, add_leaf_bones=False,
+                         use_mesh_modifiers=False, path_mode="COPY", embed_textures=True)
+print("NFRTOOL_FBX_OK", animated)
+"""
+
+
+@dataclass(frozen=True)
+class BlenderParams:
+    """How nfrtool runs Blender."""
+
+    #: seconds a conversion may take before it is stopped
+    timeout_s: float = 900.0
+
+
+BLENDER = BlenderParams()
+
+
+def find_blender() -> str | None:
+    """The Blender executable: ``$NFRTOOL_BLENDER`` or ``blender`` on the PATH; None when absent."""
+    env = os.environ.get("NFRTOOL_BLENDER")
+    if env:
+        return env if Path(env).exists() or shutil.which(env) else None
+    return shutil.which("blender")
+
+
+def run_blender(script: str, args: list[str], blender: str | None = None,
+                timeout_s: float = BLENDER.timeout_s) -> str:
+    """Run ``script`` in headless Blender (factory settings) with ``args`` after ``--``; its output."""
+    exe = blender or find_blender()
+    if exe is None:
+        raise UsageError("FBX output needs Blender (apt-get install blender, or set NFRTOOL_BLENDER); "
+                         "or write .glb / .usda and convert it in your 3D package")
+    cmd = [exe, "-b", "--factory-startup", "--python-exit-code", "1", "--python-expr", script, "--", *args]
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        raise NfrError(f"Blender did not finish within {timeout_s:.0f} s") from None
+    if r.returncode != 0:
+        tail = (r.stderr or r.stdout).strip().splitlines()[-1:] or ["no output"]
+        raise NfrError(f"Blender failed (exit {r.returncode}): {tail[0][:200]}")
+    return r.stdout
+
+
+def glb_to_fbx(glb: str | Path, out: str | Path, fps: float = 30.0, blender: str | None = None) -> Path:
+    """Convert a .glb (nfrtool's or any) to FBX with Blender, atomically; returns ``out``."""
+    out = Path(out)
+    with atomic_path(out) as tmp:
+        log = run_blender(_GLB_TO_FBX, [str(glb), str(tmp), str(float(fps))], blender)
+        if "NFRTOOL_FBX_OK" not in log or not tmp.exists() or tmp.stat().st_size == 0:
+            raise NfrError("Blender wrote no FBX", out)
+    return out
+
+
+def write_fbx(path: str | Path, mesh: Mesh, deltas: np.ndarray, names, *, weights=None, animation=None,
+              fps: float = 30.0, unit_m: float | None = None, texture=True, blender: str | None = None) -> Path:
+    """:func:`nfrtool.gltf.write_glb`'s arguments, written as FBX through Blender (see module docstring)."""
+    from nfrtool.exchange.gltf import write_glb
+
+    if (blender or find_blender()) is None:
+        run_blender("", [], None)  # raises the UsageError that says how to get Blender
+    with tempfile.TemporaryDirectory(prefix="nfrtool-fbx-") as tmp:
+        glb = write_glb(Path(tmp) / (Path(path).stem + ".glb"), mesh, deltas, names, weights=weights,
+                        animation=animation, fps=fps, unit_m=unit_m, texture=texture)
+        return glb_to_fbx(glb, path, fps=fps, blender=blender)

@@ -1,0 +1,1 @@
+"""Layer 3, faces: the ICT FaceKit rig and templates, procedural test faces, training augmentation."""

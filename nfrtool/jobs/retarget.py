@@ -1,0 +1,368 @@
+"""What users come for: retarget, encode (inverse rig), rig, animate, blendshapes.
+
+Every function takes meshes in the user's own frame, units and vertex order, moves them
+into the model's canonical frame (standardization: centimetres, centred, looking +z, up +y,
+interior parts set aside, eyes and mouth cut), runs a backend there and maps results back:
+outputs keep the user's full vertex order and UVs; vertices that standardization set aside
+(eyeballs, teeth, inner mouth, eyelashes) follow the nearest kept surface point.
+
+Back ends (``method``) live in :mod:`nfrtool.backends` (registry, the ``auto`` preference with the
+measurements behind it); the frame maps in :mod:`nfrtool.frame`. :func:`retarget_arrays` is the
+array-level API beside the file jobs.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from nfrtool.backends import make_backend
+from nfrtool.backends.base import CODE_SIZE
+from nfrtool.core.errors import MeshError, NfrError, UsageError
+from nfrtool.core.fs import remove_stale_temps
+from nfrtool.core.paths import PACKAGE_MODEL  # noqa: F401  (public re-export)
+from nfrtool.core.progress import info, progress_bar, warn
+from nfrtool.exchange.mesh import Mesh, read_mesh, write_mesh
+from nfrtool.exchange.names import AU_NAMES, N_AU
+from nfrtool.exchange.rigfile import is_rig_file
+from nfrtool.exchange.sequence import check_writable, output_paths, read_sequence, resolve_inputs
+from nfrtool.standardize.frame import CanonicalFrame, Prepared, prepare, prepare_sequence  # noqa: F401  (public re-export)
+
+
+def __getattr__(name: str):
+    """The back-end classes moved to :mod:`nfrtool.backends`; old imports keep working."""
+    if name in ("NFRBackend", "NFRTarget"):
+        from nfrtool.backends import nfr
+
+        return getattr(nfr, name)
+    if name in ("RigBackend", "RigTarget"):
+        from nfrtool.backends import rig
+
+        return getattr(rig, name)
+    raise AttributeError(name)
+
+
+# --------------------------------------------------------------------------- commands as functions
+
+
+def _mesh_outputs(inputs: list[Path], out: Path, suffix: str) -> list[Path]:
+    if len(inputs) == 1 and out.suffix.lower() in (".obj", ".ply"):
+        return [out]
+    if out.suffix.lower() in (".obj", ".ply"):
+        raise UsageError(f"{out}: several frames need an output folder, not a file")
+    return output_paths(inputs, out, suffix=suffix)
+
+
+def _suffix(m: Mesh) -> str:
+    return m.path.suffix.lower() if m.path is not None and m.path.suffix.lower() in (".obj", ".ply") else ".obj"
+
+
+def retarget(sources: list[str], target: str | Path, out: str | Path, method: str = "auto",
+             model=None, facekit=None, standardize: bool = True, units: str = "auto",
+             codes: str | Path | None = None, skip_existing: bool = False, batch: int = 16,
+             source_neutral: str | Path | None = None, names: str | None = None, fps: float = 30.0,
+             front: str | None = None, up: str | None = None) -> dict:
+    """Transfer the expression of each source frame onto the neutral ``target``.
+
+    ``front``/``up``: the axes the faces look along and point up in the input files ('+z', '-y', ...),
+    for source and target alike; by default standardization finds them.
+
+    ``source_neutral``: the source subject's neutral (same topology as the frames); the rig
+    back end then reads the expressions relative to it (recommended for single frames); a back
+    end that carries motion (``transfer``) transfers each frame's deformation relative to it
+    (without it, the neutral is estimated from all frames).
+
+    Writes meshes in the target's topology (full vertex order, UVs) to ``out`` (a file
+    for one frame, else a folder mirroring the source names); ``codes`` writes the AU
+    weights found per frame (CSV/JSON by suffix).
+
+    ``out`` a ``.glb`` / ``.usda`` / ``.usdc`` / ``.fbx``: one animated file instead — the target's
+    53 blendshapes (named ``names``: ``arkit`` by default, or ``ict``) driven by the weights found,
+    one key per source frame at ``fps``.
+    """
+    from nfrtool.exchange.weights import write_weights
+
+    t0 = time.perf_counter()
+    backend = make_backend(method, model, facekit, command="retarget")
+    src_paths = resolve_inputs(sources)
+    tgt = read_mesh(target)
+    if is_rig_file(out):
+        check_writable([out, *([codes] if codes else [])], kind="file")
+        first, frames = read_sequence(src_paths, progress=True)
+        sp, src_canon, neutral = _prepare_source(first, frames, source_neutral, standardize, units, facekit, front, up)
+        tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
+        z = backend.encode(src_canon, sp.faces, batch=batch, neutral=neutral)
+        rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces), backend.name, names=names,
+                         animation=z[:, :N_AU], fps=fps)
+        if codes:
+            write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=names or "ict")
+        dt = time.perf_counter() - t0
+        return {"command": "retarget", "method": backend.name, "frames": len(src_paths), "written": 1,
+                "skipped": 0, "target": str(target), "seconds": round(dt, 3), **rep,
+                "source_standardization": sp.report, "target_standardization": tp.report,
+                "summary": f"retargeted {len(src_paths)} frame(s) onto {Path(target).name} as one animated "
+                           f"{Path(out).suffix[1:]} ({rep['fps']:g} fps) with {backend.name} in {dt:.1f} s"}
+    outs = _mesh_outputs(src_paths, Path(out), _suffix(tgt))
+    todo = [i for i, p in enumerate(outs) if not (skip_existing and p.exists())]
+    check_writable([*(outs[i] for i in todo), *([codes] if codes else [])], kind="file")  # before any write
+    remove_stale_temps([outs[i] for i in todo])  # what a killed run left half-written
+    # resuming without --codes: read and encode only frame 0 (it fixes the standardization and the
+    # encoder's operators, as in a full run) and the missing frames; no target preparation when none is
+    # (a back end that carries motion and must estimate the source neutral reads every frame, so a
+    # resumed run estimates the same neutral)
+    carries = bool(getattr(backend, "carries_motion", False))
+    every = codes or (carries and source_neutral is None and todo)
+    need = list(range(len(src_paths))) if every else sorted({0, *todo})
+    first, frames = read_sequence([src_paths[i] for i in need], progress=True)
+    sp, src_canon, neutral = _prepare_source(first, frames, source_neutral, standardize, units, facekit, front, up)
+    tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
+    z = np.zeros((len(src_paths), CODE_SIZE))
+    if codes or not carries:
+        z[need] = backend.encode(src_canon, sp.faces, batch=batch, neutral=neutral)
+    rig = backend.target(tp.vertices, tp.faces) if todo else None
+    pos = {i: k for k, i in enumerate(need)}
+    motion = "transfer" if carries else "codes"
+    if carries and todo and neutral is None:
+        neutral = backend.estimate_neutral(src_canon, sp.faces)
+        if backend.rig_explains():  # ICT-made motion: the rig's weights carry it exactly
+            info(f"the ICT rig explains the source motion (residual {10 * backend.last_estimate['rig_residual_cm']:.3f} mm): "
+                 "its weights drive the target (give --source-neutral to transfer the motion itself)")
+            carries, motion = False, "rig weights"
+            if not codes:
+                est = backend.estimate_codes(len(need))  # the estimate's fit read every frame already
+                z[need] = est if est is not None else backend.encode(src_canon, sp.faces, batch=batch)
+    # a back end that carries motion gets long runs of frames at once (it solves a sequence in its subspace)
+    step = max(batch, 512) if carries else batch
+    for s in progress_bar(range(0, len(todo), step), desc="retarget", total=(len(todo) + step - 1) // step):
+        idx = todo[s:s + step]
+        if carries:
+            canon = backend.transfer(neutral, src_canon[[pos[i] for i in idx]], sp.faces, rig, progress=False)
+        else:
+            canon = rig.deform(z[idx])
+        user = tp.to_user(canon)
+        for k, i in enumerate(idx):
+            write_mesh(outs[i], tgt.with_vertices(user[k]))
+    if codes:
+        write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=names or "ict")
+    dt = time.perf_counter() - t0
+    return {"command": "retarget", "method": backend.name, "motion": motion, "frames": len(src_paths), "written": len(todo),
+            "skipped": len(outs) - len(todo), "target": str(target), "seconds": round(dt, 3),
+            "source_standardization": sp.report, "target_standardization": tp.report,
+            "summary": f"retargeted {len(todo)} frame(s) onto {Path(target).name} with {backend.name} in {dt:.1f} s"}
+
+
+def _prepare_source(first: Mesh, frames: np.ndarray, neutral_path: str | Path | None, standardize: bool,
+                    units: str, facekit, front: str | None, up: str | None
+                    ) -> tuple[CanonicalFrame, np.ndarray, np.ndarray | None]:
+    """A subject's frames (N, V, 3) in the canonical frame, and its neutral there (or None).
+
+    With the subject's neutral (same topology as ``first``), the standardization (transform and
+    cut) is computed on the neutral and applied to every frame: an expressive first frame (open
+    mouth, raised brows) is a worse guide to where the face is. Without, the first frame decides.
+    """
+    if neutral_path is None:
+        sp, canon = prepare_sequence(first, frames, standardize, units, facekit, front=front, up=up)
+        return sp, canon, None
+    m = read_mesh(neutral_path)
+    if m.n_vertices != first.n_vertices or not np.array_equal(m.faces, first.faces):
+        raise MeshError(f"neutral topology ({m.n_vertices} vertices) differs from the frames' "
+                        f"({first.n_vertices})", neutral_path)
+    sp, canon = prepare_sequence(m, frames, standardize, units, facekit, front=front, up=up)
+    return sp, canon, sp.to_canonical(m.vertices)
+
+
+def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None, facekit=None,
+           standardize: bool = True, units: str = "auto", extended: bool = False, fmt: str = "csv",
+           fps: float = 30.0, neutral: str | Path | None = None, names: str | None = None,
+           front: str | None = None, up: str | None = None) -> dict:
+    """Inverse rig: the 53 named weights (and with ``extended`` the 75 learned extras) per mesh.
+
+    ``front``/``up``: the meshes' face axes ('+z', '-y', ...); by default standardization finds them.
+
+    ``neutral``: the subject's neutral mesh (same topology): expressions are read relative to it.
+    ``names``: CSV/JSON columns ``ict`` (53, default) or ``arkit`` (52; Live Link files are always ARKit).
+    """
+    from nfrtool.exchange.weights import write_livelink, write_weights
+
+    backend = make_backend(method, model, facekit, command="encode")
+    check_writable([out], kind="file")
+    if extended and backend.name != "nfr":
+        raise UsageError("--extended: the 75 learned entries exist only for --method nfr")
+    paths = resolve_inputs(meshes)
+    try:
+        first, frames = read_sequence(paths, progress=True)
+        groups = [(list(range(len(paths))), first, frames)]
+    except NfrError as exc:
+        groups = []  # unrelated meshes: one at a time
+        for i, p in enumerate(paths):
+            m = read_mesh(p)  # a broken file still fails here, naming itself
+            groups.append(([i], m, m.vertices[None]))
+        warn(f"{len(paths)} meshes do not share one topology ({exc.problem}): each is standardized and fitted "
+             "as its own subject; give one subject's frames in one topology to fit them jointly")
+    z = np.zeros((len(paths), CODE_SIZE))
+    for idx, m, fr in groups:
+        p, canon, nc = _prepare_source(m, fr, neutral, standardize, units, facekit, front, up)
+        z[idx] = backend.encode(canon, p.faces, neutral=nc)
+    if fmt == "livelink":
+        write_livelink(out, z[:, :N_AU], fps=fps)
+    else:
+        write_weights(out, z[:, :N_AU], frames=[p.stem for p in paths], extra=z[:, N_AU:] if extended else None,
+                      names=names or "ict")
+    top = [AU_NAMES[j] for j in np.argsort(-z[:, :N_AU].mean(0))[:3]]
+    return {"command": "encode", "method": backend.name, "meshes": len(paths), "output": str(out),
+            "summary": f"encoded {len(paths)} mesh(es) into {out} (most active: {', '.join(top)})"}
+
+
+def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_names: list[str],
+               method: str = "auto", model=None, facekit=None, standardize: bool = True,
+               units: str = "auto", skip_existing: bool = False, batch: int = 16,
+               names: str | None = None, fps: float = 30.0, front: str | None = None, up: str | None = None) -> dict:
+    """Deform a neutral target by AU weights (N, 53) and write one mesh per frame.
+
+    ``front``/``up``: the target's face axes ('+z', '-y', ...); by default standardization finds them.
+
+    ``out`` a ``.glb`` / ``.usda`` / ``.usdc`` / ``.fbx``: one file instead — the target's 53
+    blendshapes (named ``names``: ``arkit`` by default, or ``ict``) with the weights as a pose
+    (one frame) or as an animation at ``fps`` (several).
+    """
+    t0 = time.perf_counter()
+    backend = make_backend(method, model, facekit, command="rig")
+    tgt = read_mesh(target)
+    out = Path(out)
+    if is_rig_file(out):
+        if skip_existing and out.exists():
+            return {"command": "rig", "method": backend.name, "frames": len(weights), "written": 0, "skipped": 1,
+                    "seconds": 0.0, "summary": f"{out} exists; skipped"}
+        check_writable([out], kind="file")
+        tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
+        w = np.asarray(weights, np.float64)
+        one = len(w) == 1
+        rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces), backend.name, names=names,
+                         weights=w[0] if one else None, animation=None if one else w, fps=fps)
+        dt = time.perf_counter() - t0
+        what = "a posed rig" if one else f"{len(w)} frames at {fps:g} fps"
+        return {"command": "rig", "method": backend.name, "frames": len(w), "written": 1, "skipped": 0,
+                "seconds": round(dt, 3), **rep,
+                "summary": f"wrote {out} ({what}) of {Path(target).name} with {backend.name} in {dt:.1f} s"}
+    suffix = _suffix(tgt)
+    if len(weights) == 1 and out.suffix.lower() in (".obj", ".ply"):
+        outs = [out]
+    elif out.suffix.lower() in (".obj", ".ply"):
+        raise UsageError(f"{out}: several frames need an output folder, not a file")
+    else:
+        outs = [out / f"{n}{suffix}" for n in frame_names]
+    todo = [i for i, p in enumerate(outs) if not (skip_existing and p.exists())]
+    check_writable([outs[i] for i in todo], kind="file")  # before any write
+    remove_stale_temps([outs[i] for i in todo])  # what a killed run left half-written
+    tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
+    rig = backend.target(tp.vertices, tp.faces) if todo else None  # nothing missing: no target preparation
+    for s in progress_bar(range(0, len(todo), batch), desc="rig", total=(len(todo) + batch - 1) // batch):
+        idx = todo[s:s + batch]
+        user = tp.to_user(rig.deform(weights[idx]))
+        for k, i in enumerate(idx):
+            write_mesh(outs[i], tgt.with_vertices(user[k]))
+    dt = time.perf_counter() - t0
+    return {"command": "rig", "method": backend.name, "frames": len(outs), "written": len(todo),
+            "skipped": len(outs) - len(todo), "seconds": round(dt, 3),
+            "summary": f"wrote {len(todo)} frame(s) of {Path(target).name} with {backend.name} in {dt:.1f} s"}
+
+
+def blendshapes(target: str | Path, out: str | Path, method: str = "auto", model=None, facekit=None,
+                standardize: bool = True, units: str = "auto", glb: bool = True, names: str | None = None,
+                formats: tuple[str, ...] | list[str] = ("glb",), front: str | None = None,
+                up: str | None = None) -> dict:
+    """The blendshapes of a neutral face: one OBJ per shape + neutral.obj (+ one rig file per format).
+
+    ``front``/``up``: the target's face axes ('+z', '-y', ...); by default standardization finds them.
+
+    ``names``: ``ict`` (53 shapes) or ``arkit`` (52: ``browInnerUp``/``cheekPuff`` merged, an empty
+    ``tongueOut``); by default the OBJs get ICT names and the rig files ARKit names.
+    ``formats``: rig files ``<stem>_blendshapes.<fmt>`` for ``glb``, ``usda``, ``usdc``, ``fbx`` (Blender).
+    """
+    from nfrtool.exchange.names import shapes_for_names
+
+    t0 = time.perf_counter()
+    backend = make_backend(method, model, facekit, command="blendshapes")
+    tgt = read_mesh(target)
+    out = Path(out)
+    if out.suffix:
+        raise UsageError(f"{out}: blendshapes are written into a folder")
+    formats = list(formats) if glb else []
+    for fmt in formats:
+        if not is_rig_file(f"x.{fmt}"):
+            raise UsageError(f"--format {fmt}: use glb, usda, usdc or fbx")
+    check_writable([out], kind="dir")
+    tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
+    rig = backend.target(tp.vertices, tp.faces)
+    deltas = tp.to_user(tp.vertices[None] + rig.blendshapes()) - tgt.vertices  # (53, V, 3) user frame
+    suffix = _suffix(tgt)
+    d_obj, obj_names = shapes_for_names(deltas, names or "ict")
+    write_mesh(out / f"neutral{suffix}", tgt)
+    for j, name in enumerate(progress_bar(obj_names, desc="blendshapes")):
+        write_mesh(out / f"{name}{suffix}", tgt.with_vertices(tgt.vertices + d_obj[j]))
+    report = {"command": "blendshapes", "method": backend.name, "shapes": len(obj_names), "names": names or "ict",
+              "output": str(out)}
+    for k, fmt in enumerate(formats):  # (with --names arkit the OBJs already said that tongueOut is empty)
+        rep = _write_rig(out / f"{Path(target).stem}_blendshapes.{fmt}", tgt, tp, rig, backend.name, names=names,
+                         deltas=deltas, warn_tongue=k == 0 and names != "arkit")
+        report.setdefault("files", []).append(rep["file"])
+        report.setdefault("glb", rep["file"]) if fmt == "glb" else None
+    dt = time.perf_counter() - t0
+    report["summary"] = (f"wrote {len(obj_names)} blendshapes of {Path(target).name} into {out}/ with "
+                         f"{backend.name} in {dt:.1f} s")
+    return report
+
+
+def _write_rig(out: str | Path, tgt: Mesh, tp: CanonicalFrame, rig, method: str, *, names: str | None,
+               weights: np.ndarray | None = None, animation: np.ndarray | None = None, fps: float = 30.0,
+               deltas: np.ndarray | None = None, warn_tongue: bool = True) -> dict:
+    """One rig file (:func:`nfrtool.gltf.write_rig_file`) of the target: its 53 blendshapes in the
+    user's frame, ARKit-named unless ``names`` says ``ict``, with a pose or an animation (ICT weights)."""
+    from nfrtool.exchange.rigfile import write_rig_file
+    from nfrtool.exchange.units import UNIT_TO_CM
+
+    if deltas is None:
+        deltas = tp.to_user(tp.vertices[None] + rig.blendshapes()) - tgt.vertices
+    if method != "rig" and (weights is not None or animation is not None):
+        info(f"{Path(out).name}: the file blends the 53 {method} blendshapes linearly (the OBJ frames of "
+             f"--method {method} can differ where the model is not linear in the weights)")
+    unit = tp.report.get("units")
+    write_rig_file(out, tgt, deltas, names=names or "arkit", weights=weights, animation=animation, fps=fps,
+                   unit_m=UNIT_TO_CM[unit] / 100.0 if unit in UNIT_TO_CM else None, warn_tongue=warn_tongue)
+    return {"file": str(out), "names": names or "arkit", "fps": float(fps), "bytes": Path(out).stat().st_size}
+
+
+# --------------------------------------------------------------------------- array-level API
+
+
+def retarget_arrays(source_frames: np.ndarray, source_faces: np.ndarray, target_vertices: np.ndarray,
+                    target_faces: np.ndarray, method: str = "auto", *, source_neutral: np.ndarray | None = None,
+                    model=None, facekit=None, standardize: bool = True, units: str = "auto",
+                    batch: int = 16, front: str | None = None, up: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Arrays in, arrays out: the expression of each source frame on the neutral target.
+
+    ``front``/``up``: the face axes of both inputs ('+z', '-y', ...); by default standardization finds them.
+
+    source_frames: (N, V, 3) float, one subject, sharing ``source_faces`` (F, 3);
+    target_vertices: (V', 3) float, a neutral face with ``target_faces`` (F', 3); any units
+    (``units``: mm|cm|m|auto), any frame when ``standardize``; ``source_neutral``: (V, 3), the
+    source subject's neutral (recommended for a few frames).
+    Returns ``(frames, codes)``: (N, V', 3) float64 in the target's own frame and units, and
+    the (N, CODE_SIZE) expression codes (first 53: the named AU weights; zeros for a back end that
+    carries motion directly, ``transfer``).
+    """
+    frames = np.asarray(source_frames, np.float64)
+    if frames.ndim == 2:
+        frames = frames[None]
+    src = Mesh(frames[0], np.asarray(source_faces, np.int64))
+    tgt = Mesh(np.asarray(target_vertices, np.float64), np.asarray(target_faces, np.int64))
+    backend = make_backend(method, model, facekit, command="retarget")
+    sp, canon = prepare_sequence(src, frames, standardize, units, facekit, front=front, up=up)
+    tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
+    neutral = None if source_neutral is None else sp.to_canonical(np.asarray(source_neutral, np.float64))
+    if getattr(backend, "carries_motion", False):  # no codes (zeros): the frames' motion is carried directly
+        z = np.zeros((len(canon), CODE_SIZE))
+        return tp.to_user(backend.transfer(neutral, canon, sp.faces, backend.target(tp.vertices, tp.faces))), z
+    z = backend.encode(canon, sp.faces, batch=batch, neutral=neutral)
+    return tp.to_user(backend.target(tp.vertices, tp.faces).deform(z)), z

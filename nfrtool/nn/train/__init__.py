@@ -1,0 +1,1 @@
+"""Training the NFR model: configuration, the loop, the basis objective, distributed helpers."""

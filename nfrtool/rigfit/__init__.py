@@ -1,0 +1,1 @@
+"""Layer 4b, rig fitting: the shared solve, openings, neutral and expression fits, blendshapes, dense correspondence, the fit cache."""

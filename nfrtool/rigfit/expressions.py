@@ -1,0 +1,369 @@
+"""Tracking expressions with the ICT rig: per-frame weights, identity and pose (fit_expressions, retarget_with_rig)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from nfrtool.geometry.align import similarity_transform
+from nfrtool.geometry.mesh import vertex_areas, vertex_normals
+from nfrtool.geometry.proximity import Surface, boundary_edge_mask
+from nfrtool.rigfit.blendshapes import blendshape_deltas
+from nfrtool.rigfit.neutral import NeutralFit, fit_neutral
+from nfrtool.rigfit.solve import (
+    apply_pose_step,
+    bounded_solve,
+    check_mesh,
+    find_pairs,
+    normal_eq,
+    pair_points,
+    pose_basis,
+    subsample,
+)
+
+__all__ = ['ExpressionFit', 'fit_expressions', 'retarget_with_rig']
+
+
+# --------------------------------------------------------------------------- expressions
+
+@dataclass
+class ExpressionFit:
+    """Result of :func:`fit_expressions`.
+
+    weights (N, 53) in [0, 1]; identity (100,); scale, rotation (3,3), translation (3,)
+    as in :class:`NeutralFit` (shared by all frames); residual (N,): per-frame median
+    distance (mesh units, cm) between the frame's vertices and their tracked points on the
+    rig at its estimate (closest-point distance with ``tracked=False``).
+    """
+
+    weights: np.ndarray
+    identity: np.ndarray
+    scale: float
+    rotation: np.ndarray
+    translation: np.ndarray
+    residual: np.ndarray
+
+    def __iter__(self):  # (weights, identity, residual) unpacking
+        return iter((self.weights, self.identity, self.residual))
+
+
+def _embed_trajectories(traj: np.ndarray, X: np.ndarray, tf: np.ndarray, t_bmask: np.ndarray, k: int = 8):
+    """Material correspondence of mesh vertices on the template, shared by all frames.
+
+    traj (Ns, V, 3): mesh vertex positions in Ns frames; X (Ns, Vt, 3): the posed template
+    in the same frames (same frame/units). For every mesh vertex the template triangle and
+    barycentric coordinates whose point follows the vertex best, i.e. the closest point
+    in the stacked 3*Ns-dimensional trajectory space (the point-triangle test only needs
+    dot products). Returns a :class:`Correspondence` whose ``distance`` is the RMS over
+    frames (units) and whose ``point`` is unused (stacked coordinates).
+    """
+    ns = len(traj)
+    T = np.ascontiguousarray(np.transpose(X, (1, 0, 2)).reshape(X.shape[1], 3 * ns))
+    Q = np.ascontiguousarray(np.transpose(traj, (1, 0, 2)).reshape(traj.shape[1], 3 * ns))
+    c = Surface(T, tf, t_bmask).query(Q, k=k)
+    c.distance = c.distance / np.sqrt(ns)
+    return c
+
+
+def _interp(B: np.ndarray, idx: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """Barycentric interpolation of per-vertex fields B (K, Vt, 3) at points (idx (v, 3) vertex
+    ids, bary (v, 3)): (K, v, 3)."""
+    out = B[:, idx[:, 0]] * bary[None, :, 0, None]
+    out += B[:, idx[:, 1]] * bary[None, :, 1, None]
+    out += B[:, idx[:, 2]] * bary[None, :, 2, None]
+    return out
+
+
+def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, *, fit_identity: bool,
+                 fit_pose: bool, sub: np.ndarray, n_iter: int, lam_identity: float, lam_expression: float,
+                 lam_sparse: float, max_points: int | None, robust: float, min_sigma: float,
+                 slide: bool = True, lam_relative: float = 3e-4, sparse_relative: float = 0.0):
+    """Inverse rig with vertex-consistent correspondences (see :func:`fit_expressions`).
+
+    Fr (N, V, 3) frames sharing one topology (mesh frame/units); s, R, t, wid (100,),
+    W (N, 53): the starting estimate. Each iteration: (1) the shared embedding of the mesh
+    vertices on the template (:func:`_embed_trajectories` over the frames ``sub``); (2) one
+    bounded Gauss-Newton step for [similarity (7, linearised) if ``fit_pose``, identity (100)
+    if ``fit_identity``, weights of the frames ``sub`` (53 each)] on the squared distances
+    between each vertex and its embedded template point in every frame. The data rows of
+    identity/expression are the same for every frame (fixed embedding), so their Gram
+    matrix is built once per iteration. With ``slide`` the step is variable-projected: the
+    Hessian accounts for every embedding sliding along its template triangle with the
+    step (removes the zig-zag between embedding and coefficients). Data term: area-weighted
+    squared distances in cm (mesh units), Cauchy-reweighted per vertex by its RMS residual
+    over frames (scale ``robust`` x median, at least ``min_sigma`` cm). Priors scale with the
+    weighted mean squared residual msr (cm^2), as a MAP estimate with noise variance ~msr
+    would: expression ridge ``min(lam_expression, lam_relative * msr)`` and L1 weight
+    ``lam_sparse + sparse_relative * msr``. Exact data thus gets (almost) no bias (a fixed
+    1e-5 ridge cost ~0.05 per weight on the cross-topology benchmark), while data the rig
+    cannot explain (other faces, noise) prefers sparse weights over a constant offset that
+    mimics the identity. The last iteration
+    also solves every frame's weights with the embedding, identity and pose fixed.
+    Returns (s, R, t, wid, W, residual (N,) median tracked distance).
+    """
+    N, V = Fr.shape[:2]
+    tf = rig.faces
+    t_bmask = boundary_edge_mask(tf)
+    Kid, Kex = rig.identity.shape[0], rig.expression.shape[0]
+    Ball = np.concatenate([rig.identity, rig.expression])  # (K, Vt, 3)
+    vi = np.arange(V) if max_points is None or V <= max_points else subsample(V, max_points, 1)
+    area = vertex_areas(Fr[0], faces)[vi]
+    area = area / max(area.sum(), 1e-300)
+    P = Fr[:, vi]  # (N, v, 3)
+    nvx = len(vi)
+    W = W.copy()
+    ns = len(sub)
+    lo_ex, hi_ex = np.zeros(Kex), np.ones(Kex)
+    npo = 7 if (fit_pose and fit_identity) else 0
+    nid = Kid if fit_identity else 0
+    I0, W0 = npo, npo + nid
+    nv = W0 + ns * Kex
+    emb = None
+
+    def model(Wrows):
+        return rig.neutral[None] + np.tensordot(wid, rig.identity, 1)[None] + np.tensordot(Wrows, rig.expression, 1)
+
+    def linearise(Ysub):
+        """Track the subset frames' vertices on the rig at ``Ysub`` (ns, Vt, 3) and build the
+        robustly weighted normal equations of all frames about the current pose."""
+        emb = _embed_trajectories(P[sub], s * Ysub @ R.T + t, tf, t_bmask)
+        r = emb.distance
+        sigma = max(robust * float(np.median(r)), min_sigma)
+        wv = area / (1.0 + (r / sigma) ** 2)
+        wv = wv / max(wv.sum(), 1e-300)
+        idx = tf[emb.triangle]
+        sw = s * np.sqrt(wv)  # residuals in mesh units, weighted
+        J = np.transpose(_interp(Ball, idx, emb.bary), (1, 2, 0))  # (v, 3, K) rig frame
+        base = np.einsum("vk,vkd->vd", emb.bary, rig.neutral[idx])
+        Jw = (J * sw[:, None, None]).reshape(-1, J.shape[2])
+        Hfull = Jw.T @ Jw
+        G = (P - t) @ R / s - base[None]  # (N, v, 3): rig-frame targets minus the neutral
+        gall = (G * (sw * sw)[None, :, None]).reshape(N, -1) @ J.reshape(-1, J.shape[2])  # (N, K)
+        msr = float(wv @ (r * r))
+        lam_ex = min(lam_expression, lam_relative * msr)
+        lam_sp = lam_sparse + sparse_relative * msr
+        Hie, Hee = Hfull[:Kid, Kid:], Hfull[Kid:, Kid:] + lam_ex * np.eye(Kex)
+        return emb, idx, sw, J, Hfull, G, gall, lam_sp, Hie, Hee
+
+    for _ in range(n_iter):
+        Ysub = model(W[sub])  # (ns, Vt, 3) rig frame
+        emb, idx, sw, J, Hfull, G, gall, lam_sp, Hie, Hee = linearise(Ysub)
+        # --- joint system over [pose | identity | W_sub]
+        H = np.zeros((nv, nv))
+        g = np.zeros(nv)
+        x0 = np.concatenate([np.zeros(npo), wid[:nid], W[sub].reshape(-1)])
+        for j, i in enumerate(sub):
+            sl = slice(W0 + j * Kex, W0 + (j + 1) * Kex)
+            H[sl, sl] = Hee
+            g[sl] = gall[i, Kid:] - lam_sp
+            if fit_identity:
+                H[I0:W0, sl] = Hie
+                H[sl, I0:W0] = Hie.T
+            else:
+                g[sl] -= Hie.T @ wid
+        if fit_identity:
+            H[I0:W0, I0:W0] = ns * (Hfull[:Kid, :Kid] + lam_identity * np.eye(Kid))
+            g[I0:W0] = gall[sub, :Kid].sum(0)
+        Jp = []
+        if npo:  # linearised shared similarity about the mean model (Gauss-Newton)
+            c0 = Ysub.mean(axis=(0, 1))
+            for j, i in enumerate(sub):
+                Jpj = np.transpose(_interp(pose_basis(Ysub[j], c0), idx, emb.bary), (1, 2, 0))  # (v, 3, 7)
+                Jp.append(Jpj)
+                Jpw = (Jpj * sw[:, None, None]).reshape(-1, 7)
+                Hp = Jpw.T @ (np.concatenate([Jpj, J], 2) * sw[:, None, None]).reshape(len(Jpw), -1)  # (7, 7+K)
+                H[:7, :7] += Hp[:, :7]
+                H[:7, I0:W0] += Hp[:, 7:7 + Kid]
+                sl = slice(W0 + j * Kex, W0 + (j + 1) * Kex)
+                H[:7, sl] = Hp[:, 7 + Kid:]
+                g[:7] += (G[i] * sw[:, None]).reshape(-1) @ Jpw
+            H[7:, :7] = H[:7, 7:].T
+            H[:7, :7] += 1e-9 * np.eye(7)
+        if slide:
+            # variable projection: every embedding may slide (2 dof) with the step
+            Tt = []
+            for j in range(ns):
+                Yi = Ysub[j][idx]  # (v, 3, 3) triangle corners
+                Tt.append(np.stack([Yi[:, 1] - Yi[:, 0], Yi[:, 2] - Yi[:, 0]], 2) * sw[:, None, None])  # (v, 3, 2)
+            M = sum(np.matmul(np.transpose(T, (0, 2, 1)), T) for T in Tt)
+            M = M + 1e-9 * np.trace(M, axis1=1, axis2=2).mean() * np.eye(2)
+            lam_, vec = np.linalg.eigh(M)
+            L = vec / np.sqrt(np.maximum(lam_, 1e-300))[:, None, :]  # L L^T = M^-1
+            TL = [np.matmul(T, L) for T in Tt]  # (v, 3, 2)
+            E = np.zeros((nv, 2 * nvx))
+            Jex = J[:, :, Kid:]
+            u = np.zeros((nvx, 2))
+            for j, i in enumerate(sub):
+                E[W0 + j * Kex:W0 + (j + 1) * Kex] = np.matmul(np.transpose(Jex * sw[:, None, None], (0, 2, 1)),
+                                                               TL[j]).transpose(1, 0, 2).reshape(Kex, -1)
+                r0 = (G[i] - np.einsum("vdk,k->vd", J, np.concatenate([wid, W[i]]))) * sw[:, None]
+                u += np.einsum("vdk,vd->vk", TL[j], r0)
+                if npo:
+                    E[:7] += np.matmul(np.transpose(Jp[j] * sw[:, None, None], (0, 2, 1)),
+                                       TL[j]).transpose(1, 0, 2).reshape(7, -1)
+            if fit_identity:
+                E[I0:W0] = np.matmul(np.transpose(J[:, :, :Kid] * sw[:, None, None], (0, 2, 1)),
+                                     sum(TL)).transpose(1, 0, 2).reshape(Kid, -1)
+            EE = E @ E.T
+            g = g - EE @ x0 - E @ u.reshape(-1)
+            H = H - EE
+            H = H + 1e-10 * np.eye(nv)
+        lo = np.concatenate([np.full(W0, -np.inf), np.zeros(ns * Kex)])
+        hi = np.concatenate([np.full(W0, np.inf), np.ones(ns * Kex)])
+        x = bounded_solve(H, g, lo, hi, x0)
+        if fit_identity:
+            wid = x[I0:W0]
+        W[sub] = x[W0:].reshape(ns, Kex)
+        if npo:
+            s, R, t = apply_pose_step(s, R, t, x[:7], c0)
+    # every frame's weights with embedding, identity and pose fixed
+    emb, idx, _, _, _, _, gall, lam_sp, Hie, Hee = linearise(model(W[sub]))
+    ge = gall[:, Kid:] - (Hie.T @ wid)[None] - lam_sp
+    for i in range(N):
+        W[i] = bounded_solve(Hee, ge[i], lo_ex, hi_ex, W[i])
+    # per-frame residual: median distance of each vertex to its tracked template point
+    Xe = s * np.einsum("vk,nvkd->nvd", emb.bary, model(W)[:, idx]) @ R.T + t
+    d = np.linalg.norm(Xe - P, axis=-1)
+    return s, R, t, wid, W, np.median(d, axis=1)
+
+
+def fit_expressions(frames: np.ndarray, faces: np.ndarray, rig, neutral_fit: NeutralFit | None = None, *,
+                    n_outer: int = 3, n_inner: int = 3, max_id_frames: int = 12, lam_identity: float = 1e-6,
+                    lam_expression: float = 1e-5, max_points: int | None = 4000, normal_cos: float = 0.5,
+                    fit_identity: bool = True, init_lam_expression: float = 1e-2,
+                    lam_sparse: float = 0.0, tracked: bool = True, n_track: int = 6, warmup_outer: int = 0,
+                    warmup_inner: int = 3, robust: float = 3.0, min_sigma: float = 0.1,
+                    sparse_relative: float = 2e-2) -> ExpressionFit:
+    """Inverse rig: frames (N, V, 3) float cm of one topology (faces (F, 3)), canonical frame.
+
+    No neutral is needed: identity (100,) and the similarity pose are shared by all frames
+    and estimated jointly with the per-frame expression weights (bounded to [0, 1]) on up
+    to ``max_id_frames`` evenly spaced frames; every frame then gets its own weights with
+    the identity fixed. Start: :func:`fit_neutral` on the mean frame (or ``neutral_fit``),
+    then ``warmup_inner`` rounds of per-frame two-way closest-point fits.
+
+    ``tracked`` (default): the frames' vertices are material points, so every mesh vertex
+    gets one embedding on the template shared by all frames (closest point of its
+    trajectory to the template's trajectories), and the rig is fitted to those tracked
+    pairs by ``n_track`` variable-projected Gauss-Newton steps (pose linearised, embedding
+    sliding accounted for; see :func:`_fit_tracked`). Plain closest points cannot see
+    motion along the surface, which biased the weights. ``lam_identity``,
+    ``lam_expression``: ridge weights relative to the area-weighted mean squared residual
+    (cm^2) per frame; ``sparse_relative``: L1 weight per unit mean squared residual (cm^2),
+    so it only acts where the rig does not explain the frames; ``robust``/``min_sigma``
+    (cm): Cauchy scale of the per-vertex reweighting. ``tracked=False``: the old closest-point fit (``n_outer``/``n_inner``
+    rounds). ``neutral_fit`` (optional) gives the identity and pose to start from (and,
+    with ``fit_identity=False``, keeps them). ``residual`` (N,): median distance (cm) of
+    each frame's vertices to their tracked template points (closest-point distance when
+    not tracked).
+    Returns an :class:`ExpressionFit` (unpacks as ``weights, identity, residual``).
+    """
+    Fr = np.asarray(frames, np.float64)
+    if Fr.ndim == 2:
+        Fr = Fr[None]
+    faces = np.asarray(faces, np.int64)
+    N = len(Fr)
+    for i in (0, N - 1):
+        check_mesh(Fr[i], faces, f"frame {i}")
+    tf = rig.faces
+    t_bmask = boundary_edge_mask(tf)
+    Kid, Kex = rig.identity.shape[0], rig.expression.shape[0]
+    Bid, Bex = rig.identity, rig.expression
+    Ball = np.concatenate([Bid, Bex])
+    if neutral_fit is None:
+        nf = fit_neutral(Fr.mean(axis=0), faces, rig, n_iter=10, refine=False, lam_expression=init_lam_expression,
+                         max_points=max_points, normal_cos=normal_cos)
+    else:
+        nf = neutral_fit
+    s, R, t = nf.scale, nf.rotation, nf.translation
+    wid = nf.identity.copy()
+    W = np.tile(nf.expression, (N, 1))
+    sub = np.unique(np.linspace(0, N - 1, min(N, max_id_frames)).round().astype(int))
+    m_sub = subsample(Fr.shape[1], max_points, 1)
+    t_sub = subsample(len(rig.neutral), max_points, 2)
+    vn_cache: dict[int, np.ndarray] = {}
+
+    def frame_pairs(i, thr):
+        X = s * (rig.neutral + np.tensordot(wid, Bid, 1) + np.tensordot(W[i], Bex, 1)) @ R.T + t
+        mesh = Surface(Fr[i], faces)
+        if i not in vn_cache:
+            vn_cache[i] = vertex_normals(Fr[i], faces)
+        return find_pairs(X, tf, mesh, vn_cache[i], thr, normal_cos, t_bmask, m_sub, t_sub), X
+
+    thr = {i: 1.5 for i in range(N)}
+    lo_ex, hi_ex = np.zeros(Kex), np.ones(Kex)
+    if tracked:
+        n_outer, n_inner = warmup_outer, warmup_inner
+    # --- joint identity + expressions (+ pose) on the subset
+    if fit_identity:
+        for _ in range(n_outer):
+            ns = len(sub)
+            nv = Kid + ns * Kex
+            H = np.zeros((nv, nv))
+            g = np.zeros(nv)
+            prs = []
+            srcs, dsts, ws = [], [], []
+            for i in sub:
+                pr, X = frame_pairs(i, thr[i])
+                thr[i] = float(np.clip(4 * pr.median, 0.3, 1.5))
+                a, b, w = pair_points(pr, X)
+                prs.append(pr), srcs.append(a), dsts.append(b), ws.append(w)
+            # shared pose first (from all subset pairs), then the coefficients under it
+            ds, dR, dt = similarity_transform(np.concatenate(srcs), np.concatenate(dsts), np.concatenate(ws))
+            s, R, t = ds * s, dR @ R, ds * dR @ t + dt
+            for j, pr in enumerate(prs):
+                Hj, gj = normal_eq(Ball, rig.neutral, pr, s, R, t)
+                sl = slice(Kid + j * Kex, Kid + (j + 1) * Kex)
+                H[:Kid, :Kid] += Hj[:Kid, :Kid]
+                H[:Kid, sl] += Hj[:Kid, Kid:]
+                H[sl, :Kid] += Hj[Kid:, :Kid]
+                H[sl, sl] += Hj[Kid:, Kid:]
+                g[:Kid] += gj[:Kid]
+                g[sl] += gj[Kid:] - lam_sparse
+            H[:Kid, :Kid] += ns * lam_identity * np.eye(Kid)
+            H[Kid:, Kid:] += lam_expression * np.eye(ns * Kex)
+            lo = np.concatenate([np.full(Kid, -np.inf), np.zeros(ns * Kex)])
+            hi = np.concatenate([np.full(Kid, np.inf), np.ones(ns * Kex)])
+            x = bounded_solve(H, g, lo, hi)
+            wid = x[:Kid]
+            W[sub] = x[Kid:].reshape(ns, Kex)
+    # --- per-frame expressions, identity fixed
+    base = rig.neutral + np.tensordot(wid, Bid, 1)
+    resid = np.zeros(N)
+    order = list(range(N))
+    for it in range(n_inner):
+        for i in order:
+            pr, X = frame_pairs(i, thr[i])
+            thr[i] = float(np.clip(4 * pr.median, 0.3, 1.5))
+            H, g = normal_eq(Bex, base, pr, s, R, t)
+            H = H + lam_expression * np.eye(Kex)
+            W[i] = bounded_solve(H, g - lam_sparse, lo_ex, hi_ex)
+            if it == n_inner - 1 and not tracked:
+                pr2, _ = frame_pairs(i, thr[i])
+                resid[i] = pr2.median
+    if tracked:
+        s, R, t, wid, W, resid = _fit_tracked(
+            Fr, faces, rig, s, R, t, wid, W, fit_identity=fit_identity, fit_pose=fit_identity, sub=sub,
+            n_iter=n_track, lam_identity=lam_identity, lam_expression=lam_expression, lam_sparse=lam_sparse,
+            max_points=max_points, robust=robust, min_sigma=min_sigma, sparse_relative=sparse_relative)
+    return ExpressionFit(W, wid, float(s), R, t, resid)
+
+
+# --------------------------------------------------------------------------- retargeting
+
+def retarget_with_rig(src_frames: np.ndarray, src_faces: np.ndarray, tgt_vertices: np.ndarray,
+                      tgt_faces: np.ndarray, rig, *, method: str = "barycentric", return_details: bool = False,
+                      **kw):
+    """Linear-rig retargeting: (N, Vs, 3) source frames -> (N, Vt, 3) target frames.
+
+    Source expression weights from :func:`fit_expressions`; target rig from
+    :func:`fit_neutral` + :func:`blendshape_deltas`; output = target + weights @ deltas.
+    Both meshes in the canonical ICT frame (cm). ``return_details`` also returns
+    (ExpressionFit, NeutralFit, deltas).
+    """
+    ef = fit_expressions(src_frames, src_faces, rig, **kw)
+    tv, tfc = check_mesh(tgt_vertices, tgt_faces, "target")
+    nf = fit_neutral(tv, tfc, rig)
+    D = blendshape_deltas(nf, rig, tv, tfc, method=method)
+    out = tv[None] + np.tensordot(ef.weights, D, axes=1)
+    return (out, ef, nf, D) if return_details else out

@@ -1,0 +1,287 @@
+"""Fitting the ICT rig's identity to a neutral mesh (rigid, identity and non-rigid ICP)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from nfrtool.geometry.align import similarity_transform
+from nfrtool.geometry.mesh import vertex_normals
+from nfrtool.geometry.proximity import Surface, boundary_edge_mask
+from nfrtool.rigfit.openings import (
+    contour_pairs,
+    find_openings,
+    openings_of_template,
+    query_sided,
+    rim_correspondence,
+    rim_gaps,
+    side_labels,
+)
+from nfrtool.rigfit.params import DEFAULT_PARAMS, FitParams
+from nfrtool.rigfit.solve import (
+    RigModel,
+    bary_matrix,
+    check_mesh,
+    find_pairs,
+    landmark_rows,
+    pair_points,
+    solve_coeffs,
+    subsample,
+    uniform_laplacian,
+)
+
+__all__ = ['NeutralFit', 'fit_neutral', 'mesh_to_template']
+
+
+# --------------------------------------------------------------------------- neutral fit
+
+@dataclass
+class NeutralFit:
+    """Result of :func:`fit_neutral` (all positions in the input mesh's frame and units).
+
+    scale, rotation (3,3), translation (3,): the similarity mapping rig space into the mesh
+    frame (``x_mesh = scale * rotation @ x_rig + translation``).
+    identity (100,), expression (53,) in [0, 1]: rig coefficients.
+    model_vertices (Vt, 3): the rig at those coefficients, mapped into the mesh frame.
+    vertices (Vt, 3): the fitted template after non-rigid refinement (on the mesh surface).
+    faces (Ft, 3): the template's triangles.
+    triangle (V,), bary (V, 3), distance (V,): for every input vertex the closest fitted
+    template triangle, its barycentric coordinates and the distance (see mesh_to_template).
+    residual: median distance (mesh units) of accepted correspondences after refinement.
+    labels (V,) int8, template_labels (Vt,) int8: lip/eyelid side labels of the mesh's and
+    the template's vertices (:func:`side_labels`; None when no opening was matched).
+    """
+
+    scale: float
+    rotation: np.ndarray
+    translation: np.ndarray
+    identity: np.ndarray
+    expression: np.ndarray
+    model_vertices: np.ndarray
+    vertices: np.ndarray
+    faces: np.ndarray
+    triangle: np.ndarray
+    bary: np.ndarray
+    distance: np.ndarray
+    residual: float = float("nan")
+    info: dict = field(default_factory=dict)
+    labels: np.ndarray | None = None
+    template_labels: np.ndarray | None = None
+
+    def to_mesh_frame(self, rig_vectors: np.ndarray) -> np.ndarray:
+        """Rig-space displacement vectors (..., 3) -> mesh frame (scale and rotation only)."""
+        return self.scale * np.asarray(rig_vectors) @ self.rotation.T
+
+    def transfer(self, per_template: np.ndarray) -> np.ndarray:
+        """Per-template-vertex quantities (..., Vt, C) carried to the input vertices (..., V, C)
+        by barycentric interpolation on the closest fitted-template triangle."""
+        a = np.asarray(per_template)
+        idx = self.faces[self.triangle]  # (V, 3)
+        return np.einsum("vk,...vkc->...vc", self.bary, a[..., idx, :])
+
+
+def _initial_translations(P: np.ndarray, rig) -> list[np.ndarray]:
+    cands = [np.zeros(3)]
+    d = P.mean(axis=0) - rig.neutral.mean(axis=0)
+    if np.linalg.norm(d) > 0.5:
+        cands.append(d)
+    # face-only meshes: match the front (nose tip region) of both
+    front_m = P[np.argmax(P[:, 2])]
+    front_t = rig.neutral[np.argmax(rig.neutral[:, 2])]
+    d2 = front_m - front_t
+    if all(np.linalg.norm(d2 - c) > 0.5 for c in cands):
+        cands.append(d2)
+    return cands
+
+
+def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, landmarks=None, *,
+                expression: bool = True, refine: bool = True, lam_identity: float = 5e-5,
+                lam_expression: float = 1e-2, max_dist: float = 3.0, normal_cos: float = 0.5,
+                max_points: int | None = 3000, refine_steps=(30.0, 10.0, 3.0, 1.0, 0.3),
+                landmark_weight: float = 0.1, joint_pose: bool = True,
+                params: FitParams | None = None) -> NeutralFit:
+    """Fit the ICT rig (template ``rig``) to a neutral face mesh in the canonical ICT frame.
+
+    vertices (V, 3) float64 cm, faces (F, 3). ``landmarks``: optional (68, 3) mesh-frame
+    positions of the Multi-PIE points :data:`nfrtool.ict.LANDMARKS_68` (NaN rows ignored)
+    or (68,) mesh vertex indices (-1 ignored). ``n_iter``: ICP iterations of the
+    coefficient fit. ``expression``: also fit the 53 expression weights in [0, 1] with a
+    ridge prior (neutral scans are rarely perfectly neutral). ``lam_identity``,
+    ``lam_expression``: ridge weights (cm^2 per unit weight^2, relative to the mean
+    squared residual); the default identity ridge leaves ~0.3 mm mean error on the rig's
+    own output re-triangulated (1e-6 gives ~0.07 mm but was slightly worse on a foreign
+    face's auto-rig). ``max_dist``: initial rejection distance (cm), shrinking with the
+    fit. ``refine``: run the non-rigid refinement with Laplacian stiffness ``refine_steps``.
+    ``joint_pose``: solve the similarity (linearised: rotation, translation, log-scale)
+    together with the coefficients in every iteration instead of only alternating with
+    Umeyama (scale and the size-like identity modes otherwise trade off slowly: ~1 mm bias).
+    ``params`` (:class:`FitParams`): the correspondence's other tunables. With
+    ``params.sided`` the lips and eyelids are kept apart: the mesh's mouth slit and eye
+    openings are matched to the template's (:func:`find_openings`), each split at its corners
+    into an upper and a lower rim; vertices near a rim only correspond to the same side of
+    the other mesh, and the refinement pulls the template's rims onto the mesh's (arc length
+    along each side) -- for openings whose rims the fitted model misses (``rim_tol``). The
+    openings kept apart, the rim gaps (``rim_gaps``) are in ``info``; labels in
+    :attr:`NeutralFit.labels`.
+    """
+    prm = DEFAULT_PARAMS if params is None else params
+    P, F = check_mesh(vertices, faces)
+    mesh = Surface(P, F)
+    mesh_vn = vertex_normals(P, F)
+    tf = rig.faces
+    t_bmask = boundary_edge_mask(tf)
+    model = RigModel(rig, True, expression)
+    K = model.B.shape[0]
+    c = np.zeros(K)
+    is_id = model.kinds == "id"
+    lo = np.where(is_id, -np.inf, 0.0)
+    hi = np.where(is_id, np.inf, 1.0)
+    reg = np.where(is_id, lam_identity, lam_expression)
+    m_sub = subsample(len(P), max_points, 1)
+    t_sub = subsample(len(rig.neutral), max_points, 2)
+
+    lm_t, lm_p = None, None
+    if landmarks is not None:
+        lm = np.asarray(landmarks)
+        rows = landmark_rows(rig)
+        if lm.ndim == 1:
+            lmi = lm.astype(np.int64)
+            good = (lmi >= 0) & (rows >= 0)
+            lm_t, lm_p = rows[good], P[lmi[good]]
+        else:
+            lm = lm.astype(np.float64)
+            good = np.all(np.isfinite(lm), axis=1) & (rows >= 0)
+            lm_t, lm_p = rows[good], lm[good]
+
+    # --- rigid initialisation: a few similarity-ICP runs from candidate translations
+    best = None
+    Y = model.shape(c)
+    for t0 in _initial_translations(P, rig):
+        s, R, t = 1.0, np.eye(3), t0.copy()
+        for it in range(prm.rigid_iters):
+            X = s * Y @ R.T + t
+            wide = it < prm.rigid_wide_iters
+            thr = max_dist * (prm.rigid_wide if wide else 1.0)
+            pr = find_pairs(X, tf, mesh, mesh_vn, thr, 0.0 if wide else normal_cos, t_bmask, m_sub, t_sub)
+            src, dst, w = pair_points(pr, X)
+            if lm_t is not None:
+                src = np.concatenate([src, X[lm_t]])
+                dst = np.concatenate([dst, lm_p])
+                w = np.concatenate([w, np.full(len(lm_t), landmark_weight / len(lm_t))])
+            if len(src) < 10:
+                break
+            ds, dR, dt = similarity_transform(src, dst, w, scale=it >= 1)
+            s, R, t = ds * s, dR @ R, ds * dR @ t + dt
+        X = s * Y @ R.T + t
+        pr = find_pairs(X, tf, mesh, mesh_vn, max_dist, normal_cos, t_bmask, m_sub, t_sub)
+        n_ok = len(pr.t_idx) + len(pr.m_idx)
+        score = pr.median / max(n_ok, 1) ** 0.5  # prefer many, close correspondences
+        if best is None or score < best[0]:
+            best = (score, s, R, t)
+    _, s, R, t = best
+
+    sides, m_open, t_use = None, [], []
+    # --- alternate: correspondences, similarity, coefficients
+    thr = max_dist
+    for _ in range(n_iter):
+        Y = model.shape(c)
+        X = s * Y @ R.T + t
+        pr = find_pairs(X, tf, mesh, mesh_vn, thr, normal_cos, t_bmask, m_sub, t_sub, sides)
+        thr = float(np.clip(prm.thr_factor * pr.median, prm.thr_min, max_dist))
+        l_t, l_p, l_w = lm_t, lm_p, landmark_weight
+        src, dst, w = pair_points(pr, X)
+        if l_t is not None:
+            src = np.concatenate([src, X[l_t]])
+            dst = np.concatenate([dst, l_p])
+            w = np.concatenate([w, np.full(len(l_t), l_w / len(l_t))])
+        ds, dR, dt = similarity_transform(src, dst, w)
+        s, R, t = ds * s, dR @ R, ds * dR @ t + dt
+        c, s, R, t = solve_coeffs(model, pr, s, R, t, c, reg, lo, hi, l_t, l_p, l_w, pose=joint_pose)
+
+    Y = model.shape(c)
+    Xm = s * Y @ R.T + t
+    # --- lips and eyelids: where the fitted model's rims miss the mesh's, keep the sides apart
+    gaps: dict = {}
+    on_model: dict = {}
+    t_open = openings_of_template(rig.neutral, tf) if prm.sided else []
+    if t_open:
+        m_open = find_openings(P, F, Xm, t_open, R, prm)
+        gaps = rim_gaps(Xm, t_open, P, m_open)
+        xs = Surface(Xm, tf, t_bmask)
+        on_model = {o.name: float(np.median(xs.query(P[o.loop]).distance)) for o in m_open}
+        m_open = [o for o in m_open if gaps[o.name] > prm.rim_tol * o.width and on_model[o.name] > prm.rim_fit_tol]
+        if m_open:
+            names = {o.name for o in m_open}
+            t_lab = side_labels(rig.neutral, tf, t_open, prm)
+            t_lab = np.where(np.isin(t_lab, [lab for o in t_open if o.name in names for lab in o.labels]), t_lab, 0)
+            sides = (t_lab.astype(np.int8), side_labels(P, F, m_open, prm))
+            t_use = [o for o in t_open if o.name in names]
+    contours = (lambda X_: contour_pairs(X_, t_use, P, m_open, prm.rim_mode)) \
+        if t_use and prm.contour_weight > 0 else None
+    X = _refine(Xm, tf, mesh, mesh_vn, t_bmask, normal_cos, refine_steps, m_sub, t_sub, sides=sides,
+                contours=contours, params=prm) if refine else Xm
+    tsurf = Surface(X, tf, t_bmask)
+    corr = query_sided(tsurf, P, None if sides is None else sides[1], None if sides is None else sides[0])
+    t_exact = [o for o in t_use if o.name in prm.exact_rims]
+    if t_exact:
+        rv, rt, rb = rim_correspondence(X, tf, t_exact, P, m_open, prm.rim_mode)
+        corr.triangle[rv], corr.bary[rv] = rt, rb
+        corr.point[rv] = np.einsum("nk,nkd->nd", rb, X[tf[rt]])
+        corr.distance[rv] = np.linalg.norm(corr.point[rv] - P[rv], axis=1)
+    pr = find_pairs(X, tf, mesh, mesh_vn, prm.final_thr, normal_cos, t_bmask, m_sub, t_sub, sides)
+    wid = c[is_id]
+    wex = c[~is_id] if expression else np.zeros(rig.expression.shape[0])
+    info = {"model_median": float(np.median(Surface(Xm, tf, t_bmask).query(P).distance)),
+            "openings": [o.name for o in m_open], "rim_gaps": gaps,
+            "rim_on_model": on_model}
+    return NeutralFit(float(s), R, t, wid, wex, Xm, X, tf.copy(), corr.triangle, corr.bary, corr.distance,
+                      pr.median, info=info, labels=None if sides is None else sides[1],
+                      template_labels=None if sides is None else sides[0])
+
+
+def _refine(X0, tf, mesh, mesh_vn, t_bmask, normal_cos, steps, m_sub, t_sub, per_step: int = 2, *,
+            sides=None, contours=None, params: FitParams = DEFAULT_PARAMS):
+    """Non-rigid refinement: offsets D minimising two-way closest-point distances +
+    alpha |L D|^2 + eps |D|^2, for decreasing alpha (uniform Laplacian, point-to-point).
+    ``sides``: side labels for :func:`find_pairs`; ``contours``: X -> (template ids, mesh-frame
+    targets) rim-to-rim pairs with total weight ``params.contour_weight``."""
+    V = len(X0)
+    L = uniform_laplacian(tf, V)
+    LtL = (L.T @ L).tocsr()
+    D = np.zeros_like(X0)
+    thr = params.refine_thr_max
+    for alpha in steps:
+        for _ in range(per_step):
+            X = X0 + D
+            pr = find_pairs(X, tf, mesh, mesh_vn, thr, normal_cos, t_bmask, None, None, sides)
+            thr = float(np.clip(params.refine_thr_factor * pr.median, params.refine_thr_min, params.refine_thr_max))
+            n1, n2 = len(pr.t_idx), len(pr.m_idx)
+            S1 = sp.csr_matrix((np.ones(n1), (np.arange(n1), pr.t_idx)), shape=(n1, V))
+            S2 = bary_matrix(np.arange(n2), pr.m_bary, pr.m_idx, V)
+            W1, W2 = sp.diags(pr.t_w), sp.diags(pr.m_w)
+            # unit scale: data weights sum to ~2; Laplacian weighted per vertex
+            A = (S1.T @ W1 @ S1 + S2.T @ W2 @ S2) + (alpha / V) * LtL + (params.refine_eps / V) * sp.eye(V)
+            rhs = S1.T @ (W1 @ (pr.t_target - S1 @ X0)) + S2.T @ (W2 @ (pr.m_target - S2 @ X0))
+            if contours is not None:
+                ct, cp = contours(X)
+                if len(ct):
+                    n3 = len(ct)
+                    S3 = sp.csr_matrix((np.ones(n3), (np.arange(n3), ct)), shape=(n3, V))
+                    W3 = sp.diags(np.full(n3, params.contour_weight / n3))
+                    A = A + S3.T @ W3 @ S3
+                    rhs = rhs + S3.T @ (W3 @ (cp - S3 @ X0))
+            D = spla.splu(A.tocsc()).solve(rhs)
+    return X0 + D
+
+
+def mesh_to_template(fit: NeutralFit, vertices: np.ndarray,
+                     labels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each of vertices (V, 3) (mesh frame): (closest fitted-template triangle (V,),
+    barycentric coordinates (V, 3), distance (V,)). ``labels`` (V,): lip/eyelid side labels
+    of the points (e.g. ``fit.labels`` for the fitted mesh's own vertices) keep each
+    labelled point on its side of the template."""
+    tl = fit.template_labels if labels is not None else None
+    c = query_sided(Surface(fit.vertices, fit.faces), np.asarray(vertices, np.float64), labels, tl)
+    return c.triangle, c.bary, c.distance

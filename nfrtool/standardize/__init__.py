@@ -1,0 +1,1 @@
+"""Layer 4a, standardization: template, repair, pose, cut, report, the canonical frame."""

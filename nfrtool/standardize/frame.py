@@ -1,0 +1,232 @@
+"""The canonical frame: one map between a user's mesh and the frame every back end works in.
+
+Canonical = centimetres, centred, looking +z, up +y, with the parts standardization set aside
+(eyeballs, teeth, inner mouth, eyelashes) removed and eyes and mouth cut. :class:`CanonicalFrame`
+holds the similarity, the kept vertices and the rule by which set-aside parts follow the kept
+surface; :func:`prepare` builds one (standardizing unless told not to).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from nfrtool.core.progress import info
+from nfrtool.exchange.mesh import Mesh, check_surface
+from nfrtool.exchange.units import check_face_size, units_scale
+from nfrtool.geometry.align import rigid_fit_batched
+
+
+@dataclass
+class CanonicalFrame:
+    """A user mesh moved into the canonical frame, and the way back.
+
+    vertices (V', 3) float64 cm canonical; faces (F', 3); ``kept`` (V',) indices into the
+    user's vertices; ``matrix`` 4x4 user -> canonical (similarity).
+    """
+
+    user: Mesh
+    vertices: np.ndarray
+    faces: np.ndarray
+    kept: np.ndarray
+    matrix: np.ndarray
+    report: dict = field(default_factory=dict)
+    _follow: tuple | None = None
+
+    def to_canonical(self, frames_user: np.ndarray) -> np.ndarray:
+        """User-topology frames (…, V, 3) -> canonical (…, V', 3)."""
+        v = np.asarray(frames_user, np.float64)[..., self.kept, :]
+        return v @ self.matrix[:3, :3].T + self.matrix[:3, 3]
+
+    def to_user(self, canonical: np.ndarray) -> np.ndarray:
+        """Canonical frames (…, V', 3) -> full user-topology frames (…, V, 3).
+
+        Vertices not kept (parts standardization set aside: eyeballs, teeth, lashes…) follow
+        the kept surface (:class:`FollowParams`):
+
+        * a detached *closed* shell (an eyeball, a tooth: a solid body) moves rigidly with the
+          skull — the rigid motion of the most rigid share of the kept surface (least trimmed
+          squares), so a blink, whose lids are the eyeball's nearest kept vertices, leaves the
+          eyeball where it is — unless its nearest kept vertices move rigidly together in a
+          way the skull does not explain (a jaw under the lower teeth): then it follows them
+          (blended in between);
+        * another detached shell of 4+ vertices (eyelashes, a lacrimal strip) moves rigidly by
+          the rotation + translation that best fits its vertices' nearest kept vertices;
+        * other vertices (loose ones, the rims of cut openings) take their nearest kept
+          vertex's displacement.
+        """
+        c = np.asarray(canonical, np.float64)
+        A = self.matrix[:3, :3]
+        back = (c - self.matrix[:3, 3]) @ np.linalg.inv(A).T
+        out = np.broadcast_to(self.user.vertices, (*c.shape[:-2], *self.user.vertices.shape)).copy()
+        out[..., self.kept, :] = back
+        if len(self.kept) < self.user.n_vertices:
+            rest_idx, near, parts, closed = self._nearest()
+            U = self.user.vertices
+            disp = back[..., near, :] - U[self.kept[near]]
+            out[..., rest_idx, :] = U[rest_idx] + disp
+            skull = None
+            for part, shut in zip(parts, closed):  # indices into rest_idx
+                if not shut:
+                    out[..., rest_idx[part], :] = rigid_fit_batched(U[rest_idx[part]], U[rest_idx[part]] + disp[..., part, :])
+                    continue
+                if skull is None:
+                    skull = _skull_motion(U[self.kept], back, FOLLOW)
+                nk = np.unique(near[part])
+                out[..., rest_idx[part], :] = _solid_follow(U[rest_idx[part]], U[self.kept[nk]], back[..., nk, :],
+                                                            skull, FOLLOW)
+        return out
+
+    def _nearest(self):
+        if self._follow is None:
+            from scipy.sparse.csgraph import connected_components
+            from scipy.spatial import cKDTree
+
+            n = self.user.n_vertices
+            rest = np.setdiff1d(np.arange(n), self.kept)
+            _, near = cKDTree(self.user.vertices[self.kept]).query(self.user.vertices[rest])
+            # connected set-aside parts (edges of faces whose corners are all set aside)
+            local = np.full(n, -1, np.int64)
+            local[rest] = np.arange(len(rest))
+            fu = np.asarray(self.user.faces, np.int64)
+            inside = local[fu] >= 0
+            f = local[fu[inside.all(axis=1)]]
+            parts: list[np.ndarray] = []
+            if len(f):
+                import scipy.sparse as sp
+
+                e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+                g = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(rest), len(rest)))
+                _, lab = connected_components(g, directed=False)
+                # parts sharing a triangle with the kept surface (the rims of cut eye/mouth
+                # openings) deform with it vertex by vertex; only detached shells move rigidly
+                mixed = fu[inside.any(axis=1) & ~inside.all(axis=1)]
+                attached = np.unique(lab[local[mixed[local[mixed] >= 0]]]) if len(mixed) else np.zeros(0, np.int64)
+                order = np.argsort(lab, kind="stable")
+                cuts = np.flatnonzero(np.diff(lab[order])) + 1
+                parts = [p for p in np.split(order, cuts) if len(p) >= 4 and not np.isin(lab[p[0]], attached)]
+            # closed shells (every edge shared by two of its triangles): solid bodies
+            closed = []
+            for p in parts:
+                fp = f[np.isin(f, p).all(axis=1)]
+                ep = np.sort(np.concatenate([fp[:, [0, 1]], fp[:, [1, 2]], fp[:, [2, 0]]]), axis=1)
+                _, cnt = np.unique(ep, axis=0, return_counts=True)
+                closed.append(bool(len(fp)) and bool(np.all(cnt == 2)))
+            self._follow = (rest, near, parts, closed)
+        return self._follow
+
+
+@dataclass(frozen=True)
+class FollowParams:
+    """How closed set-aside shells (eyeballs, teeth) follow the kept surface.
+
+    skull_fraction: share of the kept vertices whose best rigid fit is the skull's motion (least
+    trimmed squares; the rest are the moving parts of the expression); skull_iters: its C-steps;
+    skull_max_points: kept vertices used at most (evenly strided); local_threshold: a shell follows
+    its nearest kept vertices' own rigid motion only when that fits them better than the skull's
+    by more than this share of the skull's residual (fully at 100 %, linearly in between).
+    """
+
+    skull_fraction: float = 0.3
+    skull_iters: int = 12
+    skull_max_points: int = 20000
+    local_threshold: float = 0.7
+
+
+FOLLOW = FollowParams()
+
+
+def _weighted_rigid(rest: np.ndarray, moved: np.ndarray, w: np.ndarray):
+    """Weighted Kabsch per frame: rest (P, 3), moved (…, P, 3), w (…, P) -> (R, c0, c1) with
+    moved ≈ R (rest - c0) + c1; R (…, 3, 3), c0 and c1 (…, 3)."""
+    ws = w / np.maximum(w.sum(axis=-1, keepdims=True), 1e-300)
+    c0 = np.einsum("...p,pi->...i", ws, rest)
+    c1 = np.einsum("...p,...pi->...i", ws, moved)
+    H = np.einsum("...p,...pi,...pj->...ij", ws, rest - c0[..., None, :], moved - c1[..., None, :])
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.einsum("...ij,...jk->...ik", U, Vt)))
+    D = np.broadcast_to(np.eye(3), H.shape).copy()
+    D[..., 2, 2] = d
+    R = np.einsum("...ji,...jk,...kl->...il", Vt, D, np.swapaxes(U, -1, -2))
+    return R, c0, c1
+
+
+def _apply_rigid(motion, points: np.ndarray) -> np.ndarray:
+    """Points (P, 3) moved by (R, c0, c1) of :func:`_weighted_rigid`: (…, P, 3)."""
+    R, c0, c1 = motion
+    return np.einsum("...ij,...pj->...pi", R, points - c0[..., None, :]) + c1[..., None, :]
+
+
+def _skull_motion(rest: np.ndarray, moved: np.ndarray, params: FollowParams = FOLLOW):
+    """The rigid motion of the most rigid ``skull_fraction`` of the surface rest (V, 3) -> moved
+    (…, V, 3) (least trimmed squares by C-steps): what an expression leaves still (forehead, nose
+    bridge, skull) tells where the head went."""
+    if len(rest) > params.skull_max_points:
+        idx = np.linspace(0, len(rest) - 1, params.skull_max_points).astype(np.int64)
+        rest, moved = rest[idx], moved[..., idx, :]
+    w = np.ones(moved.shape[:-1])
+    for _ in range(params.skull_iters):
+        motion = _weighted_rigid(rest, moved, w)
+        r = np.linalg.norm(_apply_rigid(motion, rest) - moved, axis=-1)
+        w = (r <= np.quantile(r, params.skull_fraction, axis=-1, keepdims=True)).astype(np.float64)
+    return _weighted_rigid(rest, moved, w)
+
+
+def _solid_follow(points: np.ndarray, ring_rest: np.ndarray, ring_moved: np.ndarray, skull,
+                  params: FollowParams = FOLLOW) -> np.ndarray:
+    """A closed shell's points (P, 3) moved with the skull, or with its nearest kept vertices
+    ring_rest (Q, 3) -> ring_moved (…, Q, 3) where those move rigidly on their own (see
+    :class:`FollowParams`): (…, P, 3)."""
+    local = _weighted_rigid(ring_rest, ring_moved, np.ones(ring_moved.shape[:-1]))
+
+    def rms(motion):
+        return np.sqrt(np.mean(np.sum((_apply_rigid(motion, ring_rest) - ring_moved) ** 2, axis=-1), axis=-1))
+
+    gain = 1.0 - rms(local) / np.maximum(rms(skull), 1e-300)
+    a = np.clip((gain - params.local_threshold) / (1.0 - params.local_threshold), 0.0, 1.0)[..., None, None]
+    return a * _apply_rigid(local, points) + (1.0 - a) * _apply_rigid(skull, points)
+
+
+def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: str | Path | None = None, *,
+            front: str | None = None, up: str | None = None) -> CanonicalFrame:
+    """Move a user mesh into the canonical frame (see module docstring). ``front``/``up``: the face's
+    axes in the mesh ('+z', '-y', ...) when standardization should not search for them."""
+    check_surface(mesh)
+    if not standardize:
+        k, unit = units_scale(units, mesh.vertices)
+        M = np.eye(4)
+        M[:3, :3] *= k
+        M[:3, 3] = -k * mesh.vertices.mean(axis=0)
+        v = mesh.vertices @ M[:3, :3].T + M[:3, 3]
+        check_face_size(v, unit, mesh.path)
+        return CanonicalFrame(mesh, v, mesh.faces, np.arange(mesh.n_vertices), M, {"units": unit, "standardized": False})
+    from nfrtool.standardize.template import ict_template
+
+    tpl = ict_template(facekit)
+    from nfrtool.standardize.cached import standardize_cached
+
+    std, rep = standardize_cached(mesh, template=tpl, units=units, front=front, up=up,
+                                  quiet=True)  # standardize_mesh, never redone; warnings below
+    info(f"{Path(mesh.path).name if mesh.path else 'mesh'}: standardized (units {rep.units}"
+         f"{' guessed' if units == 'auto' else ''}, {len(rep.kept_vertices)}/{mesh.n_vertices} vertices kept)")
+    if rep.warnings:
+        from nfrtool.core.progress import warn
+
+        for w in rep.warnings:
+            warn(f"{mesh.path or 'mesh'}: standardization: {w}")
+    return CanonicalFrame(mesh, std.vertices, std.faces, np.asarray(rep.kept_vertices, np.int64), rep.M,
+                    {"standardized": True, **rep.as_dict()})
+
+
+def prepare_sequence(first: Mesh, frames: np.ndarray, standardize: bool, units: str,
+                     facekit, *, front: str | None = None, up: str | None = None) -> tuple[CanonicalFrame, np.ndarray]:
+    """The same transform and cut for every frame: computed on the first frame."""
+    p = prepare(first, standardize, units, facekit, front=front, up=up)
+    return p, p.to_canonical(frames)
+
+
+
+
+#: the old name of :class:`CanonicalFrame`
+Prepared = CanonicalFrame

@@ -1,0 +1,253 @@
+"""Mesh standardization: make any face mesh look like NFR's training template.
+
+Pipeline (paper, "Data Augmentation and Standardization"; every step is reported):
+
+1. optional decimation of huge inputs (fast-simplification; surviving original vertices only);
+2. repair with pymeshlab: duplicate and unreferenced vertices, null and duplicate faces,
+   non-manifold edges and vertices, coherent orientation. Original vertex indices ride
+   along as a custom per-vertex scalar attribute, so every output vertex knows its input
+   vertex (:attr:`StandardizeReport.kept_vertices`);
+3. interior and floating parts: connected components that are small relative to the
+   largest or hidden from outside (pymeshlab's CPU ambient occlusion) are dropped:
+   eyeballs, teeth, tongue, eyelashes, floating scan shells;
+4. canonical frame: units to centimetres, centring, orientation from PCA and the
+   identity frame (24 axis rotations each) refined by a staged symmetric similarity ICP against
+   the ICT ``high`` template (centred at its mean; face looking +z, up +y), plus a top-crop
+   search for busts. Every distinct pose found is judged on the whole input by the same score:
+   how well it covers the template's face core, its median fit, and independent evidence of the
+   face — the depth relief of nose, eye sockets and mouth (front-most depth on a grid, quadratic
+   trend removed, correlated with the template's; a sphere, a box or the back of a head has
+   none). The lowest score wins; ``report.confidence`` says how clearly (relief and margin over
+   the best other orientation), below 0.5 a warning names the ``--front/--up`` fix, and a mesh
+   with no face evidence is refused (MeshError). ``up``/``front`` fix the axes;
+5. eye and mouth cut: the template's eye and mouth openings (boundary loops), nudged
+   locally onto the input, are projected in the front (xy) view; input faces inside an
+   opening (and, within a larger margin, faces hidden by ambient occlusion: mouth bag,
+   eye sockets) are removed, and only the outer surface is kept. Openings the input
+   already has are left alone. ``cut_mask`` removes given vertices instead.
+
+The output is ``standardized = report.apply(user_vertices)``, i.e.
+``matrix @ [x, 1]`` on the kept vertices; :meth:`StandardizeReport.to_user` maps results
+back. Sequences reuse one report on every frame (shared topology).
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from nfrtool.core.errors import MeshError, NfrError, UsageError
+from nfrtool.core.progress import warn
+from nfrtool.exchange.mesh import Mesh
+from nfrtool.exchange.units import units_scale
+from nfrtool.geometry.mesh import boundary_loops, connected_components, face_areas, face_centroids, face_normals
+from nfrtool.standardize.cut import (
+    component_filter,
+    component_filter_small_hidden,
+    count_facial_loops,
+    cut_openings,
+    load_cut_mask,
+    subset,
+)
+from nfrtool.standardize.params import ALIGN, CUT, FACE_SIZE
+from nfrtool.standardize.pose import align_pose, pose_confidence
+from nfrtool.standardize.repair import ambient_occlusion, decimate, repair_mesh
+from nfrtool.standardize.report import StandardizeReport, parse_axis
+from nfrtool.standardize.template import StdTemplate, ict_template
+
+
+def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str = "auto",
+                     up: str | None = None, front: str | None = None, cut: str = "auto",
+                     cut_mask=None, max_faces: int | None = None,
+                     facekit: str | Path | None = None, quiet: bool = False) -> tuple[Mesh, StandardizeReport]:
+    """Standardize one face mesh (see module docstring). Returns (Mesh in cm, template frame; report).
+
+    units: 'mm'|'cm'|'m'|'auto'; up/front: axis overrides in the input frame ('+y', '-z', ...);
+    cut: 'auto' (cut eyes/mouth) or 'none'; cut_mask: vertex indices (array or file of
+    integers / JSON list) to remove instead of the automatic cut; max_faces: decimate larger
+    inputs first (the output keeps original vertices only, so the mapping stays exact).
+    Warnings (uncertain pose, poor fit, odd size) go to ``report.warnings`` and, unless ``quiet``,
+    to stderr. A mesh that does not look like a face raises MeshError (unless up/front are given).
+    """
+    if cut not in ("auto", "none"):
+        raise UsageError(f"cut must be 'auto' or 'none', not {cut!r}")
+    tpl = template if template is not None else ict_template(facekit)
+    path = None if mesh.path is None else str(mesh.path)
+    V0 = np.asarray(mesh.vertices, np.float64)
+    F0 = np.asarray(mesh.faces, np.int64)
+    rep = StandardizeReport(path=path, n_vertices_in=len(V0), n_faces_in=len(F0))
+    up_v, front_v = parse_axis(up), parse_axis(front)
+    if up_v is not None and front_v is not None and abs(float(up_v @ front_v)) > 0.5:
+        raise UsageError("--up and --front must be different axes")
+    k_units, uname = units_scale(units, V0[np.unique(F0)] if len(F0) else V0)
+    rep.units, rep.units_factor = uname, float(k_units)
+
+    # 1. decimation
+    v, f = V0, F0
+    vid = np.arange(len(V0), dtype=np.int64)
+    fid = np.arange(len(F0), dtype=np.int64)
+    if max_faces is not None and len(F0) > max_faces:
+        fd, _ = decimate(V0, F0, int(max_faces))
+        rep.decimated_from = len(F0)
+        f = fd
+        fid = np.full(len(f), -1, np.int64)  # decimated faces have no input face
+
+    # 2. pre-merge floating parts (eyelashes etc. that touch the face only at duplicate
+    #    vertices): hidden and small components of the input's own topology
+    ao0 = ambient_occlusion(v, f)
+    keep = component_filter_small_hidden(v, f, ao0)
+    n_drop_pre = int((~keep).sum())
+    if n_drop_pre:
+        v, f, vid, fid, used = subset(v, f, vid, fid, keep)
+        ao0 = ao0[used]
+    # repair
+    v, f, vid, fid, rep.repair = repair_mesh(v, f, vid, fid, V0)
+    if len(f) == 0:
+        raise MeshError("no usable faces after repair", path)
+    # 3. components
+    ao = ambient_occlusion(v, f)
+    keep = component_filter(v, f, ao)
+    n_before = connected_components(f, len(v))[0]
+    rep.removed_component_faces = int((~keep).sum()) + n_drop_pre
+    v, f, vid, fid, used = subset(v, f, vid, fid, keep)
+    ao = ao[used]
+    rep.removed_components = n_before - connected_components(f, len(v))[0] + (1 if n_drop_pre else 0)
+
+    # 4. alignment
+    pose, cands = align_pose(v, f, tpl, k_units, units == "auto", up_v, front_v)
+    s, R, t, err = pose.s, pose.R, pose.t, pose.fit_cm
+    rep.scale, rep.fit_error_cm = float(s), err
+    rep.pose = {**pose.summary(), "face_evidence": round(pose.evidence, 3)}
+    rep.pose_candidates = [c.summary() for c in cands[:4]]
+    rep.confidence, other = pose_confidence(pose, cands)
+    fixed = up_v is not None or front_v is not None
+    if pose.evidence < ALIGN.face_min_evidence or pose.fit_cm > ALIGN.face_max_fit_cm:
+        what = (f"no face found (nose, eye and mouth relief {pose.relief_scaled:.2f}, template face coverage "
+                f"{pose.coverage_cm:.2f} cm, fit {pose.fit_cm:.2f} cm)")
+        ext = float(np.max(np.ptp(v[np.unique(f)], axis=0))) * k_units if len(f) else 0.0
+        lo, hi = FACE_SIZE.search_extent_cm
+        if units != "auto" and not lo < ext < hi:  # the given units make it no face-sized thing
+            raise MeshError(f"does not look like a face in --units {units}: {ext:.3g} cm across (a face with some "
+                            f"head is {lo:g}-{hi:g} cm); check --units (or --units auto)", path)
+        if not fixed:  # with the user's axes it is taken as a face, with a warning
+            raise MeshError(f"does not look like a face: {what}; if it is one, pass its --front/--up", path)
+        rep.warnings.append(f"{what}: is the mesh a face?")
+    if rep.confidence < ALIGN.confidence_warn:
+        hint = ("check --front/--up" if fixed or other is None else
+                f"if the face is wrong, pass its axes, e.g. --front {other.summary()['front']} --up {other.summary()['up']}")
+        rep.warnings.append(f"uncertain pose (confidence {rep.confidence:.2f}): face found looking {rep.pose['front']}, "
+                            f"up {rep.pose['up']} in the input's axes; {hint}")
+    rep.rotation = R.tolist()
+    rep.translation = t.tolist()
+    M = np.eye(4)
+    M[:3, :3] = s * k_units * R
+    M[:3, 3] = t
+    rep.matrix = M.tolist()
+    x = v @ M[:3, :3].T + M[:3, 3]
+    # outward orientation: normals point away from the head centre
+    n = face_normals(x, f)
+    a = face_areas(x, f)
+    c = face_centroids(x, f)
+    if float(np.sum(a * np.einsum("ij,ij->i", n, c))) < 0:
+        f = f[:, [0, 2, 1]]
+        rep.repair["flipped_orientation"] = True
+
+    # 5. cut
+    if cut_mask is not None:
+        idx = load_cut_mask(cut_mask)
+        if len(idx) and (idx.min() < 0 or idx.max() >= len(V0)):
+            if isinstance(cut_mask, (str, Path)):  # a file's content: bad data naming the file
+                raise NfrError(f"cut mask index out of range (0..{len(V0) - 1})", cut_mask)
+            raise UsageError(f"cut mask index out of range (0..{len(V0) - 1})")
+        drop_v = np.isin(vid, idx)
+        rm = np.any(drop_v[f], axis=1)
+        rep.cut_mask_vertices = int(len(np.unique(idx)))
+        rep.cut_faces = int(rm.sum())
+        rep.openings = {"mask": "cut"}
+    elif cut == "auto":
+        rm, rep.openings = cut_openings(x, f, ao, tpl)
+        rep.cut_faces = int(rm.sum())
+    else:
+        rm = np.zeros(len(f), bool)
+    if rm.any():
+        keep = ~rm
+        x, f, vid, fid, used = subset(x, f, vid, fid, keep)
+        ao = ao[used]
+        keep = component_filter(x, f, None, min_area=CUT.post_cut_min_area)
+        x, f, vid, fid, used = subset(x, f, vid, fid, keep)
+    if len(f) == 0:
+        raise MeshError("nothing left after standardization (wrong --up/--front or cut mask?)", path)
+    loops = boundary_loops(f)
+    rep.n_boundary_loops = len(loops)
+    rep.n_cut_loops = count_facial_loops(x, loops, tpl)
+    rep.kept_vertices = vid
+    rep.kept_faces = fid
+    rep.faces = f
+    rep.n_vertices_out, rep.n_faces_out = len(x), len(f)
+    rep.size_cm = np.ptp(x, axis=0).round(3).tolist()
+    ext = float(np.max(np.ptp(x, axis=0)))
+    lo, hi = FACE_SIZE.output_extent_cm
+    if not lo < ext < hi:
+        rep.warnings.append(f"implausible size after standardization ({ext:.1f} cm): check --units")
+    if err > ALIGN.poor_fit_cm:
+        rep.warnings.append(f"poor fit to the template (median {err:.2f} cm): check --up/--front")
+    s_lo, s_hi = FACE_SIZE.explicit_units_scale
+    if units != "auto" and not s_lo <= rep.scale <= s_hi:
+        rep.warnings.append(f"the face fitted at {rep.scale:.3g}x its size in the given --units {units}: "
+                            "the units are probably wrong (or try --units auto)")
+    for w in rep.warnings if not quiet else ():
+        warn(f"{path or 'mesh'}: standardization: {w}")
+    uv, fuv = carried_uvs(mesh, F0, rep)
+    out = Mesh(x, f, uv=uv, face_uv=fuv, path=mesh.path, meta={"standardize": rep})
+    return out, rep
+
+
+def carried_uvs(mesh: Mesh, faces_in: np.ndarray, rep: StandardizeReport) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The input's texture coordinates on the standardized faces: (uv (T, 2), face_uv (F', 3)) or (None, None).
+
+    Each kept face takes its input face's UV corners, matched corner by corner through
+    ``kept_vertices`` (repair may have re-oriented a face).
+    """
+    if mesh.uv is None or mesh.face_uv is None or len(rep.kept_faces) == 0:
+        return None, None
+    fid = np.asarray(rep.kept_faces, np.int64)
+    src = np.asarray(faces_in, np.int64)[fid]  # (F', 3) input vertex ids
+    want = np.asarray(rep.kept_vertices, np.int64)[np.asarray(rep.faces, np.int64)]  # (F', 3)
+    eq = src[:, None, :] == want[:, :, None]  # (F', corner out, corner in)
+    pos = np.where(eq.any(axis=2), np.argmax(eq, axis=2), np.arange(3)[None, :])
+    return np.asarray(mesh.uv), np.take_along_axis(np.asarray(mesh.face_uv, np.int64)[fid], pos, axis=1)
+
+
+def standardize_sequence(meshes: Sequence[Mesh] | np.ndarray, faces: np.ndarray | None = None,
+                         neutral: Mesh | np.ndarray | None = None, **kw) -> tuple[list[Mesh], StandardizeReport]:
+    """Standardize frames sharing one topology with one transform and one cut.
+
+    ``meshes``: Mesh objects, or an (N, V, 3) array with ``faces``. The report is computed
+    on ``neutral`` (default: the first frame) and applied to every frame.
+    """
+    if isinstance(meshes, np.ndarray):
+        if faces is None:
+            raise UsageError("standardize_sequence: give faces with a vertex array")
+        frames = np.asarray(meshes, np.float64)
+        first = Mesh(frames[0], np.asarray(faces, np.int64))
+    else:
+        if len(meshes) == 0:
+            raise UsageError("standardize_sequence: no frames")
+        first = meshes[0]
+        frames = np.stack([np.asarray(m.vertices, np.float64) for m in meshes])
+        for m in meshes[1:]:
+            if m.n_vertices != first.n_vertices or not np.array_equal(m.faces, first.faces):
+                raise MeshError("topology differs from the first frame", m.path)
+    ref = first
+    if neutral is not None:
+        ref = neutral if isinstance(neutral, Mesh) else Mesh(np.asarray(neutral, np.float64), first.faces)
+        if ref.n_vertices != first.n_vertices:
+            raise MeshError("neutral's vertex count differs from the sequence's", ref.path)
+    _, rep = standardize_mesh(ref, **kw)
+    out_v = rep.apply(frames)
+    paths = [None] * len(frames) if isinstance(meshes, np.ndarray) else [m.path for m in meshes]
+    uv, fuv = carried_uvs(ref if ref.uv is not None else first, first.faces, rep)
+    outs = [Mesh(out_v[i], rep.faces.copy(), uv=uv, face_uv=fuv, path=paths[i], meta={"standardize": rep})
+            for i in range(len(frames))]
+    return outs, rep
