@@ -145,11 +145,5 @@ def complete(cls, doc: dict, prefix: str, skip=()) -> bool:
     return all(f"{prefix}{f.name}" in doc or f.name in skip for f in dataclasses.fields(cls))
 
 
-def json_default(o):
-    if isinstance(o, (np.integer, np.floating)):
-        return o.item()
-    raise TypeError(type(o))
-
-
 def rig_key(rig) -> str:
     return f"{getattr(rig, 'key', '')}:{getattr(rig, 'template', '')}:{rig.neutral.shape}"

@@ -12,6 +12,7 @@ from nfrtool.core.errors import MeshError, NfrError, UsageError
 from nfrtool.core.fs import atomic_path, remove_stale_temps  # noqa: F401  (public re-export)
 from nfrtool.core.paths import natural_key
 from nfrtool.exchange.mesh import MESH_SUFFIXES, Mesh, read_mesh
+from nfrtool.geometry.mesh import check_positions
 
 
 def _mesh_files_in(folder: Path) -> list[Path]:
@@ -73,21 +74,9 @@ def read_sequence(paths: list[Path], progress: bool = False) -> tuple[Mesh, np.n
             read_mesh(p)  # a broken frame says what is broken rather than "topology differs"
             raise MeshError(f"topology differs from the first frame {paths[0].name} "
                             f"({m.n_vertices} vs {first.n_vertices} vertices, {m.n_faces} vs {first.n_faces} faces)", p)
-        _check_frame(m.vertices, first.faces, p)
+        check_positions(m.vertices, first.faces, p)
         frames[i] = m.vertices
     return first, frames
-
-
-def _check_frame(vertices: np.ndarray, faces: np.ndarray, path: Path) -> None:
-    """What :func:`~nfrtool.geometry.validate_mesh` checks that depends on positions only."""
-    from nfrtool.geometry.mesh import face_areas
-
-    bad = ~np.all(np.isfinite(vertices), axis=1)
-    if bad.any():
-        raise MeshError(f"{int(bad.sum())} vertices with NaN/inf coordinates (first: vertex {int(np.argmax(bad))})", path)
-    scale = float(np.max(vertices.max(0) - vertices.min(0))) or 1.0
-    if len(faces) and np.all(face_areas(vertices, faces) <= 1e-14 * scale * scale):
-        raise MeshError("every face has zero area", path)
 
 
 def _read_path_list(p: Path) -> list[Path]:

@@ -6,6 +6,19 @@ import numpy as np
 # --------------------------------------------------------------------------- alignment
 
 
+def kabsch_rotation(H: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The proper rotation R (…, 3, 3) maximising trace(R H) for the covariance H (…, 3, 3) =
+    sum w (src - c_src)(dst - c_dst)^T: R (src - c_src) ≈ dst - c_dst. Also returns the singular
+    values S (…, 3) and the reflection guard D's diagonal (…, 3) (+1, +1, ±1) for Umeyama's scale.
+    The one Kabsch solve of the package."""
+    U, S, Vt = np.linalg.svd(H)
+    d = np.where(np.linalg.det(np.einsum("...ij,...jk->...ik", U, Vt)) < 0, -1.0, 1.0)
+    D = np.broadcast_to(np.eye(3), H.shape).copy()
+    D[..., 2, 2] = d
+    R = np.einsum("...ji,...jk,...kl->...il", Vt, D, np.swapaxes(U, -1, -2))
+    return R, S, np.diagonal(D, axis1=-2, axis2=-1)
+
+
 def similarity_transform(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None, *,
                          scale: bool = True, scale_range: tuple[float, float] | None = None
                          ) -> tuple[float, np.ndarray, np.ndarray]:
@@ -20,29 +33,35 @@ def similarity_transform(src: np.ndarray, dst: np.ndarray, weights: np.ndarray |
     w = w / max(float(w.sum()), 1e-300)
     ms, md = w @ src, w @ dst
     a, b = src - ms, dst - md
-    C = (b * w[:, None]).T @ a
-    U, S, Vt = np.linalg.svd(C)
-    D = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        D[2, 2] = -1
-    R = U @ D @ Vt
+    R, S, d = kabsch_rotation((a * w[:, None]).T @ b)
     s = 1.0
     if scale:
         var = float(w @ np.einsum("ij,ij->i", a, a))
-        s = float(np.trace(np.diag(S) @ D) / var) if var > 0 else 1.0
+        s = float(S @ d / var) if var > 0 else 1.0
         if scale_range is not None:
             s = float(np.clip(s, *scale_range))
     return s, R, md - s * R @ ms
 
 
+def weighted_rigid(rest: np.ndarray, moved: np.ndarray, w: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted Kabsch per frame: rest (P, 3), moved (…, P, 3), w (…, P) >= 0 (None: uniform) ->
+    (R, c0, c1) with moved ≈ R (rest - c0) + c1; R (…, 3, 3), c0 and c1 (…, 3)."""
+    if w is None:
+        w = np.ones(moved.shape[:-1])
+    ws = w / np.maximum(w.sum(axis=-1, keepdims=True), 1e-300)
+    c0 = np.einsum("...p,pi->...i", ws, rest)
+    c1 = np.einsum("...p,...pi->...i", ws, moved)
+    H = np.einsum("...p,...pi,...pj->...ij", ws, rest - c0[..., None, :], moved - c1[..., None, :])
+    return kabsch_rotation(H)[0], c0, c1
+
+
+def apply_rigid(motion: tuple[np.ndarray, np.ndarray, np.ndarray], points: np.ndarray) -> np.ndarray:
+    """Points (P, 3) moved by (R, c0, c1) of :func:`weighted_rigid`: (…, P, 3)."""
+    R, c0, c1 = motion
+    return np.einsum("...ij,...pj->...pi", R, points - c0[..., None, :]) + c1[..., None, :]
+
+
 def rigid_fit_batched(rest: np.ndarray, moved: np.ndarray) -> np.ndarray:
     """Rest points (P, 3) moved by the rigid motion closest to ``moved`` (…, P, 3), per frame (Kabsch)."""
-    c0 = rest.mean(axis=0)
-    c1 = moved.mean(axis=-2, keepdims=True)
-    H = np.einsum("pi,...pj->...ij", rest - c0, moved - c1)
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.einsum("...ij,...jk->...ik", U, Vt)))
-    D = np.broadcast_to(np.eye(3), H.shape).copy()
-    D[..., 2, 2] = d
-    R = np.einsum("...ji,...jk,...kl->...il", Vt, D, np.swapaxes(U, -1, -2))  # (…, 3, 3)
-    return np.einsum("...ij,pj->...pi", R, rest - c0) + c1
+    return apply_rigid(weighted_rigid(rest, moved), rest)

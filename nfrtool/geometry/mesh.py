@@ -135,6 +135,10 @@ def edge_stretch(rest: np.ndarray, posed: np.ndarray, faces: np.ndarray, thresho
 
 # --------------------------------------------------------------------------- validation
 
+#: a face is of zero area below this fraction of the squared bounding-box extent
+ZERO_AREA = 1e-14
+
+
 @dataclass
 class ValidationReport:
     """Counts of problems found in a mesh. ``usable`` is False only for hard errors."""
@@ -154,13 +158,25 @@ class ValidationReport:
         return asdict(self)
 
 
-def validate_mesh(vertices: np.ndarray, faces: np.ndarray, path: str | Path | None = None,
-                  require_faces: bool = True) -> ValidationReport:
-    """Check a mesh; raise :class:`MeshError` where it is unusable, else report counts.
+def check_positions(vertices: np.ndarray, faces: np.ndarray, path: str | Path | None = None) -> None:
+    """The checks that depend on positions only (cheap per frame of a sequence): finite
+    coordinates, and not every face of zero area. Raises :class:`MeshError` naming ``path``."""
+    v = np.asarray(vertices)
+    bad = ~np.all(np.isfinite(v), axis=1)
+    if bad.any():
+        raise MeshError(f"{int(bad.sum())} vertices with NaN/inf coordinates (first: vertex {int(np.argmax(bad))})", path)
+    f = np.asarray(faces)
+    if f.size:
+        scale = float(np.max(v.max(0) - v.min(0))) or 1.0
+        if np.all(face_areas(v, f) <= ZERO_AREA * scale * scale):
+            raise MeshError("every face has zero area", path)
 
-    Hard errors: fewer than 3 vertices, non-finite coordinates, no faces, indices out of
-    range, no face with non-zero area. Everything else is counted in the report.
-    """
+
+def check_arrays(vertices: np.ndarray, faces: np.ndarray, path: str | Path | None = None,
+                 require_faces: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The one structural check of mesh arrays: vertices (V, 3) with V >= 3 and finite, faces
+    (F, 3) indexing them (F >= 1 unless ``require_faces`` is False). Returns (float64 vertices,
+    int64 faces); raises :class:`MeshError` (bad data) naming ``path`` (a file or a label)."""
     v = np.asarray(vertices)
     f = np.asarray(faces)
     if v.ndim != 2 or v.shape[1] != 3:
@@ -173,16 +189,30 @@ def validate_mesh(vertices: np.ndarray, faces: np.ndarray, path: str | Path | No
     if f.size == 0:
         if require_faces:
             raise MeshError("no faces (a point cloud, not a mesh)", path)
-        return ValidationReport(len(v), 0)
+        return v.astype(np.float64, copy=False), np.zeros((0, 3), np.int64)
     if f.ndim != 2 or f.shape[1] != 3:
         raise MeshError(f"faces must be (F, 3), got {f.shape}", path)
     if f.min() < 0 or f.max() >= len(v):
         raise MeshError(f"face index out of range (max {int(f.max())}, {len(v)} vertices)", path)
+    return v.astype(np.float64, copy=False), f.astype(np.int64, copy=False)
+
+
+def validate_mesh(vertices: np.ndarray, faces: np.ndarray, path: str | Path | None = None,
+                  require_faces: bool = True) -> ValidationReport:
+    """Check a mesh; raise :class:`MeshError` where it is unusable, else report counts.
+
+    Hard errors (:func:`check_arrays`, :func:`check_positions`): fewer than 3 vertices,
+    non-finite coordinates, no faces, indices out of range, no face with non-zero area.
+    Everything else is counted in the report.
+    """
+    v, f = check_arrays(vertices, faces, path, require_faces)
+    if len(f) == 0:
+        return ValidationReport(len(v), 0)
     rep = ValidationReport(len(v), len(f))
     rep.degenerate_faces = int(np.sum((f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])))
     area = face_areas(v, f)
     scale = float(np.max(v.max(0) - v.min(0))) or 1.0
-    rep.zero_area_faces = int(np.sum(area <= 1e-14 * scale * scale))
+    rep.zero_area_faces = int(np.sum(area <= ZERO_AREA * scale * scale))
     if rep.zero_area_faces == len(f):
         raise MeshError("every face has zero area", path)
     rep.unreferenced_vertices = int(len(v) - len(np.unique(f)))

@@ -27,6 +27,7 @@ from typing import Literal
 import numpy as np
 
 from nfrtool.core.errors import NfrError
+from nfrtool.geometry.mesh import check_arrays
 
 __all__ = ["Renderer", "gl_platform", "heatmap_colors", "contact_sheet", "save_png",
            "CAMERA_DISTANCE", "YFOV", "BOX_SIZE", "ALBEDO"]
@@ -167,18 +168,6 @@ _VIEWS = {
 }
 
 
-def _check_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
-    V = np.asarray(vertices, dtype=np.float64)
-    F = np.asarray(faces, dtype=np.int64)
-    if V.ndim != 2 or V.shape[1] != 3:
-        raise NfrError(f"vertices must be (V,3), got {V.shape}")
-    if F.ndim != 2 or F.shape[1] != 3 or F.size == 0:
-        raise NfrError(f"faces must be (F>0,3), got {F.shape}")
-    if F.min() < 0 or F.max() >= len(V):
-        raise NfrError(f"face index out of range [0, {len(V)})")
-    return V, F
-
-
 def _shade(V: np.ndarray, F: np.ndarray, eye: np.ndarray, color: np.ndarray | None,
            flat: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(positions, faces, rgb) of the drawn mesh with Lambert shading baked in."""
@@ -246,7 +235,7 @@ class Renderer:
         """
         if view not in _VIEWS:
             raise NfrError(f"view must be 'front' or 'side', not {view!r}")
-        V, F = _check_mesh(vertices, faces)
+        V, F = check_arrays(vertices, faces)
         if color is not None:
             color = np.asarray(color, dtype=np.float64)
             if color.shape != V.shape:

@@ -6,8 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from nfrtool.core.errors import NfrError
-from nfrtool.geometry.mesh import face_centroids, face_normals, vertex_normals
+from nfrtool.geometry.mesh import check_arrays, face_centroids, face_normals, vertex_normals
 from nfrtool.geometry.poisson import PoissonSolver
 from nfrtool.nn.diffusionnet import Operators, compute_operators
 
@@ -84,10 +83,7 @@ def prepare_mesh(vertices: np.ndarray, faces: np.ndarray, renderer=None, k: int 
     DiffusionNet operators; ``center``: subtract the vertex mean; ``solver``: factorise the
     Poisson system (not needed to encode).
     """
-    V = np.asarray(vertices, np.float64)
-    F = np.asarray(faces, np.int64)
-    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
-        raise NfrError(f"expected vertices (V,3) and faces (F,3), got {V.shape} and {F.shape}")
+    V, F = check_arrays(vertices, faces)
     device = torch.device(device) if device is not None else default_device()
     offset = V.mean(axis=0) if center else np.zeros(3)
     V = V - offset

@@ -6,12 +6,12 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from nfrtool.core.errors import UsageError
-from nfrtool.geometry.mesh import edges_with_counts, face_areas, face_normals
+from nfrtool.geometry.mesh import check_arrays, edges_with_counts, face_areas, face_normals
 from nfrtool.geometry.operators import gradient_operator
 from nfrtool.geometry.proximity import Surface
 from nfrtool.rigfit.neutral import NeutralFit
 from nfrtool.rigfit.openings import OPENING_LABELS, face_labels, query_sided
-from nfrtool.rigfit.solve import check_mesh, falloff_weights
+from nfrtool.rigfit.solve import falloff_weights
 
 __all__ = ['blendshape_deltas', 'relax_stretch', 'noise_floor']
 
@@ -122,7 +122,7 @@ def blendshape_deltas(fit: NeutralFit, rig, vertices: np.ndarray, faces: np.ndar
     On the ARKit face mesh this takes mouthFunnel from 14 edges stretched over 3x to 3 (the
     artist's own: 2); ICT's lips unroll their inner surface, which a narrow lip strip cannot.
     """
-    P, F = check_mesh(vertices, faces)
+    P, F = check_arrays(vertices, faces)
     if len(P) != len(fit.triangle):
         raise UsageError(f"the fit has {len(fit.triangle)} mesh vertices, got {len(P)}")
     E = rig.expression if expression_ids is None else rig.expression[np.asarray(expression_ids)]

@@ -6,14 +6,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from nfrtool.geometry.align import similarity_transform
-from nfrtool.geometry.mesh import vertex_areas, vertex_normals
+from nfrtool.geometry.mesh import check_arrays, vertex_areas, vertex_normals
 from nfrtool.geometry.proximity import Surface, boundary_edge_mask
 from nfrtool.rigfit.blendshapes import blendshape_deltas
 from nfrtool.rigfit.neutral import NeutralFit, fit_neutral
 from nfrtool.rigfit.solve import (
     apply_pose_step,
     bounded_solve,
-    check_mesh,
     find_pairs,
     normal_eq,
     pair_points,
@@ -264,7 +263,7 @@ def fit_expressions(frames: np.ndarray, faces: np.ndarray, rig, neutral_fit: Neu
     faces = np.asarray(faces, np.int64)
     N = len(Fr)
     for i in (0, N - 1):
-        check_mesh(Fr[i], faces, f"frame {i}")
+        check_arrays(Fr[i], faces, f"frame {i}")
     tf = rig.faces
     t_bmask = boundary_edge_mask(tf)
     Kid, Kex = rig.identity.shape[0], rig.expression.shape[0]
@@ -362,7 +361,7 @@ def retarget_with_rig(src_frames: np.ndarray, src_faces: np.ndarray, tgt_vertice
     (ExpressionFit, NeutralFit, deltas).
     """
     ef = fit_expressions(src_frames, src_faces, rig, **kw)
-    tv, tfc = check_mesh(tgt_vertices, tgt_faces, "target")
+    tv, tfc = check_arrays(tgt_vertices, tgt_faces, "target")
     nf = fit_neutral(tv, tfc, rig)
     D = blendshape_deltas(nf, rig, tv, tfc, method=method)
     out = tv[None] + np.tensordot(ef.weights, D, axes=1)

@@ -8,7 +8,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from nfrtool.geometry.align import similarity_transform
-from nfrtool.geometry.mesh import vertex_normals
+from nfrtool.geometry.mesh import check_arrays, vertex_normals
 from nfrtool.geometry.proximity import Surface, boundary_edge_mask
 from nfrtool.rigfit.openings import (
     contour_pairs,
@@ -23,7 +23,6 @@ from nfrtool.rigfit.params import DEFAULT_PARAMS, FitParams
 from nfrtool.rigfit.solve import (
     RigModel,
     bary_matrix,
-    check_mesh,
     find_pairs,
     landmark_rows,
     pair_points,
@@ -127,7 +126,7 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
     :attr:`NeutralFit.labels`.
     """
     prm = DEFAULT_PARAMS if params is None else params
-    P, F = check_mesh(vertices, faces)
+    P, F = check_arrays(vertices, faces)
     mesh = Surface(P, F)
     mesh_vn = vertex_normals(P, F)
     tf = rig.faces

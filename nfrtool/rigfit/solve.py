@@ -31,7 +31,6 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-from nfrtool.core.errors import UsageError
 from nfrtool.geometry.mesh import edges_with_counts, vertex_normals
 from nfrtool.geometry.proximity import Surface
 from nfrtool.rigfit.openings import query_sided
@@ -49,20 +48,6 @@ def uniform_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
 def bary_matrix(tri: np.ndarray, bary: np.ndarray, faces: np.ndarray, n: int) -> sp.csr_matrix:
     rows = np.repeat(np.arange(len(tri)), 3)
     return sp.csr_matrix((bary.reshape(-1), (rows, faces[tri].reshape(-1))), shape=(len(tri), n))
-
-
-def check_mesh(vertices, faces, what="mesh"):
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces, np.int64)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise UsageError(f"{what} vertices must be (V, 3), got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
-        raise UsageError(f"{what} faces must be (F, 3), got {f.shape}")
-    if f.min() < 0 or f.max() >= len(v):
-        raise UsageError(f"{what} face index out of range")
-    if not np.all(np.isfinite(v)):
-        raise UsageError(f"{what} has non-finite vertices")
-    return v, f
 
 
 def falloff_weights(d: np.ndarray, near: float, far: float) -> np.ndarray:

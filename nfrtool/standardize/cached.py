@@ -8,7 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from nfrtool.core.cache import cache_key, complete, from_doc, json_default, load, save, split, to_doc
+from nfrtool.core.cache import cache_key, complete, from_doc, load, save, split, to_doc
+from nfrtool.core.fs import json_default
 
 __all__ = ['standardize_cached']
 

@@ -15,7 +15,7 @@ import numpy as np
 from nfrtool.core.progress import info
 from nfrtool.exchange.mesh import Mesh, check_surface
 from nfrtool.exchange.units import check_face_size, units_scale
-from nfrtool.geometry.align import rigid_fit_batched
+from nfrtool.geometry.align import apply_rigid, rigid_fit_batched, weighted_rigid
 
 
 @dataclass
@@ -137,27 +137,6 @@ class FollowParams:
 FOLLOW = FollowParams()
 
 
-def _weighted_rigid(rest: np.ndarray, moved: np.ndarray, w: np.ndarray):
-    """Weighted Kabsch per frame: rest (P, 3), moved (…, P, 3), w (…, P) -> (R, c0, c1) with
-    moved ≈ R (rest - c0) + c1; R (…, 3, 3), c0 and c1 (…, 3)."""
-    ws = w / np.maximum(w.sum(axis=-1, keepdims=True), 1e-300)
-    c0 = np.einsum("...p,pi->...i", ws, rest)
-    c1 = np.einsum("...p,...pi->...i", ws, moved)
-    H = np.einsum("...p,...pi,...pj->...ij", ws, rest - c0[..., None, :], moved - c1[..., None, :])
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.einsum("...ij,...jk->...ik", U, Vt)))
-    D = np.broadcast_to(np.eye(3), H.shape).copy()
-    D[..., 2, 2] = d
-    R = np.einsum("...ji,...jk,...kl->...il", Vt, D, np.swapaxes(U, -1, -2))
-    return R, c0, c1
-
-
-def _apply_rigid(motion, points: np.ndarray) -> np.ndarray:
-    """Points (P, 3) moved by (R, c0, c1) of :func:`_weighted_rigid`: (…, P, 3)."""
-    R, c0, c1 = motion
-    return np.einsum("...ij,...pj->...pi", R, points - c0[..., None, :]) + c1[..., None, :]
-
-
 def _skull_motion(rest: np.ndarray, moved: np.ndarray, params: FollowParams = FOLLOW):
     """The rigid motion of the most rigid ``skull_fraction`` of the surface rest (V, 3) -> moved
     (…, V, 3) (least trimmed squares by C-steps): what an expression leaves still (forehead, nose
@@ -167,10 +146,10 @@ def _skull_motion(rest: np.ndarray, moved: np.ndarray, params: FollowParams = FO
         rest, moved = rest[idx], moved[..., idx, :]
     w = np.ones(moved.shape[:-1])
     for _ in range(params.skull_iters):
-        motion = _weighted_rigid(rest, moved, w)
-        r = np.linalg.norm(_apply_rigid(motion, rest) - moved, axis=-1)
+        motion = weighted_rigid(rest, moved, w)
+        r = np.linalg.norm(apply_rigid(motion, rest) - moved, axis=-1)
         w = (r <= np.quantile(r, params.skull_fraction, axis=-1, keepdims=True)).astype(np.float64)
-    return _weighted_rigid(rest, moved, w)
+    return weighted_rigid(rest, moved, w)
 
 
 def _solid_follow(points: np.ndarray, ring_rest: np.ndarray, ring_moved: np.ndarray, skull,
@@ -178,14 +157,14 @@ def _solid_follow(points: np.ndarray, ring_rest: np.ndarray, ring_moved: np.ndar
     """A closed shell's points (P, 3) moved with the skull, or with its nearest kept vertices
     ring_rest (Q, 3) -> ring_moved (…, Q, 3) where those move rigidly on their own (see
     :class:`FollowParams`): (…, P, 3)."""
-    local = _weighted_rigid(ring_rest, ring_moved, np.ones(ring_moved.shape[:-1]))
+    local = weighted_rigid(ring_rest, ring_moved, np.ones(ring_moved.shape[:-1]))
 
     def rms(motion):
-        return np.sqrt(np.mean(np.sum((_apply_rigid(motion, ring_rest) - ring_moved) ** 2, axis=-1), axis=-1))
+        return np.sqrt(np.mean(np.sum((apply_rigid(motion, ring_rest) - ring_moved) ** 2, axis=-1), axis=-1))
 
     gain = 1.0 - rms(local) / np.maximum(rms(skull), 1e-300)
     a = np.clip((gain - params.local_threshold) / (1.0 - params.local_threshold), 0.0, 1.0)[..., None, None]
-    return a * _apply_rigid(local, points) + (1.0 - a) * _apply_rigid(skull, points)
+    return a * apply_rigid(local, points) + (1.0 - a) * apply_rigid(skull, points)
 
 
 def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: str | Path | None = None, *,
