@@ -166,7 +166,8 @@ def speed(work: Path, n_frames: int, n_vertices: int, estimate: bool = False) ->
     from the frames (``retarget`` without ``--source-neutral``) instead of given."""
     import pymeshlab
 
-    from nfrtool.backends.transfer import EdgeSolver, TransferBackend, TransferParams, transfer_frames
+    from nfrtool.backends.transfer import TransferBackend, TransferParams, transfer_frames
+    from nfrtool.geometry.poisson import EdgeSolver
     from nfrtool.exchange.mesh import Mesh, write_mesh
     from nfrtool.geometry.poisson import PoissonSolver
     from nfrtool.jobs.retarget import prepare, prepare_sequence

@@ -101,7 +101,7 @@ def test_deformation_transfer_reproduces_a_known_deformation(pair):
 
 def test_edge_solver_reproduces_affine_maps():
     """The edge-form least squares: identity Jacobians give the rest mesh, a constant affine J its image."""
-    from nfrtool.backends.transfer import EdgeSolver
+    from nfrtool.geometry.poisson import EdgeSolver
 
     tv, tf = dela(n_points=600, seed=2)
     es = EdgeSolver(tv, tf)
@@ -115,7 +115,8 @@ def test_edge_solver_reproduces_affine_maps():
 def test_subspace_solve_matches_solving_every_frame(pair):
     """A long sequence solved in its own subspace gives the per-frame solve's result (measured 7e-5
     of the displacement at most, 10 solves instead of 120)."""
-    from nfrtool.backends.transfer import EdgeSolver, TransferParams
+    from nfrtool.backends.transfer import TransferParams
+    from nfrtool.geometry.poisson import EdgeSolver
 
     sv, sf, tv, tf = pair
     rng = np.random.default_rng(0)

@@ -139,8 +139,7 @@ def test_device_poisson_solver_matches_the_sparse_one():
     """DevicePoissonSolver (dense Cholesky in torch, the GPU path) = PoissonSolver: values and gradients."""
     from nfrtool.faces.procedural import grid_face
     from nfrtool.geometry.operators import JacobianOperator
-    from nfrtool.geometry.poisson import PoissonSolver
-    from nfrtool.nn.solver import DevicePoissonSolver
+    from nfrtool.geometry.poisson import DevicePoissonSolver, PoissonSolver
 
     v, f = grid_face(n=20)
     sparse = PoissonSolver(v, f)

@@ -25,7 +25,7 @@ import scipy.sparse as sp
 from nfrtool.backends.base import CODE_SIZE
 from nfrtool.core.progress import info, progress_bar
 from nfrtool.geometry.operators import JacobianOperator
-from nfrtool.geometry.poisson import PoissonSolver
+from nfrtool.geometry.poisson import EdgeSolver, PoissonSolver
 from nfrtool.rigfit.correspond import DenseCorrespondence, RegistrationParams, correspond
 
 __all__ = ["TransferParams", "TransferBackend", "TransferTarget", "EdgeSolver", "transfer_frames", "estimate_neutral",
@@ -71,58 +71,6 @@ class TransferParams:
     rest_shrink_cm: float = 0.05
     rig_error_cm: float = 0.15
     hull_min_frames: int = 8
-
-
-class EdgeSolver:
-    """Deformation transfer's least squares in Sumner & Popovic's edge form, factorised once.
-
-    For Jacobians ``J`` (B, F, 3, 3), :meth:`solve` returns vertices (B, V, 3) minimising
-    ``sum_f w_f^2 sum_{edges ab of f} |x_b - x_a - J_f (t_b - t_a)|^2`` with ``w_f^2 = area_f /
-    mean area`` (t: the rest vertices (V, 3), faces (F, 3)); each connected part keeps its rest
-    centroid relative to the others, the whole has zero mean; vertices in no face keep their rest
-    offset. (On the realmotion cases with the true correspondence it lands half as far from the
-    reference as the area-weighted gradient form of :class:`nfrtool.geometry.PoissonSolver`.)
-    """
-
-    def __init__(self, rest_vertices: np.ndarray, faces: np.ndarray, reg: float = 1e-10):
-        import scipy.sparse.linalg as spla
-
-        from nfrtool.geometry.mesh import connected_components, face_areas
-
-        self.rest = np.asarray(rest_vertices, np.float64)
-        self.faces = np.asarray(faces, np.int64)
-        nF, nV = len(self.faces), len(self.rest)
-        area = face_areas(self.rest, self.faces)
-        self.w = np.sqrt(area / max(area.mean(), 1e-300))
-        rows, cols, vals, E = [], [], [], []
-        for k, (a, b) in enumerate(((0, 1), (1, 2), (2, 0))):
-            ids = np.arange(nF) + k * nF
-            rows += [ids, ids]
-            cols += [self.faces[:, b], self.faces[:, a]]
-            vals += [self.w, -self.w]
-            E.append(self.rest[self.faces[:, b]] - self.rest[self.faces[:, a]])
-        self.E = np.stack(E)  # (3, F, 3) rest edges
-        A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * nF, nV))
-        self.At = A.T.tocsr()
-        self._lu = spla.splu((A.T @ A + sp.identity(nV) * reg).tocsc(), permc_spec="COLAMD")
-        self.backend = "superlu-edges"
-        ncomp, labels = connected_components(self.faces, nV)
-        self.referenced = labels >= 0
-        self._parts = [np.flatnonzero(labels == c) for c in range(ncomp)] if ncomp > 1 else []
-        self._rest_offset = self.rest - self.rest[self.referenced].mean(axis=0)
-
-    def solve(self, J: np.ndarray) -> np.ndarray:
-        """Jacobians (B, F, 3, 3) -> vertices (B, V, 3), zero mean over the referenced vertices."""
-        J = np.asarray(J, np.float64)
-        B, F = len(J), len(self.faces)
-        r = np.einsum("bfij,kfj->kfbi", J, self.E) * self.w[None, :, None, None]  # (3, F, B, 3)
-        X = self._lu.solve(self.At @ r.reshape(3 * F, 3 * B)).reshape(len(self.rest), B, 3).transpose(1, 0, 2)
-        for part in self._parts:
-            X[:, part] += (self._rest_offset[part].mean(axis=0) - X[:, part].mean(axis=1))[:, None, :]
-        X -= X[:, self.referenced].mean(axis=1, keepdims=True)
-        if not self.referenced.all():
-            X[:, ~self.referenced] = self._rest_offset[~self.referenced]
-        return X
 
 
 class TransferTarget:

@@ -1,5 +1,10 @@
-"""Poisson solves from per-triangle Jacobians: the plain and screened (stillness-anchored) solvers, their torch autograd form, and deformation transfer on arrays."""
+"""Every Poisson solve from per-triangle Jacobians, in one home: the plain and screened
+(stillness-anchored) gradient-form solvers, the edge form (:class:`EdgeSolver`), the dense torch
+solver on a training device (:class:`DevicePoissonSolver`), the autograd function, and deformation
+transfer on arrays. torch is imported only by the torch forms."""
 from __future__ import annotations
+
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
@@ -7,6 +12,9 @@ import scipy.sparse.linalg as spla
 
 from nfrtool.geometry.mesh import connected_components, face_areas, vertex_areas
 from nfrtool.geometry.operators import JacobianOperator, gradient_operator, vertex_jacobians
+
+if TYPE_CHECKING:
+    import torch
 
 # --------------------------------------------------------------------------- Poisson
 
@@ -60,7 +68,7 @@ class PoissonSolver:
             pinned[np.flatnonzero(labels == k)[0]] = True
         self.free = np.flatnonzero(~pinned)
         self._lu, self.backend = _factorize(L[self.free][:, self.free].tocsc())
-        self._rest_offset = self.rest - self.rest[self.referenced].mean(axis=0)
+        self.rest_offset = self.rest - self.rest[self.referenced].mean(axis=0)
 
     # -- numpy
     def rhs(self, J: np.ndarray) -> np.ndarray:
@@ -76,7 +84,7 @@ class PoissonSolver:
     def _center(self, X: np.ndarray) -> np.ndarray:
         X = X - X[:, self.referenced].mean(axis=1, keepdims=True)
         if not self.referenced.all():
-            X[:, ~self.referenced] = self._rest_offset[~self.referenced]
+            X[:, ~self.referenced] = self.rest_offset[~self.referenced]
         return X
 
     def solve(self, J: np.ndarray) -> np.ndarray:
@@ -224,3 +232,110 @@ def deformation_transfer(src_neutral: np.ndarray, src_faces: np.ndarray, src_pos
 
 
 _PoissonFunction = _LazyFunction()
+
+
+class EdgeSolver:
+    """Deformation transfer's least squares in Sumner & Popovic's edge form, factorised once.
+
+    For Jacobians ``J`` (B, F, 3, 3), :meth:`solve` returns vertices (B, V, 3) minimising
+    ``sum_f w_f^2 sum_{edges ab of f} |x_b - x_a - J_f (t_b - t_a)|^2`` with ``w_f^2 = area_f /
+    mean area`` (t: the rest vertices (V, 3), faces (F, 3)); each connected part keeps its rest
+    centroid relative to the others, the whole has zero mean; vertices in no face keep their rest
+    offset. (On the realmotion cases with the true correspondence it lands half as far from the
+    reference as the area-weighted gradient form of :class:`nfrtool.geometry.PoissonSolver`.)
+    """
+
+    def __init__(self, rest_vertices: np.ndarray, faces: np.ndarray, reg: float = 1e-10):
+        import scipy.sparse.linalg as spla
+
+        from nfrtool.geometry.mesh import connected_components, face_areas
+
+        self.rest = np.asarray(rest_vertices, np.float64)
+        self.faces = np.asarray(faces, np.int64)
+        nF, nV = len(self.faces), len(self.rest)
+        area = face_areas(self.rest, self.faces)
+        self.w = np.sqrt(area / max(area.mean(), 1e-300))
+        rows, cols, vals, E = [], [], [], []
+        for k, (a, b) in enumerate(((0, 1), (1, 2), (2, 0))):
+            ids = np.arange(nF) + k * nF
+            rows += [ids, ids]
+            cols += [self.faces[:, b], self.faces[:, a]]
+            vals += [self.w, -self.w]
+            E.append(self.rest[self.faces[:, b]] - self.rest[self.faces[:, a]])
+        self.E = np.stack(E)  # (3, F, 3) rest edges
+        A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * nF, nV))
+        self.At = A.T.tocsr()
+        self._lu = spla.splu((A.T @ A + sp.identity(nV) * reg).tocsc(), permc_spec="COLAMD")
+        self.backend = "superlu-edges"
+        ncomp, labels = connected_components(self.faces, nV)
+        self.referenced = labels >= 0
+        self._parts = [np.flatnonzero(labels == c) for c in range(ncomp)] if ncomp > 1 else []
+        self.rest_offset = self.rest - self.rest[self.referenced].mean(axis=0)
+
+    def solve(self, J: np.ndarray) -> np.ndarray:
+        """Jacobians (B, F, 3, 3) -> vertices (B, V, 3), zero mean over the referenced vertices."""
+        J = np.asarray(J, np.float64)
+        B, F = len(J), len(self.faces)
+        r = np.einsum("bfij,kfj->kfbi", J, self.E) * self.w[None, :, None, None]  # (3, F, B, 3)
+        X = self._lu.solve(self.At @ r.reshape(3 * F, 3 * B)).reshape(len(self.rest), B, 3).transpose(1, 0, 2)
+        for part in self._parts:
+            X[:, part] += (self.rest_offset[part].mean(axis=0) - X[:, part].mean(axis=1))[:, None, :]
+        X -= X[:, self.referenced].mean(axis=1, keepdims=True)
+        if not self.referenced.all():
+            X[:, ~self.referenced] = self.rest_offset[~self.referenced]
+        return X
+
+
+class DevicePoissonSolver:
+    """The :class:`PoissonSolver` system solved with torch on the model's device (dense Cholesky).
+
+    Same minimiser as ``solver`` (same pinned vertices, same centring): the reduced Laplacian
+    L_ff is factorised densely once (float64, |free|^2 x 8 bytes: 107 MB at the ICT low
+    template's 3,653 vertices), the right-hand side G^T W J^T is a sparse product, and autograd
+    differentiates through ``torch.cholesky_solve``. On CUDA this keeps the solve, and its
+    backward pass, on the GPU instead of a CPU round trip per step; on the CPU it is a
+    reference the tests compare with the sparse solver.
+    """
+
+    def __init__(self, solver: PoissonSolver, device: str | torch.device):
+        import torch
+
+        self.base = solver
+        dev = torch.device(device)
+        free = solver.free
+        L = solver.laplacian.tocsr()[free][:, free].toarray()
+        self.chol = torch.linalg.cholesky(torch.as_tensor(L, dtype=torch.float64, device=dev))
+        gtw = sp.coo_matrix(solver.GtW[free])
+        self.gtw = torch.sparse_coo_tensor(np.vstack([gtw.row, gtw.col]), gtw.data, gtw.shape,
+                                           dtype=torch.float64, device=dev, check_invariants=True).coalesce()
+        self.free = torch.as_tensor(free, device=dev)
+        self.referenced = torch.as_tensor(solver.referenced, device=dev)
+        self.rest_offset = torch.as_tensor(solver.rest_offset, dtype=torch.float64, device=dev)
+        self.n_vertices, self.device = solver.n_vertices, dev
+
+    def solve(self, J: np.ndarray) -> np.ndarray:
+        """numpy in and out, as :meth:`PoissonSolver.solve` (the sparse solver's float64 path)."""
+        return self.base.solve(J)
+
+    def torch_solve(self, J: torch.Tensor) -> torch.Tensor:
+        """(B,F,3,3) or (F,3,3) Jacobians -> (B,V,3) or (V,3) vertices, differentiable, on ``J``'s device."""
+        import torch
+
+        with torch.autocast(device_type=self.device.type, enabled=False):  # float64 whatever the caller's AMP
+            return self._solve(J)
+
+    def _solve(self, J: torch.Tensor) -> torch.Tensor:
+        import torch
+
+        single = J.dim() == 3
+        Jd = (J[None] if single else J).to(device=self.device, dtype=torch.float64)
+        B, F = Jd.shape[:2]
+        flat = Jd.transpose(-1, -2).reshape(B, 3 * F, 3).permute(1, 0, 2).reshape(3 * F, 3 * B)
+        x_free = torch.cholesky_solve(torch.sparse.mm(self.gtw, flat), self.chol)  # (|free|, 3B)
+        X = torch.zeros(self.n_vertices, 3 * B, dtype=torch.float64, device=self.device)
+        X = X.index_copy(0, self.free, x_free).reshape(self.n_vertices, B, 3).permute(1, 0, 2)
+        X = X - X[:, self.referenced].mean(dim=1, keepdim=True)
+        if not bool(self.referenced.all()):
+            X = torch.where(self.referenced[None, :, None], X, self.rest_offset[None])
+        X = X.to(J.dtype)
+        return X[0] if single else X

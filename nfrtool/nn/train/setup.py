@@ -31,7 +31,7 @@ class Source:
         self.mesh = prepare_mesh(neutral, faces, renderer=renderer, k=model_cfg.k_eig, device=device,
                                  cache_dir=cache_dir)
         if device_solver:
-            from nfrtool.nn.solver import DevicePoissonSolver
+            from nfrtool.geometry.poisson import DevicePoissonSolver
 
             self.mesh.solver = DevicePoissonSolver(self.mesh.solver, device)
         self.jop = JacobianOperator(self.mesh.vertices, self.mesh.faces)
