@@ -65,3 +65,39 @@ def apply_rigid(motion: tuple[np.ndarray, np.ndarray, np.ndarray], points: np.nd
 def rigid_fit_batched(rest: np.ndarray, moved: np.ndarray) -> np.ndarray:
     """Rest points (P, 3) moved by the rigid motion closest to ``moved`` (…, P, 3), per frame (Kabsch)."""
     return apply_rigid(weighted_rigid(rest, moved), rest)
+
+
+def icp(pairs, s: float = 1.0, R: np.ndarray | None = None, t: np.ndarray | None = None, *,
+                   iters: int = 20, scale=True, scale_range=None, incremental: bool = False,
+                   min_pairs: int = 0, tol: tuple[float, float, float] | None = None
+                   ) -> tuple[float, np.ndarray, np.ndarray]:
+    """The one iterative-closest-point loop: each iteration asks ``pairs(it, s, R, t)`` for
+    corresponding points (src (P, 3), dst (P, 3), weights (P,) or None), or None to stop, and fits
+    the weighted similarity (:func:`similarity_transform`) to them.
+
+    The pairing is the caller's (kd-tree, closest point on a surface with normals and sides, two-way,
+    trimmed): it is what differs between the uses. ``incremental``: ``src`` is already posed by the
+    current (s, R, t) and the fit is composed onto it; otherwise the fit replaces it. ``scale``: a
+    bool or ``scale(it) -> bool``; ``scale_range``: None or ``scale_range(s) -> (lo, hi)``;
+    ``min_pairs``: stop when fewer pairs come back; ``tol`` (scale, rotation, translation): stop once
+    one step changes each by less. Returns (s, R, t) with the points moved as s R p + t.
+    """
+    R = np.eye(3) if R is None else R
+    t = np.zeros(3) if t is None else t
+    for it in range(iters):
+        got = pairs(it, s, R, t)
+        if got is None:
+            break
+        src, dst, w = got
+        if len(src) < min_pairs:
+            break
+        use_scale = scale(it) if callable(scale) else scale
+        rng = scale_range(s) if callable(scale_range) else scale_range
+        ds, dR, dt = similarity_transform(src, dst, w, scale=use_scale, scale_range=rng)
+        new = (ds * s, dR @ R, ds * dR @ t + dt) if incremental else (ds, dR, dt)
+        done = tol is not None and (abs(new[0] / s - 1) < tol[0] and np.abs(new[1] - R).max() < tol[1]
+                                    and np.abs(new[2] - t).max() < tol[2])
+        s, R, t = new
+        if done:
+            break
+    return s, R, t

@@ -22,7 +22,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from nfrtool.geometry.align import similarity_transform
+from nfrtool.geometry.align import icp, similarity_transform
 from nfrtool.geometry.mesh import face_normals, vertex_normals
 
 __all__ = ["RegistrationParams", "DenseCorrespondence", "register", "correspond", "compose_fits",
@@ -185,23 +185,20 @@ def _tn(tv, tf):
 
 def similarity_icp(sv, sf, tv, tf, params: RegistrationParams = RegistrationParams(), scale: bool = True):
     """(s, R, t) aligning the source vertices (Vs, 3) onto the target surface (two-way ICP)."""
-    s, R, t = 1.0, np.eye(3), np.zeros(3)
     tn = _tn(tv, tf)
     s_sub = _subsample(len(sv), params.max_points, 1)
     t_sub = _subsample(len(tv), params.max_points, 2)
-    thr = params.max_dist * 2
-    for it in range(params.rigid_iters):
+    thr = [params.max_dist * 2]
+
+    def pairs(it, s, R, t):
         Y = s * sv @ R.T + t
-        pr = _Pairs(Y, sf, tv, tf, tn, thr, params, s_sub, t_sub)
+        pr = _Pairs(Y, sf, tv, tf, tn, thr[0], params, s_sub, t_sub)
         i, q, _ = pr.fwd
         tri, b, tp, _ = pr.rev
-        src = np.concatenate([sv[i], np.einsum("qk,qkd->qd", b, sv[sf[tri]])])
-        dst = np.concatenate([q, tp])
-        if len(src) < 10:
-            break
-        s, R, t = similarity_transform(src, dst, scale=scale and it >= 1)
-        thr = float(np.clip(params.dist_factor * pr.median * 2, params.min_dist * 2, params.max_dist * 2))
-    return s, R, t
+        thr[0] = float(np.clip(params.dist_factor * pr.median * 2, params.min_dist * 2, params.max_dist * 2))
+        return np.concatenate([sv[i], np.einsum("qk,qkd->qd", b, sv[sf[tri]])]), np.concatenate([q, tp]), None
+
+    return icp(pairs, iters=params.rigid_iters, scale=lambda it: scale and it >= 1, min_pairs=10)
 
 
 def register(src_vertices: np.ndarray, src_faces: np.ndarray, tgt_vertices: np.ndarray, tgt_faces: np.ndarray,

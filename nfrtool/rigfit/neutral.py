@@ -7,7 +7,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from nfrtool.geometry.align import similarity_transform
+from nfrtool.geometry.align import icp, similarity_transform
 from nfrtool.geometry.mesh import check_arrays, vertex_normals
 from nfrtool.geometry.proximity import Surface, boundary_edge_mask
 from nfrtool.rigfit.openings import (
@@ -157,22 +157,21 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
     # --- rigid initialisation: a few similarity-ICP runs from candidate translations
     best = None
     Y = model.shape(c)
+    def rigid_pairs(it, s, R, t):
+        X = s * Y @ R.T + t
+        wide = it < prm.rigid_wide_iters
+        thr = max_dist * (prm.rigid_wide if wide else 1.0)
+        pr = find_pairs(X, tf, mesh, mesh_vn, thr, 0.0 if wide else normal_cos, t_bmask, m_sub, t_sub)
+        src, dst, w = pair_points(pr, X)
+        if lm_t is not None:
+            src = np.concatenate([src, X[lm_t]])
+            dst = np.concatenate([dst, lm_p])
+            w = np.concatenate([w, np.full(len(lm_t), landmark_weight / len(lm_t))])
+        return src, dst, w
+
     for t0 in _initial_translations(P, rig):
-        s, R, t = 1.0, np.eye(3), t0.copy()
-        for it in range(prm.rigid_iters):
-            X = s * Y @ R.T + t
-            wide = it < prm.rigid_wide_iters
-            thr = max_dist * (prm.rigid_wide if wide else 1.0)
-            pr = find_pairs(X, tf, mesh, mesh_vn, thr, 0.0 if wide else normal_cos, t_bmask, m_sub, t_sub)
-            src, dst, w = pair_points(pr, X)
-            if lm_t is not None:
-                src = np.concatenate([src, X[lm_t]])
-                dst = np.concatenate([dst, lm_p])
-                w = np.concatenate([w, np.full(len(lm_t), landmark_weight / len(lm_t))])
-            if len(src) < 10:
-                break
-            ds, dR, dt = similarity_transform(src, dst, w, scale=it >= 1)
-            s, R, t = ds * s, dR @ R, ds * dR @ t + dt
+        s, R, t = icp(rigid_pairs, 1.0, np.eye(3), t0.copy(), iters=prm.rigid_iters, scale=lambda it: it >= 1,
+                      incremental=True, min_pairs=10)
         X = s * Y @ R.T + t
         pr = find_pairs(X, tf, mesh, mesh_vn, max_dist, normal_cos, t_bmask, m_sub, t_sub)
         n_ok = len(pr.t_idx) + len(pr.m_idx)

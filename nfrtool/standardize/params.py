@@ -73,6 +73,8 @@ class AlignParams:
     score_fwd_quantile: float = 0.9  #: trimmed-mean score, input -> template
     score_rev_quantile: float = 0.8  #: trimmed-mean score, template core -> input
     scale_step: float = 2.0  #: the scale may change by at most this factor per ICP step
+    #: the ICP stops once one step changes the scale (relative), rotation and translation (cm) by less
+    icp_tol: tuple[float, float, float] = (1e-5, 1e-5, 1e-4)
     core_points: int = 1500  #: template core points of the cheap stages
     core_fine_points: int = 4000  #: template core points of the final fit and of the coverage
     #: (input points, core points, ICP iterations, distinct poses kept) per pruning stage

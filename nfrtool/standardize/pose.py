@@ -8,7 +8,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from nfrtool.core.errors import UsageError
-from nfrtool.geometry.align import similarity_transform
+from nfrtool.geometry.align import icp
 from nfrtool.standardize.params import ALIGN, FACE_SIZE, RELIEF, AlignParams, FaceSize, ReliefParams
 from nfrtool.standardize.repair import sample_surface
 from nfrtool.standardize.template import StdTemplate
@@ -60,11 +60,13 @@ class _Fitter:
         return float(d[d <= np.quantile(d, self.p.coverage_quantile)].mean())
 
     def icp(self, s, R, t, iters=20, pts=None, core=None):
+        """Two-way trimmed similarity ICP (:func:`~nfrtool.geometry.align.icp`) from (s, R, t)."""
         pts = self.pts if pts is None else pts
         core = self.core if core is None else core
         tv = self.tpl.vertices
         p = self.p
-        for _ in range(iters):
+
+        def pairs(it, s, R, t):
             y = s * pts @ R.T + t
             d1, j1 = self.tpl.tree.query(y)
             back = ((core - t) @ R) / s
@@ -75,12 +77,10 @@ class _Fitter:
             src = np.concatenate([pts[m1], self.pts[j2[m2]]])
             dst = np.concatenate([tv[j1[m1]], core[m2]])
             w = np.concatenate([np.ones(int(m1.sum())), np.full(int(m2.sum()), p.rev_weight)])
-            s2, R2, t2 = similarity_transform(src, dst, w, scale_range=(s / p.scale_step, s * p.scale_step))
-            conv = abs(s2 / s - 1) < 1e-5 and np.abs(R2 - R).max() < 1e-5 and np.abs(t2 - t).max() < 1e-4
-            s, R, t = s2, R2, t2
-            if conv:
-                break
-        return s, R, t
+            return src, dst, w
+
+        return icp(pairs, s, R, t, iters=iters, scale_range=lambda s: (s / p.scale_step, s * p.scale_step),
+                   tol=p.icp_tol)
 
 
 def _rot_angle(R1: np.ndarray, R2: np.ndarray) -> float:
