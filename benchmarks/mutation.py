@@ -6,6 +6,7 @@ Run by hand (CPU-heavy: one quick-tier run per mutation, plus the slow tier wher
     python benchmarks/mutation.py --only poisson-zeros  # one mutation
     python benchmarks/mutation.py --slow tests/test_e2e.py tests/test_fit.py   # a named slow subset
     python benchmarks/mutation.py --list                # the mutations and where they apply
+    python benchmarks/mutation.py --all-tests           # every mutation against the whole suite (slow)
 
 The repository's tracked files (``git ls-files``) are copied to a temporary folder; each mutation is
 a textual source patch located by function name through :mod:`ast` (so it survives refactoring: a
@@ -13,7 +14,10 @@ target that is not found is an error, never a silent no-op), applied to the copy
 tests are run with ``PYTHONPATH`` pointing at it (checked: the copy's ``nfrtool`` is the one
 imported) and ``CI=true`` (missing data fails instead of skipping). Tiers: ``pytest -m "not slow"``
 (quick), then, if that passed, ``pytest -m slow`` (the rest of the full suite, or the ``--slow``
-subset). Tests that already fail without a mutation (the baseline, run first) are deselected.
+subset). A mutation that names its test files (``tests``) runs only those in both tiers (the default;
+``--all-tests`` runs --quick/--slow); each failure is then confirmed by running the failing test on the
+unmutated source (a test failing there too is deselected, not counted as a catch). With ``--all-tests``
+the tests that already fail without a mutation (the baseline, run first) are deselected.
 Prints a Markdown table: mutation | caught by quick tier | caught by full suite | first failing tests.
 """
 from __future__ import annotations
@@ -77,6 +81,30 @@ def prepend_to_function(src: str, qualname: str, code: str) -> str:
     return "".join(lines[:at]) + block + "".join(lines[at:])
 
 
+def replace_in_function(src: str, qualname: str, old: str, new: str) -> str:
+    """``old`` (exactly once in the body of ``qualname``) replaced by ``new``."""
+    fn = _find_function(ast.parse(src), qualname)
+    lines = src.splitlines(keepends=True)
+    a, b = fn.lineno - 1, fn.end_lineno
+    body = "".join(lines[a:b])
+    if body.count(old) != 1:
+        raise PatchError(f"{qualname}: {old!r} found {body.count(old)} times (want 1)")
+    return "".join(lines[:a]) + body.replace(old, new) + "".join(lines[b:])
+
+
+def replace_in(qualname: str, old: str, new: str):
+    """A patch replacing ``old`` in ``qualname`` or, where a refactoring moved that code out of it
+    (functions split by concern), at its one occurrence in the module (still exactly once)."""
+    def patch(src: str) -> str:
+        try:
+            return replace_in_function(src, qualname, old, new)
+        except PatchError as exc:
+            if src.count(old) != 1:
+                raise PatchError(f"{exc}; in the module {src.count(old)} times") from None
+            return src.replace(old, new)
+    return patch
+
+
 def append_module_code(src: str, code: str) -> str:
     return src.rstrip("\n") + "\n\n\n" + textwrap.dedent(code).strip("\n") + "\n"
 
@@ -91,6 +119,7 @@ class Mutation:
     patch: object
     optional: bool = False  # the file may not exist yet (a back end still being written)
     first: tuple[str, ...] = ()  # quick-tier tests run first (the tier is the same; -x stops sooner)
+    tests: tuple[str, ...] = ()  # the test files that concern it (both tiers run only these, unless --all-tests)
 
 
 _UNCHANGED_TARGET = """
@@ -137,34 +166,116 @@ MUTATIONS: list[Mutation] = [
     Mutation("rig-deform-unchanged", "nfrtool/backends/rig.py",
              "rig back end: RigTarget.deform returns the unchanged target",
              lambda s: prepend_to_function(s, "RigTarget.deform", _UNCHANGED_TARGET),
-             first=("tests/test_retarget.py::test_rig_target_deform_is_linear_in_the_deltas",)),
+             first=("tests/test_retarget.py::test_rig_target_deform_is_linear_in_the_deltas",),
+             tests=("tests/test_retarget.py",)),
     Mutation("nfr-deform-unchanged", "nfrtool/backends/nfr.py",
              "nfr back end: NFRTarget.deform returns the unchanged target",
              lambda s: prepend_to_function(s, "NFRTarget.deform", _UNCHANGED_TARGET),
-             first=("tests/test_retarget.py::test_rig_zero_weights_is_neutral",)),
+             first=("tests/test_retarget.py::test_rig_zero_weights_is_neutral",), tests=("tests/test_retarget.py",)),
     Mutation("transfer-unchanged", "nfrtool/backends/transfer.py",
              "deformation-transfer back end: transfer_frames returns the unchanged target",
              lambda s: prepend_to_function(s, "transfer_frames", """
                  import numpy as _np_mut
                  _t = _np_mut.asarray(tgt_vertices, float)
                  return _np_mut.broadcast_to(_t, (len(src_frames), *_t.shape)).copy()
-             """), optional=True, first=("tests/test_backend_transfer.py",)),
-    Mutation("poisson-zeros", "nfrtool/geometry.py",
+             """), optional=True, tests=("tests/test_backend_transfer.py",)),
+    Mutation("poisson-zeros", "nfrtool/geometry/poisson.py",
              "PoissonSolver.solve returns zeros",
              lambda s: prepend_to_function(s, "PoissonSolver.solve", """
                  import numpy as _np_mut
                  _J = _np_mut.asarray(J)
                  return _np_mut.zeros((self.n_vertices, 3) if _J.ndim == 3 else (_J.shape[0], self.n_vertices, 3))
-             """), first=("tests/test_geometry.py",)),
-    Mutation("no-eye-mouth-cut", "nfrtool/standardize.py",
-             "standardization skips the eye/mouth cut (_cut_openings removes nothing)",
-             lambda s: prepend_to_function(s, "_cut_openings", """
+             """), tests=("tests/test_geometry.py",)),
+    Mutation("no-eye-mouth-cut", "nfrtool/standardize/cut.py",
+             "standardization skips the eye/mouth cut (cut_openings removes nothing)",
+             lambda s: prepend_to_function(s, "cut_openings", """
                  import numpy as _np_mut
                  return _np_mut.zeros(len(f), bool), {}
-             """), first=("tests/test_standardize.py",)),
-    Mutation("lips-swapped", "nfrtool/fit.py",
+             """), tests=("tests/test_standardize.py",)),
+    Mutation("lips-swapped", "nfrtool/rigfit/blendshapes.py",
              "upper/lower lip swapped in the correspondence blendshapes are carried through",
-             _swap_lips, first=("tests/test_stretch.py",)),
+             _swap_lips, tests=("tests/test_stretch.py",)),
+    # --- issue 20: what got past every test, and more (exchange formats, commands, frames, standardization)
+    Mutation("livelink-by-position", "nfrtool/exchange/weights.py",
+             "Live Link CSV: blendshape columns read by position (standard order) instead of by header",
+             replace_in("read_livelink", "    tc = lower.index",
+                        "    arkit_cols = [(2 + j, h) for j, h in enumerate(ARKIT_NAMES)][:len(arkit_cols)]\n    tc = lower.index"),
+             tests=("tests/test_aus.py", "tests/test_retarget.py")),
+    Mutation("usd-time-shift", "nfrtool/exchange/usd.py",
+             "USD animation: every time sample one frame late (code i+1)",
+             replace_in("write_usd", "Usd.TimeCode(i))", "Usd.TimeCode(i + 1))"),
+             tests=("tests/test_usd.py", "tests/test_retarget.py")),
+    Mutation("usd-meters-per-unit", "nfrtool/exchange/usd.py",
+             "USD: metersPerUnit always 0.01, whatever the unit",
+             replace_in("write_usd", "float(unit_m) if unit_m else 0.01", "0.01"),
+             tests=("tests/test_usd.py", "tests/test_retarget.py")),
+    Mutation("glb-time-shift", "nfrtool/exchange/gltf.py",
+             "glTF animation: sampler times start one frame late",
+             replace_in("write_glb", "times = np.arange(len(a), dtype=np.float64) / fps",
+                        "times = (np.arange(len(a), dtype=np.float64) + 1) / fps"),
+             tests=("tests/test_gltf.py", "tests/test_retarget.py")),
+    Mutation("glb-bounds-half", "nfrtool/exchange/gltf.py",
+             "glTF: accessor min/max computed over the first half of the data only",
+             lambda s: prepend_to_function(s, "_Builder._minmax", "arr = arr[: max(1, len(arr) // 2)]"),
+             tests=("tests/test_gltf.py",)),
+    Mutation("glb-names-reversed", "nfrtool/exchange/gltf.py",
+             "glTF: morph target names written in reverse order",
+             replace_in("write_glb", '"extras": {"targetNames": list(names)}', '"extras": {"targetNames": list(names)[::-1]}'),
+             tests=("tests/test_gltf.py", "tests/test_retarget.py")),
+    Mutation("glb-no-node-scale", "nfrtool/exchange/gltf.py",
+             "glTF: the node's unit scale dropped (a cm face 100x too large)",
+             replace_in("write_glb", 'node["scale"] = [float(unit_m)] * 3', 'pass'),
+             tests=("tests/test_gltf.py", "tests/test_retarget.py")),
+    Mutation("commands-unit-metre", "nfrtool/jobs/retarget.py",
+             "rig/animate/blendshapes/retarget pass unit_m=1.0 to the GLB/USD writers",
+             replace_in("_write_rig", "unit_m=UNIT_TO_CM[unit] / 100.0 if unit in UNIT_TO_CM else None", "unit_m=1.0"),
+             tests=("tests/test_retarget.py",)),
+    Mutation("encode-extended-swap", "nfrtool/jobs/retarget.py",
+             "encode --extended: the named and the extra columns swapped",
+             replace_in("encode", "write_weights(out, z[:, :N_AU], frames=[p.stem for p in paths], extra=z[:, N_AU:] if extended else None,",
+                        "write_weights(out, z[:, -N_AU:] if extended else z[:, :N_AU], frames=[p.stem for p in paths], "
+                        "extra=z[:, :CODE_SIZE - N_AU] if extended else None,"),
+             tests=("tests/test_retarget.py",)),
+    Mutation("arkit-pairs-left-only", "nfrtool/exchange/names.py",
+             "ICT -> ARKit weights: a pair (browInnerUp, cheekPuff) takes its left weight, not the mean",
+             replace_in("ict_to_arkit", "np.mean([w[:, AU_INDEX[t]] for t in targets], axis=0)", "w[:, AU_INDEX[targets[0]]]"),
+             tests=("tests/test_aus.py", "tests/test_retarget.py")),
+    Mutation("pose-rival-worst", "nfrtool/standardize/pose.py",
+             "pose confidence: margin over the worst other orientation instead of the best rival",
+             replace_in("pose_confidence", "other = min(others, key=lambda c: c.score)", "other = max(others, key=lambda c: c.score)"),
+             first=("tests/test_standardize.py::test_pose_confidence_margin_uses_the_best_rival",), tests=("tests/test_standardize.py",)),
+    Mutation("pose-rival-same-orientation", "nfrtool/standardize/pose.py",
+             "pose confidence: a near copy of the best pose counts as the rival (no angle test)",
+             replace_in("pose_confidence", "if c is not best and _rot_angle(c.R, best.R) > params.other_pose_deg]",
+                        "if c is not best]"),
+             first=("tests/test_standardize.py::test_pose_confidence_margin_uses_the_best_rival",), tests=("tests/test_standardize.py",)),
+    Mutation("neutral-first-frame", "nfrtool/backends/transfer.py",
+             "transfer: estimate_neutral returns the first frame",
+             lambda s: prepend_to_function(s, "estimate_neutral", """
+                 import numpy as _np_mut
+                 _F = _np_mut.asarray(frames, float)
+                 return _F[0].copy(), {"frames": len(_F), "frame_ids": _np_mut.arange(len(_F)), "weights": None,
+                                       "weights_sum_mean": 0.0, "rig_residual_cm": float("inf"),
+                                       "still_frames": _np_mut.arange(1)}
+             """), first=("tests/test_backend_transfer.py::test_estimate_neutral_known_answer",), tests=("tests/test_backend_transfer.py",)),
+    Mutation("neutral-mean-frame", "nfrtool/backends/transfer.py",
+             "transfer: estimate_neutral returns the mean frame",
+             lambda s: prepend_to_function(s, "estimate_neutral", """
+                 import numpy as _np_mut
+                 _F = _np_mut.asarray(frames, float)
+                 return _F.mean(axis=0), {"frames": len(_F), "frame_ids": _np_mut.arange(len(_F)), "weights": None,
+                                          "weights_sum_mean": 0.0, "rig_residual_cm": float("inf"),
+                                          "still_frames": _np_mut.arange(1)}
+             """), first=("tests/test_backend_transfer.py::test_estimate_neutral_known_answer",), tests=("tests/test_backend_transfer.py",)),
+    Mutation("frame-to-user-forward", "nfrtool/standardize/frame.py",
+             "CanonicalFrame.to_user applies the user->canonical matrix again instead of its inverse",
+             replace_in("CanonicalFrame.to_user", "@ np.linalg.inv(A).T", "@ A.T"),
+             tests=("tests/test_retarget.py",)),
+    Mutation("frame-to-canonical-no-shift", "nfrtool/standardize/frame.py",
+             "CanonicalFrame.to_canonical drops the translation",
+             replace_in("CanonicalFrame.to_canonical", "@ self.matrix[:3, :3].T + self.matrix[:3, 3]",
+                        "@ self.matrix[:3, :3].T"),
+             tests=("tests/test_retarget.py",)),
 ]
 
 
@@ -220,6 +331,40 @@ def run_tier(copy: Path, marker: str, paths: list[str], deselect: list[str], sto
     return r.returncode in (0, 5), failed, dt
 
 
+def unmutated_failures(copy: Path, path: str, original: str, mutated: str, ids: list[str],
+                       timeout: float) -> list[str]:
+    """Of the test ids that failed under a mutation, those that also fail without it (a broken
+    baseline, not a catch): the source is restored for the check, then mutated again."""
+    ids = [i for i in ids if "::" in i]
+    if not ids:
+        return []
+    p = copy / path
+    p.write_text(original)
+    try:
+        _, fails, _ = run_tier(copy, "slow or not slow", ids, [], False, timeout)
+    finally:
+        p.write_text(mutated)
+    return [i for i in ids if i in fails]
+
+
+def run_confirmed(copy: Path, m: Mutation, original: str, mutated: str, marker: str, paths: list[str],
+                  deselect: list[str], timeout: float) -> tuple[bool | None, list[str], float]:
+    """``run_tier`` (stopping at the first failure), confirming each failure is the mutation's:
+    a failing test that also fails unmutated is deselected and the tier runs on."""
+    deselect, total = list(deselect), 0.0
+    for _ in range(4):
+        ok, fails, dt = run_tier(copy, marker, paths, deselect, True, timeout)
+        total += dt
+        if ok is not False:
+            return ok, fails, total
+        broken = unmutated_failures(copy, m.path, original, mutated, fails, timeout)
+        if not broken or set(broken) != set(i for i in fails if "::" in i):
+            return False, [f for f in fails if f not in broken], total
+        deselect += broken
+        print(f"  {m.name}: {' '.join(broken)} fail(s) without the mutation too: deselected", flush=True)
+    return ok, fails, total
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--only", nargs="*", help="mutation names (default: all)")
@@ -229,6 +374,8 @@ def main(argv=None) -> int:
     ap.add_argument("--deselect", nargs="*", default=[], help="test ids known to fail unmutated (with --no-baseline)")
     ap.add_argument("--quick-only", action="store_true", help="only the quick tier")
     ap.add_argument("--timeout", type=float, default=1800, help="seconds per pytest run")
+    ap.add_argument("--all-tests", action="store_true",
+                    help="every mutation runs --quick/--slow (default: its own test files where it names them)")
     ap.add_argument("--list", action="store_true")
     ap.add_argument("--keep", action="store_true", help="keep the temporary copy")
     a = ap.parse_args(argv)
@@ -237,7 +384,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"unknown mutation among {a.only}; known: {[m.name for m in MUTATIONS]}")
     if a.list:
         for m in MUTATIONS:
-            print(f"{m.name:24s} {m.path:32s} {m.what}")
+            print(f"{m.name:28s} {m.path:34s} {m.what}  [{' '.join(m.tests) or 'all tests'}]")
         return 0
     tmp = Path(tempfile.mkdtemp(prefix="nfrtool-mutation-"))
     copy = tmp / "repo"
@@ -260,7 +407,8 @@ def main(argv=None) -> int:
             raise SystemExit(f"mutation {m.name}: cannot patch {m.path}: {e}") from None
     base_q: list[str] = list(a.deselect)
     base_s: list[str] = list(a.deselect)
-    if not a.no_baseline:
+    focused = not a.all_tests and all(m.tests for m in chosen)
+    if not a.no_baseline and not focused:  # focused: each failure is confirmed unmutated instead
         ok, fails, dt = run_tier(copy, "not slow", a.quick, [], False, a.timeout)
         base_q += fails
         print(f"baseline quick tier: {'pass' if ok else 'FAIL ' + ' '.join(fails)} ({dt:.0f} s)", flush=True)
@@ -276,11 +424,15 @@ def main(argv=None) -> int:
         p = copy / m.path
         p.write_text(patched[m.name])
         try:
-            ok_q, fq, dq = run_tier(copy, "not slow", [*m.first, *a.quick], base_q, True, a.timeout)
+            quick_paths = [*m.first, *m.tests] if m.tests and not a.all_tests else [*m.first, *a.quick]
+            slow_paths = list(m.tests) if m.tests and not a.all_tests else a.slow
+            ok_q, fq, dq = run_confirmed(copy, m, originals[m.path], patched[m.name], "not slow", quick_paths,
+                                         base_q, a.timeout)
             quick = "yes" if ok_q is False else ("timeout" if ok_q is None else "no")
             full, first = quick, fq
             if ok_q and not a.quick_only:
-                ok_s, fs, ds = run_tier(copy, "slow", a.slow, base_s, True, a.timeout)
+                ok_s, fs, ds = run_confirmed(copy, m, originals[m.path], patched[m.name], "slow", slow_paths,
+                                             base_s, a.timeout)
                 full = "yes" if ok_s is False else ("timeout" if ok_s is None else "NO")
                 first = fs
             elif ok_q:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from nfrtool.core.errors import NfrError, UsageError
-from nfrtool.exchange.names import ARKIT_NAMES, AU_INDEX, AU_NAMES, arkit_to_ict, ict_to_arkit
+from nfrtool.exchange.names import ARKIT_NAMES, AU_INDEX, AU_NAMES, arkit_to_ict, arkit_to_ict_names, ict_to_arkit
 from nfrtool.exchange.weights import parse_assignments, read_livelink, read_weights, write_livelink, write_weights
 
 
@@ -103,3 +103,32 @@ def test_set_suggestions_and_tongue_out(capsys):
     w = parse_assignments(["TongueOut=1", "jawOpen=0.5"])  # ARKit's TongueOut has no ICT shape
     assert w.sum() == 0.5 and w[AU_INDEX["jawOpen"]] == 0.5
     assert "tongue" in capsys.readouterr().err
+
+
+def test_livelink_columns_by_header_shuffled_and_missing(tmp_path):
+    """A take whose columns are reordered and partial: each shape gets its own column's value
+    (matched by header, not position), missing shapes are 0, extra columns are ignored."""
+    rng = np.random.default_rng(7)
+    names = list(ARKIT_NAMES)
+    rng.shuffle(names)
+    keep = [n for n in names if n not in ("JawOpen", "EyeBlinkLeft", "MouthSmileRight", "CheekPuff")][:40]
+    keep.insert(5, "JawOpen")
+    keep.insert(17, "EyeBlinkLeft")
+    vals = rng.uniform(0, 1, (3, len(keep))).round(4)
+    header = ["HeadYaw", "Timecode", *keep[:20], "BlendShapeCount", *keep[20:], "LeftEyePitch"]
+    lines = [",".join(header)]
+    for i, row in enumerate(vals):
+        cells = [f"{9.0 + i}", f"01:02:03:{i:02d}.000", *map(str, row[:20]), "52", *map(str, row[20:]), "0.25"]
+        lines.append(",".join(cells))
+    (tmp_path / "take.csv").write_text("\n".join(lines) + "\n")
+    for w, tc in (read_livelink(tmp_path / "take.csv"), read_weights(tmp_path / "take.csv")):
+        assert tc == [f"01:02:03:{i:02d}.000" for i in range(3)]
+        col = {n: vals[:, k] for k, n in enumerate(keep)}
+        np.testing.assert_array_equal(w[:, AU_INDEX["jawOpen"]], col["JawOpen"])
+        np.testing.assert_array_equal(w[:, AU_INDEX["eyeBlink_L"]], col["EyeBlinkLeft"])
+        assert not w[:, AU_INDEX["mouthSmile_R"]].any() and not w[:, AU_INDEX["cheekPuff_L"]].any()
+        for n in keep:  # every named column lands on its ICT shape(s)
+            for t in arkit_to_ict_names(n):
+                np.testing.assert_array_equal(w[:, AU_INDEX[t]], col[n])
+        missing = {t for n in ARKIT_NAMES if n not in keep for t in arkit_to_ict_names(n)}
+        assert missing and not w[:, [AU_INDEX[t] for t in missing]].any()

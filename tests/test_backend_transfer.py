@@ -170,3 +170,40 @@ def test_neutral_from_rest_recovers_artist_neutral(amplitude):
     err, err_old = (10 * np.linalg.norm(x - v, axis=1).mean() for x in (est, old))
     assert err < 0.3  # measured 0.157 / 0.126 mm (old: 0.251 / 0.311 mm)
     assert err < 0.7 * err_old
+
+
+@pytest.mark.parametrize("exact", [True, False])
+def test_estimate_neutral_known_answer(exact):
+    """estimate_neutral on a synthetic take with a given rig fit (no ICT FaceKit): a grid neutral
+    plus sparse non-negative blendshape offsets per frame, every frame expressive (shape 0 >= 0.2).
+    A fit that explains the motion exactly (residual under rig_explains_cm) gives the neutral
+    exactly; a fit with 20 % amplitude error and a large residual (the rest-frame mix) still lands
+    far closer to the neutral than the first frame or the mean frame."""
+    from types import SimpleNamespace
+
+    from test_correspond import grid
+
+    from nfrtool.backends.transfer import TransferParams, estimate_neutral
+
+    rng = np.random.default_rng(4)
+    v, f = grid(24)
+    ext = np.ptp(v, axis=0)[:2].max()
+    D = np.zeros((6, len(v), 3))
+    for k in range(6):
+        c, r, d = v[rng.integers(len(v))], (0.1 + 0.15 * rng.random()) * ext, rng.normal(size=3)
+        D[k] = np.exp(-((v - c) ** 2).sum(1) / r ** 2)[:, None] * d * (0.3 + 0.5 * rng.random()) / np.linalg.norm(d)
+    W = rng.random((12, 6)) * (rng.random((12, 6)) < 0.5)
+    W[:, 0] = np.maximum(W[:, 0], 0.2)
+    F = v[None] + np.einsum("nk,kvd->nvd", W, D)
+    rig = SimpleNamespace(neutral=v, identity=np.zeros((1, len(v), 3)), expression=D, faces=f)
+    fit = SimpleNamespace(weights=W if exact else 1.2 * W, scale=1.0, rotation=np.eye(3), translation=np.zeros(3),
+                          identity=np.zeros(1), residual=np.full(12, 0.001 if exact else 0.5))
+    params = TransferParams(still_frames=12)  # no second fit (it would need the ICT rig)
+    est, info = estimate_neutral(F, f, rig, params, fit=fit)
+    err = np.linalg.norm(est - v, axis=1).mean()
+    err_first = np.linalg.norm(F[0] - v, axis=1).mean()
+    err_mean = np.linalg.norm(F.mean(0) - v, axis=1).mean()
+    assert info["frames"] == 12 and list(info["frame_ids"]) == list(range(12))
+    if exact:
+        np.testing.assert_allclose(est, v, atol=1e-9)
+    assert err < 0.2 * err_first and err < 0.2 * err_mean, (err, err_first, err_mean)

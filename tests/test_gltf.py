@@ -1,8 +1,10 @@
 """glTF export: normals, UVs (seams), material/texture, sparse targets, animation, ARKit names.
 
-Every written file goes through the Khronos glTF validator when Node and the npm package
-``gltf-validator`` are installed (``npm install -g gltf-validator``), else through pygltflib and
-trimesh; a Blender round trip runs when Blender is installed.
+Every written file goes through this module's own spec checks (:func:`fallback_report`: byte
+ranges, accessor bounds against the data, index ranges, target counts) and, when Node and the npm
+package ``gltf-validator`` are installed (``npm install -g gltf-validator``; required under CI=true),
+through the Khronos glTF validator; values are read back independently (pygltflib + the bytes
+decoded here); a Blender round trip runs when Blender is installed.
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ import subprocess
 
 import numpy as np
 import pytest
+from conftest import under_ci
 
 from nfrtool.exchange.gltf import gltf_layout, read_glb, read_glb_targets, write_glb
 from nfrtool.exchange.mesh import Mesh, read_mesh, write_mesh
@@ -49,31 +52,222 @@ def _validator_root() -> str | None:
     return root if root and os.path.isdir(os.path.join(root, "gltf-validator")) else None
 
 
-def validate(path, tmp_path) -> dict:
-    """Khronos validator report (errors and warnings must be 0), or pygltflib/trimesh checks."""
+_COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
+_NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+
+
+def glb_chunks(data: bytes) -> tuple[dict, bytes]:
+    """(JSON document, BIN chunk) of a GLB, parsed here from the container (spec 2.0, section 4.4)."""
+    import struct
+
+    magic, version, length = struct.unpack_from("<4sII", data, 0)
+    if magic != b"glTF" or version != 2 or length != len(data):
+        raise ValueError(f"GLB header: magic {magic!r}, version {version}, length {length} != {len(data)}")
+    jlen, jtype = struct.unpack_from("<I4s", data, 12)
+    if jtype != b"JSON":
+        raise ValueError("first chunk is not JSON")
+    doc = json.loads(data[20:20 + jlen].rstrip(b" \0"))
+    blob = b""
+    if 20 + jlen < len(data):
+        blen, btype = struct.unpack_from("<I4s", data, 20 + jlen)
+        if btype != b"BIN\0":
+            raise ValueError("second chunk is not BIN")
+        blob = data[28 + jlen:28 + jlen + blen]
+    return doc, blob
+
+
+def glb_bytes(doc: dict, blob: bytes) -> bytes:
+    """A GLB container of ``doc`` and ``blob`` (to write deliberately broken files)."""
+    import struct
+
+    j = json.dumps(doc).encode()
+    j += b" " * (-len(j) % 4)
+    blob = blob + b"\0" * (-len(blob) % 4)
+    body = struct.pack("<I4s", len(j), b"JSON") + j + struct.pack("<I4s", len(blob), b"BIN\0") + blob
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
+
+
+def accessor_array(doc: dict, blob: bytes, i: int) -> np.ndarray:
+    """Accessor ``i`` decoded here from the bytes (strides and sparse substitution per the spec)."""
+    a = doc["accessors"][i]
+    n, dt = _NCOMP[a["type"]], np.dtype(_COMPONENT[a["componentType"]])
+    out = np.zeros((a["count"], n), dt)
+    if "bufferView" in a:
+        bv = doc["bufferViews"][a["bufferView"]]
+        start = bv.get("byteOffset", 0) + a.get("byteOffset", 0)
+        stride = bv.get("byteStride") or n * dt.itemsize
+        for k in range(a["count"]):
+            out[k] = np.frombuffer(blob, dt, n, start + k * stride)
+    sp = a.get("sparse")
+    if sp:
+        iv, vv = sp["indices"], sp["values"]
+        ib, vb = doc["bufferViews"][iv["bufferView"]], doc["bufferViews"][vv["bufferView"]]
+        idx = np.frombuffer(blob, _COMPONENT[iv["componentType"]], sp["count"],
+                            ib.get("byteOffset", 0) + iv.get("byteOffset", 0))
+        out[idx] = np.frombuffer(blob, dt, sp["count"] * n,
+                                 vb.get("byteOffset", 0) + vv.get("byteOffset", 0)).reshape(-1, n)
+    return out
+
+
+def fallback_report(path) -> dict:
+    """The spec rules that matter, checked here when the Khronos validator is absent: the GLB
+    container, buffer/bufferView/accessor byte ranges, accessor min/max against the data, index
+    ranges, attribute/target counts, target names and weights per target, animation samplers."""
+    errors: list[str] = []
+    try:
+        doc, blob = glb_chunks(open(path, "rb").read())
+    except (ValueError, OSError) as exc:
+        return {"issues": {"numErrors": 1, "numWarnings": 0, "messages": [str(exc)]}, "validator": "fallback"}
+    buffers = doc.get("buffers", [])
+    if len(buffers) != 1 or buffers[0]["byteLength"] > len(blob) or len(blob) - buffers[0]["byteLength"] > 3:
+        errors.append(f"BUFFER: byteLength {[b['byteLength'] for b in buffers]} vs BIN chunk {len(blob)}")
+    size = buffers[0]["byteLength"] if buffers else 0
+    for k, bv in enumerate(doc.get("bufferViews", [])):
+        if bv.get("byteOffset", 0) + bv["byteLength"] > size:
+            errors.append(f"BUFFER_VIEW_TOO_LONG: bufferView {k}")
+    arrays = {}
+    for k, a in enumerate(doc.get("accessors", [])):
+        if a.get("componentType") not in _COMPONENT or a.get("type") not in _NCOMP or a.get("count", 0) < 1:
+            errors.append(f"ACCESSOR_INVALID: accessor {k}")
+            continue
+        n, isz = _NCOMP[a["type"]], np.dtype(_COMPONENT[a["componentType"]]).itemsize
+        views = [("", a.get("bufferView"), a.get("byteOffset", 0), a["count"] * n * isz)]
+        if a.get("sparse"):
+            sp = a["sparse"]
+            views += [("sparse indices ", sp["indices"]["bufferView"], sp["indices"].get("byteOffset", 0),
+                       sp["count"] * np.dtype(_COMPONENT[sp["indices"]["componentType"]]).itemsize),
+                      ("sparse values ", sp["values"]["bufferView"], sp["values"].get("byteOffset", 0),
+                       sp["count"] * n * isz)]
+        bad = False
+        for what, v, off, need in views:
+            if v is None:
+                continue
+            if v >= len(doc["bufferViews"]) or off + need > doc["bufferViews"][v]["byteLength"]:
+                errors.append(f"ACCESSOR_TOO_LONG: accessor {k} {what}(bufferView {v})")
+                bad = True
+        if bad or any(bv.get("byteOffset", 0) + bv["byteLength"] > min(size, len(blob))
+                      for bv in [doc["bufferViews"][x[1]] for x in views if x[1] is not None]):
+            continue
+        arr = accessor_array(doc, blob, k)
+        arrays[k] = arr
+        if a.get("sparse"):
+            sp = a["sparse"]
+            ib = doc["bufferViews"][sp["indices"]["bufferView"]]
+            idx = np.frombuffer(blob, _COMPONENT[sp["indices"]["componentType"]], sp["count"],
+                                ib.get("byteOffset", 0) + sp["indices"].get("byteOffset", 0)).astype(np.int64)
+            if idx.max() >= a["count"] or (np.diff(idx) <= 0).any():
+                errors.append(f"ACCESSOR_SPARSE_INDICES: accessor {k}")
+        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            errors.append(f"ACCESSOR_INVALID_FLOAT: accessor {k}")
+        for key, red in (("min", np.min), ("max", np.max)):
+            if key in a:
+                want = red(arr, axis=0).astype(np.float64)
+                got = np.asarray(a[key], np.float64)
+                if got.shape != want.shape or not np.allclose(got, want, rtol=0, atol=1e-6 * max(1.0, np.abs(want).max())):
+                    errors.append(f"ACCESSOR_{key.upper()}_MISMATCH: accessor {k}: {got} != data {want}")
+    for mi, mesh in enumerate(doc.get("meshes", [])):
+        for pi, prim in enumerate(mesh["primitives"]):
+            attrs = prim["attributes"]
+            if "POSITION" not in attrs:
+                errors.append(f"MESH_PRIMITIVE_NO_POSITION: mesh {mi}")
+                continue
+            pos = doc["accessors"][attrs["POSITION"]]
+            nv = pos["count"]
+            if "min" not in pos or "max" not in pos:
+                errors.append(f"MESH_PRIMITIVE_ACCESSOR_WITHOUT_BOUNDS: POSITION of mesh {mi}")
+            for name, ai in attrs.items():
+                if doc["accessors"][ai]["count"] != nv:
+                    errors.append(f"MESH_PRIMITIVE_UNEQUAL_ACCESSOR_COUNT: {name} of mesh {mi}")
+            if "indices" in prim and prim["indices"] in arrays:
+                ind = arrays[prim["indices"]].astype(np.int64).ravel()
+                if prim.get("mode", 4) == 4 and len(ind) % 3:
+                    errors.append(f"MESH_PRIMITIVE_INDICES: {len(ind)} indices is no triangle list")
+                if len(ind) and ind.max() >= nv:
+                    errors.append(f"ACCESSOR_INDEX_OOB: mesh {mi} index {ind.max()} >= {nv} vertices")
+            targets = prim.get("targets", [])
+            for ti, t in enumerate(targets):
+                if set(t) != set(targets[0]):
+                    errors.append(f"MESH_PRIMITIVES_UNEQUAL_TARGETS_ATTRIBUTES: target {ti}")
+                for name, ai in t.items():
+                    if doc["accessors"][ai]["count"] != nv:
+                        errors.append(f"MESH_PRIMITIVE_MORPH_TARGET_INVALID_COUNT: target {ti} {name}")
+                    if name == "POSITION" and not ("min" in doc["accessors"][ai] and "max" in doc["accessors"][ai]):
+                        errors.append(f"MESH_PRIMITIVE_ACCESSOR_WITHOUT_BOUNDS: target {ti}")
+            if pi == 0:
+                n_t = len(targets)
+                if "weights" in mesh and len(mesh["weights"]) != n_t:
+                    errors.append(f"MESH_INVALID_WEIGHTS_COUNT: {len(mesh['weights'])} weights, {n_t} targets")
+                names = (mesh.get("extras") or {}).get("targetNames")
+                if names is not None and len(names) != n_t:
+                    errors.append(f"targetNames: {len(names)} names, {n_t} targets")
+    for ai_, anim in enumerate(doc.get("animations", [])):
+        for ch in anim["channels"]:
+            smp = anim["samplers"][ch["sampler"]]
+            tin, tout = doc["accessors"][smp["input"]], doc["accessors"][smp["output"]]
+            if "min" not in tin or "max" not in tin:
+                errors.append(f"ANIMATION_SAMPLER_INPUT_ACCESSOR_WITHOUT_BOUNDS: animation {ai_}")
+            times = arrays.get(smp["input"])
+            if times is not None and ((np.diff(times.ravel()) <= 0).any() or times.min() < 0):
+                errors.append(f"ANIMATION_SAMPLER_INPUT_ACCESSOR_NON_INCREASING: animation {ai_}")
+            if ch["target"]["path"] == "weights":
+                node = doc["nodes"][ch["target"]["node"]]
+                n_t = len(doc["meshes"][node["mesh"]]["primitives"][0].get("targets", [])) if "mesh" in node else 0
+                if not n_t or tout["count"] != tin["count"] * n_t:
+                    errors.append(f"ANIMATION_SAMPLER_OUTPUT_ACCESSOR_INVALID_COUNT: {tout['count']} != "
+                                  f"{tin['count']} x {n_t} targets")
+    return {"issues": {"numErrors": len(errors), "numWarnings": 0, "messages": errors}, "validator": "fallback"}
+
+
+def khronos_report(path, tmp_path) -> dict | None:
+    """The Khronos validator's report (through node), or None when it is not installed."""
     root = _validator_root()
     if root is None:
-        import pygltflib
-        import trimesh
-
-        doc = pygltflib.GLTF2().load(str(path))
-        blob = doc.binary_blob()
-        for bv in doc.bufferViews:
-            assert bv.byteOffset + bv.byteLength <= len(blob)
-        for a in doc.accessors:
-            assert (a.bufferView is not None) or (a.sparse is not None)
-        assert len(trimesh.load(path).geometry) == 1
-        return {"issues": {"numErrors": 0, "numWarnings": 0, "messages": []}, "validator": "pygltflib"}
+        return None
     script = tmp_path / "validate.js"
     script.write_text(_VALIDATE_JS)
     r = subprocess.run(["node", str(script), str(path)], capture_output=True, text=True,
                        env={**os.environ, "NODE_PATH": root}, timeout=120)
     assert r.returncode == 0, r.stderr
-    rep = json.loads(r.stdout)
+    return json.loads(r.stdout)
+
+
+def validate(path, tmp_path) -> dict:
+    """The file passes this module's own spec checks (:func:`fallback_report`, always) and the
+    Khronos validator (errors and warnings 0) when installed; under CI=true the validator is required."""
+    fb = fallback_report(path)
+    assert fb["issues"]["numErrors"] == 0, fb["issues"]["messages"]
+    rep = khronos_report(path, tmp_path)
+    if rep is None:
+        if under_ci():
+            pytest.fail("CI=true: the Khronos glTF validator is required (npm install -g gltf-validator)")
+        return fb
     issues = rep["issues"]
     bad = [m for m in issues["messages"] if m["severity"] <= 1]
     assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, bad
     return rep
+
+
+def independent_glb(path) -> dict:
+    """A GLB read by pygltflib (the JSON) and :func:`accessor_array` (the bytes), not by nfrtool:
+    positions, dense morph targets, target names, default weights, node scale, animation times/weights."""
+    import pygltflib
+
+    g = pygltflib.GLTF2().load(str(path))
+    doc, blob = json.loads(g.to_json()), g.binary_blob()
+    mesh = doc["meshes"][0]
+    prim = mesh["primitives"][0]
+    out = {"doc": doc, "positions": accessor_array(doc, blob, prim["attributes"]["POSITION"]).astype(np.float64),
+           "indices": accessor_array(doc, blob, prim["indices"]).astype(np.int64).reshape(-1, 3),
+           "targets": np.stack([accessor_array(doc, blob, t["POSITION"]) for t in prim["targets"]]).astype(np.float64),
+           "names": mesh["extras"]["targetNames"], "weights": np.asarray(mesh.get("weights", []), np.float64),
+           "scale": doc["nodes"][0].get("scale", [1.0, 1.0, 1.0]), "times": None, "animation": None,
+           "pos_min": doc["accessors"][prim["attributes"]["POSITION"]]["min"],
+           "pos_max": doc["accessors"][prim["attributes"]["POSITION"]]["max"]}
+    if doc.get("animations"):
+        smp = doc["animations"][0]["samplers"][0]
+        out["times"] = accessor_array(doc, blob, smp["input"]).ravel().astype(np.float64)
+        out["animation"] = accessor_array(doc, blob, smp["output"]).reshape(len(out["times"]), -1).astype(np.float64)
+    return out
 
 
 def _face(n=24, seam=True):
@@ -139,10 +333,84 @@ def test_glb_roundtrip_normals_sparse_animation(tmp_path):
     np.testing.assert_allclose(c.animation, anim, atol=1e-6)
     assert c.doc["nodes"][0]["scale"] == [0.01] * 3
     assert c.uv is not None and c.doc["materials"][0]["pbrMetallicRoughness"]["metallicFactor"] == 0.0
-    assert rep["issues"]["numErrors"] == 0
+    assert rep["issues"]["numErrors"] == 0 and fallback_report(p)["issues"]["numErrors"] == 0
+    # read back without nfrtool: bounds, node transform, names, sampler times, targets
+    g = independent_glb(p)
+    np.testing.assert_allclose(g["positions"][:V], m.vertices, atol=1e-5)
+    np.testing.assert_allclose(g["pos_min"], m.vertices.min(0), atol=1e-5)
+    np.testing.assert_allclose(g["pos_max"], m.vertices.max(0), atol=1e-5)
+    assert g["scale"] == [0.01] * 3 and g["names"] == list(AU_NAMES)
+    np.testing.assert_allclose(g["times"], np.arange(25) / 30.0, atol=1e-7)
+    np.testing.assert_allclose(g["animation"], anim, atol=1e-7)
+    np.testing.assert_allclose(g["targets"][:, :V], d, atol=4e-6)
+    np.testing.assert_array_equal(gltf_layout(m).src[g["indices"]], m.faces)
     # the old reader gives input-order arrays
     v2, d2, names = read_glb_targets(p)
     assert v2.shape == m.vertices.shape and d2.shape == d.shape and names == list(AU_NAMES)
+
+
+def _corrupt(path, out, edit):
+    """A copy of the GLB at ``path`` with ``edit(doc, blob: bytearray)`` applied."""
+    doc, blob = glb_chunks(path.read_bytes())
+    blob = bytearray(blob)
+    edit(doc, blob)
+    out.write_bytes(glb_bytes(doc, bytes(blob)))
+    return out
+
+
+def _bump_max(doc, blob):
+    acc = doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"]]
+    acc["max"][1] -= 0.5  # the bound no longer holds the data
+
+
+def _index_oob(doc, blob):
+    prim = doc["meshes"][0]["primitives"][0]
+    a = doc["accessors"][prim["indices"]]
+    bv = doc["bufferViews"][a["bufferView"]]
+    dt = np.dtype(_COMPONENT[a["componentType"]])
+    at = bv.get("byteOffset", 0) + a.get("byteOffset", 0) + 4 * dt.itemsize
+    n = doc["accessors"][prim["attributes"]["POSITION"]]["count"]
+    blob[at:at + dt.itemsize] = np.array([n + 3], dt).tobytes()  # index 4 points past the vertices
+
+
+def _view_too_long(doc, blob):
+    doc["bufferViews"][0]["byteLength"] += len(blob)
+
+
+def _weights_count(doc, blob):
+    doc["meshes"][0]["weights"] = doc["meshes"][0]["weights"][:-1]
+
+
+def _sampler_count(doc, blob):
+    out = doc["animations"][0]["samplers"][0]["output"]
+    doc["accessors"][out]["count"] -= 1
+
+
+def _time_bounds(doc, blob):
+    doc["accessors"][doc["animations"][0]["samplers"][0]["input"]]["max"] = [99.0]
+
+
+@pytest.mark.parametrize("edit, code", [(_bump_max, "ACCESSOR_MAX_MISMATCH"), (_index_oob, "ACCESSOR_INDEX_OOB"),
+                                        (_view_too_long, "BUFFER_VIEW_TOO_LONG"),
+                                        (_weights_count, "MESH_INVALID_WEIGHTS_COUNT"),
+                                        (_sampler_count, "ANIMATION_SAMPLER_OUTPUT_ACCESSOR_INVALID_COUNT"),
+                                        (_time_bounds, "ACCESSOR_MAX_MISMATCH")])
+def test_fallback_validator_catches_broken_files(tmp_path, edit, code):
+    """The fallback checks (no Khronos validator needed) pass the written file and report each
+    deliberate break: a wrong accessor max, an index past the vertices, a bufferView past the
+    buffer, a weights/targets count mismatch, a short animation output, wrong time bounds."""
+    m = _face(n=10)
+    d = _deltas(m.vertices)[:4]
+    p = write_glb(tmp_path / "ok.glb", m, d, list(AU_NAMES[:4]), animation=np.full((3, 4), 0.5), fps=30.0)
+    assert fallback_report(p)["issues"]["numErrors"] == 0
+    # the rewritten container of an unchanged document is still clean (the corruption is the edit alone)
+    assert fallback_report(_corrupt(p, tmp_path / "same.glb", lambda doc, blob: None))["issues"]["numErrors"] == 0
+    bad = _corrupt(p, tmp_path / "bad.glb", edit)
+    rep = fallback_report(bad)
+    assert rep["issues"]["numErrors"] >= 1 and any(code in msg for msg in rep["issues"]["messages"]), rep
+    k = khronos_report(bad, tmp_path)  # the Khronos validator agrees, where installed
+    if k is not None and edit is not _weights_count:  # (targetNames/weights counts: the validator warns, not errs)
+        assert k["issues"]["numErrors"] >= 1, k["issues"]["messages"][:3]
 
 
 def test_texture_from_mtl(tmp_path):

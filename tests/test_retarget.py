@@ -110,6 +110,24 @@ def test_animate_from_livelink(tmp_path, tiny_model, faces_dir, arkit_csv):
           "-o", str(tmp_path / "anim"), "--model", str(tiny_model), "--no-standardize"])
     assert sorted(p.name for p in (tmp_path / "anim").iterdir()) == ["frame_00000.obj", "frame_00500.obj",
                                                                     "frame_01000.obj"]
+    # the frames are the take's rows 0, 500, 1000: the same rows, read here by header with the csv
+    # module into a weights file, through `rig --weights`, give the same meshes
+    import csv
+
+    from nfrtool.exchange.names import ARKIT_NAMES
+
+    rows = list(csv.DictReader(open(arkit_csv, newline="")))
+    lines = [",".join(["frame", *ARKIT_NAMES])]
+    for i in (0, 500, 1000):
+        lines.append(",".join([f"r{i}", *(rows[i][n] for n in ARKIT_NAMES)]))
+    (tmp_path / "rows.csv").write_text("\n".join(lines) + "\n")
+    _run(["rig", str(faces_dir / "tgt.obj"), "--weights", str(tmp_path / "rows.csv"), "-o", str(tmp_path / "ref"),
+          "--model", str(tiny_model), "--no-standardize"])
+    tgt = read_mesh(faces_dir / "tgt.obj").vertices
+    for i in (0, 500, 1000):
+        got = read_mesh(tmp_path / "anim" / f"frame_{i:05d}.obj").vertices
+        np.testing.assert_allclose(got, read_mesh(tmp_path / "ref" / f"r{i}.obj").vertices, atol=1e-5)
+    assert np.abs(got - tgt).max() > 1e-3  # the take moves the face
 
 
 def test_encode_csv_and_livelink(tmp_path, tiny_model, faces_dir):
@@ -120,7 +138,12 @@ def test_encode_csv_and_livelink(tmp_path, tiny_model, faces_dir):
     _run(["encode", str(faces_dir / "src"), "-o", str(tmp_path / "ll.csv"), "--format", "livelink",
           "--model", str(tiny_model), "--no-standardize"])
     w, _ = read_weights(tmp_path / "ll.csv")
-    assert w.shape == (5, 53)
+    ext, _ = read_weights(tmp_path / "w.csv")  # the named columns of the --extended file
+    pairs = [(AU_INDEX[f"{n}_L"], AU_INDEX[f"{n}_R"]) for n in ("browInnerUp", "cheekPuff")]
+    for a, b in pairs:  # ARKit has one shape for each of these ICT pairs: the mean of the two
+        ext[:, a] = ext[:, b] = (ext[:, a] + ext[:, b]) / 2
+    assert w.shape == (5, 53) and np.abs(ext).max() > 1e-3
+    np.testing.assert_allclose(w, ext, atol=2e-6)  # the same codes, by name, in both files
 
 
 def test_blendshapes_obj_and_glb(tmp_path, tiny_model, faces_dir):
@@ -293,3 +316,188 @@ def test_source_standardization_is_computed_on_the_given_neutral(tmp_path):
     assert np.allclose(canon[0] - neutral, [0.0, 0.0, 3.0], atol=1e-5)  # OBJ stores ~7 digits
     sp2, canon2, n2 = _prepare_source(Mesh(frames[0], f), frames, None, False, "cm", None, None, None)
     assert n2 is None and np.allclose(canon2[0].mean(axis=0), 0.0, atol=1e-9)
+
+
+# --------------------------------------------------------------------------- known answers per command and format
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory, tiny_model):
+    """A small target in centimetres and the same face in metres; 3 source frames (cm)."""
+    d = tmp_path_factory.mktemp("small")
+    tv, tf = grid_face(IDENTITIES["bo"], n=14)
+    write_mesh(d / "cm.obj", vertices=tv, faces=tf)
+    write_mesh(d / "m.obj", vertices=tv * 0.01, faces=tf)
+    sv, sf = grid_face(IDENTITIES["ada"], n=12)
+    w = keyframed_performance(3)
+    for i in range(3):
+        write_mesh(d / "src" / f"f{i}.obj", vertices=sv + expression_offsets(sv, w[i]), faces=sf)
+    return d, ["--model", str(tiny_model), "--no-standardize"]
+
+
+def _csv_columns(path):
+    """A CSV read by the csv module: {header: column values} (floats where they parse)."""
+    import csv
+
+    rows = list(csv.DictReader(open(path, newline="")))
+
+    def num(x):
+        try:
+            return float(x)
+        except ValueError:
+            return x
+    return {k: np.array([num(r[k]) for r in rows]) if k != "frame" else [r[k] for r in rows] for k in rows[0]}
+
+
+def test_encode_values_by_column(tmp_path, small):
+    """encode: each column, read by header with the csv module, holds the code the array API finds
+    for that frame (named weights in their columns, ext_k = code 53+k with --extended; ARKit pairs
+    averaged in a Live Link file)."""
+    from nfrtool.exchange.names import ARKIT_NAMES
+    from nfrtool.jobs.retarget import retarget_arrays
+
+    d, opts = small
+    frames = np.stack([read_mesh(d / "src" / f"f{i}.obj").vertices for i in range(3)])
+    faces = read_mesh(d / "src" / "f0.obj").faces
+    _, z = retarget_arrays(frames, faces, frames[0], faces, method="nfr", model=opts[1], standardize=False,
+                           units="cm")
+    assert np.abs(z[:, :53]).max() > 1e-3 and np.abs(z[:, 53:]).max() > 1e-3  # both parts carry something
+    _run(["encode", str(d / "src"), "-o", str(tmp_path / "x.csv"), "--extended", "--units", "cm", *opts])
+    cols = _csv_columns(tmp_path / "x.csv")
+    assert cols["frame"] == ["f0", "f1", "f2"] and len(cols) == 1 + 128
+    for j, name in enumerate(AU_NAMES):
+        np.testing.assert_allclose(cols[name], z[:, j], atol=1e-6, err_msg=name)
+    for k in range(75):
+        np.testing.assert_allclose(cols[f"ext_{k}"], z[:, 53 + k], atol=1e-6, err_msg=f"ext_{k}")
+    _run(["encode", str(d / "src"), "-o", str(tmp_path / "ll.csv"), "--format", "livelink", "--units", "cm", *opts])
+    ll = _csv_columns(tmp_path / "ll.csv")
+    assert list(ll)[:2] == ["Timecode", "BlendShapeCount"] and set(ARKIT_NAMES) <= set(ll)
+    np.testing.assert_allclose(ll["JawOpen"], z[:, AU_INDEX["jawOpen"]], atol=1e-8)
+    np.testing.assert_allclose(ll["EyeBlinkLeft"], z[:, AU_INDEX["eyeBlink_L"]], atol=1e-8)
+    np.testing.assert_allclose(ll["CheekPuff"], z[:, [AU_INDEX["cheekPuff_L"], AU_INDEX["cheekPuff_R"]]].mean(1),
+                               atol=1e-8)
+    assert not ll["TongueOut"].any()
+
+
+def _world_glb(path):
+    """(neutral, targets, names, weights, independent read) in metres: positions x the node's scale."""
+    from test_gltf import fallback_report, independent_glb
+
+    assert fallback_report(path)["issues"]["numErrors"] == 0
+    g = independent_glb(path)
+    s = np.asarray(g["scale"], float)
+    return g["positions"] * s, g["targets"] * s, g["names"], g["weights"], g
+
+
+def test_rig_file_units_centimetre_and_metre(tmp_path, small):
+    """rig --set into .glb and .usda, from the same face in cm and in m: the files say their unit
+    (node scale 0.01 vs none; metersPerUnit 0.01 vs 1) and in metres hold the same face, the same
+    shapes and the pose set (read with pygltflib and pxr, not nfrtool)."""
+    pytest.importorskip("pxr")
+    from test_usd import _pxr_read
+
+    d, opts = small
+    tv = read_mesh(d / "cm.obj").vertices
+    got = {}
+    for unit in ("cm", "m"):
+        for fmt in ("glb", "usda"):
+            out = tmp_path / f"{unit}.{fmt}"
+            _run(["rig", str(d / f"{unit}.obj"), "--set", "jawOpen=0.7", "--set", "eyeBlinkLeft=0.25", "-o", str(out),
+                  "--units", unit, *opts])
+            got[unit, fmt] = out
+    nc, tc, names, wc, gc = _world_glb(got["cm", "glb"])
+    nm, tm, names_m, wm, gm = _world_glb(got["m", "glb"])
+    assert gc["scale"] == [0.01] * 3 and gm["scale"] == [1.0, 1.0, 1.0]
+    V = len(tv)
+    np.testing.assert_allclose(nc[:V], tv * 0.01, atol=1e-7)
+    np.testing.assert_allclose(nm[:V], tv * 0.01, atol=1e-7)
+    assert names == names_m and len(names) == 52
+    np.testing.assert_allclose(tm, tc, atol=1e-6)  # the same shapes in metres
+    assert np.abs(tc[names.index("jawOpen")]).max() > 1e-5
+    for w in (wc, wm):
+        assert w[names.index("jawOpen")] == pytest.approx(0.7) and w[names.index("eyeBlinkLeft")] == pytest.approx(0.25)
+        assert np.count_nonzero(w) == 2
+    uc, um = _pxr_read(got["cm", "usda"]), _pxr_read(got["m", "usda"])
+    assert uc["mpu"] == pytest.approx(0.01) and um["mpu"] == pytest.approx(1.0) and uc["up"] == um["up"] == "Y"
+    np.testing.assert_allclose(uc["points"] * uc["mpu"], tv * 0.01, atol=1e-7)
+    np.testing.assert_allclose(um["points"] * um["mpu"], tv * 0.01, atol=1e-7)
+
+
+def test_animate_livelink_shuffled_partial_columns(tmp_path, small):
+    """animate from a Live Link take whose columns are reordered and partial: the .glb sampler
+    (times at the take's 60 fps) and the .usda time samples (codes 0..N-1) hold each CSV column's
+    values on its own shape, 0 on the missing ones."""
+    pytest.importorskip("pxr")
+    from test_usd import _pxr_read
+
+    from nfrtool.exchange.names import ARKIT_NAMES
+
+    d, opts = small
+    rng = np.random.default_rng(3)
+    cols = [n for n in ARKIT_NAMES if n not in ("MouthSmileLeft", "BrowInnerUp")]
+    rng.shuffle(cols)
+    vals = rng.uniform(0, 1, (5, len(cols))).round(3)
+    lines = [",".join(["Timecode", *cols[:30], "BlendShapeCount", *cols[30:]])]
+    for i in range(5):
+        lines.append(",".join([f"10:00:00:{i:02d}.000", *map(str, vals[i, :30]), "50", *map(str, vals[i, 30:])]))
+    (tmp_path / "take.csv").write_text("\n".join(lines) + "\n")
+    by = {n[0].lower() + n[1:]: vals[:, k] for k, n in enumerate(cols)}  # ARKit CSV -> glTF target names
+    _run(["animate", str(d / "cm.obj"), "--arkit", str(tmp_path / "take.csv"), "-o", str(tmp_path / "take.glb"),
+          "--units", "cm", *opts])
+    *_, names, _, g = _world_glb(tmp_path / "take.glb")
+    np.testing.assert_allclose(g["times"], np.arange(5) / 60.0, atol=1e-7)
+    assert g["scale"] == [0.01] * 3
+    for name in ("jawOpen", "eyeBlinkLeft", "mouthSmileRight", "cheekPuff"):
+        np.testing.assert_allclose(g["animation"][:, names.index(name)], by[name], atol=1e-6, err_msg=name)
+    assert not g["animation"][:, names.index("mouthSmileLeft")].any()
+    assert not g["animation"][:, names.index("browInnerUp")].any()
+    _run(["animate", str(d / "cm.obj"), "--arkit", str(tmp_path / "take.csv"), "-o", str(tmp_path / "take.usda"),
+          "--units", "cm", *opts])
+    u = _pxr_read(tmp_path / "take.usda")
+    assert u["times"] == [0.0, 1.0, 2.0, 3.0, 4.0] and u["tcps"] == 60.0 and u["mpu"] == pytest.approx(0.01)
+    for name in ("jawOpen", "eyeBlinkLeft", "mouthSmileRight"):
+        np.testing.assert_allclose(u["samples"][:, u["names"].index(name)], by[name], atol=1e-6, err_msg=name)
+    assert not u["samples"][:, u["names"].index("mouthSmileLeft")].any()
+
+
+@pytest.mark.slow
+def test_blendshapes_and_retarget_files_known_answers(tmp_path, small):
+    """blendshapes --format glb,usda from a cm and an m face, retarget -o .glb/.usda: each file,
+    read with pygltflib/pxr, holds the OBJ shapes (in metres the same for both units), the codes
+    retarget found (mapped to ARKit by name) at time i/fps (glTF) or code i (USD)."""
+    pytest.importorskip("pxr")
+    from test_usd import _pxr_read
+
+    from nfrtool.exchange.names import ARKIT_SHAPE_NAMES, ict_to_arkit
+    from nfrtool.jobs.retarget import retarget_arrays
+
+    d, opts = small
+    world = {}
+    for unit in ("cm", "m"):
+        out = tmp_path / unit
+        _run(["blendshapes", str(d / f"{unit}.obj"), "-o", str(out), "--format", "glb,usda", "--units", unit, *opts])
+        neutral, targets, names, _, _ = _world_glb(out / f"{unit}_blendshapes.glb")
+        k = 0.01 if unit == "cm" else 1.0
+        V = read_mesh(out / "neutral.obj").n_vertices
+        jaw = read_mesh(out / "jawOpen.obj").vertices - read_mesh(out / "neutral.obj").vertices
+        np.testing.assert_allclose(targets[names.index("jawOpen"), :V], jaw * k, atol=1e-7)
+        u = _pxr_read(out / f"{unit}_blendshapes.usda")
+        assert u["mpu"] == pytest.approx(k)
+        np.testing.assert_allclose(u["points"] * u["mpu"], neutral[:V], atol=1e-7)
+        world[unit] = targets
+    np.testing.assert_allclose(world["m"], world["cm"], atol=1e-6)
+    _run(["retarget", str(d / "src"), str(d / "cm.obj"), "-o", str(tmp_path / "ret.glb"), "--codes",
+          str(tmp_path / "codes.csv"), "--fps", "24", "--units", "cm", *opts])
+    frames = np.stack([read_mesh(d / "src" / f"f{i}.obj").vertices for i in range(3)])
+    tgt = read_mesh(d / "cm.obj")
+    _, z = retarget_arrays(frames, read_mesh(d / "src" / "f0.obj").faces, tgt.vertices, tgt.faces, method="nfr",
+                           model=opts[1], standardize=False, units="cm")
+    *_, names, _, g = _world_glb(tmp_path / "ret.glb")
+    assert names == list(ARKIT_SHAPE_NAMES) and g["scale"] == [0.01] * 3
+    np.testing.assert_allclose(g["times"], np.arange(3) / 24.0, atol=1e-7)
+    np.testing.assert_allclose(g["animation"], ict_to_arkit(z[:, :53]), atol=1e-5)
+    _run(["retarget", str(d / "src"), str(d / "cm.obj"), "-o", str(tmp_path / "ret.usda"), "--fps", "24",
+          "--units", "cm", *opts])
+    u = _pxr_read(tmp_path / "ret.usda")
+    assert u["times"] == [0.0, 1.0, 2.0] and u["tcps"] == 24.0 and u["mpu"] == pytest.approx(0.01)
+    np.testing.assert_allclose(u["samples"], ict_to_arkit(z[:, :53]), atol=1e-5)

@@ -180,3 +180,29 @@ def test_explicit_units_are_never_overridden_silently(facekit_dir):
     big = Mesh((tpl.vertices + tpl.offset) * 2.5, tpl.faces)  # a 2.5x head in cm: fitted, but said
     _, warned = standardize_mesh(big, tpl, units="cm", quiet=True)
     assert warned.scale < 0.5 and any("units are probably wrong" in w for w in warned.warnings)
+
+
+def test_pose_confidence_margin_uses_the_best_rival():
+    """Known answer with constructed candidates: the margin is over the best *other* orientation
+    (the rival scoring closest), not over a worse one, nor over a near copy of the best pose."""
+    from nfrtool.standardize.params import AlignParams
+    from nfrtool.standardize.pose import _Pose, pose_confidence
+
+    P = AlignParams()
+    lo, hi = P.confidence_relief
+
+    def rot(deg):
+        return Rotation.from_euler("y", deg, degrees=True).as_matrix()
+
+    best = _Pose(1.0, rot(0), np.zeros(3), relief=hi + 0.1, score=1.0)
+    near_copy = _Pose(1.0, rot(10), np.zeros(3), relief=hi, score=1.01)  # the same orientation: no rival
+    rival = _Pose(1.0, rot(180), np.zeros(3), relief=0.2, score=1.0 + 0.3 * P.confidence_margin)  # ambiguous
+    third = _Pose(1.0, rot(90), np.zeros(3), relief=0.1, score=1.0 + 0.9 * P.confidence_margin)
+    conf, other = pose_confidence(best, [third, best, near_copy, rival], P)
+    assert other is rival and conf == pytest.approx(0.3, abs=1e-9)
+    # the relief bounds it too: a weak relief halfway up its range gives 0.5 whatever the margin
+    weak = _Pose(1.0, rot(0), np.zeros(3), relief=(lo + hi) / 2, score=1.0)
+    assert pose_confidence(weak, [weak, third], P) == (pytest.approx(0.5), third)
+    # no other orientation: the relief alone; a clear margin: 1
+    assert pose_confidence(best, [best, near_copy], P) == (1.0, None)
+    assert pose_confidence(best, [best, _Pose(1.0, rot(180), np.zeros(3), score=3.0)], P)[0] == 1.0

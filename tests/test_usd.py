@@ -54,3 +54,43 @@ def test_usd_arkit_animation_at_recording_rate(tmp_path, capsys):
     np.testing.assert_allclose(c.animation[:, names.index("browInnerUp")], brow, atol=1e-6)
     text = p.read_text()
     assert "def SkelAnimation" in text and "def BlendShape \"jawOpen\"" in text and "timeCodesPerSecond = 60" in text
+
+
+def _pxr_read(path):
+    """Read a written stage with pxr directly (not nfrtool's reader): stage metadata, the mesh's
+    points, the animation's blend shape names and its weights per authored time code."""
+    from pxr import Usd, UsdGeom, UsdSkel
+
+    stage = Usd.Stage.Open(str(path))
+    mesh = next(UsdGeom.Mesh(p) for p in stage.Traverse() if p.IsA(UsdGeom.Mesh))
+    anim = next((UsdSkel.Animation(p) for p in stage.Traverse() if p.IsA(UsdSkel.Animation)), None)
+    out = {"up": UsdGeom.GetStageUpAxis(stage), "mpu": UsdGeom.GetStageMetersPerUnit(stage),
+           "tcps": stage.GetTimeCodesPerSecond(), "start": stage.GetStartTimeCode(), "end": stage.GetEndTimeCode(),
+           "points": np.array(mesh.GetPointsAttr().Get(), np.float64), "times": [], "samples": None, "names": None}
+    if anim is not None:
+        attr = anim.GetBlendShapeWeightsAttr()
+        out["names"] = list(anim.GetBlendShapesAttr().Get())
+        out["times"] = list(attr.GetTimeSamples())
+        out["samples"] = np.array([np.array(attr.Get(Usd.TimeCode(t)), np.float64) for t in out["times"]])
+    return out
+
+
+@pytest.mark.parametrize("suffix", [".usda", ".usdc"])
+def test_usd_time_codes_and_units_read_by_pxr(tmp_path, suffix):
+    """Known answers read through pxr: frame i is authored at time code i (not i+1), at fps time
+    codes per second; Y up; metersPerUnit = the unit given; the points are the mesh's."""
+    m, d = _face()
+    anim = np.zeros((6, N_AU))
+    anim[:, AU_INDEX["jawOpen"]] = [0.0, 0.1, 0.3, 0.6, 0.8, 1.0]
+    anim[2, AU_INDEX["eyeBlink_L"]] = 0.5
+    p = write_usd(tmp_path / f"take{suffix}", m, d, list(AU_NAMES), animation=anim, fps=24.0, unit_m=0.001)
+    r = _pxr_read(p)
+    assert r["up"] == "Y" and r["mpu"] == pytest.approx(0.001) and r["tcps"] == 24.0
+    assert r["times"] == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0] and (r["start"], r["end"]) == (0.0, 5.0)
+    assert r["names"] == list(AU_NAMES)
+    np.testing.assert_allclose(r["samples"], anim, atol=1e-7)
+    assert r["samples"][2, AU_INDEX["eyeBlink_L"]] == pytest.approx(0.5)
+    np.testing.assert_allclose(r["points"], m.vertices, atol=1e-5)
+    # no unit given: centimetres (0.01), no animation
+    r = _pxr_read(write_usd(tmp_path / f"rig{suffix}", m, d, list(AU_NAMES)))
+    assert r["mpu"] == pytest.approx(0.01) and r["times"] == []

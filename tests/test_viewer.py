@@ -69,6 +69,7 @@ def test_page_in_headless_chromium(pages, tmp_path):
     assert changed.mean() > 0.005  # the jaw opened
     # the animated file: a play button, and the frame at 1 s differs from the one at 0 s
     dom = _chrome(f"file://{take}#t=0", "--dump-dom").stdout
-    assert 'id="anim">' in dom or 'id="anim" hidden' not in dom
+    anim = re.search(r'<div id="anim"([^>]*)>', dom)  # the play controls: present, and shown for a take
+    assert anim is not None and "hidden" not in anim.group(1), anim and anim.group(0)
     t0, t1 = _shot(take, "t=0", tmp_path / "t0.png"), _shot(take, "t=1", tmp_path / "t1.png")
     assert (np.abs(t0[:, view] - t1[:, view]).max(axis=2) > 30).mean() > 0.005

@@ -157,27 +157,8 @@ def transfer_frames(src_neutral: np.ndarray, src_frames: np.ndarray, src_faces: 
     jop = JacobianOperator(sv, src_faces)
     Fs = len(jop.faces)
     R = corr.rotation
-    f0, f1, f2 = jop.faces.T
     # R J R^T = sum_k (R col_k) (x) (R row_k of E^-1): rotate the frames and the rest inverse once
     Einv = np.einsum("ij,fkj->fki", R, jop.rest_inverse)  # (Fs, 3 (k), 3), rows rotated
-    okf = jop.ok
-
-    def jacobians(P: np.ndarray) -> np.ndarray:
-        """Frames (n, Vs, 3) -> conjugated Jacobians (n, Fs*9) (rows = output axis)."""
-        Q = P @ R.T
-        a = Q[:, f0]
-        e1, e2 = Q[:, f1] - a, Q[:, f2] - a
-        c = np.empty_like(e1)
-        c[..., 0] = e1[..., 1] * e2[..., 2] - e1[..., 2] * e2[..., 1]
-        c[..., 1] = e1[..., 2] * e2[..., 0] - e1[..., 0] * e2[..., 2]
-        c[..., 2] = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]
-        c /= np.sqrt(np.maximum(np.sqrt((c * c).sum(-1, keepdims=True)), 1e-20))
-        J = e1[..., :, None] * Einv[None, :, 0, None, :]
-        J += e2[..., :, None] * Einv[None, :, 1, None, :]
-        J += c[..., :, None] * Einv[None, :, 2, None, :]
-        if not okf.all():
-            J[:, ~okf] = np.eye(3)
-        return J.reshape(len(P), Fs * 9)
     fm = corr.face_map.tocsr()
     vm_mean = np.asarray(corr.vertex_map.mean(axis=0)).reshape(-1)  # (Vs,) weights of the mean
     out = np.empty((N, Vt, 3))
@@ -185,17 +166,7 @@ def transfer_frames(src_neutral: np.ndarray, src_frames: np.ndarray, src_faces: 
 
     def exact(Jc: np.ndarray) -> np.ndarray:
         """(B, Fs*9) conjugated source Jacobians -> zero-mean target vertices (B, Vt, 3)."""
-        res = np.empty((len(Jc), Vt, 3))
-        for a in range(0, len(Jc), batch):
-            Jb = Jc[a:a + batch]
-            B = len(Jb)
-            Jt = fm @ Jb.reshape(B, Fs, 9).transpose(1, 0, 2).reshape(Fs, 9 * B)  # (Ft, 9B)
-            Jt = np.moveaxis(Jt.reshape(Ft, B, 3, 3), 1, 0)
-            t = time.perf_counter()
-            res[a:a + B] = solver.solve(Jt)
-            clock["poisson_s"] += time.perf_counter() - t
-            clock["solves"] += B
-        return res
+        return _solve_jacobians(Jc, fm, solver, (Fs, Ft, Vt), batch, clock)
 
     chunk = max(int(prm.chunk), 1)
     rng = range(0, N, chunk)
@@ -204,24 +175,8 @@ def transfer_frames(src_neutral: np.ndarray, src_frames: np.ndarray, src_faces: 
     for s in it:
         P = Fr[s:s + chunk]
         n = len(P)
-        J = jacobians(P)
-        X = None
-        if n >= prm.subspace_min_frames:
-            mean = J.mean(axis=0)
-            D = J - mean
-            w, V = np.linalg.eigh(D @ D.T)
-            w, V = np.clip(w[::-1], 0, None), V[:, ::-1]
-            tail = np.concatenate([np.cumsum(w[::-1])[::-1][1:], [0.0]])  # energy left after k+1 terms
-            k = int(np.searchsorted(-tail, -(prm.subspace_tol ** 2) * max(w.sum(), 1e-300))) + 1
-            if k <= prm.max_rank_fraction * n:
-                U = D.T @ (V[:, :k] / np.sqrt(np.maximum(w[:k], 1e-300)))  # (Fs*9, k) orthonormal
-                C = D @ U  # (n, k)
-                Xb = exact(np.concatenate([mean[None], U.T]))
-                X = Xb[0][None] + np.einsum("nk,kvd->nvd", C, Xb[1:])
-                r2 = np.maximum((D ** 2).sum(1) - (C ** 2).sum(1), 0.0)
-                bad = np.flatnonzero(r2 > prm.frame_tol ** 2 * np.maximum((D ** 2).sum(1), 1e-300))
-                if len(bad):
-                    X[bad] = exact(J[bad])
+        J = _conjugated_jacobians(P, R, jop.faces, Einv, jop.ok)
+        X = _subspace_transfer(J, prm, exact) if n >= prm.subspace_min_frames else None
         if X is None:
             X = exact(J)
         shift = np.einsum("v,bvd->bd", vm_mean, P - sv) @ R.T
@@ -230,6 +185,71 @@ def transfer_frames(src_neutral: np.ndarray, src_frames: np.ndarray, src_faces: 
         timings["poisson_s"] = timings.get("poisson_s", 0.0) + clock["poisson_s"]
         timings["solves"] = timings.get("solves", 0) + clock["solves"]
     return out
+
+
+def _conjugated_jacobians(P: np.ndarray, R: np.ndarray, faces: np.ndarray, Einv: np.ndarray,
+                          okf: np.ndarray) -> np.ndarray:
+    """Frames (n, Vs, 3) -> conjugated Jacobians (n, Fs*9) (rows = output axis); ``Einv`` the rest
+    inverses with rotated rows, ``okf`` the non-degenerate triangles (the others get identity)."""
+    f0, f1, f2 = faces.T
+    Fs = len(faces)
+    Q = P @ R.T
+    a = Q[:, f0]
+    e1, e2 = Q[:, f1] - a, Q[:, f2] - a
+    c = np.empty_like(e1)
+    c[..., 0] = e1[..., 1] * e2[..., 2] - e1[..., 2] * e2[..., 1]
+    c[..., 1] = e1[..., 2] * e2[..., 0] - e1[..., 0] * e2[..., 2]
+    c[..., 2] = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]
+    c /= np.sqrt(np.maximum(np.sqrt((c * c).sum(-1, keepdims=True)), 1e-20))
+    J = e1[..., :, None] * Einv[None, :, 0, None, :]
+    J += e2[..., :, None] * Einv[None, :, 1, None, :]
+    J += c[..., :, None] * Einv[None, :, 2, None, :]
+    if not okf.all():
+        J[:, ~okf] = np.eye(3)
+    return J.reshape(len(P), Fs * 9)
+
+
+def _solve_jacobians(Jc: np.ndarray, fm, solver, sizes: tuple[int, int, int], batch: int,
+                     clock: dict) -> np.ndarray:
+    """(B, Fs*9) conjugated source Jacobians mixed onto the target triangles by ``fm`` and solved
+    ``batch`` at a time: zero-mean target vertices (B, Vt, 3); ``sizes`` = (Fs, Ft, Vt); the solve
+    time and count are added to ``clock``."""
+    Fs, Ft, Vt = sizes
+    res = np.empty((len(Jc), Vt, 3))
+    for a in range(0, len(Jc), batch):
+        Jb = Jc[a:a + batch]
+        B = len(Jb)
+        Jt = fm @ Jb.reshape(B, Fs, 9).transpose(1, 0, 2).reshape(Fs, 9 * B)  # (Ft, 9B)
+        Jt = np.moveaxis(Jt.reshape(Ft, B, 3, 3), 1, 0)
+        t = time.perf_counter()
+        res[a:a + B] = solver.solve(Jt)
+        clock["poisson_s"] += time.perf_counter() - t
+        clock["solves"] += B
+    return res
+
+
+def _subspace_transfer(J: np.ndarray, prm: TransferParams, exact) -> np.ndarray | None:
+    """A chunk's Jacobians (n, Fs*9) solved in their own subspace (mean + principal directions to
+    ``prm.subspace_tol``; frames it does not hold to ``prm.frame_tol`` solved directly by ``exact``);
+    None when the subspace's rank is above ``prm.max_rank_fraction`` of the frames."""
+    n = len(J)
+    mean = J.mean(axis=0)
+    D = J - mean
+    w, V = np.linalg.eigh(D @ D.T)
+    w, V = np.clip(w[::-1], 0, None), V[:, ::-1]
+    tail = np.concatenate([np.cumsum(w[::-1])[::-1][1:], [0.0]])  # energy left after k+1 terms
+    k = int(np.searchsorted(-tail, -(prm.subspace_tol ** 2) * max(w.sum(), 1e-300))) + 1
+    if not k <= prm.max_rank_fraction * n:  # (a NaN fraction: no subspace either)
+        return None
+    U = D.T @ (V[:, :k] / np.sqrt(np.maximum(w[:k], 1e-300)))  # (Fs*9, k) orthonormal
+    C = D @ U  # (n, k)
+    Xb = exact(np.concatenate([mean[None], U.T]))
+    X = Xb[0][None] + np.einsum("nk,kvd->nvd", C, Xb[1:])
+    r2 = np.maximum((D ** 2).sum(1) - (C ** 2).sum(1), 0.0)
+    bad = np.flatnonzero(r2 > prm.frame_tol ** 2 * np.maximum((D ** 2).sum(1), 1e-300))
+    if len(bad):
+        X[bad] = exact(J[bad])
+    return X
 
 
 def _trajectory_embedding(frames: np.ndarray, posed: np.ndarray, tfaces: np.ndarray):

@@ -239,19 +239,52 @@ def write_glb(path: str | Path, mesh: Mesh, deltas: np.ndarray, names: list[str]
         attrs["TEXCOORD_0"] = b.accessor(lay.uv, "VEC2", _ARRAY_BUFFER)
     indices = b.accessor(lay.faces.reshape(-1), "SCALAR", _ELEMENT_ARRAY_BUFFER,
                          ctype=_U16 if len(lay.src) <= 65535 else _U32)
-    targets, n_sparse = [], 0
-    for s in range(S):
+    targets = _glb_targets(b, v, d, mesh.faces, n0, lay, extent, params)
+
+    doc: dict = {"asset": {"version": "2.0", "generator": "nfrtool"}, "scene": 0}
+    material = _glb_material(b, doc, mesh, texture, lay, params)
+    prim = {"attributes": attrs, "indices": indices, "material": 0, "mode": 4, "targets": targets,
+            "extras": {"nfrtool": {"inputVertices": lay.n_input, "splitFrom": lay.split_from.tolist()}}}
+    w0 = np.zeros(S) if weights is None else np.asarray(weights, np.float64).reshape(S)
+    name = Path(path).stem
+    doc["meshes"] = [{"name": name, "primitives": [prim], "weights": [float(x) for x in w0],
+                      "extras": {"targetNames": list(names)}}]
+    node = {"name": name, "mesh": 0}
+    if unit_m is not None and unit_m != 1.0:
+        node["scale"] = [float(unit_m)] * 3
+    doc["nodes"] = [node]
+    doc["scenes"] = [{"name": name, "nodes": [0]}]
+    doc["materials"] = [material]
+    if animation is not None:
+        doc["animations"] = _glb_animations(b, animation, S, fps)
+    doc["accessors"] = b.accessors
+    doc["bufferViews"] = b.views
+    doc["buffers"] = [{"byteLength": b.size}]
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(_glb_bytes(doc, b"".join(b.blobs)))
+    return path
+
+
+def _glb_targets(b: _Builder, v: np.ndarray, d: np.ndarray, faces: np.ndarray, n0: np.ndarray,
+                 lay: GltfLayout, extent: float, params: GltfParams) -> list[dict]:
+    """The morph targets' accessors (POSITION, and NORMAL when ``params.target_normals``), one dict a target."""
+    targets = []
+    for s in range(len(d)):
         ds = d[s][lay.src]
         moved = np.linalg.norm(ds, axis=1) > params.still_tol * extent
-        n_sparse += bool(moved.sum() < params.sparse_below * len(ds))
         t = {"POSITION": b.target_vec3(ds, moved, params.sparse_below, minmax=True)}
         if params.target_normals:
-            dn = (gltf_normals(v + d[s], mesh.faces) - n0)[lay.src] if moved.any() else np.zeros_like(ds)
+            dn = (gltf_normals(v + d[s], faces) - n0)[lay.src] if moved.any() else np.zeros_like(ds)
             t["NORMAL"] = b.target_vec3(dn, np.linalg.norm(dn, axis=1) > params.normal_tol, params.sparse_below,
                                         minmax=False)
         targets.append(t)
+    return targets
 
-    doc: dict = {"asset": {"version": "2.0", "generator": "nfrtool"}, "scene": 0}
+
+def _glb_material(b: _Builder, doc: dict, mesh: Mesh, texture, lay: GltfLayout, params: GltfParams) -> dict:
+    """The face material; with a PNG/JPEG texture (and UVs) its image, sampler and texture go into
+    ``doc`` and the image into the buffer (a warning, and a plain material, for other images)."""
     material = {"name": "face", "pbrMetallicRoughness": {"baseColorFactor": list(params.base_color),
                                                           "metallicFactor": params.metallic,
                                                           "roughnessFactor": params.roughness}}
@@ -268,34 +301,18 @@ def write_glb(path: str | Path, mesh: Mesh, deltas: np.ndarray, names: list[str]
             doc["textures"] = [{"source": 0, "sampler": 0}]
             material["pbrMetallicRoughness"]["baseColorFactor"] = [1.0, 1.0, 1.0, 1.0]
             material["pbrMetallicRoughness"]["baseColorTexture"] = {"index": 0}
-    prim = {"attributes": attrs, "indices": indices, "material": 0, "mode": 4, "targets": targets,
-            "extras": {"nfrtool": {"inputVertices": lay.n_input, "splitFrom": lay.split_from.tolist()}}}
-    w0 = np.zeros(S) if weights is None else np.asarray(weights, np.float64).reshape(S)
-    name = Path(path).stem
-    doc["meshes"] = [{"name": name, "primitives": [prim], "weights": [float(x) for x in w0],
-                      "extras": {"targetNames": list(names)}}]
-    node = {"name": name, "mesh": 0}
-    if unit_m is not None and unit_m != 1.0:
-        node["scale"] = [float(unit_m)] * 3
-    doc["nodes"] = [node]
-    doc["scenes"] = [{"name": name, "nodes": [0]}]
-    doc["materials"] = [material]
-    if animation is not None:
-        a = check_animation(animation, S, fps)
-        times = np.arange(len(a), dtype=np.float64) / fps
-        tin = b.accessor(times, "SCALAR", minmax=True)
-        tout = b.accessor(a.reshape(-1), "SCALAR")
-        doc["animations"] = [{"name": "performance", "samplers": [{"input": tin, "output": tout,
-                                                                   "interpolation": "LINEAR"}],
-                              "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}],
-                              "extras": {"fps": float(fps), "frames": int(len(a))}}]
-    doc["accessors"] = b.accessors
-    doc["bufferViews"] = b.views
-    doc["buffers"] = [{"byteLength": b.size}]
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(_glb_bytes(doc, b"".join(b.blobs)))
-    return path
+    return material
+
+
+def _glb_animations(b: _Builder, animation: np.ndarray, S: int, fps: float) -> list[dict]:
+    """The ``animations`` entry: the (N, S) weights, linearly interpolated, frame i at i / fps seconds."""
+    a = check_animation(animation, S, fps)
+    times = np.arange(len(a), dtype=np.float64) / fps
+    tin = b.accessor(times, "SCALAR", minmax=True)
+    tout = b.accessor(a.reshape(-1), "SCALAR")
+    return [{"name": "performance", "samplers": [{"input": tin, "output": tout, "interpolation": "LINEAR"}],
+             "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}],
+             "extras": {"fps": float(fps), "frames": int(len(a))}}]
 
 
 def _glb_bytes(doc: dict, blob: bytes) -> bytes:

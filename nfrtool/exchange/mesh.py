@@ -67,6 +67,29 @@ def _fan(poly: list[int]) -> list[tuple[int, int, int]]:
 
 
 def _read_obj(path: Path, vertices_only: bool = False) -> Mesh:
+    text = _obj_decode(path)
+    vlines, vtlines, vnlines, flines = _obj_split_lines(text, vertices_only)
+    if not vlines:
+        raise MeshError("no vertices (empty or not an OBJ file)", path)
+    vertices = _obj_rows(vlines, 3, "vertex", path)
+    uv = _obj_rows(vtlines, 2, "texture coordinate", path) if vtlines else None
+    normals = _obj_rows(vnlines, 3, "normal", path) if vnlines else None
+    if vertices_only:
+        return Mesh(vertices, np.zeros((0, 3), np.int64), path=path)
+    nv, nt, nn = len(vertices), 0 if uv is None else len(uv), 0 if normals is None else len(normals)
+    fast_faces = _fast_faces(flines, nv)
+    if fast_faces is not None:  # plain triangles "f a b c": no per-triangle Python loop
+        return Mesh(vertices, fast_faces, path=path)
+    fv, ft, fn, has_t, has_n = _obj_faces(flines, (nv, nt, nn), path)
+    faces = np.array(fv, dtype=np.int64).reshape(-1, 3)
+    face_uv = np.array(ft, dtype=np.int64).reshape(-1, 3) if (has_t and uv is not None and ft) else None
+    face_n = np.array(fn, dtype=np.int64).reshape(-1, 3) if (has_n and normals is not None and fn) else None
+    return Mesh(vertices, faces, uv if face_uv is not None else None, face_uv,
+                normals if face_n is not None else None, face_n, path=path)
+
+
+def _obj_decode(path: Path) -> str:
+    """The OBJ file's text (UTF-8, else Latin-1); MeshError when it holds binary data (NUL bytes)."""
     try:
         text = path.read_bytes().decode("utf-8")
     except UnicodeDecodeError:
@@ -78,6 +101,12 @@ def _read_obj(path: Path, vertices_only: bool = False) -> Mesh:
             raise MeshError("not a text OBJ file (binary data)", path) from None
     if "\x00" in text:
         raise MeshError("not a text OBJ file (binary data)", path)
+    return text
+
+
+def _obj_split_lines(text: str, vertices_only: bool
+                     ) -> tuple[list[str], list[str], list[str], list[tuple[int, str]]]:
+    """The bodies of the ``v``, ``vt`` and ``vn`` lines, and (line number, body) of the ``f`` lines."""
     vlines: list[str] = []
     vtlines: list[str] = []
     vnlines: list[str] = []
@@ -91,61 +120,68 @@ def _read_obj(path: Path, vertices_only: bool = False) -> Mesh:
             vnlines.append(line[3:])
         elif line.startswith("f ") and not vertices_only:
             flines.append((lineno, line[2:]))
-    if not vlines:
-        raise MeshError("no vertices (empty or not an OBJ file)", path)
+    return vlines, vtlines, vnlines, flines
 
-    def parse_rows(rows: list[str], width: int, what: str) -> np.ndarray:
-        out = np.empty((len(rows), width))
-        try:
-            for i, r in enumerate(rows):
-                parts = r.split()
-                if len(parts) < width:
-                    raise ValueError
-                out[i] = [float(p) for p in parts[:width]]
-        except ValueError:
-            raise MeshError(f"{what} {i + 1} is malformed ({r.strip()[:40]!r}; truncated file?)", path) from None
-        return out
 
-    def rows(lines: list[str], width: int, what: str) -> np.ndarray:
-        fast = _fast_rows(lines, width)
-        return fast if fast is not None else parse_rows(lines, width, what)
+def _obj_parse_rows(rows: list[str], width: int, what: str, path: Path) -> np.ndarray:
+    """Rows of at least ``width`` numbers, one by one; MeshError naming the first malformed row."""
+    out = np.empty((len(rows), width))
+    try:
+        for i, r in enumerate(rows):
+            parts = r.split()
+            if len(parts) < width:
+                raise ValueError
+            out[i] = [float(p) for p in parts[:width]]
+    except ValueError:
+        raise MeshError(f"{what} {i + 1} is malformed ({r.strip()[:40]!r}; truncated file?)", path) from None
+    return out
 
-    vertices = rows(vlines, 3, "vertex")
-    uv = rows(vtlines, 2, "texture coordinate") if vtlines else None
-    normals = rows(vnlines, 3, "normal") if vnlines else None
-    if vertices_only:
-        return Mesh(vertices, np.zeros((0, 3), np.int64), path=path)
-    nv, nt, nn = len(vertices), 0 if uv is None else len(uv), 0 if normals is None else len(normals)
-    fast_faces = _fast_faces(flines, nv)
-    if fast_faces is not None:  # plain triangles "f a b c": no per-triangle Python loop
-        return Mesh(vertices, fast_faces, path=path)
+
+def _obj_rows(lines: list[str], width: int, what: str, path: Path) -> np.ndarray:
+    """(len(lines), width) float64 rows: the fast parse, else the row-by-row one."""
+    fast = _fast_rows(lines, width)
+    return fast if fast is not None else _obj_parse_rows(lines, width, what, path)
+
+
+def _obj_index(tok: str, n: int, lineno: int, path: Path) -> int:
+    """A 1-based (or negative, relative) OBJ index as a 0-based one; MeshError when out of range."""
+    k = int(tok)
+    k = k - 1 if k > 0 else n + k
+    if not 0 <= k < n:
+        raise MeshError(f"line {lineno}: face index {tok} out of range (1..{n})", path)
+    return k
+
+
+def _obj_face(lineno: int, body: str, counts: tuple[int, int, int], path: Path
+              ) -> tuple[list[int], list[int], list[int]]:
+    """One face line's vertex, texture-coordinate and normal indices (0-based)."""
+    nv, nt, nn = counts
+    toks = body.split()
+    if len(toks) < 3:
+        raise MeshError(f"line {lineno}: face with {len(toks)} vertices (truncated file?)", path)
+    pv, pt, pn = [], [], []
+    try:
+        for tok in toks:
+            parts = tok.split("/")
+            pv.append(_obj_index(parts[0], nv, lineno, path))
+            if len(parts) > 1 and parts[1]:
+                pt.append(_obj_index(parts[1], nt, lineno, path))
+            if len(parts) > 2 and parts[2]:
+                pn.append(_obj_index(parts[2], nn, lineno, path))
+    except ValueError:
+        raise MeshError(f"line {lineno}: malformed face {body.strip()[:40]!r}", path) from None
+    return pv, pt, pn
+
+
+def _obj_faces(flines: list[tuple[int, str]], counts: tuple[int, int, int], path: Path):
+    """Fan-triangulated (vertex, uv, normal) corner triples of the face lines, and whether every face
+    had uv / normal indices: ``(fv, ft, fn, has_t, has_n)``."""
     fv: list[tuple[int, int, int]] = []
     ft: list[tuple[int, int, int]] = []
     fn: list[tuple[int, int, int]] = []
     has_t = has_n = True
-
-    def idx(tok: str, n: int, lineno: int) -> int:
-        k = int(tok)
-        k = k - 1 if k > 0 else n + k
-        if not 0 <= k < n:
-            raise MeshError(f"line {lineno}: face index {tok} out of range (1..{n})", path)
-        return k
-
     for lineno, body in flines:
-        toks = body.split()
-        if len(toks) < 3:
-            raise MeshError(f"line {lineno}: face with {len(toks)} vertices (truncated file?)", path)
-        pv, pt, pn = [], [], []
-        try:
-            for tok in toks:
-                parts = tok.split("/")
-                pv.append(idx(parts[0], nv, lineno))
-                if len(parts) > 1 and parts[1]:
-                    pt.append(idx(parts[1], nt, lineno))
-                if len(parts) > 2 and parts[2]:
-                    pn.append(idx(parts[2], nn, lineno))
-        except ValueError:
-            raise MeshError(f"line {lineno}: malformed face {body.strip()[:40]!r}", path) from None
+        pv, pt, pn = _obj_face(lineno, body, counts, path)
         fv.extend(_fan(pv))
         if len(pt) == len(pv):
             ft.extend(_fan(pt))
@@ -155,11 +191,7 @@ def _read_obj(path: Path, vertices_only: bool = False) -> Mesh:
             fn.extend(_fan(pn))
         else:
             has_n = False
-    faces = np.array(fv, dtype=np.int64).reshape(-1, 3)
-    face_uv = np.array(ft, dtype=np.int64).reshape(-1, 3) if (has_t and uv is not None and ft) else None
-    face_n = np.array(fn, dtype=np.int64).reshape(-1, 3) if (has_n and normals is not None and fn) else None
-    return Mesh(vertices, faces, uv if face_uv is not None else None, face_uv,
-                normals if face_n is not None else None, face_n, path=path)
+    return fv, ft, fn, has_t, has_n
 
 
 def _fast_rows(lines: list[str], width: int, dtype=np.float64) -> np.ndarray | None:

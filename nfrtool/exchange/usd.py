@@ -72,7 +72,7 @@ def write_usd(path: str | Path, mesh: Mesh, deltas: np.ndarray, names: list[str]
     unit_m: metres per mesh unit (``metersPerUnit``; 0.01 when None — nfrtool's canonical cm).
     """
     Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt = _pxr()
-    from nfrtool.exchange.gltf import find_texture, gltf_normals
+    from nfrtool.exchange.gltf import gltf_normals
 
     path = Path(path)
     if path.suffix.lower() not in USD_SUFFIXES:
@@ -95,87 +95,134 @@ def write_usd(path: str | Path, mesh: Mesh, deltas: np.ndarray, names: list[str]
         UsdGeom.SetStageMetersPerUnit(stage, float(unit_m) if unit_m else 0.01)
         root = UsdSkel.Root.Define(stage, f"/{root_name}")
         stage.SetDefaultPrim(root.GetPrim())
-        skel = UsdSkel.Skeleton.Define(stage, f"/{root_name}/Skel")
-        skel.CreateJointsAttr(Vt.TokenArray(["root"]))
-        skel.CreateJointNamesAttr(Vt.TokenArray(["root"]))
-        eye = Vt.Matrix4dArray([Gf.Matrix4d(1.0)])
-        skel.CreateBindTransformsAttr(eye)
-        skel.CreateRestTransformsAttr(eye)
-        anim = UsdSkel.Animation.Define(stage, f"/{root_name}/Skel/Anim")
-        anim.CreateBlendShapesAttr(Vt.TokenArray(prim_names))
-        w0 = np.zeros(S) if weights is None else np.asarray(weights, np.float64).reshape(S)
-        wattr = anim.CreateBlendShapeWeightsAttr(Vt.FloatArray.FromNumpy(w0.astype(np.float32)))
-        UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
-
-        geo = UsdGeom.Mesh.Define(stage, f"/{root_name}/Face")
-        geo.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(v.astype(np.float32)))
-        geo.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32)))
-        geo.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(faces.ravel().astype(np.int32)))
-        geo.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(n0.astype(np.float32)))
-        geo.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
-        geo.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
-        geo.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*map(float, v.min(0))), Gf.Vec3f(*map(float, v.max(0)))]))
-        has_uv = mesh.uv is not None and mesh.face_uv is not None
-        if has_uv:
-            st = UsdGeom.PrimvarsAPI(geo).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
-                                                         UsdGeom.Tokens.faceVarying)
-            st.Set(Vt.Vec2fArray.FromNumpy(np.asarray(mesh.uv, np.float32)))
-            st.SetIndices(Vt.IntArray.FromNumpy(np.asarray(mesh.face_uv, np.int32).ravel()))
-        bind = UsdSkel.BindingAPI.Apply(geo.GetPrim())
-        bind.CreateSkeletonRel().SetTargets([skel.GetPath()])
-        bind.CreateJointIndicesPrimvar(constant=True, elementSize=1).Set(Vt.IntArray([0]))
-        bind.CreateJointWeightsPrimvar(constant=True, elementSize=1).Set(Vt.FloatArray([1.0]))
-        bind.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
-        bind.CreateBlendShapesAttr(Vt.TokenArray(prim_names))
-        targets = []
-        for s, pn in enumerate(prim_names):
-            bs = UsdSkel.BlendShape.Define(stage, geo.GetPath().AppendChild(pn))
-            moved = np.linalg.norm(d[s], axis=1) > params.still_tol * extent
-            dn = gltf_normals(v + d[s], faces) - n0 if moved.any() else np.zeros_like(v)
-            touched = moved | (np.linalg.norm(dn, axis=1) > params.normal_tol)
-            idx = np.flatnonzero(touched)
-            if len(idx) == 0:
-                idx = np.array([0])  # an empty shape (ARKit's tongueOut): one zero offset
-            off = np.where(moved[:, None], d[s], 0.0)[idx]
-            bs.CreateOffsetsAttr(Vt.Vec3fArray.FromNumpy(off.astype(np.float32)))
-            bs.CreateNormalOffsetsAttr(Vt.Vec3fArray.FromNumpy(dn[idx].astype(np.float32)))
-            bs.CreatePointIndicesAttr(Vt.IntArray.FromNumpy(idx.astype(np.int32)))
-            targets.append(bs.GetPath())
+        skel, wattr = _usd_skeleton(stage, root_name, prim_names, weights)
+        geo, has_uv = _usd_face_mesh(stage, root_name, mesh, v, faces, n0)
+        bind = _usd_bind_skeleton(geo, skel, prim_names)
+        targets = _usd_blendshapes(stage, geo, prim_names, (v, d, faces, n0), extent, params)
         bind.CreateBlendShapeTargetsRel().SetTargets(targets)
-
-        mat = UsdShade.Material.Define(stage, f"/{root_name}/Looks/face")
-        sh = UsdShade.Shader.Define(stage, f"/{root_name}/Looks/face/surface")
-        sh.CreateIdAttr("UsdPreviewSurface")
-        sh.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(float(params.roughness))
-        sh.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(0.0)
-        color = sh.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f)
-        color.Set(Gf.Vec3f(*params.base_color))
-        tex_path = find_texture(mesh) if texture is True else (Path(texture) if texture else None)
-        if tex_path is not None and has_uv:
-            reader = UsdShade.Shader.Define(stage, f"/{root_name}/Looks/face/st")
-            reader.CreateIdAttr("UsdPrimvarReader_float2")
-            reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")
-            tex = UsdShade.Shader.Define(stage, f"/{root_name}/Looks/face/diffuse")
-            tex.CreateIdAttr("UsdUVTexture")
-            rel = os.path.relpath(Path(tex_path).resolve(), path.resolve().parent)
-            tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(rel.replace(os.sep, "/"))
-            tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
-            color.ConnectToSource(tex.ConnectableAPI(), "rgb")
-        mat.CreateSurfaceOutput().ConnectToSource(sh.ConnectableAPI(), "surface")
-        UsdShade.MaterialBindingAPI.Apply(geo.GetPrim()).Bind(mat)
-
+        _usd_material(stage, root_name, geo, mesh, texture, has_uv, path, params)
         if animation is not None:
-            a = check_animation(animation, S, fps)
-            stage.SetTimeCodesPerSecond(float(fps))
-            stage.SetFramesPerSecond(float(fps))
-            stage.SetStartTimeCode(0)
-            stage.SetEndTimeCode(len(a) - 1)
-            a32 = a.astype(np.float32)
-            for i in range(len(a)):
-                wattr.Set(Vt.FloatArray.FromNumpy(a32[i]), Usd.TimeCode(i))
+            _usd_animation(stage, wattr, animation, S, fps)
         stage.GetRootLayer().Save()
         del stage
     return path
+
+
+def _usd_skeleton(stage, root_name: str, prim_names: list[str], weights: np.ndarray | None):
+    """The one-joint Skeleton and its SkelAnimation (the default pose ``weights``, zeros when None);
+    returns (skeleton, the animation's blendShapeWeights attribute)."""
+    Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt = _pxr()
+    S = len(prim_names)
+    skel = UsdSkel.Skeleton.Define(stage, f"/{root_name}/Skel")
+    skel.CreateJointsAttr(Vt.TokenArray(["root"]))
+    skel.CreateJointNamesAttr(Vt.TokenArray(["root"]))
+    eye = Vt.Matrix4dArray([Gf.Matrix4d(1.0)])
+    skel.CreateBindTransformsAttr(eye)
+    skel.CreateRestTransformsAttr(eye)
+    anim = UsdSkel.Animation.Define(stage, f"/{root_name}/Skel/Anim")
+    anim.CreateBlendShapesAttr(Vt.TokenArray(prim_names))
+    w0 = np.zeros(S) if weights is None else np.asarray(weights, np.float64).reshape(S)
+    wattr = anim.CreateBlendShapeWeightsAttr(Vt.FloatArray.FromNumpy(w0.astype(np.float32)))
+    UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
+    return skel, wattr
+
+
+def _usd_face_mesh(stage, root_name: str, mesh: Mesh, v: np.ndarray, faces: np.ndarray, n0: np.ndarray):
+    """The Face Mesh prim: points, triangles, vertex normals, extent and (when the mesh has them)
+    face-varying indexed UVs; returns (the mesh prim, whether it has UVs)."""
+    Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt = _pxr()
+    geo = UsdGeom.Mesh.Define(stage, f"/{root_name}/Face")
+    geo.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(v.astype(np.float32)))
+    geo.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32)))
+    geo.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(faces.ravel().astype(np.int32)))
+    geo.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(n0.astype(np.float32)))
+    geo.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+    geo.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    geo.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*map(float, v.min(0))), Gf.Vec3f(*map(float, v.max(0)))]))
+    has_uv = mesh.uv is not None and mesh.face_uv is not None
+    if has_uv:
+        st = UsdGeom.PrimvarsAPI(geo).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                     UsdGeom.Tokens.faceVarying)
+        st.Set(Vt.Vec2fArray.FromNumpy(np.asarray(mesh.uv, np.float32)))
+        st.SetIndices(Vt.IntArray.FromNumpy(np.asarray(mesh.face_uv, np.int32).ravel()))
+    return geo, has_uv
+
+
+def _usd_bind_skeleton(geo, skel, prim_names: list[str]):
+    """Bind the mesh rigidly to the skeleton's one joint and name its blend shapes; returns the binding."""
+    Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt = _pxr()
+    bind = UsdSkel.BindingAPI.Apply(geo.GetPrim())
+    bind.CreateSkeletonRel().SetTargets([skel.GetPath()])
+    bind.CreateJointIndicesPrimvar(constant=True, elementSize=1).Set(Vt.IntArray([0]))
+    bind.CreateJointWeightsPrimvar(constant=True, elementSize=1).Set(Vt.FloatArray([1.0]))
+    bind.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
+    bind.CreateBlendShapesAttr(Vt.TokenArray(prim_names))
+    return bind
+
+
+def _usd_blendshapes(stage, geo, prim_names: list[str], arrays, extent: float, params: UsdParams) -> list:
+    """One BlendShape prim per target under the mesh (only the vertices that move or whose normal
+    changes); ``arrays`` = (vertices, deltas, faces, neutral normals). Returns their paths."""
+    Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt = _pxr()
+    from nfrtool.exchange.gltf import gltf_normals
+
+    v, d, faces, n0 = arrays
+    targets = []
+    for s, pn in enumerate(prim_names):
+        bs = UsdSkel.BlendShape.Define(stage, geo.GetPath().AppendChild(pn))
+        moved = np.linalg.norm(d[s], axis=1) > params.still_tol * extent
+        dn = gltf_normals(v + d[s], faces) - n0 if moved.any() else np.zeros_like(v)
+        touched = moved | (np.linalg.norm(dn, axis=1) > params.normal_tol)
+        idx = np.flatnonzero(touched)
+        if len(idx) == 0:
+            idx = np.array([0])  # an empty shape (ARKit's tongueOut): one zero offset
+        off = np.where(moved[:, None], d[s], 0.0)[idx]
+        bs.CreateOffsetsAttr(Vt.Vec3fArray.FromNumpy(off.astype(np.float32)))
+        bs.CreateNormalOffsetsAttr(Vt.Vec3fArray.FromNumpy(dn[idx].astype(np.float32)))
+        bs.CreatePointIndicesAttr(Vt.IntArray.FromNumpy(idx.astype(np.int32)))
+        targets.append(bs.GetPath())
+    return targets
+
+
+def _usd_material(stage, root_name: str, geo, mesh: Mesh, texture, has_uv: bool, path: Path,
+                  params: UsdParams) -> None:
+    """The UsdPreviewSurface material (textured when there is a texture and UVs), bound to the mesh."""
+    Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt = _pxr()
+    from nfrtool.exchange.gltf import find_texture
+
+    mat = UsdShade.Material.Define(stage, f"/{root_name}/Looks/face")
+    sh = UsdShade.Shader.Define(stage, f"/{root_name}/Looks/face/surface")
+    sh.CreateIdAttr("UsdPreviewSurface")
+    sh.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(float(params.roughness))
+    sh.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(0.0)
+    color = sh.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f)
+    color.Set(Gf.Vec3f(*params.base_color))
+    tex_path = find_texture(mesh) if texture is True else (Path(texture) if texture else None)
+    if tex_path is not None and has_uv:
+        reader = UsdShade.Shader.Define(stage, f"/{root_name}/Looks/face/st")
+        reader.CreateIdAttr("UsdPrimvarReader_float2")
+        reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")
+        tex = UsdShade.Shader.Define(stage, f"/{root_name}/Looks/face/diffuse")
+        tex.CreateIdAttr("UsdUVTexture")
+        rel = os.path.relpath(Path(tex_path).resolve(), path.resolve().parent)
+        tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(rel.replace(os.sep, "/"))
+        tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
+        color.ConnectToSource(tex.ConnectableAPI(), "rgb")
+    mat.CreateSurfaceOutput().ConnectToSource(sh.ConnectableAPI(), "surface")
+    UsdShade.MaterialBindingAPI.Apply(geo.GetPrim()).Bind(mat)
+
+
+def _usd_animation(stage, wattr, animation: np.ndarray, S: int, fps: float) -> None:
+    """The stage's time range at ``fps`` and one blendShapeWeights time sample per frame."""
+    Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt = _pxr()
+    a = check_animation(animation, S, fps)
+    stage.SetTimeCodesPerSecond(float(fps))
+    stage.SetFramesPerSecond(float(fps))
+    stage.SetStartTimeCode(0)
+    stage.SetEndTimeCode(len(a) - 1)
+    a32 = a.astype(np.float32)
+    for i in range(len(a)):
+        wattr.Set(Vt.FloatArray.FromNumpy(a32[i]), Usd.TimeCode(i))
 
 
 @dataclass

@@ -95,23 +95,7 @@ def read_weights(path: str | Path) -> tuple[np.ndarray, list[str]]:
     if not path.exists():
         raise NfrError("no such file", path)
     if path.suffix.lower() == ".json":
-        try:
-            doc = json.loads(path.read_text())
-            lookup = ict_lookup()
-            rows, frames = [], []
-            for fr in doc["frames"]:
-                w = np.zeros(N_AU)
-                for k, v in fr["weights"].items():
-                    if k.lower() in lookup:
-                        w[AU_INDEX[lookup[k.lower()]]] = float(v)
-                    else:  # ARKit names (``names="arkit"``)
-                        for t in arkit_to_ict_names(k):
-                            w[AU_INDEX[t]] = float(v)
-                rows.append(w)
-                frames.append(str(fr.get("frame", len(frames))))
-        except (ValueError, KeyError, TypeError) as exc:
-            raise NfrError(f"not a weights JSON file ({exc})", path) from None
-        return np.array(rows).reshape(-1, N_AU), frames
+        return _read_weights_json(path)
     with open(path, newline="") as fh:
         rows = list(csv.reader(fh))
     if not rows or not rows[0]:
@@ -120,6 +104,41 @@ def read_weights(path: str | Path) -> tuple[np.ndarray, list[str]]:
     lower = [h.lower() for h in header]
     if "timecode" in lower:
         return read_livelink(path)
+    cols = _weights_csv_columns(lower)
+    if not cols:
+        raise NfrError("no blendshape columns found in header", path)
+    fcol = lower.index("frame") if "frame" in lower else None
+    return _weights_csv_rows(rows, cols, fcol, path)
+
+
+def _json_frame_weights(weights: dict, lookup: dict) -> np.ndarray:
+    """One JSON frame's ``{name: value}`` as (53,) ICT weights (ICT names, else ARKit names)."""
+    w = np.zeros(N_AU)
+    for k, v in weights.items():
+        if k.lower() in lookup:
+            w[AU_INDEX[lookup[k.lower()]]] = float(v)
+        else:  # ARKit names (``names="arkit"``)
+            for t in arkit_to_ict_names(k):
+                w[AU_INDEX[t]] = float(v)
+    return w
+
+
+def _read_weights_json(path: Path) -> tuple[np.ndarray, list[str]]:
+    """The JSON form of :func:`read_weights`."""
+    try:
+        doc = json.loads(path.read_text())
+        lookup = ict_lookup()
+        rows, frames = [], []
+        for fr in doc["frames"]:
+            rows.append(_json_frame_weights(fr["weights"], lookup))
+            frames.append(str(fr.get("frame", len(frames))))
+    except (ValueError, KeyError, TypeError) as exc:
+        raise NfrError(f"not a weights JSON file ({exc})", path) from None
+    return np.array(rows).reshape(-1, N_AU), frames
+
+
+def _weights_csv_columns(lower: list[str]) -> dict[int, list[str]]:
+    """CSV column index -> the ICT names it sets, from the lower-cased header (ICT or ARKit names)."""
     lookup = ict_lookup()
     cols = {}
     for j, h in enumerate(lower):
@@ -127,9 +146,12 @@ def read_weights(path: str | Path) -> tuple[np.ndarray, list[str]]:
             cols[j] = [lookup[h]]
         elif arkit_to_ict_names(h):
             cols[j] = arkit_to_ict_names(h)
-    if not cols:
-        raise NfrError("no blendshape columns found in header", path)
-    fcol = lower.index("frame") if "frame" in lower else None
+    return cols
+
+
+def _weights_csv_rows(rows: list[list[str]], cols: dict[int, list[str]], fcol: int | None,
+                      path: Path) -> tuple[np.ndarray, list[str]]:
+    """The data rows of a weights CSV (blank rows skipped): ((N, 53) weights, frame labels)."""
     out, frames = [], []
     for i, r in enumerate(rows[1:], start=2):
         if not r:

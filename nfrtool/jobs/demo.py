@@ -43,41 +43,15 @@ def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36, mode
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     src_v, src_f = grid_face(IDENTITIES["ada"])
-    if target is None:
-        tgt_v, tgt_f = delaunay_face(IDENTITIES["bo"])
-        tgt_mesh = Mesh(tgt_v, tgt_f)
-        out_mesh = tgt_mesh
-
-        def to_user(x):
-            return x
-        truth_available = True
-    else:
-        from nfrtool.exchange.units import units_scale
-
-        user_mesh = read_mesh(target)
-        k, unit = units_scale("auto", user_mesh.vertices)
-        centre = user_mesh.vertices.mean(axis=0)
-        info(f"demo: {target.name} read as {unit} (guessed from its size)")
-        from nfrtool.standardize.report import axes_rotation
-
-        R = axes_rotation(front, up)  # the user's axes -> +z front, +y up
-        tgt_mesh = user_mesh.with_vertices((user_mesh.vertices - centre) @ R.T * k)  # cm, centred
-        out_mesh = user_mesh  # outputs go back to the user's frame and units
-
-        def to_user(x):
-            return (x / k) @ R + centre
-        tgt_v, tgt_f = tgt_mesh.vertices, tgt_mesh.faces
-        truth_available = False
+    tgt_mesh, out_mesh, to_user = _demo_target(target, front, up)
+    tgt_v, tgt_f = tgt_mesh.vertices, tgt_mesh.faces
+    truth_available = target is None
     weights = keyframed_performance(n_frames)
     frames = np.stack([src_v + expression_offsets(src_v, w) for w in weights])
 
     info(f"demo: source {len(src_v)} vertices (grid), target {len(tgt_v)} vertices "
          f"({'Delaunay' if target is None else target.name}), {n_frames} frames")
-    write_mesh(out_dir / "source_neutral.obj", vertices=src_v, faces=src_f)
-    write_mesh(out_dir / "target_neutral.obj", out_mesh)
-    for i in progress_bar(range(n_frames), desc="source frames"):
-        write_mesh(out_dir / "source" / f"frame_{i:03d}.obj", vertices=frames[i], faces=src_f)
-    write_weights(out_dir / "weights.csv", weights, frames=[f"frame_{i:03d}" for i in range(n_frames)])
+    _demo_write_source(out_dir, src_v, src_f, out_mesh, frames, weights)
 
     corr = nearest_correspondence(src_v, tgt_v)
     solver = PoissonSolver(tgt_v, tgt_f)
@@ -96,13 +70,7 @@ def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36, mode
     if out_nfr is not None:
         rows.append((out_nfr, tgt_f, "NFR (neural model)"))
     if truth_available:
-        truth = np.stack([tgt_v + expression_offsets(tgt_v, w) for w in weights])
-        err_mm = _err_mm(out, truth)
-        still_mm = 10.0 * np.linalg.norm((truth - truth.mean(1, keepdims=True)) - (tgt_v - tgt_v.mean(0)), axis=-1)
-        report["error_mm"] = _stats(err_mm)
-        report["doing_nothing_mm"] = {"mean": float(still_mm.mean())}
-        if out_nfr is not None:
-            report["nfr"]["error_mm"] = _stats(_err_mm(out_nfr, truth))
+        _demo_score_truth(report, out, out_nfr, tgt_v, weights)
     sheet = out_dir / "contact_sheet.png"
     try:
         _contact_sheet(sheet, rows, picks=np.linspace(0, n_frames - 1, 6).round().astype(int))
@@ -111,6 +79,63 @@ def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36, mode
         info(f"demo: no contact sheet ({exc})")
     write_json(out_dir / "report.json", report)
     dt = time.perf_counter() - t0
+    err = _demo_error_text(report, truth_available)
+    report["summary"] = f"demo: {n_frames} frames retargeted in {dt:.1f} s{err}; outputs in {out_dir}/"
+    return report
+
+
+def _demo_target(target: Path | None, front: str | None, up: str | None):
+    """The target: (mesh in the demo's frame (cm, centred, +z front, +y up), mesh the outputs are
+    written on, function from the demo's frame back to the output mesh's); the procedural "bo"
+    face on a Delaunay triangulation when ``target`` is None."""
+    if target is None:
+        tgt_v, tgt_f = delaunay_face(IDENTITIES["bo"])
+        tgt_mesh = Mesh(tgt_v, tgt_f)
+
+        def to_user(x):
+            return x
+        return tgt_mesh, tgt_mesh, to_user
+    from nfrtool.exchange.units import units_scale
+
+    user_mesh = read_mesh(target)
+    k, unit = units_scale("auto", user_mesh.vertices)
+    centre = user_mesh.vertices.mean(axis=0)
+    info(f"demo: {target.name} read as {unit} (guessed from its size)")
+    from nfrtool.standardize.report import axes_rotation
+
+    R = axes_rotation(front, up)  # the user's axes -> +z front, +y up
+    tgt_mesh = user_mesh.with_vertices((user_mesh.vertices - centre) @ R.T * k)  # cm, centred
+
+    def to_user(x):
+        return (x / k) @ R + centre
+    return tgt_mesh, user_mesh, to_user  # outputs go back to the user's frame and units
+
+
+def _demo_write_source(out_dir: Path, src_v: np.ndarray, src_f: np.ndarray, out_mesh: Mesh,
+                       frames: np.ndarray, weights: np.ndarray) -> None:
+    """Write the two neutrals, the source frames and the performance's weights CSV."""
+    n_frames = len(frames)
+    write_mesh(out_dir / "source_neutral.obj", vertices=src_v, faces=src_f)
+    write_mesh(out_dir / "target_neutral.obj", out_mesh)
+    for i in progress_bar(range(n_frames), desc="source frames"):
+        write_mesh(out_dir / "source" / f"frame_{i:03d}.obj", vertices=frames[i], faces=src_f)
+    write_weights(out_dir / "weights.csv", weights, frames=[f"frame_{i:03d}" for i in range(n_frames)])
+
+
+def _demo_score_truth(report: dict, out: np.ndarray, out_nfr: np.ndarray | None, tgt_v: np.ndarray,
+                      weights: np.ndarray) -> None:
+    """Score the transfer (and NFR's output) against the procedural ground truth, into ``report``."""
+    truth = np.stack([tgt_v + expression_offsets(tgt_v, w) for w in weights])
+    err_mm = _err_mm(out, truth)
+    still_mm = 10.0 * np.linalg.norm((truth - truth.mean(1, keepdims=True)) - (tgt_v - tgt_v.mean(0)), axis=-1)
+    report["error_mm"] = _stats(err_mm)
+    report["doing_nothing_mm"] = {"mean": float(still_mm.mean())}
+    if out_nfr is not None:
+        report["nfr"]["error_mm"] = _stats(_err_mm(out_nfr, truth))
+
+
+def _demo_error_text(report: dict, truth_available: bool) -> str:
+    """The summary's error part (empty without ground truth); warns when NFR's codes barely move."""
     err = (f", deformation transfer error {report['error_mm']['mean']:.2f} mm "
            f"(doing nothing {report['doing_nothing_mm']['mean']:.2f} mm)") if truth_available else ""
     if "nfr" in report and "error_mm" in report["nfr"]:
@@ -120,8 +145,7 @@ def run_demo(out_dir: Path, target: Path | None = None, n_frames: int = 36, mode
         from nfrtool.nn.evaluate import motion_warning
 
         warn("demo: " + motion_warning(report["nfr"]["code_motion"], "the NFR model"))
-    report["summary"] = f"demo: {n_frames} frames retargeted in {dt:.1f} s{err}; outputs in {out_dir}/"
-    return report
+    return err
 
 
 def _err_mm(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:

@@ -88,21 +88,9 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     src_paths = resolve_inputs(sources)
     tgt = read_mesh(target)
     if is_rig_file(out):
-        check_writable([out, *([codes] if codes else [])], kind="file")
-        first, frames = read_sequence(src_paths, progress=True)
-        sp, src_canon, neutral = _prepare_source(first, frames, source_neutral, standardize, units, facekit, front, up)
-        tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
-        z = backend.encode(src_canon, sp.faces, batch=batch, neutral=neutral)
-        rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces), backend.name, names=names,
-                         animation=z[:, :N_AU], fps=fps)
-        if codes:
-            write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=names or "ict")
-        dt = time.perf_counter() - t0
-        return {"command": "retarget", "method": backend.name, "frames": len(src_paths), "written": 1,
-                "skipped": 0, "target": str(target), "seconds": round(dt, 3), **rep,
-                "source_standardization": sp.report, "target_standardization": tp.report,
-                "summary": f"retargeted {len(src_paths)} frame(s) onto {Path(target).name} as one animated "
-                           f"{Path(out).suffix[1:]} ({rep['fps']:g} fps) with {backend.name} in {dt:.1f} s"}
+        return _retarget_rig_file(backend, src_paths, target, tgt, out, codes, t0, source_neutral=source_neutral,
+                                  standardize=standardize, units=units, facekit=facekit, front=front, up=up,
+                                  batch=batch, names=names, fps=fps)
     outs = _mesh_outputs(src_paths, Path(out), _suffix(tgt))
     todo = [i for i, p in enumerate(outs) if not (skip_existing and p.exists())]
     check_writable([*(outs[i] for i in todo), *([codes] if codes else [])], kind="file")  # before any write
@@ -150,6 +138,31 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
             "skipped": len(outs) - len(todo), "target": str(target), "seconds": round(dt, 3),
             "source_standardization": sp.report, "target_standardization": tp.report,
             "summary": f"retargeted {len(todo)} frame(s) onto {Path(target).name} with {backend.name} in {dt:.1f} s"}
+
+
+def _retarget_rig_file(backend, src_paths: list[Path], target: str | Path, tgt: Mesh, out: str | Path,
+                       codes: str | Path | None, t0: float, *, source_neutral, standardize: bool, units: str,
+                       facekit, front: str | None, up: str | None, batch: int, names: str | None,
+                       fps: float) -> dict:
+    """:func:`retarget` into one animated rig file (``out`` a .glb / .usd* / .fbx): the target's
+    blendshapes keyed by the weights found per source frame; returns the report."""
+    from nfrtool.exchange.weights import write_weights
+
+    check_writable([out, *([codes] if codes else [])], kind="file")
+    first, frames = read_sequence(src_paths, progress=True)
+    sp, src_canon, neutral = _prepare_source(first, frames, source_neutral, standardize, units, facekit, front, up)
+    tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
+    z = backend.encode(src_canon, sp.faces, batch=batch, neutral=neutral)
+    rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces), backend.name, names=names,
+                     animation=z[:, :N_AU], fps=fps)
+    if codes:
+        write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=names or "ict")
+    dt = time.perf_counter() - t0
+    return {"command": "retarget", "method": backend.name, "frames": len(src_paths), "written": 1,
+            "skipped": 0, "target": str(target), "seconds": round(dt, 3), **rep,
+            "source_standardization": sp.report, "target_standardization": tp.report,
+            "summary": f"retargeted {len(src_paths)} frame(s) onto {Path(target).name} as one animated "
+                       f"{Path(out).suffix[1:]} ({rep['fps']:g} fps) with {backend.name} in {dt:.1f} s"}
 
 
 def _prepare_source(first: Mesh, frames: np.ndarray, neutral_path: str | Path | None, standardize: bool,

@@ -143,97 +143,145 @@ def build_dataset(facekit: str | Path, out_dir: str | Path, arkit_csvs=(), templ
     s_rid, s_rau, s_tid, s_real = root.spawn(4)
     rng_train_id, rng_au = np.random.default_rng(s_rid), np.random.default_rng(s_rau)
     rng_test_id, rng_real = np.random.default_rng(s_tid), np.random.default_rng(s_real)
-
-    id_table: list[np.ndarray] = []
-    id_split: list[str] = []
-    id_dataset: list[str] = []
-    cols: dict[str, list] = {k: [] for k in ("identity_index", "aus", "split", "dataset", "source", "frame")}
-
-    def add_ids(w: np.ndarray, split: str, ds: str) -> list[int]:
-        start = len(id_table)
-        id_table.extend(w)
-        id_split.extend([split] * len(w))
-        id_dataset.extend([ds] * len(w))
-        return list(range(start, start + len(w)))
-
+    table = _SampleTable()
     counts: dict[str, dict[str, int]] = {}
     # ---- ICT-Random-AU: split by identity
     if n_random_ids > 0 and n_random_aus > 0:
-        ntr, nva, nte = _split_counts(n_random_ids)
-        groups = [("train", add_ids(train_identities(rng_train_id, ntr), "train", "random_au")),
-                  ("val", add_ids(train_identities(rng_train_id, nva), "val", "random_au")),
-                  ("test", add_ids(test_identities(rng_test_id, nte), "test", "random_au"))]
-        counts["random_au"] = {}
-        for split, ids in groups:
-            for k in ids:
-                au = random_aus(rng_au, n_random_aus, max_active=max_active)
-                cols["identity_index"] += [k] * n_random_aus
-                cols["aus"].append(au)
-                cols["split"] += [split] * n_random_aus
-                cols["dataset"] += ["random_au"] * n_random_aus
-                cols["source"] += [-1] * n_random_aus
-                cols["frame"] += [-1] * n_random_aus
-            counts["random_au"][split] = len(ids) * n_random_aus
+        counts["random_au"] = _random_au_samples(table, (rng_train_id, rng_test_id, rng_au), n_random_ids,
+                                                 n_random_aus, max_active)
     # ---- ICT-Real-AU: split on frames
     sources = []
     if n_real_ids > 0 and n_real_frames > 0 and arkit_csvs:
-        all_w, all_src, all_frame = [], [], []
-        for si, p in enumerate(arkit_csvs):
-            w, _ = read_livelink(p)
-            all_w.append(w)
-            all_src.append(np.full(len(w), si))
-            all_frame.append(np.arange(len(w)))
-            st = p.stat()
-            sources.append({"path": str(p.resolve()), "name": p.name, "size": st.st_size, "frames": len(w)})
-        W = np.concatenate(all_w)
-        src = np.concatenate(all_src)
-        frm = np.concatenate(all_frame)
-        if n_real_frames > len(W):
-            raise UsageError(f"--real-frames {n_real_frames}: the ARKit CSVs hold only {len(W)} frames")
-        pick = np.unique(np.linspace(0, len(W) - 1, n_real_frames).round().astype(np.int64))
-        perm = rng_real.permutation(len(pick))
-        ntr, nva, nte = _frame_split(len(pick))
-        frame_groups = {"train": pick[perm[:ntr]], "val": pick[perm[ntr:ntr + nva]], "test": pick[perm[ntr + nva:]]}
-        tr_ids = add_ids(train_identities(rng_train_id, n_real_ids), "train", "real_au")
-        te_ids = add_ids(test_identities(rng_test_id, n_real_ids), "test", "real_au")
-        counts["real_au"] = {}
-        for split in SPLITS:
-            fr = np.sort(frame_groups[split])
-            ids = te_ids if split == "test" else tr_ids
-            for k in ids:
-                cols["identity_index"] += [k] * len(fr)
-                cols["aus"].append(W[fr])
-                cols["split"] += [split] * len(fr)
-                cols["dataset"] += ["real_au"] * len(fr)
-                cols["source"] += src[fr].tolist()
-                cols["frame"] += frm[fr].tolist()
-            counts["real_au"][split] = len(ids) * len(fr)
-    if not cols["split"]:
+        W, src, frm = _read_arkit_frames(arkit_csvs, sources)
+        counts["real_au"] = _real_au_samples(table, (W, src, frm), (rng_train_id, rng_test_id, rng_real),
+                                             n_real_ids, n_real_frames)
+    if not table.cols["split"]:
         raise UsageError("empty dataset: give Random-AU sizes > 0 or ARKit CSVs for Real-AU")
 
-    identity_table = np.array(id_table).reshape(-1, N_IDENTITY)
+    identity_table, split_codes = _save_samples(out, table)
+    extra = {} if tmpl.face_uv is None else {"face_uv": tmpl.face_uv}
+    save_npz(out / "template.npz", compressed=True, vertex_ids=tmpl.vertex_ids, faces=tmpl.faces, **extra)
+    sizes = {"n_random_ids": n_random_ids, "n_random_aus": n_random_aus,
+             "n_real_ids": n_real_ids, "n_real_frames": n_real_frames, "max_active": max_active}
+    manifest = _dataset_manifest(tmpl, rig, facekit, seed, sizes, counts, identity_table, split_codes, sources)
+    write_json(out / "manifest.json", manifest, indent=1)
+    return manifest
+
+
+class _SampleTable:
+    """The dataset's columns while it is built: the identity table (weights, split, dataset of each
+    identity) and one entry per sample (identity index, AUs, split, dataset, source CSV, frame)."""
+
+    def __init__(self) -> None:
+        self.id_table: list[np.ndarray] = []
+        self.id_split: list[str] = []
+        self.id_dataset: list[str] = []
+        self.cols: dict[str, list] = {k: [] for k in ("identity_index", "aus", "split", "dataset", "source", "frame")}
+
+    def add_ids(self, w: np.ndarray, split: str, ds: str) -> list[int]:
+        """Append identities ``w`` (n, 100); returns their indices in the table."""
+        start = len(self.id_table)
+        self.id_table.extend(w)
+        self.id_split.extend([split] * len(w))
+        self.id_dataset.extend([ds] * len(w))
+        return list(range(start, start + len(w)))
+
+    def add_samples(self, k: int, aus: np.ndarray, split: str, ds: str, source: list, frame: list) -> None:
+        """Append ``len(aus)`` samples of identity ``k``."""
+        n = len(aus)
+        self.cols["identity_index"] += [k] * n
+        self.cols["aus"].append(aus)
+        self.cols["split"] += [split] * n
+        self.cols["dataset"] += [ds] * n
+        self.cols["source"] += source
+        self.cols["frame"] += frame
+
+
+def _random_au_samples(table: _SampleTable, rngs, n_ids: int, n_aus: int, max_active: int) -> dict[str, int]:
+    """ICT-Random-AU, split by identity: ``n_aus`` random AU vectors per identity; returns the counts
+    per split. ``rngs`` = (train identities, test identities, AUs) generators."""
+    rng_train_id, rng_test_id, rng_au = rngs
+    ntr, nva, nte = _split_counts(n_ids)
+    groups = [("train", table.add_ids(train_identities(rng_train_id, ntr), "train", "random_au")),
+              ("val", table.add_ids(train_identities(rng_train_id, nva), "val", "random_au")),
+              ("test", table.add_ids(test_identities(rng_test_id, nte), "test", "random_au"))]
+    counts = {}
+    for split, ids in groups:
+        for k in ids:
+            au = random_aus(rng_au, n_aus, max_active=max_active)
+            table.add_samples(k, au, split, "random_au", [-1] * n_aus, [-1] * n_aus)
+        counts[split] = len(ids) * n_aus
+    return counts
+
+
+def _read_arkit_frames(arkit_csvs: list[Path], sources: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All frames of the Live Link CSVs: (weights (N, 53), source CSV index (N,), frame in it (N,));
+    appends each CSV's description to ``sources``."""
+    all_w, all_src, all_frame = [], [], []
+    for si, p in enumerate(arkit_csvs):
+        w, _ = read_livelink(p)
+        all_w.append(w)
+        all_src.append(np.full(len(w), si))
+        all_frame.append(np.arange(len(w)))
+        st = p.stat()
+        sources.append({"path": str(p.resolve()), "name": p.name, "size": st.st_size, "frames": len(w)})
+    return np.concatenate(all_w), np.concatenate(all_src), np.concatenate(all_frame)
+
+
+def _real_au_samples(table: _SampleTable, frames, rngs, n_ids: int, n_frames: int) -> dict[str, int]:
+    """ICT-Real-AU, split 8:1:1 on ``n_frames`` evenly picked frames; ``frames`` = (W, src, frm) from
+    :func:`_read_arkit_frames`, ``rngs`` = (train identities, test identities, frame split). Returns
+    the counts per split."""
+    W, src, frm = frames
+    rng_train_id, rng_test_id, rng_real = rngs
+    if n_frames > len(W):
+        raise UsageError(f"--real-frames {n_frames}: the ARKit CSVs hold only {len(W)} frames")
+    pick = np.unique(np.linspace(0, len(W) - 1, n_frames).round().astype(np.int64))
+    perm = rng_real.permutation(len(pick))
+    ntr, nva, nte = _frame_split(len(pick))
+    frame_groups = {"train": pick[perm[:ntr]], "val": pick[perm[ntr:ntr + nva]], "test": pick[perm[ntr + nva:]]}
+    tr_ids = table.add_ids(train_identities(rng_train_id, n_ids), "train", "real_au")
+    te_ids = table.add_ids(test_identities(rng_test_id, n_ids), "test", "real_au")
+    counts = {}
+    for split in SPLITS:
+        fr = np.sort(frame_groups[split])
+        ids = te_ids if split == "test" else tr_ids
+        for k in ids:
+            table.add_samples(k, W[fr], split, "real_au", src[fr].tolist(), frm[fr].tolist())
+        counts[split] = len(ids) * len(fr)
+    return counts
+
+
+def _save_samples(out: Path, table: _SampleTable) -> tuple[np.ndarray, np.ndarray]:
+    """Write ``samples.npz`` (making ``out``); returns (identity table (n, 100), split code per sample)."""
+    cols = table.cols
+    identity_table = np.array(table.id_table).reshape(-1, N_IDENTITY)
     aus = np.concatenate(cols["aus"]).astype(np.float32)
     split_codes = np.array([SPLITS.index(s) for s in cols["split"]], np.int8)
     ds_codes = np.array([DATASETS.index(d) for d in cols["dataset"]], np.int8)
     out.mkdir(parents=True, exist_ok=True)
     save_npz(out / "samples.npz", compressed=True, identities=identity_table,
-                  identity_split=np.array([SPLITS.index(s) for s in id_split], np.int8),
-                  identity_dataset=np.array([DATASETS.index(d) for d in id_dataset], np.int8),
+                  identity_split=np.array([SPLITS.index(s) for s in table.id_split], np.int8),
+                  identity_dataset=np.array([DATASETS.index(d) for d in table.id_dataset], np.int8),
                   identity_index=np.array(cols["identity_index"], np.int32), aus=aus,
                   split=split_codes, dataset=ds_codes,
                   source=np.array(cols["source"], np.int16), frame=np.array(cols["frame"], np.int32))
-    extra = {} if tmpl.face_uv is None else {"face_uv": tmpl.face_uv}
-    save_npz(out / "template.npz", compressed=True, vertex_ids=tmpl.vertex_ids, faces=tmpl.faces, **extra)
+    return identity_table, split_codes
+
+
+def _dataset_manifest(tmpl: Template, rig: ICTRig, facekit, seed: int, sizes: dict, counts: dict,
+                      identity_table: np.ndarray, split_codes: np.ndarray, sources: list[dict]) -> dict:
+    """The dataset's ``manifest.json`` content."""
     facekit_model = rig.source
-    manifest = {
+    max_active = sizes["max_active"]
+    return {
         "format": _FORMAT,
         "kind": "nfrtool-ict-dataset",
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "seed": int(seed),
         "template": {"name": tmpl.name, "vertices": tmpl.n_vertices, "faces": tmpl.n_faces},
         "facekit": {"path": str(facekit_model) if facekit_model else str(facekit), "rig_key": rig.key},
-        "sizes": {"n_random_ids": n_random_ids, "n_random_aus": n_random_aus,
-                  "n_real_ids": n_real_ids, "n_real_frames": n_real_frames, "max_active": max_active},
+        "sizes": sizes,
         "counts": {**counts, "total": int(len(split_codes)),
                    "by_split": {s: int(np.sum(split_codes == i)) for i, s in enumerate(SPLITS)}},
         "identities": {"n": int(len(identity_table)), "train_val_modes": [0, TRAIN_ID_MODES - 1],
@@ -247,8 +295,6 @@ def build_dataset(facekit: str | Path, out_dir: str | Path, arkit_csvs=(), templ
         "sources": sources,
         "files": {"samples": "samples.npz", "template": "template.npz"},
     }
-    write_json(out / "manifest.json", manifest, indent=1)
-    return manifest
 
 
 # --------------------------------------------------------------------------- the dataset

@@ -200,18 +200,47 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
     ``keep_predictions``: also return ``ground_truth`` (N, V, 3) cm, ``predictions`` {method: (N, V, 3)}
     and ``vertex_ids`` (V,), the template's ICT vertex ids (per-vertex comparisons across templates).
     """
-    import torch
-
     from nfrtool.core.progress import progress_bar
     from nfrtool.nn.checkpoint import load_model
-    from nfrtool.nn.codefit import code_fit_weights, fit_codes
-    from nfrtool.nn.data import ICTDataset
-    from nfrtool.nn.inputs import prepare_mesh
     from nfrtool.nn.model import NFR
 
     if not isinstance(model, NFR):
         model = load_model(model)
     model.eval()
+    ds, local, ident = _eval_samples(data, facekit, split, dataset, max_samples)
+    renderer = None
+    if model.config.use_image:
+        from nfrtool.geometry.render import Renderer
+
+        renderer = Renderer(model.config.image_size)
+    rig = ds.rig
+    abs_on = bool(getattr(model, "is_basis", False))
+    tmpl_areas = vertex_areas(rig.neutral, ds.faces)  # the template's: area-weighted means, code-fit weights
+    acc: dict[str, list] = {k: [] for k in ("gts", "P_nfr", "P_rig", "P_ls", "A_true", "A_nfr", "A_ls", "P_0",
+                                            "P_abs", "P_abs_rig", "A_abs")}
+    groups = [local[ident == k] for k in np.unique(ident)]
+    chunks = [g[s:s + batch_size] for g in groups for s in range(0, len(g), batch_size)]
+    for idx in progress_bar(chunks, desc="eval", disable=not progress):
+        _eval_chunk(model, ds, idx, renderer, tmpl_areas, abs_on, baseline, acc)
+    gt, aus, preds, apreds = _eval_gather(acc, baseline, abs_on)
+    results = evaluate_predictions(gt, preds, aus, apreds, vertex_weights=tmpl_areas)
+    motion, motion_abs, warning = _eval_motion(apreds, aus, abs_on)
+    if heatmaps:
+        _heatmap_sheet(heatmaps, gt, preds[METHODS[2]], ds.faces, n_heatmaps)
+    title = f"Inverse rigging on {Path(data).name} ({split}{', ' + dataset if dataset else ''}, {len(gt)} frames)"
+    return {"split": split, "dataset": dataset, "n_frames": int(len(gt)), "results": results,
+            "table": markdown_table(results, title), "code_motion": motion,
+            "warnings": [warning] if warning else [], "model_meta": getattr(model, "meta", {}).get("train", {}),
+            **({"code_motion_abs": motion_abs} if abs_on else {}),
+            **({"ground_truth": gt, "predictions": preds, "vertex_ids": np.asarray(ds.template.vertex_ids)}
+               if keep_predictions else {})}
+
+
+def _eval_samples(data, facekit, split: str, dataset: str | None, max_samples: int | None):
+    """The evaluated split (of ``dataset`` when given) of the dataset folder: (the split's view,
+    the evaluated positions in it (evenly spaced when ``max_samples``), their identity indices)."""
+    from nfrtool.nn.data import ICTDataset
+
     ds_all = ICTDataset(data, facekit=facekit)
     ds = ds_all.split(split)
     if dataset:
@@ -222,73 +251,72 @@ def evaluate(model, data: str | Path, split: str = "test", max_samples: int | No
     if max_samples and len(ds) > max_samples:
         local = np.unique(np.linspace(0, len(ds) - 1, max_samples).round().astype(np.int64))
     ident = ds._shared["samples"]["identity_index"][ds.indices[local]]
-    renderer = None
-    if model.config.use_image:
-        from nfrtool.geometry.render import Renderer
+    return ds, local, ident
 
-        renderer = Renderer(model.config.image_size)
+
+def _eval_chunk(model, ds, idx: np.ndarray, renderer, tmpl_areas: np.ndarray, abs_on: bool, baseline: bool,
+                acc: dict[str, list]) -> None:
+    """Predict one chunk of samples (one identity): NFR, the rig driven by its AU codes, the
+    analysis-by-synthesis codes (``abs_on``), the least-squares baseline; appended to ``acc``."""
+    import torch
+
+    from nfrtool.nn.codefit import code_fit_weights, fit_codes
+    from nfrtool.nn.inputs import prepare_mesh
+
     rig = ds.rig
-    basis = rig.expression
-    gts, P_nfr, P_rig, P_ls, A_true, A_nfr, A_ls, P_0 = [], [], [], [], [], [], [], []
-    abs_on = bool(getattr(model, "is_basis", False))
-    tmpl_areas = vertex_areas(rig.neutral, ds.faces)  # the template's: area-weighted means, code-fit weights
-    P_abs, P_abs_rig, A_abs = [], [], []
-    groups = [local[ident == k] for k in np.unique(ident)]
-    chunks = [g[s:s + batch_size] for g in groups for s in range(0, len(g), batch_size)]
-    for idx in progress_bar(chunks, desc="eval", disable=not progress):
-        b = ds.batch(idx)
-        mesh = prepare_mesh(b["neutral"][0], ds.faces, renderer=renderer, k=model.config.k_eig,
-                            device=model.device)
-        mesh.template_points = rig.neutral  # the basis decoder's place on the mean face (same template)
-        with torch.no_grad():
-            z = model.encode_expression_mesh(mesh, b["expression"], renderer)
-            bases = model.bases(mesh) if abs_on else None
-            X = model.reconstruct(mesh, z, bases=bases).cpu().numpy()
-            if abs_on:
-                za = fit_codes(model, mesh, b["expression"] - b["neutral"][0].mean(axis=0), bases=bases,
-                               vertex_weights=code_fit_weights(vertex_areas(b["neutral"][0], ds.faces), tmpl_areas))
-                P_abs.append(model.reconstruct(mesh, torch.as_tensor(za, dtype=torch.float32), bases=bases).cpu().numpy())
-                A_abs.append(za[:, :N_AU])
-                P_abs_rig.append(rig.evaluate(b["identity"], za[:, :N_AU]))
-        zf = z[:, :N_AU].cpu().numpy().astype(np.float64)
-        gts.append(b["expression"])
-        P_0.append(np.broadcast_to(b["neutral"], b["expression"].shape))
-        A_true.append(b["aus"])
-        P_nfr.append(X)
-        A_nfr.append(zf)
-        P_rig.append(rig.evaluate(b["identity"], zf))
-        if baseline:
-            w = bounded_ls_inverse_rig(basis, b["neutral"], b["expression"])
-            A_ls.append(w)
-            P_ls.append(rig.evaluate(b["identity"], w))
-    gt = np.concatenate(gts)
-    aus = np.concatenate(A_true)
-    preds, apreds = {NEUTRAL: np.concatenate(P_0)}, {NEUTRAL: np.zeros_like(aus)}
+    b = ds.batch(idx)
+    mesh = prepare_mesh(b["neutral"][0], ds.faces, renderer=renderer, k=model.config.k_eig,
+                        device=model.device)
+    mesh.template_points = rig.neutral  # the basis decoder's place on the mean face (same template)
+    with torch.no_grad():
+        z = model.encode_expression_mesh(mesh, b["expression"], renderer)
+        bases = model.bases(mesh) if abs_on else None
+        X = model.reconstruct(mesh, z, bases=bases).cpu().numpy()
+        if abs_on:
+            za = fit_codes(model, mesh, b["expression"] - b["neutral"][0].mean(axis=0), bases=bases,
+                           vertex_weights=code_fit_weights(vertex_areas(b["neutral"][0], ds.faces), tmpl_areas))
+            acc["P_abs"].append(model.reconstruct(mesh, torch.as_tensor(za, dtype=torch.float32), bases=bases).cpu().numpy())
+            acc["A_abs"].append(za[:, :N_AU])
+            acc["P_abs_rig"].append(rig.evaluate(b["identity"], za[:, :N_AU]))
+    zf = z[:, :N_AU].cpu().numpy().astype(np.float64)
+    acc["gts"].append(b["expression"])
+    acc["P_0"].append(np.broadcast_to(b["neutral"], b["expression"].shape))
+    acc["A_true"].append(b["aus"])
+    acc["P_nfr"].append(X)
+    acc["A_nfr"].append(zf)
+    acc["P_rig"].append(rig.evaluate(b["identity"], zf))
     if baseline:
-        preds[METHODS[0]], apreds[METHODS[0]] = np.concatenate(P_ls), np.concatenate(A_ls)
-    preds[METHODS[1]], apreds[METHODS[1]] = np.concatenate(P_rig), np.concatenate(A_nfr)
-    preds[METHODS[2]], apreds[METHODS[2]] = np.concatenate(P_nfr), np.concatenate(A_nfr)
+        w = bounded_ls_inverse_rig(rig.expression, b["neutral"], b["expression"])
+        acc["A_ls"].append(w)
+        acc["P_ls"].append(rig.evaluate(b["identity"], w))
+
+
+def _eval_gather(acc: dict[str, list], baseline: bool, abs_on: bool):
+    """The chunks joined: (ground truth, true AUs, {method: positions}, {method: AU weights})."""
+    gt = np.concatenate(acc["gts"])
+    aus = np.concatenate(acc["A_true"])
+    preds, apreds = {NEUTRAL: np.concatenate(acc["P_0"])}, {NEUTRAL: np.zeros_like(aus)}
+    if baseline:
+        preds[METHODS[0]], apreds[METHODS[0]] = np.concatenate(acc["P_ls"]), np.concatenate(acc["A_ls"])
+    preds[METHODS[1]], apreds[METHODS[1]] = np.concatenate(acc["P_rig"]), np.concatenate(acc["A_nfr"])
+    preds[METHODS[2]], apreds[METHODS[2]] = np.concatenate(acc["P_nfr"]), np.concatenate(acc["A_nfr"])
     if abs_on:
-        preds[METHODS_ABS[0]], apreds[METHODS_ABS[0]] = np.concatenate(P_abs_rig), np.concatenate(A_abs)
-        preds[METHODS_ABS[1]], apreds[METHODS_ABS[1]] = np.concatenate(P_abs), np.concatenate(A_abs)
-    results = evaluate_predictions(gt, preds, aus, apreds, vertex_weights=tmpl_areas)
+        preds[METHODS_ABS[0]], apreds[METHODS_ABS[0]] = np.concatenate(acc["P_abs_rig"]), np.concatenate(acc["A_abs"])
+        preds[METHODS_ABS[1]], apreds[METHODS_ABS[1]] = np.concatenate(acc["P_abs"]), np.concatenate(acc["A_abs"])
+    return gt, aus, preds, apreds
+
+
+def _eval_motion(apreds: dict, aus: np.ndarray, abs_on: bool) -> tuple[dict, dict | None, str | None]:
+    """How much the NFR codes (and the analysis-by-synthesis ones) move against the truth:
+    (motion, motion of the a-b-s codes or None, the warning or None)."""
     motion = code_motion(apreds[METHODS[2]], aus)
-    if abs_on:
-        motion_abs = code_motion(apreds[METHODS_ABS[1]], aus)
+    motion_abs = code_motion(apreds[METHODS_ABS[1]], aus) if abs_on else None
     warning = motion_warning(motion)
     if abs_on and warning and not motion_abs.get("static", True):
         warning = (f"the expression encoder DN_e's codes barely move (spread ratio {motion['ratio']:.3f}); the "
                    f"analysis-by-synthesis codes do ({motion_abs['ratio']:.3f}): the nfr back end uses those "
                    "whenever the source neutral is given or can be estimated (ICT FaceKit)")
-    if heatmaps:
-        _heatmap_sheet(heatmaps, gt, preds[METHODS[2]], ds.faces, n_heatmaps)
-    title = f"Inverse rigging on {Path(data).name} ({split}{', ' + dataset if dataset else ''}, {len(gt)} frames)"
-    return {"split": split, "dataset": dataset, "n_frames": int(len(gt)), "results": results,
-            "table": markdown_table(results, title), "code_motion": motion,
-            "warnings": [warning] if warning else [], "model_meta": getattr(model, "meta", {}).get("train", {}),
-            **({"code_motion_abs": motion_abs} if abs_on else {}),
-            **({"ground_truth": gt, "predictions": preds, "vertex_ids": np.asarray(ds.template.vertex_ids)}
-               if keep_predictions else {})}
+    return motion, motion_abs, warning
 
 
 #: probe performance: frames and seed of the random sparse AU vectors on the ICT rig

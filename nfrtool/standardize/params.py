@@ -128,3 +128,29 @@ class ReliefParams:
 
 ALIGN = AlignParams()
 RELIEF = ReliefParams()
+
+
+@dataclass(frozen=True)
+class FaceFindParams:
+    """How the face landmarks (:mod:`nfrtool.standardize.landmarks`) find the pose, and how sure
+    standardization must be before it writes anything (distances in cm, angles in degrees).
+
+    confidence = min(detector score, landmark residual, agreement) terms, each mapped to 0..1:
+    the detector's score from ``score_zero`` (0) to ``score_full`` (1); the mean distance of the
+    fitted landmarks to the template's from ``residual_full`` (1) to ``residual_zero`` (0); the angle
+    between the landmarks' rotation and the fitted one from ``agree_full`` (1) to ``agree_zero`` (0).
+    Below ``refuse_below`` a command that standardizes stops (exit 1) and names ``--front/--up``.
+    """
+
+    landmarks: bool = True        #: find the face by its landmarks when the runtime is installed
+    score_zero: float = 0.6
+    score_full: float = 0.8
+    residual_full: float = 1.0
+    residual_zero: float = 3.0
+    agree_full: float = 10.0
+    agree_zero: float = 30.0
+    detector_only_factor: float = 0.6  #: a pose from the detector's keypoints alone is worth this share
+    refuse_below: float = 0.5
+
+
+FACE_FIND = FaceFindParams()

@@ -50,7 +50,8 @@ from nfrtool.standardize.cut import (
     load_cut_mask,
     subset,
 )
-from nfrtool.standardize.params import ALIGN, CUT, FACE_SIZE
+from nfrtool.standardize.facefind import find_face, landmark_confidence
+from nfrtool.standardize.params import ALIGN, CUT, FACE_FIND, FACE_SIZE
 from nfrtool.standardize.pose import align_pose, pose_confidence
 from nfrtool.standardize.repair import ambient_occlusion, decimate, repair_mesh
 from nfrtool.standardize.report import StandardizeReport, parse_axis
@@ -114,14 +115,17 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
     ao = ao[used]
     rep.removed_components = n_before - connected_components(f, len(v))[0] + (1 if n_drop_pre else 0)
 
-    # 4. alignment
-    pose, cands = align_pose(v, f, tpl, k_units, units == "auto", up_v, front_v)
+    # 4. alignment: from the face's landmarks where the runtime is installed, else the search
+    fixed = up_v is not None or front_v is not None
+    lmk, inits, rep.landmarks = find_face(v, f, tpl, k_units, fixed, path)
+    pose, cands = align_pose(v, f, tpl, k_units, units == "auto", up_v, front_v, inits=inits)
     s, R, t, err = pose.s, pose.R, pose.t, pose.fit_cm
     rep.scale, rep.fit_error_cm = float(s), err
     rep.pose = {**pose.summary(), "face_evidence": round(pose.evidence, 3)}
     rep.pose_candidates = [c.summary() for c in cands[:4]]
     rep.confidence, other = pose_confidence(pose, cands)
-    fixed = up_v is not None or front_v is not None
+    if lmk is not None:
+        rep.confidence = landmark_confidence(lmk, rep.landmarks, tpl, s * k_units, R, t, inits[0][1])
     if pose.evidence < ALIGN.face_min_evidence or pose.fit_cm > ALIGN.face_max_fit_cm:
         what = (f"no face found (nose, eye and mouth relief {pose.relief_scaled:.2f}, template face coverage "
                 f"{pose.coverage_cm:.2f} cm, fit {pose.fit_cm:.2f} cm)")
@@ -133,11 +137,14 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
         if not fixed:  # with the user's axes it is taken as a face, with a warning
             raise MeshError(f"does not look like a face: {what}; if it is one, pass its --front/--up", path)
         rep.warnings.append(f"{what}: is the mesh a face?")
+    if rep.confidence < FACE_FIND.refuse_below and not fixed:
+        hint = (f"pass its axes, e.g. --front {other.summary()['front']} --up {other.summary()['up']} if that is it"
+                if other is not None and lmk is None else "pass its --front/--up")
+        raise MeshError(f"uncertain pose (confidence {rep.confidence:.2f}): the face looks {rep.pose['front']}, up "
+                        f"{rep.pose['up']}?; nothing written: {hint}", path)
     if rep.confidence < ALIGN.confidence_warn:
-        hint = ("check --front/--up" if fixed or other is None else
-                f"if the face is wrong, pass its axes, e.g. --front {other.summary()['front']} --up {other.summary()['up']}")
-        rep.warnings.append(f"uncertain pose (confidence {rep.confidence:.2f}): face found looking {rep.pose['front']}, "
-                            f"up {rep.pose['up']} in the input's axes; {hint}")
+        rep.warnings.append(f"low confidence {rep.confidence:.2f} with the given --front/--up "
+                            f"(landmarks: {rep.landmarks.get('source')}, score {rep.landmarks.get('score', 0):.2f})")
     rep.rotation = R.tolist()
     rep.translation = t.tolist()
     M = np.eye(4)

@@ -102,9 +102,9 @@ def _distinct(res: list, n: int, params: AlignParams) -> list:
 
 
 def _search(tpl: StdTemplate, pts: np.ndarray, fit: _Fitter, rots: list, units_auto: bool,
-            params: AlignParams = ALIGN, sizes: FaceSize | None = None, evidence=None) -> list:
-    """Staged similarity-ICP search over initial rotations and scales -> distinct (score, s, R, t)
-    poses, best first (the last stage's number of them)."""
+            params: AlignParams = ALIGN, sizes: FaceSize | None = None, evidence=None, inits=None) -> list:
+    """Staged similarity-ICP search over initial rotations and scales (or the given initial poses
+    ``inits``: [(s, R, t)]) -> distinct (score, s, R, t) poses, best first (the last stage's number)."""
     sizes = FACE_SIZE if sizes is None else sizes
     c0 = pts.mean(axis=0)
     scales = [1.0]
@@ -118,6 +118,8 @@ def _search(tpl: StdTemplate, pts: np.ndarray, fit: _Fitter, rots: list, units_a
     tc_all = tpl.vertices.mean(axis=0)
     tc_core = tpl.vertices[tpl.core].mean(axis=0)
     pool = [(s, R, tc - s * R @ c0) for R in rots for s in scales for tc in (tc_all, tc_core)]
+    if inits is not None:
+        pool = [(float(s), np.asarray(R, np.float64), np.asarray(t, np.float64)) for s, R, t in inits]
     rng2 = np.random.default_rng(2)
     res: list = []
     for npts, ncore, iters, keep_n in params.stages:
@@ -221,13 +223,16 @@ def _axis_name(v: np.ndarray) -> str:
 
 
 def align_pose(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, units_auto: bool,
-           up: np.ndarray | None, front: np.ndarray | None,
-           params: AlignParams = ALIGN) -> tuple[_Pose, list[_Pose]]:
+               up: np.ndarray | None, front: np.ndarray | None,
+               params: AlignParams = ALIGN, inits: list | None = None) -> tuple[_Pose, list[_Pose]]:
     """Similarity (s, R, t) mapping user-frame (cm-converted) points onto the template.
 
     Returns the chosen pose and every distinct candidate (best first). Each candidate is scored
     by its coverage of the template's face core, its median fit and its face relief (nose, eye
     sockets, mouth: independent of the ICP's own objective); the lowest score wins.
+    ``inits``: the initial poses [(s, R, t)] to refine (e.g. the one the face landmarks give, which
+    also skips the search over axis conventions and crops); None: every axis convention (or those
+    ``up``/``front`` allow).
     """
     x = v * k_units
     pts = sample_surface(x, f, params.n_samples, seed=0)
@@ -236,7 +241,9 @@ def align_pose(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, u
     fit = _Fitter(tpl, pts, params)
 
     rots: list[np.ndarray] = []
-    if up is not None or front is not None:
+    if inits is not None:
+        rots = [np.asarray(R, np.float64) for _, R, _ in inits]
+    elif up is not None or front is not None:
         for R in CUBE_ROTATIONS:
             if up is not None and not np.allclose(R @ up, [0, 1, 0]):
                 continue
@@ -308,12 +315,13 @@ def align_pose(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, u
         return uniq
 
     found = [judge(_Pose(s, R, t, source="whole", fitter=fit))
-             for _, s, R, t in _search(tpl, pts, fit, rots, units_auto, params, evidence=missing_relief)]
+             for _, s, R, t in _search(tpl, pts, fit, rots, units_auto, params, evidence=missing_relief,
+                                              inits=inits)]
     first = min(found, key=lambda q: q.score)
     best = refine(first)
     # closed busts: shoulders can pull the whole-mesh fit to a wrong pose. When the fit is
     # poor or the face relief weak, also fit the top part along each axis (head + neck)
-    if best.fit_cm > params.crop_trigger_cm or best.relief < params.crop_trigger_relief:
+    if inits is None and (best.fit_cm > params.crop_trigger_cm or best.relief < params.crop_trigger_relief):
         for ax in np.concatenate([np.eye(3), -np.eye(3)]):
             proj = pts @ ax
             keep = proj > proj.max() - params.crop_fraction * np.ptp(proj)

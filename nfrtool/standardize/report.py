@@ -49,6 +49,9 @@ class StandardizeReport:
     pose: dict = field(default_factory=dict)
     pose_candidates: list = field(default_factory=list)
     confidence: float = 1.0
+    #: how the face was found: source ('landmarks' | 'detector' | 'heuristic' | 'given axes'), detector
+    #: score, landmark residual (cm, after the fit), the fitted landmarks (Multi-PIE 68, canonical cm)
+    landmarks: dict = field(default_factory=dict)
     kept_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     kept_faces: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))

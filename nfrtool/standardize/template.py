@@ -32,6 +32,8 @@ class StdTemplate:
     core: np.ndarray
     openings: dict[str, np.ndarray]
     offset: np.ndarray  # the mean that was subtracted (template source frame -> centred)
+    #: (68,) vertex indices of the Multi-PIE 68 landmarks (-1: unknown), or None
+    landmarks: np.ndarray | None = None
 
     _tree: cKDTree | None = None
 
@@ -89,6 +91,7 @@ def ict_template(facekit: str | Path | None = None) -> StdTemplate:
     or an extracted copy under the nfrtool cache.
     """
     from nfrtool.core.paths import resolve_facekit
+    from nfrtool.faces.ict import LANDMARKS_68
 
     model = resolve_facekit(facekit)
     if model is None:
@@ -106,5 +109,6 @@ def ict_template(facekit: str | Path | None = None) -> StdTemplate:
     core = np.zeros(len(v), bool)
     core[:_ICT_NARROW_FACE_STOP] = True
     t = make_std_template(v, f, core, name="ict-high")
+    t.landmarks = np.asarray(LANDMARKS_68, np.int64)
     _TEMPLATE_CACHE[key] = t
     return t

@@ -161,21 +161,8 @@ def _loop(run: Run, step_fn=None) -> tuple[list[float], list[tuple[int, float]],
     """The optimisation loop: returns (losses, validation history, samples seen, seconds).
     ``step_fn(run, step, sched) -> (losses, stage, samples)``: the objective (default the paper's)."""
     step_fn = step_fn or _paper_step
-    cfg, model, optimizer = run.cfg, run.model, run.optimizer
-    log_path = run.out / "log.csv"
-    new_log = not (cfg.resume and log_path.is_file() and run.start > 0)
-    if run.main_proc:
-        write_json(run.out / "config.json", {"train": asdict(cfg), "model": run.model_cfg.as_dict(),
-                                             "world_size": run.world})
-        log_f = open(log_path, "w" if new_log else "a", newline="")
-    else:
-        import io as _io
-
-        log_f = _io.StringIO()
-    writer = csv.writer(log_f)
-    if new_log:
-        writer.writerow(_LOG_COLUMNS)
-    tb = open_tensorboard(run.out) if run.main_proc else None
+    cfg, model = run.cfg, run.model
+    log_f, writer, tb = _open_log(run)
     losses: list[float] = []
     val_hist: list[tuple[int, float]] = []
     t0 = time.perf_counter()
@@ -196,67 +183,128 @@ def _loop(run: Run, step_fn=None) -> tuple[list[float], list[tuple[int, float]],
             if cfg.max_time_s is not None and step > run.start and elapsed >= cfg.max_time_s:
                 run.stopped_at = done  # out of time: the last finished step gets the checkpoint below
                 break
-            sched = step
-            if cfg.time_schedule and cfg.max_time_s:
-                sched = int(run.steps * min(1.0, elapsed / float(cfg.max_time_s)))
-            lr = cfg.lr * cfg.lr_decay ** (sched // max(1, run.decay_every))
-            for g in optimizer.param_groups:
-                g["lr"] = lr * g.get("lr_mult", 1.0)
+            sched, lr = _set_lr(run, step, elapsed)
             res, stage, n_samples = step_fn(run, step, sched)
-            optimizer.zero_grad(set_to_none=True)
-            res["loss"].backward()
-            if run.dist_on:
-                allreduce_grads(model, run.world)
-            if cfg.clip_grad:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), float(cfg.clip_grad))
-            optimizer.step()
-            loss = float(res["loss"].detach())
-            if not math.isfinite(loss):
-                raise NfrError(f"training diverged at step {step} (loss {loss})")
+            loss = _optimiser_step(run, res, step)
             losses.append(loss)
             samples += n_samples
             val_mm = ""
             done = step + 1
             if run.main_proc and (done % run.val_every == 0 or done == run.total):
-                last_val = _validate(model, run.data, run.val_items, vstats)
-                val_hist.append((done, last_val))
-                run.val_motion = vstats.get("code_motion")
+                last_val = _validate_into(run, vstats, val_hist, done)
                 val_mm = f"{last_val:.4f}"
             if done % cfg.log_every == 0 or val_mm:
-                writer.writerow([done, stage, f"{lr:.3g}", f"{loss:.6g}"]
-                                + [f"{float(res[k].detach()):.6g}" for k in ("L_v", "L_g", "L_n", "L_enc")]
-                                + [val_mm, f"{time.perf_counter() - t0:.2f}"])
+                _log_row(writer, (done, stage, lr, loss, res), val_mm, t0)
                 log_f.flush()
                 if tb is not None:
-                    for k in ("loss", "L_v", "L_g", "L_n", "L_enc"):
-                        tb.add_scalar(f"train/{k}", float(res[k].detach()), done)
-                    if val_mm:
-                        tb.add_scalar("val/mean_mm", last_val, done)
+                    _log_tensorboard(tb, res, done, val_mm, last_val)
             if hasattr(bar, "set_postfix"):
                 bar.set_postfix(loss=f"{loss:.4f}", val_mm=f"{last_val:.3f}", stage=stage)
             if run.main_proc and (done % cfg.ckpt_every == 0 or done == run.total):
-                save_checkpoint(run.ckpt_path, model, optimizer, done,
-                                run.meta(done, _metrics(val_hist, run.val_prior, run.val_motion)),
-                                extra_tensors={"torch_rng": torch.get_rng_state()})
+                _save_progress(run, done, val_hist)
         if run.stopped_at is not None and run.main_proc:
-            if not val_hist or val_hist[-1][0] != done:
-                last_val = _validate(model, run.data, run.val_items, vstats)
-                val_hist.append((done, last_val))
-                run.val_motion = vstats.get("code_motion")
-                writer.writerow([done, stage, f"{lr:.3g}", f"{loss:.6g}"]
-                                + [f"{float(res[k].detach()):.6g}" for k in ("L_v", "L_g", "L_n", "L_enc")]
-                                + [f"{last_val:.4f}", f"{time.perf_counter() - t0:.2f}"])
-            info(f"time budget {cfg.max_time_s:.0f} s reached after step {done} of {run.total} "
-                 f"(--resume continues)")
-            save_checkpoint(run.ckpt_path, model, optimizer, done,
-                            run.meta(done, _metrics(val_hist, run.val_prior, run.val_motion)),
-                            extra_tensors={"torch_rng": torch.get_rng_state()})
+            _stop_for_time(run, writer, vstats, val_hist, (done, stage, lr, loss, res), t0)
     finally:
         log_f.close()
         if tb is not None:
             tb.close()
     run.cpu_s = time.process_time() - cpu0
     return losses, val_hist, samples, time.perf_counter() - t0
+
+
+def _open_log(run: Run):
+    """Write ``config.json`` and open ``log.csv`` (appended to on a resume; the header on a new one)
+    and TensorBoard, on the main process (elsewhere an in-memory log): (file, csv writer, tb or None)."""
+    cfg = run.cfg
+    log_path = run.out / "log.csv"
+    new_log = not (cfg.resume and log_path.is_file() and run.start > 0)
+    if run.main_proc:
+        write_json(run.out / "config.json", {"train": asdict(cfg), "model": run.model_cfg.as_dict(),
+                                             "world_size": run.world})
+        log_f = open(log_path, "w" if new_log else "a", newline="")
+    else:
+        import io as _io
+
+        log_f = _io.StringIO()
+    writer = csv.writer(log_f)
+    if new_log:
+        writer.writerow(_LOG_COLUMNS)
+    tb = open_tensorboard(run.out) if run.main_proc else None
+    return log_f, writer, tb
+
+
+def _set_lr(run: Run, step: int, elapsed: float) -> tuple[int, float]:
+    """The schedule position (the step, or the share of the time budget spent with ``time_schedule``)
+    and its step-decayed learning rate, set on the optimizer's groups: (sched, lr)."""
+    cfg = run.cfg
+    sched = step
+    if cfg.time_schedule and cfg.max_time_s:
+        sched = int(run.steps * min(1.0, elapsed / float(cfg.max_time_s)))
+    lr = cfg.lr * cfg.lr_decay ** (sched // max(1, run.decay_every))
+    for g in run.optimizer.param_groups:
+        g["lr"] = lr * g.get("lr_mult", 1.0)
+    return sched, lr
+
+
+def _optimiser_step(run: Run, res: dict, step: int) -> float:
+    """Back-propagate ``res["loss"]`` (gradients all-reduced across processes, clipped) and step the
+    optimizer; returns the loss, NfrError when it is not finite."""
+    model, optimizer = run.model, run.optimizer
+    optimizer.zero_grad(set_to_none=True)
+    res["loss"].backward()
+    if run.dist_on:
+        allreduce_grads(model, run.world)
+    if run.cfg.clip_grad:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), float(run.cfg.clip_grad))
+    optimizer.step()
+    loss = float(res["loss"].detach())
+    if not math.isfinite(loss):
+        raise NfrError(f"training diverged at step {step} (loss {loss})")
+    return loss
+
+
+def _validate_into(run: Run, vstats: dict, val_hist: list[tuple[int, float]], done: int) -> float:
+    """Validate after ``done`` steps: appended to ``val_hist``, the code motion kept on ``run``;
+    returns the validation error (mm)."""
+    last_val = _validate(run.model, run.data, run.val_items, vstats)
+    val_hist.append((done, last_val))
+    run.val_motion = vstats.get("code_motion")
+    return last_val
+
+
+def _log_row(writer, state: tuple, val_text: str, t0: float) -> None:
+    """One ``log.csv`` row; ``state`` = (steps done, stage, lr, loss, the step's losses)."""
+    done, stage, lr, loss, res = state
+    writer.writerow([done, stage, f"{lr:.3g}", f"{loss:.6g}"]
+                    + [f"{float(res[k].detach()):.6g}" for k in ("L_v", "L_g", "L_n", "L_enc")]
+                    + [val_text, f"{time.perf_counter() - t0:.2f}"])
+
+
+def _log_tensorboard(tb, res: dict, done: int, val_mm: str, last_val: float) -> None:
+    """The step's losses (and the validation error when ``val_mm``) as TensorBoard scalars."""
+    for k in ("loss", "L_v", "L_g", "L_n", "L_enc"):
+        tb.add_scalar(f"train/{k}", float(res[k].detach()), done)
+    if val_mm:
+        tb.add_scalar("val/mean_mm", last_val, done)
+
+
+def _save_progress(run: Run, done: int, val_hist: list[tuple[int, float]]) -> None:
+    """The resumable checkpoint after ``done`` steps (metrics, torch RNG state)."""
+    save_checkpoint(run.ckpt_path, run.model, run.optimizer, done,
+                    run.meta(done, _metrics(val_hist, run.val_prior, run.val_motion)),
+                    extra_tensors={"torch_rng": torch.get_rng_state()})
+
+
+def _stop_for_time(run: Run, writer, vstats: dict, val_hist: list[tuple[int, float]], state: tuple,
+                   t0: float) -> None:
+    """Out of time: validate the last finished step (and log it) unless just done, say so, checkpoint."""
+    done = state[0]
+    if not val_hist or val_hist[-1][0] != done:
+        last_val = _validate_into(run, vstats, val_hist, done)
+        _log_row(writer, state, f"{last_val:.4f}", t0)
+    info(f"time budget {run.cfg.max_time_s:.0f} s reached after step {done} of {run.total} "
+         f"(--resume continues)")
+    _save_progress(run, done, val_hist)
 
 
 def _metrics(val_hist: list[tuple[int, float]], prior: dict | None = None, motion: dict | None = None) -> dict:

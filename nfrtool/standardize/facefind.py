@@ -1,0 +1,92 @@
+"""Finding the face for standardization: its landmarks give the pose search its start, and the
+fit's landmark residual and the detector's score its confidence.
+
+Without the landmark runtime (``ai-edge-litert``) the search over the 24 axis conventions and its
+own confidence remain (:mod:`nfrtool.standardize.pose`), and the report says so.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from nfrtool.core.errors import MeshError
+from nfrtool.core.progress import info
+from nfrtool.standardize.landmarks import (
+    FaceLandmarks,
+    LandmarkError,
+    LandmarkModelError,
+    detect_face_landmarks,
+    landmark_init,
+    runtime_available,
+)
+from nfrtool.standardize.params import FACE_FIND, FaceFindParams
+from nfrtool.standardize.template import StdTemplate
+
+
+def _ramp(x: float, zero: float, full: float) -> float:
+    """0 at ``zero``, 1 at ``full``, linear between (either order)."""
+    return float(np.clip((x - zero) / (full - zero), 0.0, 1.0))
+
+
+def _angle_deg(R1: np.ndarray, R2: np.ndarray) -> float:
+    return math.degrees(math.acos(float(np.clip((np.trace(R1.T @ R2) - 1) / 2, -1, 1))))
+
+
+def find_face(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, fixed: bool, path: str | None,
+              params: FaceFindParams = FACE_FIND) -> tuple[FaceLandmarks | None, list | None, dict]:
+    """(landmarks or None, the pose search's initial poses or None, the report's ``landmarks`` entry).
+
+    v (V, 3) in the input's frame and units, f (F, 3); ``k_units``: cm per input unit; ``fixed``: the
+    user gave --front/--up, which are used as given (the landmark step then only reports). A face
+    that no view shows raises :class:`MeshError` naming --front/--up; a missing or corrupt model
+    file raises its own one-line error naming the file.
+    """
+    if not params.landmarks:
+        return None, None, {"source": "heuristic", "reason": "landmarks off"}
+    if not runtime_available():
+        return None, None, {"source": "heuristic", "reason": "ai-edge-litert is not installed (pip install ai-edge-litert)"}
+    if fixed:
+        return None, None, {"source": "given axes"}
+    try:
+        lm = detect_face_landmarks(v, f, name=path or "mesh")
+    except LandmarkModelError:
+        raise
+    except LandmarkError as exc:
+        raise MeshError(f"{exc.args[0] if exc.path is None else str(exc).split(': ', 1)[-1]}; nothing written: if "
+                        "it is a face, pass its --front/--up", path) from None
+    if tpl.landmarks is None:
+        return None, None, {"source": lm.source, "score": round(lm.score, 3), "reason": "template without landmarks"}
+    tpl68 = np.where((tpl.landmarks >= 0)[:, None], tpl.vertices[np.maximum(tpl.landmarks, 0)], np.nan)
+    key = None if lm.keypoints is None else lm.keypoints[:4] * k_units
+    init = landmark_init(lm, lm.as_68() * k_units, tpl68, key)
+    t = lm.timings_ms
+    info(f"{path or 'mesh'}: face found by {lm.source} (score {lm.score:.2f}; render {t.get('render', 0):.0f} ms, "
+         f"models {t.get('detect', 0) + t.get('landmark', 0):.0f} ms)")
+    entry = {"source": lm.source, "score": round(lm.score, 3), "face_flag": round(lm.face_flag, 3),
+             "timings_ms": {k: round(x, 1) for k, x in t.items()}}
+    return lm, [init], entry
+
+
+def landmark_confidence(lm: FaceLandmarks, entry: dict, tpl: StdTemplate, scale: float, R: np.ndarray,
+                        t: np.ndarray, R0: np.ndarray, params: FaceFindParams = FACE_FIND) -> float:
+    """Confidence in [0, 1] of a pose found from landmarks, with the fitted similarity (``scale`` =
+    fit scale x cm per unit, R, t) and the landmarks' own rotation R0. Fills ``entry`` with the
+    landmark residual (cm) and the fitted landmarks in the canonical frame."""
+    c_score = _ramp(lm.score, params.score_zero, params.score_full)
+    c_agree = _ramp(_angle_deg(R0, R), params.agree_zero, params.agree_full)
+    entry["agreement_deg"] = round(_angle_deg(R0, R), 2)
+    if lm.source == "landmarks" and tpl.landmarks is not None:
+        P = scale * lm.as_68() @ R.T + t
+        ok = np.all(np.isfinite(P), axis=1) & (tpl.landmarks >= 0)
+        d = np.linalg.norm(P[ok] - tpl.vertices[tpl.landmarks[ok]], axis=1)
+        residual = float(d.mean()) if len(d) else float("inf")
+        entry["residual_cm"] = round(residual, 3)
+        entry["points_68"] = [None if not np.all(np.isfinite(p)) else np.round(p, 4).tolist() for p in P]
+        c_resid = _ramp(residual, params.residual_zero, params.residual_full)
+        conf = min(c_score, c_agree, c_resid)
+    else:
+        conf = params.detector_only_factor * min(c_score, c_agree)
+    entry["confidence_terms"] = {"score": round(c_score, 3), "agreement": round(c_agree, 3),
+                                 **({"residual": round(c_resid, 3)} if lm.source == "landmarks" else {})}
+    return round(conf, 3)
