@@ -163,7 +163,7 @@ def _swap_lips(src: str) -> str:
 
 
 MUTATIONS: list[Mutation] = [
-    Mutation("rig-deform-unchanged", "nfrtool/backends/rig.py",
+    Mutation("rig-deform-unchanged", "nfrtool/backends/common.py",
              "rig back end: RigTarget.deform returns the unchanged target",
              lambda s: prepend_to_function(s, "RigTarget.deform", _UNCHANGED_TARGET),
              first=("tests/test_retarget.py::test_rig_target_deform_is_linear_in_the_deltas",),
@@ -249,7 +249,7 @@ MUTATIONS: list[Mutation] = [
              replace_in("pose_confidence", "if c is not best and _rot_angle(c.R, best.R) > params.other_pose_deg]",
                         "if c is not best]"),
              first=("tests/test_standardize.py::test_pose_confidence_margin_uses_the_best_rival",), tests=("tests/test_standardize.py",)),
-    Mutation("neutral-first-frame", "nfrtool/backends/transfer.py",
+    Mutation("neutral-first-frame", "nfrtool/backends/common.py",
              "transfer: estimate_neutral returns the first frame",
              lambda s: prepend_to_function(s, "estimate_neutral", """
                  import numpy as _np_mut
@@ -258,7 +258,7 @@ MUTATIONS: list[Mutation] = [
                                        "weights_sum_mean": 0.0, "rig_residual_cm": float("inf"),
                                        "still_frames": _np_mut.arange(1)}
              """), first=("tests/test_backend_transfer.py::test_estimate_neutral_known_answer",), tests=("tests/test_backend_transfer.py",)),
-    Mutation("neutral-mean-frame", "nfrtool/backends/transfer.py",
+    Mutation("neutral-mean-frame", "nfrtool/backends/common.py",
              "transfer: estimate_neutral returns the mean frame",
              lambda s: prepend_to_function(s, "estimate_neutral", """
                  import numpy as _np_mut

@@ -157,7 +157,8 @@ def test_neutral_from_rest_recovers_artist_neutral(amplitude):
     displacements carry a constant offset in every frame (an identity it cannot fit, as the ICT
     rig on an artist's mesh) and amplitude errors: the estimate recovers the neutral, the old one
     (frame minus rig displacement at rest) keeps the offset."""
-    from nfrtool.backends.transfer import TransferParams, _rest_weights, neutral_from_rest
+    from nfrtool.backends.common import _rest_weights
+    from nfrtool.backends.transfer import TransferParams, neutral_from_rest
 
     v, _, F = _artist_motion()
     rng = np.random.default_rng(1)

@@ -12,8 +12,12 @@ mouth cut) and is built by :func:`make_backend`. It offers
 
 A back end that carries motion directly (``carries_motion = True``, e.g. deformation transfer
 with a dense correspondence) also offers
-``transfer(src_neutral (V, 3), src_frames (N, V, 3), src_faces, target) -> (N, V', 3)``;
-:func:`nfrtool.retarget.retarget` then uses it instead of encode + deform.
+``transfer(src_neutral (V, 3), src_frames (N, V, 3), src_faces, target) -> (N, V', 3)`` and the
+estimate of a missing source neutral (``estimate_neutral``, ``rig_explains``, ``estimate_codes``,
+``last_estimate``); :func:`nfrtool.jobs.retarget.retarget` then uses it instead of encode + deform.
+Both interfaces are the Protocols of :mod:`nfrtool.backends.base` (``Backend``, ``MotionBackend``,
+``Target``); what several back ends share is in :mod:`nfrtool.backends.common`, and no back end
+imports another.
 
 Adding a back end: a module in this package with its classes, and one :class:`BackendInfo`
 line in :data:`REGISTRY` (name, factory, what it needs, a one-line help). ``--method`` choices,

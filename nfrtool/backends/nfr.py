@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from nfrtool.backends.base import CODE_SIZE
+from nfrtool.backends.common import BLENDSHAPE_FLOOR_CM, estimate_neutral
 from nfrtool.core.errors import UsageError
 from nfrtool.core.paths import PACKAGE_MODEL
 from nfrtool.core.progress import progress_bar
@@ -75,21 +76,19 @@ class NFRBackend:
         return mesh
 
     def estimate_neutral(self, frames: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
-        """The frames' (N, V, 3) neutral as the transfer back end estimates it (an ICT-rig fit of the
-        frames, see :func:`nfrtool.backends.transfer.estimate_neutral`), or None without the FaceKit."""
+        """The frames' (N, V, 3) neutral (V, 3) as the transfer back end estimates it (an ICT-rig fit of
+        the frames, see :func:`nfrtool.backends.common.estimate_neutral`), or None without the FaceKit."""
         if self._rig_or_none() is None:
             return None
-        from nfrtool.backends.transfer import estimate_neutral
-
         est, _ = estimate_neutral(frames, faces, self._rig)
         return est
 
     def _rig_or_none(self):
         if self._rig is None:
             try:
-                from nfrtool.backends.rig import RigBackend
+                from nfrtool.faces.ict import load_fit_rig
 
-                self._rig = RigBackend(self.facekit).rig
+                self._rig = load_fit_rig(self.facekit)
             except UsageError:
                 self._rig = False
         return self._rig or None
@@ -187,6 +186,7 @@ class NFRBackend:
         return np.concatenate(out)
 
     def target(self, vertices: np.ndarray, faces: np.ndarray) -> NFRTarget:
+        """A neutral target (V, 3), (F, 3) prepared once (operators, identity code, Poisson factor)."""
         return NFRTarget(self, vertices, faces)
 
 
@@ -245,10 +245,9 @@ class NFRTarget:
 
     def blendshapes(self) -> np.ndarray:
         """(53, V, 3) displacements of the 53 named shapes at weight 1, less far-field motion under
-        the rig back end's floor (``BLENDSHAPE_FLOOR_CM``: the Poisson solve spreads the decoder's
+        the back ends' floor (``BLENDSHAPE_FLOOR_CM``: the Poisson solve spreads the decoder's
         small Jacobian errors over the whole face; ARKit face mesh vs its artist's targets with the
         basis model: median 1.27 -> 0.88)."""
-        from nfrtool.backends.rig import BLENDSHAPE_FLOOR_CM
         from nfrtool.rigfit.blendshapes import noise_floor
 
         return noise_floor(self.deform(np.eye(N_AU)) - self.vertices, BLENDSHAPE_FLOOR_CM)

@@ -7,11 +7,9 @@ neutral, Sumner & Popovic 2004) are carried to the target's triangles and one Po
 least-squares solve per frame (factorised once, frames batched) gives the target frame.
 
 The source neutral is the one given (``retarget --source-neutral``) or estimated from the
-frames (:func:`estimate_neutral`: the ICT rig fitted jointly to the frames ranks them by
-stillness per vertex and is fitted again to the stillest; each vertex mixes its stillest frames
-as they are with those frames minus the refit's displacement, and the result keeps only what lies
-in the frames' affine hull, where the neutral of linear blendshape motion lies). ``encode`` (``--codes``)
-and ``target().deform`` / ``blendshapes`` (rig / animate / blendshapes) are the ICT-rig fit's.
+frames (:func:`nfrtool.backends.common.estimate_neutral`, an ICT-rig fit). ``encode`` (``--codes``)
+and ``target().deform`` / ``blendshapes`` (rig / animate / blendshapes) are the ICT-rig fit's
+(:func:`~nfrtool.backends.common.rig_codes`, :class:`~nfrtool.backends.common.RigTarget`).
 """
 from __future__ import annotations
 
@@ -20,9 +18,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse as sp
 
 from nfrtool.backends.base import CODE_SIZE
+from nfrtool.backends.common import (
+    NeutralParams,
+    RigTarget,
+    estimate_neutral,
+    neutral_from_rest,
+    project_to_hull,
+    rig_codes,
+)
 from nfrtool.core.progress import info, progress_bar
 from nfrtool.geometry.operators import JacobianOperator
 from nfrtool.geometry.poisson import EdgeSolver, PoissonSolver
@@ -33,25 +38,15 @@ __all__ = ["TransferParams", "TransferBackend", "TransferTarget", "EdgeSolver", 
 
 
 @dataclass(frozen=True)
-class TransferParams:
-    """Tunables of the transfer back end.
+class TransferParams(NeutralParams):
+    """Tunables of the transfer back end (and, inherited from :class:`NeutralParams`, of the estimate
+    of a missing source neutral; its ``rig_explains_cm`` also decides :meth:`TransferBackend.rig_explains`).
 
     registration: :class:`nfrtool.correspond.RegistrationParams`; batch: frames per Poisson
     solve; chunk, subspace_min_frames, subspace_tol, frame_tol, max_rank_fraction: the
     subspace solve of long sequences (see :func:`transfer_frames`; relative Frobenius norms);
     solver: ``edges`` (:class:`EdgeSolver`, Sumner & Popovic's form) or ``gradients``
-    (:class:`nfrtool.geometry.PoissonSolver`); rig_explains_cm: with no source neutral, motion the ICT rig fits to within this median
-    residual (cm) is carried by the rig's weights instead (:meth:`TransferBackend.rig_explains`); neutral_frames: at most this many frames (evenly spaced) estimate a missing source
-    neutral (:func:`estimate_neutral`); rest_scale (cm), rest_power: in that estimate each vertex
-    weighs the frames by 1 / (rest_scale^2 + |rig displacement there|^2)^rest_power (frames where
-    it rests count most); still_frames: the rig is fitted again to this many stillest frames (least
-    rig displacement), whose identity is less bent by strong expressions (starting from the first
-    fit's identity and pose, ``still_track`` tracked Gauss-Newton steps); rest_shrink_cm: of
-    that refit's displacement d a vertex subtracts |d|^2 / (|d|^2 + rest_shrink_cm^2) (small,
-    unreliable displacements are not subtracted); rig_error_cm: the error assumed of the refit's
-    estimate when each vertex mixes it with its stillest frames as they are (error: the rig's
-    displacement there) by inverse variance; hull_min_frames: with at least this many frames the
-    estimate is projected onto the frames' affine hull (what the frames never move along goes).
+    (:class:`nfrtool.geometry.PoissonSolver`).
     """
 
     registration: RegistrationParams = field(default_factory=RegistrationParams)
@@ -61,16 +56,7 @@ class TransferParams:
     subspace_tol: float = 1e-4
     frame_tol: float = 1e-3
     max_rank_fraction: float = 0.5
-    rig_explains_cm: float = 0.01
     solver: str = "edges"
-    neutral_frames: int = 24
-    rest_scale: float = 0.05
-    rest_power: float = 2.0
-    still_frames: int = 4
-    still_track: int = 3
-    rest_shrink_cm: float = 0.05
-    rig_error_cm: float = 0.15
-    hull_min_frames: int = 8
 
 
 class TransferTarget:
@@ -92,13 +78,15 @@ class TransferTarget:
 
     def _rig(self):
         if self._rig_target is None:
-            self._rig_target = self.backend.rig_backend().target(self.vertices, self.faces)
+            self._rig_target = RigTarget(self.backend.ict_rig(), self.vertices, self.faces)
         return self._rig_target
 
     def deform(self, codes: np.ndarray, batch: int = 0) -> np.ndarray:
+        """Codes (N, CODE_SIZE) or AU weights (N, 53) -> vertices (N, V, 3), by the ICT-rig fit's deltas."""
         return self._rig().deform(codes, batch)
 
     def blendshapes(self) -> np.ndarray:
+        """(53, V, 3) displacements at weight 1: the ICT-rig fit's (:meth:`RigTarget.blendshapes`)."""
         return self._rig().blendshapes()
 
     def correspondence(self, src_neutral: np.ndarray, src_faces: np.ndarray) -> DenseCorrespondence:
@@ -252,151 +240,6 @@ def _subspace_transfer(J: np.ndarray, prm: TransferParams, exact) -> np.ndarray 
     return X
 
 
-def _trajectory_embedding(frames: np.ndarray, posed: np.ndarray, tfaces: np.ndarray):
-    """Each mesh vertex's fixed template point: trajectories frames (N, V, 3) against the rig's
-    posed template (N, Vt, 3). Returns (triangle (V,), bary (V, 3)) minimising the summed squared
-    distance over the frames (nearest template vertex by trajectory, best incident triangle)."""
-    from scipy.spatial import cKDTree
-
-    N, V, _ = frames.shape
-    a = np.moveaxis(frames, 0, 1).reshape(V, 3 * N)
-    b = np.moveaxis(posed, 0, 1).reshape(-1, 3 * N)
-    _, near = cKDTree(b).query(a)
-    # incident triangles of each template vertex (padded list)
-    Ft = len(tfaces)
-    vf = sp.csr_matrix((np.ones(3 * Ft), (tfaces.reshape(-1), np.repeat(np.arange(Ft), 3))), shape=(len(b), Ft))
-    best_t = np.zeros(V, np.int64)
-    best_b = np.zeros((V, 3))
-    best_d = np.full(V, np.inf)
-    rows = vf[near]
-    counts = np.diff(rows.indptr)
-    for k in range(int(counts.max()) if len(counts) else 0):
-        has = counts > k
-        vi = np.flatnonzero(has)
-        t = rows.indices[rows.indptr[vi] + k]
-        c0, c1, c2 = (b[tfaces[t, j]] for j in range(3))
-        e1, e2, d = c1 - c0, c2 - c0, a[vi] - c0
-        # 2x2 least squares for (u, w): point = c0 + u e1 + w e2, then clamp to the triangle
-        A11, A12, A22 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
-        b1, b2 = (e1 * d).sum(1), (e2 * d).sum(1)
-        det = np.maximum(A11 * A22 - A12 ** 2, 1e-30)
-        u = np.clip((A22 * b1 - A12 * b2) / det, 0, 1)
-        w = np.clip((A11 * b2 - A12 * b1) / det, 0, 1)
-        ssum = u + w
-        over = ssum > 1
-        u[over], w[over] = u[over] / ssum[over], w[over] / ssum[over]
-        bb = np.stack([1 - u - w, u, w], 1)
-        dist = (((c0 + u[:, None] * e1 + w[:, None] * e2) - a[vi]) ** 2).sum(1)
-        m = dist < best_d[vi]
-        best_d[vi[m]], best_t[vi[m]], best_b[vi[m]] = dist[m], t[m], bb[m]
-    return best_t, best_b
-
-
-_LAST_FIT = [None]
-
-
-def _rig_displacements(ef, frames: np.ndarray, rig) -> np.ndarray:
-    """The rig's expression displacement (n, V, 3) at each vertex's tracked template point, for
-    a joint fit ``ef`` (:class:`nfrtool.fit.ExpressionFit`) of ``frames`` (n, V, 3) (canonical, cm)."""
-    W = np.asarray(ef.weights)
-    s, R, t = ef.scale, np.asarray(ef.rotation), np.asarray(ef.translation)
-    base = rig.neutral + np.tensordot(ef.identity, rig.identity, 1)  # (Vt, 3) rig space
-    posed = s * (base[None] + np.tensordot(W, rig.expression, 1)) @ R.T + t  # (n, Vt, 3)
-    neutral_t = s * base @ R.T + t
-    tri, bary = _trajectory_embedding(frames, posed, rig.faces)
-    idx = rig.faces[tri]
-    return np.einsum("vk,nvkd->nvd", bary, posed[:, idx] - neutral_t[idx])
-
-
-def _rest_weights(disp: np.ndarray, params: TransferParams) -> np.ndarray:
-    """Per vertex, the frames' weights (n, V) (sum 1 over frames) favouring those where the rig
-    displacement ``disp`` (n, V, 3) cm is small."""
-    w = 1.0 / (params.rest_scale ** 2 + (disp ** 2).sum(-1)) ** params.rest_power
-    return w / w.sum(axis=0)
-
-
-def project_to_hull(estimate: np.ndarray, frames: np.ndarray) -> np.ndarray:
-    """``estimate`` (V, 3) projected orthogonally onto the affine hull of ``frames`` (n, V, 3):
-    mean frame + span of the frames' differences (the motion the frames show). A neutral of
-    linear blendshape motion lies (nearly) in that hull; error along directions no frame moves
-    in is removed."""
-    F = np.asarray(frames, np.float64)
-    mu = F.mean(axis=0)
-    X = (F - mu).reshape(len(F), -1)
-    _, S, Vt = np.linalg.svd(X, full_matrices=False)
-    P = Vt[S > S[0] * 1e-9] if len(S) and S[0] > 0 else Vt[:0]
-    e = (np.asarray(estimate, np.float64) - mu).reshape(-1)
-    return mu + (P.T @ (P @ e)).reshape(mu.shape)
-
-
-def neutral_from_rest(frames: np.ndarray, disp: np.ndarray, still: np.ndarray, still_disp: np.ndarray,
-                      params: TransferParams = TransferParams()) -> np.ndarray:
-    """A neutral (V, 3) from frames (n, V, 3) and a rig's displacements ``disp`` (n, V, 3) there,
-    plus ``still`` (m, V, 3): the stillest frames with their own fit's displacements ``still_disp``.
-
-    Per vertex, two estimates mixed by inverse variance: its stillest frames as they are (error
-    variance: the rig's squared displacement in them) and the still frames minus their (shrunk)
-    displacement (error ``params.rig_error_cm``); then, with at least ``params.hull_min_frames``
-    frames, projected onto the frames' affine hull (:func:`project_to_hull`). All cm.
-    """
-    F = np.asarray(frames, np.float64)
-    w = _rest_weights(disp, params)
-    raw = np.einsum("nv,nvd->vd", w, F)
-    raw_var = (w * (disp ** 2).sum(-1)).sum(axis=0)  # (V,) cm^2
-    w2 = _rest_weights(still_disp, params)
-    m2 = (still_disp ** 2).sum(-1)
-    keep = m2 / (m2 + params.rest_shrink_cm ** 2)
-    rig_est = np.einsum("nv,nvd->vd", w2, still - keep[..., None] * still_disp)
-    a = params.rig_error_cm ** 2 / (params.rig_error_cm ** 2 + raw_var)  # share of the frames as they are
-    est = a[:, None] * raw + (1.0 - a[:, None]) * rig_est
-    if len(F) >= params.hull_min_frames:
-        est = project_to_hull(est, F)
-    return est
-
-
-def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: TransferParams = TransferParams(),
-                     fit=None) -> tuple[np.ndarray, dict]:
-    """A source neutral (V, 3) from expression frames (N, V, 3) of one subject (canonical, cm).
-
-    The ICT rig is fitted jointly to (at most ``params.neutral_frames`` of) the frames (shared
-    identity and pose, per-frame weights; each vertex gets one template point, its trajectory
-    against the posed rig's); the rig's displacements there rank the frames by stillness and the
-    rig is fitted again to the ``params.still_frames`` stillest (an identity less bent by strong
-    expressions, whose shapes are not the artist's). :func:`neutral_from_rest` mixes, per vertex,
-    the frames where it rests as they are with those frames minus the refit's displacement, then
-    keeps only what lies in the frames' affine hull. Motion the rig fits to within
-    ``params.rig_explains_cm`` (ICT-made) is exact: each frame minus its rig displacement.
-    ``fit``: an :class:`nfrtool.fit.ExpressionFit` of those frames already made. Returns
-    (neutral, info); info's ``weights`` and ``rig_residual_cm`` are the first fit's.
-    """
-    from nfrtool.rigfit.expressions import fit_expressions
-    from nfrtool.rigfit.neutral import NeutralFit
-
-    Fr = np.asarray(frames, np.float64)
-    sub = np.unique(np.linspace(0, len(Fr) - 1, min(len(Fr), params.neutral_frames)).round().astype(int))
-    Fs = Fr[sub]
-    info(f"estimating the source neutral from {len(sub)} frame(s) (ICT rig fit; give the neutral to skip: retarget --source-neutral, encode --neutral)")
-    ef = fit if fit is not None else fit_expressions(Fs, faces, rig)
-    _LAST_FIT[0] = ef
-    W = np.asarray(ef.weights)
-    disp = _rig_displacements(ef, Fs, rig)  # (n, V, 3)
-    motion = np.sqrt((disp ** 2).sum(-1)).mean(axis=1)  # (n,) cm
-    still = np.sort(np.argsort(motion, kind="stable")[:max(int(params.still_frames), 1)])
-    if np.median(ef.residual) <= params.rig_explains_cm:  # rig-made motion: its displacements are exact
-        est = np.einsum("nv,nvd->vd", _rest_weights(disp, params), Fs - disp)
-    else:
-        still_disp = disp[still]
-        if len(still) < len(sub):
-            start = NeutralFit(ef.scale, np.asarray(ef.rotation), np.asarray(ef.translation), np.asarray(ef.identity),
-                               np.zeros(rig.expression.shape[0]), None, None, None, None, None, None)
-            ef2 = fit_expressions(Fs[still], faces, rig, neutral_fit=start, n_track=params.still_track)
-            still_disp = _rig_displacements(ef2, Fs[still], rig)
-        est = neutral_from_rest(Fs, disp, Fs[still], still_disp, params)
-    return est, {"frames": len(sub), "weights_sum_mean": float(W.sum(axis=1).mean()),
-                 "rig_residual_cm": float(np.median(ef.residual)), "frame_ids": sub, "weights": W,
-                 "still_frames": sub[still]}
-
-
 class TransferBackend:
     """Dense correspondence + deformation transfer (see the module docstring)."""
 
@@ -406,34 +249,36 @@ class TransferBackend:
     def __init__(self, facekit: str | Path | None = None, params: TransferParams = TransferParams()):
         self.facekit = facekit
         self.params = params
-        self._rig_backend = None
+        self._ict_rig = None
         self.last_estimate: dict = {}
 
-    def rig_backend(self):
-        """The ICT-rig back end (``--codes``, neutral estimation, weights -> shapes)."""
-        if self._rig_backend is None:
-            from nfrtool.backends.rig import RigBackend
+    def ict_rig(self):
+        """The ICT rig (:class:`nfrtool.faces.ict.ICTRig`, loaded once) for ``--codes``, neutral
+        estimation and weights -> shapes."""
+        if self._ict_rig is None:
             from nfrtool.core.errors import UsageError
+            from nfrtool.faces.ict import load_fit_rig
 
             try:
-                self._rig_backend = RigBackend(self.facekit)
+                self._ict_rig = load_fit_rig(self.facekit)
             except UsageError:
                 raise UsageError("--method transfer needs the ICT FaceKit (--facekit / $NFRTOOL_FACEKIT) for "
                                  "--codes, for weights -> shapes and to estimate a source neutral; "
                                  "or pass --source-neutral") from None
-        return self._rig_backend
+        return self._ict_rig
 
     def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16,
                neutral: np.ndarray | None = None) -> np.ndarray:
         """The rig fit's codes (N, 128) (53 named weights, zeros after)."""
-        return self.rig_backend().encode(frames, faces, batch=batch, neutral=neutral)
+        return rig_codes(self.ict_rig(), frames, faces, neutral=neutral)
 
     def target(self, vertices: np.ndarray, faces: np.ndarray) -> TransferTarget:
+        """A neutral target (V, 3), (F, 3) prepared once (Poisson factor; correspondences per source)."""
         return TransferTarget(self, vertices, faces)
 
     def estimate_neutral(self, frames: np.ndarray, faces: np.ndarray) -> np.ndarray:
         """See :func:`estimate_neutral` (needs the ICT FaceKit); what it found is in ``last_estimate``."""
-        est, self.last_estimate = estimate_neutral(frames, faces, self.rig_backend().rig, self.params)
+        est, self.last_estimate = estimate_neutral(frames, faces, self.ict_rig(), self.params)
         return est
 
     def estimate_codes(self, n_frames: int) -> np.ndarray | None:

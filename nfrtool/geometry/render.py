@@ -29,7 +29,7 @@ import numpy as np
 from nfrtool.core.errors import NfrError
 from nfrtool.geometry.mesh import check_arrays
 
-__all__ = ["Renderer", "gl_platform", "heatmap_colors", "contact_sheet", "save_png",
+__all__ = ["Renderer", "gl_platform", "heatmap_colors", "contact_sheet", "save_png", "project_front", "draw_points",
            "CAMERA_DISTANCE", "YFOV", "BOX_SIZE", "ALBEDO"]
 
 #: camera distance from the origin (cm)
@@ -337,6 +337,28 @@ def _to_uint8(image: np.ndarray) -> np.ndarray:
     if a.dtype == bool:
         return a.astype(np.uint8) * 255
     return (np.clip(np.nan_to_num(a.astype(np.float64)), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def project_front(points: np.ndarray, size: int) -> np.ndarray:
+    """Pixel (x right, y down) positions (P, 2) of canonical points (P, 3) cm in a ``size`` image of
+    :meth:`Renderer.render`'s front view (perspective camera at :data:`CAMERA_DISTANCE` on +z)."""
+    P = np.asarray(points, np.float64)
+    depth = CAMERA_DISTANCE - P[:, 2]
+    t = math.tan(YFOV / 2)
+    return np.stack([(0.5 + 0.5 * P[:, 0] / (depth * t)) * size, (0.5 - 0.5 * P[:, 1] / (depth * t)) * size], 1)
+
+
+def draw_points(image: np.ndarray, xy: np.ndarray, color=(0.1, 0.3, 0.95), radius: int = 2) -> np.ndarray:
+    """A copy of ``image`` (H, W, 3) float with squares of ``color`` at the pixels ``xy`` (P, 2)
+    (rows with NaN are skipped): landmarks on a sheet."""
+    out = np.array(image, copy=True)
+    h, w = out.shape[:2]
+    for x, y in np.asarray(xy, np.float64):
+        if not (np.isfinite(x) and np.isfinite(y)):
+            continue
+        i, j = int(round(y)), int(round(x))
+        out[max(i - radius, 0):min(i + radius + 1, h), max(j - radius, 0):min(j + radius + 1, w)] = color
+    return out
 
 
 def contact_sheet(images: Sequence[np.ndarray], ncols: int, labels: Sequence[str] | None = None) -> np.ndarray:

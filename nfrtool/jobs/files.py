@@ -58,8 +58,9 @@ def standardize_files(paths: list[Path], out_dir: str | Path, *, units: str = "a
         res["summaries"].append(rep.summary())
         if renderer is not None:
             m = np.asarray(rep.matrix)  # the whole input (cut parts too) in the canonical frame
-            images.append(renderer.render(mesh.vertices @ m[:3, :3].T + m[:3, 3], mesh.faces)[0])
-            images.append(renderer.render(out.vertices, out.faces, color=_rim_colors(out))[0])
+            before = renderer.render(mesh.vertices @ m[:3, :3].T + m[:3, 3], mesh.faces)[0]
+            after = renderer.render(out.vertices, out.faces, color=_rim_colors(out))[0]
+            images += [_with_landmarks(before, rep), _with_landmarks(after, rep)]
             labels += [f"{p.stem[:18]} before", "after"]
     if renderer is not None and res["written"]:  # nothing standardized: no sheet either
         from nfrtool.geometry.render import contact_sheet, save_png
@@ -67,6 +68,16 @@ def standardize_files(paths: list[Path], out_dir: str | Path, *, units: str = "a
         save_png(sheet, contact_sheet(images, 2, labels))
         info(f"wrote {sheet}")
     return res
+
+
+def _with_landmarks(image: np.ndarray, rep) -> np.ndarray:
+    """The sheet image with the fitted landmarks (canonical, from the report) drawn in blue."""
+    from nfrtool.geometry.render import draw_points, project_front
+
+    pts = [p for p in rep.landmarks.get("points_68", []) if p is not None]
+    if not pts:
+        return image
+    return draw_points(image, project_front(np.asarray(pts), image.shape[0]))
 
 
 def _rim_colors(mesh) -> np.ndarray:

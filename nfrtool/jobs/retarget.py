@@ -13,12 +13,13 @@ array-level API beside the file jobs.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from nfrtool.backends import make_backend
-from nfrtool.backends.base import CODE_SIZE
+from nfrtool.backends.base import CODE_SIZE, Backend, MotionBackend
 from nfrtool.core.errors import MeshError, NfrError, UsageError
 from nfrtool.core.fs import remove_stale_temps
 from nfrtool.core.paths import PACKAGE_MODEL  # noqa: F401  (public re-export)
@@ -99,38 +100,22 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     # encoder's operators, as in a full run) and the missing frames; no target preparation when none is
     # (a back end that carries motion and must estimate the source neutral reads every frame, so a
     # resumed run estimates the same neutral)
-    carries = bool(getattr(backend, "carries_motion", False))
+    carries = carries_motion(backend)
     every = codes or (carries and source_neutral is None and todo)
     need = list(range(len(src_paths))) if every else sorted({0, *todo})
     first, frames = read_sequence([src_paths[i] for i in need], progress=True)
     sp, src_canon, neutral = _prepare_source(first, frames, source_neutral, standardize, units, facekit, front, up)
     tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
-    z = np.zeros((len(src_paths), CODE_SIZE))
-    if codes or not carries:
-        z[need] = backend.encode(src_canon, sp.faces, batch=batch, neutral=neutral)
-    rig = backend.target(tp.vertices, tp.faces) if todo else None
     pos = {i: k for k, i in enumerate(need)}
-    motion = "transfer" if carries else "codes"
-    if carries and todo and neutral is None:
-        neutral = backend.estimate_neutral(src_canon, sp.faces)
-        if backend.rig_explains():  # ICT-made motion: the rig's weights carry it exactly
-            info(f"the ICT rig explains the source motion (residual {10 * backend.last_estimate['rig_residual_cm']:.3f} mm): "
-                 "its weights drive the target (give --source-neutral to transfer the motion itself)")
-            carries, motion = False, "rig weights"
-            if not codes:
-                est = backend.estimate_codes(len(need))  # the estimate's fit read every frame already
-                z[need] = est if est is not None else backend.encode(src_canon, sp.faces, batch=batch)
-    # a back end that carries motion gets long runs of frames at once (it solves a sequence in its subspace)
-    step = max(batch, 512) if carries else batch
-    for s in progress_bar(range(0, len(todo), step), desc="retarget", total=(len(todo) + step - 1) // step):
-        idx = todo[s:s + step]
-        if carries:
-            canon = backend.transfer(neutral, src_canon[[pos[i] for i in idx]], sp.faces, rig, progress=False)
-        else:
-            canon = rig.deform(z[idx])
+
+    def write(idx: list[int], canon: np.ndarray) -> None:
         user = tp.to_user(canon)
-        for k, i in enumerate(idx):
-            write_mesh(outs[i], tgt.with_vertices(user[k]))
+        for k, j in enumerate(idx):
+            write_mesh(outs[need[j]], tgt.with_vertices(user[k]))
+
+    z = np.zeros((len(src_paths), CODE_SIZE))
+    z[need], motion = retarget_canonical(backend, src_canon, sp.faces, tp.vertices, tp.faces, neutral=neutral,
+                                         todo=[pos[i] for i in todo], codes=bool(codes), batch=batch, emit=write)
     if codes:
         write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=names or "ict")
     dt = time.perf_counter() - t0
@@ -138,6 +123,50 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
             "skipped": len(outs) - len(todo), "target": str(target), "seconds": round(dt, 3),
             "source_standardization": sp.report, "target_standardization": tp.report,
             "summary": f"retargeted {len(todo)} frame(s) onto {Path(target).name} with {backend.name} in {dt:.1f} s"}
+
+
+def carries_motion(backend: Backend) -> bool:
+    """Whether ``backend`` carries the source's motion itself (a :class:`MotionBackend` saying so)."""
+    return isinstance(backend, MotionBackend) and bool(backend.carries_motion)
+
+
+def retarget_canonical(backend: Backend, frames: np.ndarray, faces: np.ndarray, target_vertices: np.ndarray,
+                       target_faces: np.ndarray, *, neutral: np.ndarray | None = None, todo: list[int] | None = None,
+                       codes: bool = False, batch: int = 16, emit: Callable[[list[int], np.ndarray], None],
+                       progress: bool = True) -> tuple[np.ndarray, str]:
+    """The retarget in the canonical frame (cm), shared by :func:`retarget` and :func:`retarget_arrays`.
+
+    ``frames`` (N, V, 3) of one subject sharing ``faces`` (F, 3), its ``neutral`` (V, 3) or None; the
+    neutral target ``target_vertices`` (V', 3), ``target_faces`` (F', 3). ``todo``: the frames (positions
+    in ``frames``) to carry over, default all (none: no target is prepared); each run of them goes to
+    ``emit(positions, vertices (n, V', 3))``. ``codes``: encode even when the back end carries the motion.
+    A back end that carries motion, given no neutral, estimates it; when the ICT rig explains the motion
+    its weights drive the target instead. Returns (codes (N, CODE_SIZE), motion: ``codes``, ``transfer``
+    or ``rig weights``); the codes are zeros where the motion was carried and ``codes`` is False.
+    """
+    todo = list(range(len(frames))) if todo is None else list(todo)
+    carries = carries_motion(backend)
+    z = np.zeros((len(frames), CODE_SIZE))
+    if codes or not carries:
+        z[:] = backend.encode(frames, faces, batch=batch, neutral=neutral)
+    rig = backend.target(target_vertices, target_faces) if todo else None
+    motion = "transfer" if carries else "codes"
+    if carries and todo and neutral is None:
+        neutral = backend.estimate_neutral(frames, faces)
+        if backend.rig_explains():  # ICT-made motion: the rig's weights carry it exactly
+            info(f"the ICT rig explains the source motion (residual {10 * backend.last_estimate['rig_residual_cm']:.3f} mm): "
+                 "its weights drive the target (give --source-neutral to transfer the motion itself)")
+            carries, motion = False, "rig weights"
+            if not codes:
+                est = backend.estimate_codes(len(frames))  # the estimate's fit read every frame already
+                z[:] = est if est is not None else backend.encode(frames, faces, batch=batch)
+    # a back end that carries motion gets long runs of frames at once (it solves a sequence in its subspace)
+    step = max(batch, 512) if carries else batch
+    runs = range(0, len(todo), step)
+    for s in progress_bar(runs, desc="retarget", total=len(runs)) if progress else runs:
+        idx = todo[s:s + step]
+        emit(idx, backend.transfer(neutral, frames[idx], faces, rig, progress=False) if carries else rig.deform(z[idx]))
+    return z, motion
 
 
 def _retarget_rig_file(backend, src_paths: list[Path], target: str | Path, tgt: Mesh, out: str | Path,
@@ -374,8 +403,11 @@ def retarget_arrays(source_frames: np.ndarray, source_faces: np.ndarray, target_
     sp, canon = prepare_sequence(src, frames, standardize, units, facekit, front=front, up=up)
     tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
     neutral = None if source_neutral is None else sp.to_canonical(np.asarray(source_neutral, np.float64))
-    if getattr(backend, "carries_motion", False):  # no codes (zeros): the frames' motion is carried directly
-        z = np.zeros((len(canon), CODE_SIZE))
-        return tp.to_user(backend.transfer(neutral, canon, sp.faces, backend.target(tp.vertices, tp.faces))), z
-    z = backend.encode(canon, sp.faces, batch=batch, neutral=neutral)
-    return tp.to_user(backend.target(tp.vertices, tp.faces).deform(z)), z
+    out = np.empty((len(canon), len(tp.vertices), 3))
+
+    def keep(idx: list[int], v: np.ndarray) -> None:
+        out[idx] = v
+
+    z, _ = retarget_canonical(backend, canon, sp.faces, tp.vertices, tp.faces, neutral=neutral, batch=batch,
+                              emit=keep, progress=False)
+    return tp.to_user(out), z

@@ -95,6 +95,132 @@ def _initial_translations(P: np.ndarray, rig) -> list[np.ndarray]:
     return cands
 
 
+@dataclass
+class _NeutralPairs:
+    """What every correspondence search of one :func:`fit_neutral` shares: the mesh and its normals,
+    the template's triangles and boundary, the subsamples and the landmark pairs (template rows
+    ``lm_t``, mesh-frame targets ``lm_p``, total weight ``lm_w``; None when there are none)."""
+
+    mesh: Surface
+    mesh_vn: np.ndarray
+    tf: np.ndarray
+    t_bmask: np.ndarray
+    m_sub: np.ndarray | None
+    t_sub: np.ndarray | None
+    lm_t: np.ndarray | None
+    lm_p: np.ndarray | None
+    lm_w: float
+
+    def find(self, X, thr, cos_min, sides=None):
+        """Two-way closest-point pairs of the template at X (:func:`find_pairs`)."""
+        return find_pairs(X, self.tf, self.mesh, self.mesh_vn, thr, cos_min, self.t_bmask, self.m_sub, self.t_sub,
+                          sides)
+
+    def points(self, pr, X):
+        """(template points, mesh points, weights) of the pairs ``pr`` at X, landmarks appended."""
+        src, dst, w = pair_points(pr, X)
+        if self.lm_t is not None:
+            src = np.concatenate([src, X[self.lm_t]])
+            dst = np.concatenate([dst, self.lm_p])
+            w = np.concatenate([w, np.full(len(self.lm_t), self.lm_w / len(self.lm_t))])
+        return src, dst, w
+
+
+def _landmark_pairs(landmarks, rig, P: np.ndarray):
+    """(template rows, mesh-frame targets) of the usable landmarks: (68, 3) positions (NaN rows
+    ignored) or (68,) mesh vertex indices (-1 ignored); (None, None) without landmarks."""
+    if landmarks is None:
+        return None, None
+    lm = np.asarray(landmarks)
+    rows = landmark_rows(rig)
+    if lm.ndim == 1:
+        lmi = lm.astype(np.int64)
+        good = (lmi >= 0) & (rows >= 0)
+        return rows[good], P[lmi[good]]
+    lm = lm.astype(np.float64)
+    good = np.all(np.isfinite(lm), axis=1) & (rows >= 0)
+    return rows[good], lm[good]
+
+
+def _rigid_start(Y: np.ndarray, P: np.ndarray, rig, cp: _NeutralPairs, max_dist: float, normal_cos: float,
+                 prm: FitParams):
+    """The rigid initialisation: similarity-ICP of the rig shape Y from each candidate translation;
+    returns the (s, R, t) with the best score (many, close correspondences)."""
+    def rigid_pairs(it, s, R, t):
+        X = s * Y @ R.T + t
+        wide = it < prm.rigid_wide_iters
+        thr = max_dist * (prm.rigid_wide if wide else 1.0)
+        return cp.points(cp.find(X, thr, 0.0 if wide else normal_cos), X)
+
+    best = None
+    for t0 in _initial_translations(P, rig):
+        s, R, t = icp(rigid_pairs, 1.0, np.eye(3), t0.copy(), iters=prm.rigid_iters, scale=lambda it: it >= 1,
+                      incremental=True, min_pairs=10)
+        X = s * Y @ R.T + t
+        pr = cp.find(X, max_dist, normal_cos)
+        n_ok = len(pr.t_idx) + len(pr.m_idx)
+        score = pr.median / max(n_ok, 1) ** 0.5  # prefer many, close correspondences
+        if best is None or score < best[0]:
+            best = (score, s, R, t)
+    return best[1:]
+
+
+def _alternate(model: RigModel, c, s, R, t, cp: _NeutralPairs, n_iter: int, max_dist: float, normal_cos: float,
+               bounds, joint_pose: bool, prm: FitParams):
+    """``n_iter`` rounds of correspondences, similarity (Umeyama) and coefficients (``bounds`` =
+    (reg, lo, hi); with ``joint_pose`` the similarity is also solved with them); returns c, s, R, t."""
+    reg, lo, hi = bounds
+    thr = max_dist
+    for _ in range(n_iter):
+        Y = model.shape(c)
+        X = s * Y @ R.T + t
+        pr = cp.find(X, thr, normal_cos)
+        thr = float(np.clip(prm.thr_factor * pr.median, prm.thr_min, max_dist))
+        src, dst, w = cp.points(pr, X)
+        ds, dR, dt = similarity_transform(src, dst, w)
+        s, R, t = ds * s, dR @ R, ds * dR @ t + dt
+        c, s, R, t = solve_coeffs(model, pr, s, R, t, c, reg, lo, hi, cp.lm_t, cp.lm_p, cp.lm_w, pose=joint_pose)
+    return c, s, R, t
+
+
+def _sided_openings(P, F, Xm, R, rig, tf, t_bmask, prm: FitParams):
+    """Lips and eyelids: the openings whose fitted-model rims miss the mesh's are kept apart.
+
+    Returns (sides (template labels, mesh labels) or None, the mesh's kept openings, the template's
+    matching openings, rim gaps by name, median rim distance to the model by name)."""
+    sides, m_open, t_use = None, [], []
+    gaps: dict = {}
+    on_model: dict = {}
+    t_open = openings_of_template(rig.neutral, tf) if prm.sided else []
+    if t_open:
+        m_open = find_openings(P, F, Xm, t_open, R, prm)
+        gaps = rim_gaps(Xm, t_open, P, m_open)
+        xs = Surface(Xm, tf, t_bmask)
+        on_model = {o.name: float(np.median(xs.query(P[o.loop]).distance)) for o in m_open}
+        m_open = [o for o in m_open if gaps[o.name] > prm.rim_tol * o.width and on_model[o.name] > prm.rim_fit_tol]
+        if m_open:
+            names = {o.name for o in m_open}
+            t_lab = side_labels(rig.neutral, tf, t_open, prm)
+            t_lab = np.where(np.isin(t_lab, [lab for o in t_open if o.name in names for lab in o.labels]), t_lab, 0)
+            sides = (t_lab.astype(np.int8), side_labels(P, F, m_open, prm))
+            t_use = [o for o in t_open if o.name in names]
+    return sides, m_open, t_use, gaps, on_model
+
+
+def _mesh_on_template(X, tf, t_bmask, P, sides, t_use, m_open, prm: FitParams):
+    """Closest fitted-template point of every mesh vertex (side-aware), with the rims of the
+    openings in ``prm.exact_rims`` matched exactly (:func:`rim_correspondence`)."""
+    tsurf = Surface(X, tf, t_bmask)
+    corr = query_sided(tsurf, P, None if sides is None else sides[1], None if sides is None else sides[0])
+    t_exact = [o for o in t_use if o.name in prm.exact_rims]
+    if t_exact:
+        rv, rt, rb = rim_correspondence(X, tf, t_exact, P, m_open, prm.rim_mode)
+        corr.triangle[rv], corr.bary[rv] = rt, rb
+        corr.point[rv] = np.einsum("nk,nkd->nd", rb, X[tf[rt]])
+        corr.distance[rv] = np.linalg.norm(corr.point[rv] - P[rv], axis=1)
+    return corr
+
+
 def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, landmarks=None, *,
                 expression: bool = True, refine: bool = True, lam_identity: float = 5e-5,
                 lam_expression: float = 1e-2, max_dist: float = 3.0, normal_cos: float = 0.5,
@@ -140,95 +266,23 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
     reg = np.where(is_id, lam_identity, lam_expression)
     m_sub = subsample(len(P), max_points, 1)
     t_sub = subsample(len(rig.neutral), max_points, 2)
+    lm_t, lm_p = _landmark_pairs(landmarks, rig, P)
+    cp = _NeutralPairs(mesh, mesh_vn, tf, t_bmask, m_sub, t_sub, lm_t, lm_p, landmark_weight)
 
-    lm_t, lm_p = None, None
-    if landmarks is not None:
-        lm = np.asarray(landmarks)
-        rows = landmark_rows(rig)
-        if lm.ndim == 1:
-            lmi = lm.astype(np.int64)
-            good = (lmi >= 0) & (rows >= 0)
-            lm_t, lm_p = rows[good], P[lmi[good]]
-        else:
-            lm = lm.astype(np.float64)
-            good = np.all(np.isfinite(lm), axis=1) & (rows >= 0)
-            lm_t, lm_p = rows[good], lm[good]
-
-    # --- rigid initialisation: a few similarity-ICP runs from candidate translations
-    best = None
-    Y = model.shape(c)
-    def rigid_pairs(it, s, R, t):
-        X = s * Y @ R.T + t
-        wide = it < prm.rigid_wide_iters
-        thr = max_dist * (prm.rigid_wide if wide else 1.0)
-        pr = find_pairs(X, tf, mesh, mesh_vn, thr, 0.0 if wide else normal_cos, t_bmask, m_sub, t_sub)
-        src, dst, w = pair_points(pr, X)
-        if lm_t is not None:
-            src = np.concatenate([src, X[lm_t]])
-            dst = np.concatenate([dst, lm_p])
-            w = np.concatenate([w, np.full(len(lm_t), landmark_weight / len(lm_t))])
-        return src, dst, w
-
-    for t0 in _initial_translations(P, rig):
-        s, R, t = icp(rigid_pairs, 1.0, np.eye(3), t0.copy(), iters=prm.rigid_iters, scale=lambda it: it >= 1,
-                      incremental=True, min_pairs=10)
-        X = s * Y @ R.T + t
-        pr = find_pairs(X, tf, mesh, mesh_vn, max_dist, normal_cos, t_bmask, m_sub, t_sub)
-        n_ok = len(pr.t_idx) + len(pr.m_idx)
-        score = pr.median / max(n_ok, 1) ** 0.5  # prefer many, close correspondences
-        if best is None or score < best[0]:
-            best = (score, s, R, t)
-    _, s, R, t = best
-
-    sides, m_open, t_use = None, [], []
-    # --- alternate: correspondences, similarity, coefficients
-    thr = max_dist
-    for _ in range(n_iter):
-        Y = model.shape(c)
-        X = s * Y @ R.T + t
-        pr = find_pairs(X, tf, mesh, mesh_vn, thr, normal_cos, t_bmask, m_sub, t_sub, sides)
-        thr = float(np.clip(prm.thr_factor * pr.median, prm.thr_min, max_dist))
-        l_t, l_p, l_w = lm_t, lm_p, landmark_weight
-        src, dst, w = pair_points(pr, X)
-        if l_t is not None:
-            src = np.concatenate([src, X[l_t]])
-            dst = np.concatenate([dst, l_p])
-            w = np.concatenate([w, np.full(len(l_t), l_w / len(l_t))])
-        ds, dR, dt = similarity_transform(src, dst, w)
-        s, R, t = ds * s, dR @ R, ds * dR @ t + dt
-        c, s, R, t = solve_coeffs(model, pr, s, R, t, c, reg, lo, hi, l_t, l_p, l_w, pose=joint_pose)
+    # --- rigid initialisation, then alternate: correspondences, similarity, coefficients
+    s, R, t = _rigid_start(model.shape(c), P, rig, cp, max_dist, normal_cos, prm)
+    c, s, R, t = _alternate(model, c, s, R, t, cp, n_iter, max_dist, normal_cos, (reg, lo, hi), joint_pose, prm)
 
     Y = model.shape(c)
     Xm = s * Y @ R.T + t
     # --- lips and eyelids: where the fitted model's rims miss the mesh's, keep the sides apart
-    gaps: dict = {}
-    on_model: dict = {}
-    t_open = openings_of_template(rig.neutral, tf) if prm.sided else []
-    if t_open:
-        m_open = find_openings(P, F, Xm, t_open, R, prm)
-        gaps = rim_gaps(Xm, t_open, P, m_open)
-        xs = Surface(Xm, tf, t_bmask)
-        on_model = {o.name: float(np.median(xs.query(P[o.loop]).distance)) for o in m_open}
-        m_open = [o for o in m_open if gaps[o.name] > prm.rim_tol * o.width and on_model[o.name] > prm.rim_fit_tol]
-        if m_open:
-            names = {o.name for o in m_open}
-            t_lab = side_labels(rig.neutral, tf, t_open, prm)
-            t_lab = np.where(np.isin(t_lab, [lab for o in t_open if o.name in names for lab in o.labels]), t_lab, 0)
-            sides = (t_lab.astype(np.int8), side_labels(P, F, m_open, prm))
-            t_use = [o for o in t_open if o.name in names]
+    sides, m_open, t_use, gaps, on_model = _sided_openings(P, F, Xm, R, rig, tf, t_bmask, prm)
     contours = (lambda X_: contour_pairs(X_, t_use, P, m_open, prm.rim_mode)) \
         if t_use and prm.contour_weight > 0 else None
     X = _refine(Xm, tf, mesh, mesh_vn, t_bmask, normal_cos, refine_steps, m_sub, t_sub, sides=sides,
                 contours=contours, params=prm) if refine else Xm
-    tsurf = Surface(X, tf, t_bmask)
-    corr = query_sided(tsurf, P, None if sides is None else sides[1], None if sides is None else sides[0])
-    t_exact = [o for o in t_use if o.name in prm.exact_rims]
-    if t_exact:
-        rv, rt, rb = rim_correspondence(X, tf, t_exact, P, m_open, prm.rim_mode)
-        corr.triangle[rv], corr.bary[rv] = rt, rb
-        corr.point[rv] = np.einsum("nk,nkd->nd", rb, X[tf[rt]])
-        corr.distance[rv] = np.linalg.norm(corr.point[rv] - P[rv], axis=1)
-    pr = find_pairs(X, tf, mesh, mesh_vn, prm.final_thr, normal_cos, t_bmask, m_sub, t_sub, sides)
+    corr = _mesh_on_template(X, tf, t_bmask, P, sides, t_use, m_open, prm)
+    pr = cp.find(X, prm.final_thr, normal_cos, sides)
     wid = c[is_id]
     wex = c[~is_id] if expression else np.zeros(rig.expression.shape[0])
     info = {"model_median": float(np.median(Surface(Xm, tf, t_bmask).query(P).distance)),

@@ -53,8 +53,9 @@ def find_face(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, fi
     except LandmarkModelError:
         raise
     except LandmarkError as exc:
-        raise MeshError(f"{exc.args[0] if exc.path is None else str(exc).split(': ', 1)[-1]}; nothing written: if "
-                        "it is a face, pass its --front/--up", path) from None
+        what = str(exc) if exc.path is None else str(exc).split(": ", 1)[-1]
+        raise MeshError(f"does not look like a face: {what}; nothing written: if it is one, pass its --front/--up",
+                        path) from None
     if tpl.landmarks is None:
         return None, None, {"source": lm.source, "score": round(lm.score, 3), "reason": "template without landmarks"}
     tpl68 = np.where((tpl.landmarks >= 0)[:, None], tpl.vertices[np.maximum(tpl.landmarks, 0)], np.nan)

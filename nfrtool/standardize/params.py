@@ -51,6 +51,8 @@ class FaceSize:
     typical_extent_cm: float = 24.0  #: largest extent of a face with some head
     search_extent_cm: tuple = (12.0, 45.0)  #: outside (guessed units): the search tries rescaled starts
     output_extent_cm: tuple = (13.0, 60.0)  #: outside after standardization: a warning
+    #: with explicit --units, a mesh whose largest extent falls outside this is refused naming --units
+    explicit_extent_cm: tuple = (5.0, 100.0)
     #: with explicit --units, a fitted scale outside this range says the units are probably wrong
     explicit_units_scale: tuple = (0.5, 2.0)
 

@@ -117,6 +117,11 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
 
     # 4. alignment: from the face's landmarks where the runtime is installed, else the search
     fixed = up_v is not None or front_v is not None
+    ext = float(np.max(np.ptp(v[np.unique(f)], axis=0))) * k_units if len(f) else 0.0
+    lo, hi = FACE_SIZE.explicit_extent_cm
+    if units != "auto" and not lo < ext < hi:  # the given units make it no face-sized thing
+        raise MeshError(f"does not look like a face in --units {units}: {ext:.3g} cm across (a face with some "
+                        f"head is {lo:g}-{hi:g} cm); check --units (or --units auto)", path)
     lmk, inits, rep.landmarks = find_face(v, f, tpl, k_units, fixed, path)
     pose, cands = align_pose(v, f, tpl, k_units, units == "auto", up_v, front_v, inits=inits)
     s, R, t, err = pose.s, pose.R, pose.t, pose.fit_cm
@@ -129,11 +134,6 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
     if pose.evidence < ALIGN.face_min_evidence or pose.fit_cm > ALIGN.face_max_fit_cm:
         what = (f"no face found (nose, eye and mouth relief {pose.relief_scaled:.2f}, template face coverage "
                 f"{pose.coverage_cm:.2f} cm, fit {pose.fit_cm:.2f} cm)")
-        ext = float(np.max(np.ptp(v[np.unique(f)], axis=0))) * k_units if len(f) else 0.0
-        lo, hi = FACE_SIZE.search_extent_cm
-        if units != "auto" and not lo < ext < hi:  # the given units make it no face-sized thing
-            raise MeshError(f"does not look like a face in --units {units}: {ext:.3g} cm across (a face with some "
-                            f"head is {lo:g}-{hi:g} cm); check --units (or --units auto)", path)
         if not fixed:  # with the user's axes it is taken as a face, with a warning
             raise MeshError(f"does not look like a face: {what}; if it is one, pass its --front/--up", path)
         rep.warnings.append(f"{what}: is the mesh a face?")

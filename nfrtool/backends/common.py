@@ -1,0 +1,251 @@
+"""What the back ends share, so that none imports another: the ICT-rig fit's codes and targets,
+the blendshape noise floor, and the estimate of a missing source neutral.
+
+* :func:`rig_codes` / :class:`RigTarget`: the ``rig`` back end's inverse rig and weights -> shapes,
+  which the ``transfer`` back end also uses for ``--codes``, rig / animate / blendshapes;
+* :data:`BLENDSHAPE_FLOOR_CM`: below it, exported blendshape motion is noise (``rig`` and ``nfr``);
+* :func:`estimate_neutral` (:class:`NeutralParams`): a source neutral from expression frames, by an
+  ICT-rig fit (``transfer`` without ``--source-neutral``; ``nfr``'s code fit without a neutral): the ICT
+  rig fitted jointly to the frames ranks them by stillness per vertex and is fitted again to the
+  stillest; each vertex mixes its stillest frames as they are with those frames minus the refit's
+  displacement, and the result keeps only what lies in the frames' affine hull, where the neutral of
+  linear blendshape motion lies.
+
+All arrays canonical frame, cm.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from nfrtool.backends.base import CODE_SIZE
+from nfrtool.core.progress import info
+from nfrtool.exchange.names import N_AU
+
+__all__ = ["BLENDSHAPE_FLOOR_CM", "NeutralParams", "RigTarget", "estimate_neutral", "neutral_from_rest",
+           "project_to_hull", "rig_codes"]
+
+#: cm: displacements shorter than this are ICT's scan noise and skin sliding, not the expression
+BLENDSHAPE_FLOOR_CM = 0.03
+
+
+def rig_codes(rig, frames: np.ndarray, faces: np.ndarray, neutral: np.ndarray | None = None) -> np.ndarray:
+    """Codes (N, CODE_SIZE) (53 weights, zeros after) of canonical frames (N, V, 3) by fitting the
+    ICT ``rig`` (:class:`nfrtool.faces.ict.ICTRig`). With the subject's ``neutral`` (V, 3) identity and
+    pose come from it (far more reliable for one or a few frames); without, they are estimated
+    jointly from all frames (one subject)."""
+    from nfrtool.rigfit.expressions import fit_expressions
+    from nfrtool.rigfit.neutral import fit_neutral
+
+    info(f"fitting the ICT rig to {len(frames)} frame(s) (inverse rig)")
+    if neutral is not None:
+        nf = fit_neutral(np.asarray(neutral, np.float64), faces, rig)
+        weights = fit_expressions(frames, faces, rig, neutral_fit=nf, fit_identity=False).weights
+    else:
+        weights = fit_expressions(frames, faces, rig).weights
+    return np.concatenate([weights, np.zeros((len(weights), CODE_SIZE - N_AU))], axis=1)
+
+
+class RigTarget:
+    """A neutral target (V, 3) fitted once with the ICT ``rig``: its (53, V, 3) blendshape displacements."""
+
+    def __init__(self, rig, vertices: np.ndarray, faces: np.ndarray):
+        from nfrtool.rigfit.fitcache import blendshape_deltas_cached, fit_neutral_cached
+
+        self.vertices = np.asarray(vertices, np.float64)
+        info(f"fitting the ICT rig to the target ({len(self.vertices)} vertices)")
+        fit = fit_neutral_cached(self.vertices, faces, rig)  # fit_neutral, never redone
+        self.deltas = blendshape_deltas_cached(fit, rig, self.vertices, faces)  # (53, V, 3)
+
+    def deform(self, codes: np.ndarray, batch: int = 0) -> np.ndarray:
+        """Codes (N, CODE_SIZE) or AU weights (N, 53) -> vertices (N, V, 3): the neutral plus the
+        weighted exact deltas (``batch`` unused)."""
+        w = np.atleast_2d(np.asarray(codes, np.float64))[:, :N_AU]
+        return self.vertices + np.einsum("nk,kvd->nvd", w, self.deltas)
+
+    def blendshapes(self) -> np.ndarray:
+        """(53, V, 3) exported blendshapes: the deltas less ICT's sub-millimetre far-field motion
+        (:func:`nfrtool.fit.noise_floor`, ``BLENDSHAPE_FLOOR_CM``; ARKit face mesh vs its artist's
+        targets: median 0.685 -> 0.604, 43 -> 46 of 51 better than nothing; 0.606, 47/51 with the
+        eyelids kept apart). ``deform`` keeps the exact deltas (a floor costs the ICT cross-topology
+        retarget 0.03 -> 0.33 mm). What is left is ICT's shapes against an artist's, not how they are
+        carried: no carrying of each ICT shape onto its ARKit namesake beats 0.556 there, even at the
+        best amplitude per shape (``benchmarks/blendshapes.py --ceiling``)."""
+        from nfrtool.rigfit.blendshapes import noise_floor
+
+        return noise_floor(self.deltas, BLENDSHAPE_FLOOR_CM)
+
+
+@dataclass(frozen=True)
+class NeutralParams:
+    """Tunables of :func:`estimate_neutral` (the transfer back end's :class:`TransferParams` extends them).
+
+    rig_explains_cm: motion the ICT rig fits to within this median residual (cm) is ICT-made: the
+    neutral is then exact (each frame minus its rig displacement), and the transfer back end carries
+    it by the rig's weights (:meth:`nfrtool.backends.transfer.TransferBackend.rig_explains`); neutral_frames: at most this many
+    frames (evenly spaced) estimate a missing source neutral; rest_scale (cm), rest_power: in that
+    estimate each vertex weighs the frames by 1 / (rest_scale^2 + |rig displacement there|^2)^rest_power
+    (frames where it rests count most); still_frames: the rig is fitted again to this many stillest
+    frames (least rig displacement), whose identity is less bent by strong expressions (starting from
+    the first fit's identity and pose, ``still_track`` tracked Gauss-Newton steps); rest_shrink_cm: of
+    that refit's displacement d a vertex subtracts |d|^2 / (|d|^2 + rest_shrink_cm^2) (small,
+    unreliable displacements are not subtracted); rig_error_cm: the error assumed of the refit's
+    estimate when each vertex mixes it with its stillest frames as they are (error: the rig's
+    displacement there) by inverse variance; hull_min_frames: with at least this many frames the
+    estimate is projected onto the frames' affine hull (what the frames never move along goes).
+    """
+
+    rig_explains_cm: float = 0.01
+    neutral_frames: int = 24
+    rest_scale: float = 0.05
+    rest_power: float = 2.0
+    still_frames: int = 4
+    still_track: int = 3
+    rest_shrink_cm: float = 0.05
+    rig_error_cm: float = 0.15
+    hull_min_frames: int = 8
+
+
+def _trajectory_embedding(frames: np.ndarray, posed: np.ndarray, tfaces: np.ndarray):
+    """Each mesh vertex's fixed template point: trajectories frames (N, V, 3) against the rig's
+    posed template (N, Vt, 3). Returns (triangle (V,), bary (V, 3)) minimising the summed squared
+    distance over the frames (nearest template vertex by trajectory, best incident triangle)."""
+    from scipy.spatial import cKDTree
+
+    N, V, _ = frames.shape
+    a = np.moveaxis(frames, 0, 1).reshape(V, 3 * N)
+    b = np.moveaxis(posed, 0, 1).reshape(-1, 3 * N)
+    _, near = cKDTree(b).query(a)
+    # incident triangles of each template vertex (padded list)
+    Ft = len(tfaces)
+    vf = sp.csr_matrix((np.ones(3 * Ft), (tfaces.reshape(-1), np.repeat(np.arange(Ft), 3))), shape=(len(b), Ft))
+    best_t = np.zeros(V, np.int64)
+    best_b = np.zeros((V, 3))
+    best_d = np.full(V, np.inf)
+    rows = vf[near]
+    counts = np.diff(rows.indptr)
+    for k in range(int(counts.max()) if len(counts) else 0):
+        has = counts > k
+        vi = np.flatnonzero(has)
+        t = rows.indices[rows.indptr[vi] + k]
+        c0, c1, c2 = (b[tfaces[t, j]] for j in range(3))
+        e1, e2, d = c1 - c0, c2 - c0, a[vi] - c0
+        # 2x2 least squares for (u, w): point = c0 + u e1 + w e2, then clamp to the triangle
+        A11, A12, A22 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
+        b1, b2 = (e1 * d).sum(1), (e2 * d).sum(1)
+        det = np.maximum(A11 * A22 - A12 ** 2, 1e-30)
+        u = np.clip((A22 * b1 - A12 * b2) / det, 0, 1)
+        w = np.clip((A11 * b2 - A12 * b1) / det, 0, 1)
+        ssum = u + w
+        over = ssum > 1
+        u[over], w[over] = u[over] / ssum[over], w[over] / ssum[over]
+        bb = np.stack([1 - u - w, u, w], 1)
+        dist = (((c0 + u[:, None] * e1 + w[:, None] * e2) - a[vi]) ** 2).sum(1)
+        m = dist < best_d[vi]
+        best_d[vi[m]], best_t[vi[m]], best_b[vi[m]] = dist[m], t[m], bb[m]
+    return best_t, best_b
+
+
+def _rig_displacements(ef, frames: np.ndarray, rig) -> np.ndarray:
+    """The rig's expression displacement (n, V, 3) at each vertex's tracked template point, for
+    a joint fit ``ef`` (:class:`nfrtool.fit.ExpressionFit`) of ``frames`` (n, V, 3) (canonical, cm)."""
+    W = np.asarray(ef.weights)
+    s, R, t = ef.scale, np.asarray(ef.rotation), np.asarray(ef.translation)
+    base = rig.neutral + np.tensordot(ef.identity, rig.identity, 1)  # (Vt, 3) rig space
+    posed = s * (base[None] + np.tensordot(W, rig.expression, 1)) @ R.T + t  # (n, Vt, 3)
+    neutral_t = s * base @ R.T + t
+    tri, bary = _trajectory_embedding(frames, posed, rig.faces)
+    idx = rig.faces[tri]
+    return np.einsum("vk,nvkd->nvd", bary, posed[:, idx] - neutral_t[idx])
+
+
+def _rest_weights(disp: np.ndarray, params: NeutralParams) -> np.ndarray:
+    """Per vertex, the frames' weights (n, V) (sum 1 over frames) favouring those where the rig
+    displacement ``disp`` (n, V, 3) cm is small."""
+    w = 1.0 / (params.rest_scale ** 2 + (disp ** 2).sum(-1)) ** params.rest_power
+    return w / w.sum(axis=0)
+
+
+def project_to_hull(estimate: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """``estimate`` (V, 3) projected orthogonally onto the affine hull of ``frames`` (n, V, 3):
+    mean frame + span of the frames' differences (the motion the frames show). A neutral of
+    linear blendshape motion lies (nearly) in that hull; error along directions no frame moves
+    in is removed."""
+    F = np.asarray(frames, np.float64)
+    mu = F.mean(axis=0)
+    X = (F - mu).reshape(len(F), -1)
+    _, S, Vt = np.linalg.svd(X, full_matrices=False)
+    P = Vt[S > S[0] * 1e-9] if len(S) and S[0] > 0 else Vt[:0]
+    e = (np.asarray(estimate, np.float64) - mu).reshape(-1)
+    return mu + (P.T @ (P @ e)).reshape(mu.shape)
+
+
+def neutral_from_rest(frames: np.ndarray, disp: np.ndarray, still: np.ndarray, still_disp: np.ndarray,
+                      params: NeutralParams = NeutralParams()) -> np.ndarray:
+    """A neutral (V, 3) from frames (n, V, 3) and a rig's displacements ``disp`` (n, V, 3) there,
+    plus ``still`` (m, V, 3): the stillest frames with their own fit's displacements ``still_disp``.
+
+    Per vertex, two estimates mixed by inverse variance: its stillest frames as they are (error
+    variance: the rig's squared displacement in them) and the still frames minus their (shrunk)
+    displacement (error ``params.rig_error_cm``); then, with at least ``params.hull_min_frames``
+    frames, projected onto the frames' affine hull (:func:`project_to_hull`). All cm.
+    """
+    F = np.asarray(frames, np.float64)
+    w = _rest_weights(disp, params)
+    raw = np.einsum("nv,nvd->vd", w, F)
+    raw_var = (w * (disp ** 2).sum(-1)).sum(axis=0)  # (V,) cm^2
+    w2 = _rest_weights(still_disp, params)
+    m2 = (still_disp ** 2).sum(-1)
+    keep = m2 / (m2 + params.rest_shrink_cm ** 2)
+    rig_est = np.einsum("nv,nvd->vd", w2, still - keep[..., None] * still_disp)
+    a = params.rig_error_cm ** 2 / (params.rig_error_cm ** 2 + raw_var)  # share of the frames as they are
+    est = a[:, None] * raw + (1.0 - a[:, None]) * rig_est
+    if len(F) >= params.hull_min_frames:
+        est = project_to_hull(est, F)
+    return est
+
+
+def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: NeutralParams = NeutralParams(),
+                     fit=None) -> tuple[np.ndarray, dict]:
+    """A source neutral (V, 3) from expression frames (N, V, 3) of one subject (canonical, cm).
+
+    The ICT rig is fitted jointly to (at most ``params.neutral_frames`` of) the frames (shared
+    identity and pose, per-frame weights; each vertex gets one template point, its trajectory
+    against the posed rig's); the rig's displacements there rank the frames by stillness and the
+    rig is fitted again to the ``params.still_frames`` stillest (an identity less bent by strong
+    expressions, whose shapes are not the artist's). :func:`neutral_from_rest` mixes, per vertex,
+    the frames where it rests as they are with those frames minus the refit's displacement, then
+    keeps only what lies in the frames' affine hull. Motion the rig fits to within
+    ``params.rig_explains_cm`` (ICT-made) is exact: each frame minus its rig displacement.
+    ``fit``: an :class:`nfrtool.fit.ExpressionFit` of those frames already made. Returns
+    (neutral, info); info's ``weights`` and ``rig_residual_cm`` are the first fit's.
+    """
+    from nfrtool.rigfit.expressions import fit_expressions
+    from nfrtool.rigfit.neutral import NeutralFit
+
+    Fr = np.asarray(frames, np.float64)
+    sub = np.unique(np.linspace(0, len(Fr) - 1, min(len(Fr), params.neutral_frames)).round().astype(int))
+    Fs = Fr[sub]
+    info(f"estimating the source neutral from {len(sub)} frame(s) (ICT rig fit; give the neutral to skip: retarget --source-neutral, encode --neutral)")
+    ef = fit if fit is not None else fit_expressions(Fs, faces, rig)
+    W = np.asarray(ef.weights)
+    disp = _rig_displacements(ef, Fs, rig)  # (n, V, 3)
+    motion = np.sqrt((disp ** 2).sum(-1)).mean(axis=1)  # (n,) cm
+    still = np.sort(np.argsort(motion, kind="stable")[:max(int(params.still_frames), 1)])
+    if np.median(ef.residual) <= params.rig_explains_cm:  # rig-made motion: its displacements are exact
+        est = np.einsum("nv,nvd->vd", _rest_weights(disp, params), Fs - disp)
+    else:
+        still_disp = disp[still]
+        if len(still) < len(sub):
+            start = NeutralFit(ef.scale, np.asarray(ef.rotation), np.asarray(ef.translation), np.asarray(ef.identity),
+                               np.zeros(rig.expression.shape[0]), None, None, None, None, None, None)
+            ef2 = fit_expressions(Fs[still], faces, rig, neutral_fit=start, n_track=params.still_track)
+            still_disp = _rig_displacements(ef2, Fs[still], rig)
+        est = neutral_from_rest(Fs, disp, Fs[still], still_disp, params)
+    return est, {"frames": len(sub), "weights_sum_mean": float(W.sum(axis=1).mean()),
+                 "rig_residual_cm": float(np.median(ef.residual)), "frame_ids": sub, "weights": W,
+                 "still_frames": sub[still]}
+
+
