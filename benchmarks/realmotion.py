@@ -167,9 +167,8 @@ def speed(work: Path, n_frames: int, n_vertices: int, estimate: bool = False) ->
     import pymeshlab
 
     from nfrtool.backends.transfer import TransferBackend, TransferParams, transfer_frames
-    from nfrtool.geometry.poisson import EdgeSolver
     from nfrtool.exchange.mesh import Mesh, write_mesh
-    from nfrtool.geometry.poisson import PoissonSolver
+    from nfrtool.geometry.poisson import EdgeSolver, PoissonSolver
     from nfrtool.jobs.retarget import prepare, prepare_sequence
     from nfrtool.rigfit.correspond import correspond
 

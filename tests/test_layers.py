@@ -163,3 +163,24 @@ def test_architecture_tree_matches_the_folders():
     named_files = named
     assert on_disk - named_files == set(), f"modules missing from ARCHITECTURE.md's tree: {sorted(on_disk - named_files)}"
     assert named_files - on_disk == set(), f"ARCHITECTURE.md names modules that do not exist: {sorted(named_files - on_disk)}"
+
+
+#: the longest a function may be (lines from ``def`` to its end)
+MAX_FUNCTION_LINES = 80
+#: the longest a module may be
+MAX_MODULE_LINES = 700
+
+
+def test_no_function_or_module_too_long():
+    long_fns, long_mods = [], []
+    for path in MODULES.values():
+        text = path.read_text()
+        if len(text.splitlines()) > MAX_MODULE_LINES:
+            long_mods.append(f"{path.relative_to(ROOT)}: {len(text.splitlines())} lines")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_FUNCTION_LINES:
+                    long_fns.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}: {n} lines")
+    assert not long_mods, long_mods
+    assert not long_fns, long_fns

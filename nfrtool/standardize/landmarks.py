@@ -516,6 +516,39 @@ def _landmark_view(view: _View, det: _Detection, surf: Surface, radius: float,
     return P, vis, flag
 
 
+def _small(view: _View, p: LandmarkParams) -> np.ndarray:
+    """The view's image resampled to the detector's input size."""
+    step = p.image_size / p.detector_size
+    return _sample(view.image, np.zeros(2), np.array([step, 0.0]), np.array([0.0, step]), p.detector_size,
+                   p.background)
+
+
+def _best_axis_view(V: np.ndarray, F: np.ndarray, centre: np.ndarray, radius: float, p: LandmarkParams,
+                    t: dict, view_scores: list) -> tuple[_Detection, _View]:
+    """The best detection over the 6 axis views x 4 image turns, and its view (scores appended to
+    ``view_scores``, times added to ``t``)."""
+    import time  # noqa: PLC0415
+
+    best = None
+    for label, d in _AXES:
+        t0 = time.perf_counter()
+        view = _render(V, F, d, _axis_up(d), centre, radius, p, label)
+        t1 = time.perf_counter()
+        small = _small(view, p)
+        for k in range(4):
+            det = _detect(np.ascontiguousarray(np.rot90(small, k)), p)
+            det = _Detection(det.score, det.box, _unrotate(det.keypoints, k))
+            # box of the un-rotated image: bounding box of the un-rotated corners
+            cx = _unrotate(np.array([[det.box[0], det.box[1]], [det.box[2], det.box[3]]]), k)
+            det.box = np.concatenate([cx.min(0), cx.max(0)])
+            view_scores.append((f"camera on {label}, image rot {90 * k}", det.score))
+            if best is None or det.score > best[0].score:
+                best = (det, view)
+        t["render"] = t.get("render", 0.0) + 1e3 * (t1 - t0)
+        t["detect"] = t.get("detect", 0.0) + 1e3 * (time.perf_counter() - t1)
+    return best
+
+
 def detect_face_landmarks(vertices: np.ndarray, faces: np.ndarray, params: LandmarkParams = LandmarkParams(),
                           name: str = "mesh") -> FaceLandmarks:
     """Find the face on a mesh (vertices (V,3) any units/pose, faces (F,3)) and its 468 landmarks.
@@ -537,28 +570,8 @@ def detect_face_landmarks(vertices: np.ndarray, faces: np.ndarray, params: Landm
         if radius <= 0:
             raise LandmarkError(f"{name}: degenerate mesh (all vertices coincide)")
         surf = Surface(V, F)
-        best = None
-        view_scores = []
-        for label, d in _AXES:
-            t0 = time.perf_counter()
-            view = _render(V, F, d, _axis_up(d), centre, radius, p, label)
-            t1 = time.perf_counter()
-            n = p.image_size
-            step = n / p.detector_size
-            small = _sample(view.image, np.zeros(2), np.array([step, 0.0]), np.array([0.0, step]),
-                            p.detector_size, p.background)
-            for k in range(4):
-                det = _detect(np.ascontiguousarray(np.rot90(small, k)), p)
-                det = _Detection(det.score, det.box, _unrotate(det.keypoints, k))
-                # box of the un-rotated image: bounding box of the un-rotated corners
-                cx = _unrotate(np.array([[det.box[0], det.box[1]], [det.box[2], det.box[3]]]), k)
-                det.box = np.concatenate([cx.min(0), cx.max(0)])
-                view_scores.append((f"camera on {label}, image rot {90 * k}", det.score))
-                if best is None or det.score > best[0].score:
-                    best = (det, view)
-            t["render"] = t.get("render", 0.0) + 1e3 * (t1 - t0)
-            t["detect"] = t.get("detect", 0.0) + 1e3 * (time.perf_counter() - t1)
-        det, view = best
+        view_scores: list = []
+        det, view = _best_axis_view(V, F, centre, radius, p, t, view_scores)
         if det.score < p.min_score:
             raise LandmarkError(f"no face detected in any view (best detector score {det.score:.2f} "
                                 f"< {p.min_score})", name)
@@ -570,9 +583,7 @@ def detect_face_landmarks(vertices: np.ndarray, faces: np.ndarray, params: Landm
             coarse = _detector_only(view, det, surf, radius, p, flag, view_scores, t)
             # the face seen obliquely from every axis: look at it from where the keypoints say it faces
             view = _render(V, F, coarse.front, coarse.up, centre, radius, p, "keypoint front")
-            step = p.image_size / p.detector_size
-            det2 = _detect(_sample(view.image, np.zeros(2), np.array([step, 0.0]), np.array([0.0, step]),
-                                   p.detector_size, p.background), p)
+            det2 = _detect(_small(view, p), p)
             view_scores.append(("keypoint front", det2.score))
             if det2.score < p.min_score:
                 return coarse
@@ -588,10 +599,7 @@ def detect_face_landmarks(vertices: np.ndarray, faces: np.ndarray, params: Landm
             # model is most accurate looking straight at the face
             nfront, nup = _orientation(P, vis, view, p, pitch=False)
             rview = _render(V, F, nfront, nup, centre, radius, p, "refined front")
-            step = p.image_size / p.detector_size
-            small = _sample(rview.image, np.zeros(2), np.array([step, 0.0]), np.array([0.0, step]),
-                            p.detector_size, p.background)
-            rdet = _detect(small, p)
+            rdet = _detect(_small(rview, p), p)
             t["refine_render_detect"] = 1e3 * (time.perf_counter() - t0)
             view_scores.append(("refined front", rdet.score))
             hollow = front @ (view.pose[:3, 3] - centre) < 0   # best view looked at the mask from behind

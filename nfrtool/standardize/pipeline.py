@@ -68,8 +68,9 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
     cut: 'auto' (cut eyes/mouth) or 'none'; cut_mask: vertex indices (array or file of
     integers / JSON list) to remove instead of the automatic cut; max_faces: decimate larger
     inputs first (the output keeps original vertices only, so the mapping stays exact).
-    Warnings (uncertain pose, poor fit, odd size) go to ``report.warnings`` and, unless ``quiet``,
-    to stderr. A mesh that does not look like a face raises MeshError (unless up/front are given).
+    Warnings (poor fit, odd size) go to ``report.warnings`` and, unless ``quiet``, to stderr. A mesh
+    that does not look like a face, or whose pose is uncertain, raises MeshError naming --front/--up
+    (unless they are given).
     """
     if cut not in ("auto", "none"):
         raise UsageError(f"cut must be 'auto' or 'none', not {cut!r}")
@@ -83,8 +84,25 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
         raise UsageError("--up and --front must be different axes")
     k_units, uname = units_scale(units, V0[np.unique(F0)] if len(F0) else V0)
     rep.units, rep.units_factor = uname, float(k_units)
+    v, f, vid, fid, ao = _clean(V0, F0, max_faces, rep, path)
+    err = _align(v, f, tpl, k_units, units, up_v, front_v, rep, path)
+    M = rep.M
+    x = v @ M[:3, :3].T + M[:3, 3]
+    # outward orientation: normals point away from the head centre
+    if float(np.sum(face_areas(x, f) * np.einsum("ij,ij->i", face_normals(x, f), face_centroids(x, f)))) < 0:
+        f = f[:, [0, 2, 1]]
+        rep.repair["flipped_orientation"] = True
+    x, f, vid, fid = _cut(x, f, vid, fid, ao, tpl, cut, cut_mask, len(V0), rep, path)
+    _finish(x, f, vid, fid, tpl, units, err, rep)
+    for w in rep.warnings if not quiet else ():
+        warn(f"{path or 'mesh'}: standardization: {w}")
+    uv, fuv = carried_uvs(mesh, F0, rep)
+    out = Mesh(x, f, uv=uv, face_uv=fuv, path=mesh.path, meta={"standardize": rep})
+    return out, rep
 
-    # 1. decimation
+
+def _clean(V0: np.ndarray, F0: np.ndarray, max_faces: int | None, rep: StandardizeReport, path):
+    """Steps 1-3: decimation, floating parts, repair, components -> (v, f, vid, fid, ambient occlusion)."""
     v, f = V0, F0
     vid = np.arange(len(V0), dtype=np.int64)
     fid = np.arange(len(F0), dtype=np.int64)
@@ -93,20 +111,17 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
         rep.decimated_from = len(F0)
         f = fd
         fid = np.full(len(f), -1, np.int64)  # decimated faces have no input face
-
-    # 2. pre-merge floating parts (eyelashes etc. that touch the face only at duplicate
-    #    vertices): hidden and small components of the input's own topology
+    # pre-merge floating parts (eyelashes etc. that touch the face only at duplicate
+    # vertices): hidden and small components of the input's own topology
     ao0 = ambient_occlusion(v, f)
     keep = component_filter_small_hidden(v, f, ao0)
     n_drop_pre = int((~keep).sum())
     if n_drop_pre:
         v, f, vid, fid, used = subset(v, f, vid, fid, keep)
         ao0 = ao0[used]
-    # repair
     v, f, vid, fid, rep.repair = repair_mesh(v, f, vid, fid, V0)
     if len(f) == 0:
         raise MeshError("no usable faces after repair", path)
-    # 3. components
     ao = ambient_occlusion(v, f)
     keep = component_filter(v, f, ao)
     n_before = connected_components(f, len(v))[0]
@@ -114,8 +129,14 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
     v, f, vid, fid, used = subset(v, f, vid, fid, keep)
     ao = ao[used]
     rep.removed_components = n_before - connected_components(f, len(v))[0] + (1 if n_drop_pre else 0)
+    return v, f, vid, fid, ao
 
-    # 4. alignment: from the face's landmarks where the runtime is installed, else the search
+
+def _align(v, f, tpl: StdTemplate, k_units: float, units: str, up_v, front_v, rep: StandardizeReport,
+           path) -> float:
+    """Step 4: the pose (from the face's landmarks where the runtime is installed, else the search),
+    its confidence and the refusals; fills the report's pose, rotation, translation and matrix.
+    Returns the median fit (cm)."""
     fixed = up_v is not None or front_v is not None
     ext = float(np.max(np.ptp(v[np.unique(f)], axis=0))) * k_units if len(f) else 0.0
     lo, hi = FACE_SIZE.explicit_extent_cm
@@ -151,22 +172,17 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
     M[:3, :3] = s * k_units * R
     M[:3, 3] = t
     rep.matrix = M.tolist()
-    x = v @ M[:3, :3].T + M[:3, 3]
-    # outward orientation: normals point away from the head centre
-    n = face_normals(x, f)
-    a = face_areas(x, f)
-    c = face_centroids(x, f)
-    if float(np.sum(a * np.einsum("ij,ij->i", n, c))) < 0:
-        f = f[:, [0, 2, 1]]
-        rep.repair["flipped_orientation"] = True
+    return err
 
-    # 5. cut
+
+def _cut(x, f, vid, fid, ao, tpl: StdTemplate, cut: str, cut_mask, n_in: int, rep: StandardizeReport, path):
+    """Step 5: the eye/mouth cut (or the user's cut mask) -> (x, f, vid, fid)."""
     if cut_mask is not None:
         idx = load_cut_mask(cut_mask)
-        if len(idx) and (idx.min() < 0 or idx.max() >= len(V0)):
+        if len(idx) and (idx.min() < 0 or idx.max() >= n_in):
             if isinstance(cut_mask, (str, Path)):  # a file's content: bad data naming the file
-                raise NfrError(f"cut mask index out of range (0..{len(V0) - 1})", cut_mask)
-            raise UsageError(f"cut mask index out of range (0..{len(V0) - 1})")
+                raise NfrError(f"cut mask index out of range (0..{n_in - 1})", cut_mask)
+            raise UsageError(f"cut mask index out of range (0..{n_in - 1})")
         drop_v = np.isin(vid, idx)
         rm = np.any(drop_v[f], axis=1)
         rep.cut_mask_vertices = int(len(np.unique(idx)))
@@ -178,13 +194,16 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
     else:
         rm = np.zeros(len(f), bool)
     if rm.any():
-        keep = ~rm
-        x, f, vid, fid, used = subset(x, f, vid, fid, keep)
-        ao = ao[used]
+        x, f, vid, fid, used = subset(x, f, vid, fid, ~rm)
         keep = component_filter(x, f, None, min_area=CUT.post_cut_min_area)
         x, f, vid, fid, used = subset(x, f, vid, fid, keep)
     if len(f) == 0:
         raise MeshError("nothing left after standardization (wrong --up/--front or cut mask?)", path)
+    return x, f, vid, fid
+
+
+def _finish(x, f, vid, fid, tpl: StdTemplate, units: str, err: float, rep: StandardizeReport) -> None:
+    """Step 6: the report's counts, loops, size and the size/fit/units warnings."""
     loops = boundary_loops(f)
     rep.n_boundary_loops = len(loops)
     rep.n_cut_loops = count_facial_loops(x, loops, tpl)
@@ -203,11 +222,6 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
     if units != "auto" and not s_lo <= rep.scale <= s_hi:
         rep.warnings.append(f"the face fitted at {rep.scale:.3g}x its size in the given --units {units}: "
                             "the units are probably wrong (or try --units auto)")
-    for w in rep.warnings if not quiet else ():
-        warn(f"{path or 'mesh'}: standardization: {w}")
-    uv, fuv = carried_uvs(mesh, F0, rep)
-    out = Mesh(x, f, uv=uv, face_uv=fuv, path=mesh.path, meta={"standardize": rep})
-    return out, rep
 
 
 def carried_uvs(mesh: Mesh, faces_in: np.ndarray, rep: StandardizeReport) -> tuple[np.ndarray | None, np.ndarray | None]:

@@ -234,16 +234,17 @@ def align_pose(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, u
     also skips the search over axis conventions and crops); None: every axis convention (or those
     ``up``/``front`` allow).
     """
-    x = v * k_units
-    pts = sample_surface(x, f, params.n_samples, seed=0)
-    dense = sample_surface(x, f, RELIEF.n_samples, seed=1)
-    c0 = pts.mean(axis=0)
-    fit = _Fitter(tpl, pts, params)
+    search = _PoseSearch(v * k_units, f, tpl, params)
+    return search.run(units_auto, _initial_rotations(search.pts, up, front, inits), inits)
 
-    rots: list[np.ndarray] = []
+
+def _initial_rotations(pts: np.ndarray, up, front, inits) -> list[np.ndarray]:
+    """The rotations the search starts from: the given poses', those the user's axes allow, or every
+    axis convention in the input's own axes and in the principal axes of its samples ``pts``."""
     if inits is not None:
-        rots = [np.asarray(R, np.float64) for _, R, _ in inits]
-    elif up is not None or front is not None:
+        return [np.asarray(R, np.float64) for _, R, _ in inits]
+    rots: list[np.ndarray] = []
+    if up is not None or front is not None:
         for R in CUBE_ROTATIONS:
             if up is not None and not np.allclose(R @ up, [0, 1, 0]):
                 continue
@@ -252,98 +253,112 @@ def align_pose(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, u
             rots.append(R)
         if not rots:
             raise UsageError("--up and --front must be different axes")
-    else:
-        C = np.cov((pts - c0).T)
-        _, E = np.linalg.eigh(C)
-        E = E[:, ::-1]
-        if np.linalg.det(E) < 0:
-            E[:, 2] *= -1
-        for B in (np.eye(3), E.T):
-            for Q in CUBE_ROTATIONS:
-                rots.append(Q @ B)
-    box = _relief_box(tpl)
-    tpl_relief = _relief(sample_surface(tpl.vertices, tpl.faces, RELIEF.n_samples, seed=1), box)
+        return rots
+    C = np.cov((pts - pts.mean(axis=0)).T)
+    _, E = np.linalg.eigh(C)
+    E = E[:, ::-1]
+    if np.linalg.det(E) < 0:
+        E[:, 2] *= -1
+    return [Q @ B for B in (np.eye(3), E.T) for Q in CUBE_ROTATIONS]
 
-    y_floor = float(tpl.vertices[:, 1].min()) - params.neck_margin_cm
 
-    coarse = dense[:: params.stage_relief_stride]
+class _PoseSearch:
+    """The state of one pose search: the input's samples (cm-converted), the template, its relief."""
 
-    def missing_relief(s, R, t) -> float:
+    def __init__(self, x: np.ndarray, f: np.ndarray, tpl: StdTemplate, params: AlignParams):
+        self.tpl, self.p = tpl, params
+        self.pts = sample_surface(x, f, params.n_samples, seed=0)
+        self.dense = sample_surface(x, f, RELIEF.n_samples, seed=1)
+        self.fit = _Fitter(tpl, self.pts, params)
+        self.box = _relief_box(tpl)
+        self.tpl_relief = _relief(sample_surface(tpl.vertices, tpl.faces, RELIEF.n_samples, seed=1), self.box)
+        self.y_floor = float(tpl.vertices[:, 1].min()) - params.neck_margin_cm
+        self.coarse = self.dense[:: params.stage_relief_stride]
+        core = tpl.vertices[tpl.core]
+        self.lo, self.hi = core.min(axis=0) - params.face_box_margin_cm, core.max(axis=0) + params.face_box_margin_cm
+
+    def missing_relief(self, s, R, t) -> float:
         """The pruning stages rank poses by their ICP score plus the face relief they lack, so
         a face that the similarity fit matches badly (stylized proportions) is not pruned."""
-        return params.relief_weight * (1.0 - _relief_match(tpl_relief, s * coarse @ R.T + t, box)[0])
+        return self.p.relief_weight * (1.0 - _relief_match(self.tpl_relief, s * self.coarse @ R.T + t, self.box)[0])
 
-    def judge(p: _Pose) -> _Pose:
+    def judge(self, p: _Pose) -> _Pose:
         """Score a pose on the whole input: coverage of the face core, median fit, face relief."""
         s, R, t = p.s, p.R, p.t
-        y = s * pts @ R.T + t
-        head = y[:, 1] > y_floor  # shoulders below the template's neck are no part of the fit
-        p.fit_cm = float(np.median(tpl.tree.query(y[head] if head.sum() >= params.crop_min_points else y)[0]))
-        p.coverage_cm = fit.coverage(s, R, t)
-        p.relief, p.relief_amp = _relief_match(tpl_relief, s * dense @ R.T + t, box)
-        p.score = p.coverage_cm + params.fit_weight * p.fit_cm + params.relief_weight * (1.0 - p.relief)
+        y = s * self.pts @ R.T + t
+        head = y[:, 1] > self.y_floor  # shoulders below the template's neck are no part of the fit
+        p.fit_cm = float(np.median(self.tpl.tree.query(y[head] if head.sum() >= self.p.crop_min_points else y)[0]))
+        p.coverage_cm = self.fit.coverage(s, R, t)
+        p.relief, p.relief_amp = _relief_match(self.tpl_relief, s * self.dense @ R.T + t, self.box)
+        p.score = p.coverage_cm + self.p.fit_weight * p.fit_cm + self.p.relief_weight * (1.0 - p.relief)
         return p
 
-    def refine(p: _Pose) -> _Pose:
+    def refine(self, p: _Pose) -> _Pose:
         """Final ICP on the points that found the pose (a crop stays a crop), judged again."""
         fitter = p.fitter
-        s, R, t = fitter.icp(p.s, p.R, p.t, iters=params.final_iters, pts=fitter.pts[:: params.final_stride],
+        s, R, t = fitter.icp(p.s, p.R, p.t, iters=self.p.final_iters, pts=fitter.pts[:: self.p.final_stride],
                              core=fitter.core_fine)
-        return judge(_Pose(s, R, t, source=p.source))
+        return self.judge(_Pose(s, R, t, source=p.source))
 
-    core = tpl.vertices[tpl.core]
-    lo, hi = core.min(axis=0) - params.face_box_margin_cm, core.max(axis=0) + params.face_box_margin_cm
-
-    def face_refine(p: _Pose) -> _Pose:
+    def face_refine(self, p: _Pose) -> _Pose:
         """The chosen pose refined on the input's face only (inside the face core's box): necks,
         shoulders and hair no longer pull the eyes and mouth off the template's."""
-        y = p.s * pts @ p.R.T + p.t
-        inside = np.all((y > lo) & (y < hi), axis=1)
-        if inside.sum() < params.crop_min_points:
+        y = p.s * self.pts @ p.R.T + p.t
+        inside = np.all((y > self.lo) & (y < self.hi), axis=1)
+        if inside.sum() < self.p.crop_min_points:
             return p
-        face = _Fitter(tpl, pts[inside], params)
-        s, R, t = face.icp(p.s, p.R, p.t, iters=params.face_refine_iters, pts=face.pts, core=face.core_fine)
-        q = judge(_Pose(s, R, t, source=p.source + " + face"))
-        return q if q.score <= p.score + params.face_refine_tolerance else p
+        face = _Fitter(self.tpl, self.pts[inside], self.p)
+        s, R, t = face.icp(p.s, p.R, p.t, iters=self.p.face_refine_iters, pts=face.pts, core=face.core_fine)
+        q = self.judge(_Pose(s, R, t, source=p.source + " + face"))
+        return q if q.score <= p.score + self.p.face_refine_tolerance else p
 
-    def distinct(poses: list[_Pose]) -> list[_Pose]:
+    def distinct(self, poses: list[_Pose]) -> list[_Pose]:
+        """The poses best first, without near copies (angle and shift below the distinct limits)."""
         uniq: list[_Pose] = []
         for p in sorted(poses, key=lambda q: q.score):
-            if not any(_rot_angle(p.R, o.R) < params.distinct_angle_deg
-                       and float(np.linalg.norm(p.t - o.t)) < params.distinct_shift_cm for o in uniq):
+            if not any(_rot_angle(p.R, o.R) < self.p.distinct_angle_deg
+                       and float(np.linalg.norm(p.t - o.t)) < self.p.distinct_shift_cm for o in uniq):
                 uniq.append(p)
         return uniq
 
-    found = [judge(_Pose(s, R, t, source="whole", fitter=fit))
-             for _, s, R, t in _search(tpl, pts, fit, rots, units_auto, params, evidence=missing_relief,
-                                              inits=inits)]
-    first = min(found, key=lambda q: q.score)
-    best = refine(first)
-    # closed busts: shoulders can pull the whole-mesh fit to a wrong pose. When the fit is
-    # poor or the face relief weak, also fit the top part along each axis (head + neck)
-    if inits is None and (best.fit_cm > params.crop_trigger_cm or best.relief < params.crop_trigger_relief):
+    def crops(self, rots: list[np.ndarray]) -> list[_Pose]:
+        """Closed busts: shoulders can pull the whole-mesh fit to a wrong pose; the top part along
+        each axis (head + neck), searched with the rotations that keep that axis up."""
+        found = []
         for ax in np.concatenate([np.eye(3), -np.eye(3)]):
-            proj = pts @ ax
-            keep = proj > proj.max() - params.crop_fraction * np.ptp(proj)
-            if keep.sum() < params.crop_min_points or keep.mean() > params.crop_max_kept:
+            proj = self.pts @ ax
+            keep = proj > proj.max() - self.p.crop_fraction * np.ptp(proj)
+            if keep.sum() < self.p.crop_min_points or keep.mean() > self.p.crop_max_kept:
                 continue
-            r_up = [R for R in rots if float((R @ ax)[1]) > params.crop_up_cos]
+            r_up = [R for R in rots if float((R @ ax)[1]) > self.p.crop_up_cos]
             if not r_up:
                 continue
-            sub = _Fitter(tpl, pts[keep], params)
-            found += [judge(_Pose(s, R, t, source="top-crop " + _axis_name(ax), fitter=sub))
-                      for _, s, R, t in _search(tpl, sub.pts, sub, r_up, True, params,
-                                                evidence=missing_relief)[: params.crop_keep]]
-    # the stage poses are judged as found; the few best distinct ones are refined and judged again
-    final = distinct([best] + [refine(p) for p in distinct(found)[: params.final_keep] if p is not first])
-    rest = [p for p in distinct(found) if all(_rot_angle(p.R, q.R) > params.distinct_angle_deg for q in final)]
-    uniq = final + rest
-    if params.face_refine_iters:
-        uniq[0] = face_refine(uniq[0])
-    # is it a face at all? the relief again, allowing other proportions (artists' heads), against coverage
-    b = uniq[0]
-    canon = b.s * dense @ b.R.T + b.t
-    b.relief_scaled = max(_relief_match(tpl_relief, canon * [1.0 / sx, 1.0 / sy, 1.0], box)[0]
-                          for sx in RELIEF.scales_x for sy in RELIEF.scales_y)
-    b.evidence = b.relief_scaled - b.coverage_cm
-    return b, uniq
+            sub = _Fitter(self.tpl, self.pts[keep], self.p)
+            found += [self.judge(_Pose(s, R, t, source="top-crop " + _axis_name(ax), fitter=sub))
+                      for _, s, R, t in _search(self.tpl, sub.pts, sub, r_up, True, self.p,
+                                                evidence=self.missing_relief)[: self.p.crop_keep]]
+        return found
+
+    def run(self, units_auto: bool, rots: list[np.ndarray], inits) -> tuple[_Pose, list[_Pose]]:
+        """The search: stages, crops when the whole-mesh fit is poor, the final ranking and face check."""
+        p = self.p
+        found = [self.judge(_Pose(s, R, t, source="whole", fitter=self.fit))
+                 for _, s, R, t in _search(self.tpl, self.pts, self.fit, rots, units_auto, p,
+                                           evidence=self.missing_relief, inits=inits)]
+        first = min(found, key=lambda q: q.score)
+        best = self.refine(first)
+        if inits is None and (best.fit_cm > p.crop_trigger_cm or best.relief < p.crop_trigger_relief):
+            found += self.crops(rots)
+        # the stage poses are judged as found; the few best distinct ones are refined and judged again
+        final = self.distinct([best] + [self.refine(q) for q in self.distinct(found)[: p.final_keep] if q is not first])
+        rest = [q for q in self.distinct(found) if all(_rot_angle(q.R, o.R) > p.distinct_angle_deg for o in final)]
+        uniq = final + rest
+        if p.face_refine_iters:
+            uniq[0] = self.face_refine(uniq[0])
+        # is it a face at all? the relief again, allowing other proportions (artists' heads), against coverage
+        b = uniq[0]
+        canon = b.s * self.dense @ b.R.T + b.t
+        b.relief_scaled = max(_relief_match(self.tpl_relief, canon * [1.0 / sx, 1.0 / sy, 1.0], self.box)[0]
+                              for sx in RELIEF.scales_x for sy in RELIEF.scales_y)
+        b.evidence = b.relief_scaled - b.coverage_cm
+        return b, uniq
