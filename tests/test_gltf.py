@@ -109,15 +109,9 @@ def accessor_array(doc: dict, blob: bytes, i: int) -> np.ndarray:
     return out
 
 
-def fallback_report(path) -> dict:
-    """The spec rules that matter, checked here when the Khronos validator is absent: the GLB
-    container, buffer/bufferView/accessor byte ranges, accessor min/max against the data, index
-    ranges, attribute/target counts, target names and weights per target, animation samplers."""
+def _fallback_buffers(doc: dict, blob: bytes) -> list[str]:
+    """Buffer and bufferView byte ranges against the BIN chunk."""
     errors: list[str] = []
-    try:
-        doc, blob = glb_chunks(open(path, "rb").read())
-    except (ValueError, OSError) as exc:
-        return {"issues": {"numErrors": 1, "numWarnings": 0, "messages": [str(exc)]}, "validator": "fallback"}
     buffers = doc.get("buffers", [])
     if len(buffers) != 1 or buffers[0]["byteLength"] > len(blob) or len(blob) - buffers[0]["byteLength"] > 3:
         errors.append(f"BUFFER: byteLength {[b['byteLength'] for b in buffers]} vs BIN chunk {len(blob)}")
@@ -125,6 +119,14 @@ def fallback_report(path) -> dict:
     for k, bv in enumerate(doc.get("bufferViews", [])):
         if bv.get("byteOffset", 0) + bv["byteLength"] > size:
             errors.append(f"BUFFER_VIEW_TOO_LONG: bufferView {k}")
+    return errors
+
+
+def _fallback_accessors(doc: dict, blob: bytes) -> tuple[list[str], dict]:
+    """Accessor types, byte ranges, sparse indices, floats and min/max against the data; returns the decoded arrays too."""
+    errors: list[str] = []
+    buffers = doc.get("buffers", [])
+    size = buffers[0]["byteLength"] if buffers else 0
     arrays = {}
     for k, a in enumerate(doc.get("accessors", [])):
         if a.get("componentType") not in _COMPONENT or a.get("type") not in _NCOMP or a.get("count", 0) < 1:
@@ -165,6 +167,12 @@ def fallback_report(path) -> dict:
                 got = np.asarray(a[key], np.float64)
                 if got.shape != want.shape or not np.allclose(got, want, rtol=0, atol=1e-6 * max(1.0, np.abs(want).max())):
                     errors.append(f"ACCESSOR_{key.upper()}_MISMATCH: accessor {k}: {got} != data {want}")
+    return errors, arrays
+
+
+def _fallback_meshes(doc: dict, arrays: dict) -> list[str]:
+    """POSITION and its bounds, attribute and target counts, index ranges, weights and target names."""
+    errors: list[str] = []
     for mi, mesh in enumerate(doc.get("meshes", [])):
         for pi, prim in enumerate(mesh["primitives"]):
             attrs = prim["attributes"]
@@ -200,6 +208,12 @@ def fallback_report(path) -> dict:
                 names = (mesh.get("extras") or {}).get("targetNames")
                 if names is not None and len(names) != n_t:
                     errors.append(f"targetNames: {len(names)} names, {n_t} targets")
+    return errors
+
+
+def _fallback_animations(doc: dict, arrays: dict) -> list[str]:
+    """Sampler input bounds, increasing times and output counts per target."""
+    errors: list[str] = []
     for ai_, anim in enumerate(doc.get("animations", [])):
         for ch in anim["channels"]:
             smp = anim["samplers"][ch["sampler"]]
@@ -215,7 +229,24 @@ def fallback_report(path) -> dict:
                 if not n_t or tout["count"] != tin["count"] * n_t:
                     errors.append(f"ANIMATION_SAMPLER_OUTPUT_ACCESSOR_INVALID_COUNT: {tout['count']} != "
                                   f"{tin['count']} x {n_t} targets")
+    return errors
+
+
+def fallback_report(path) -> dict:
+    """The spec rules that matter, checked here when the Khronos validator is absent: the GLB
+    container, buffer/bufferView/accessor byte ranges, accessor min/max against the data, index
+    ranges, attribute/target counts, target names and weights per target, animation samplers."""
+    errors: list[str] = []
+    try:
+        doc, blob = glb_chunks(open(path, "rb").read())
+    except (ValueError, OSError) as exc:
+        return {"issues": {"numErrors": 1, "numWarnings": 0, "messages": [str(exc)]}, "validator": "fallback"}
+    errors = _fallback_buffers(doc, blob)
+    acc_errors, arrays = _fallback_accessors(doc, blob)
+    errors += acc_errors + _fallback_meshes(doc, arrays) + _fallback_animations(doc, arrays)
     return {"issues": {"numErrors": len(errors), "numWarnings": 0, "messages": errors}, "validator": "fallback"}
+
+
 
 
 def khronos_report(path, tmp_path) -> dict | None:
