@@ -232,8 +232,14 @@ def test_neutral_options(tmp_path, tiny_model, faces_dir):
     assert not (tmp_path / "o.obj").exists()
 
 
-def test_cut_rims_follow_vertex_by_vertex():
-    """Set-aside faces attached to the kept surface (a cut opening's rim) are not rigid."""
+def test_cut_rims_follow_the_kept_surface_smoothly():
+    """Set-aside faces attached to the kept surface (a cut opening's inside, a cut-off strip) are not
+    rigid: they take the harmonic interpolation of the kept surface's motion (uniform graph
+    Laplacian, the kept vertices as boundary). Known answers: a translation comes back exactly; a
+    shear stays within the kept displacements (maximum principle), varies across the strip, and
+    matches the brute-force harmonic solve."""
+    import scipy.sparse as sp
+
     from nfrtool.faces.procedural import grid_face
 
     v, f = grid_face(n=12)
@@ -241,12 +247,20 @@ def test_cut_rims_follow_vertex_by_vertex():
     drop = np.flatnonzero(v[:, 1] > np.percentile(v[:, 1], 80))  # the top rows are "cut"
     kept = np.setdiff1d(np.arange(len(v)), drop)
     p = Prepared(user, v[kept], f[np.isin(f, kept).all(axis=1)], kept, np.eye(4))
-    moved = v[kept] + np.c_[np.zeros(len(kept)), np.zeros(len(kept)), 0.1 * v[kept, 0]]  # a shear
-    out = p.to_user(moved[None])[0]
-    # expected, computed here by brute force: each dropped vertex takes the shear of its nearest kept one
-    near = np.argmin(np.linalg.norm(v[drop][:, None] - v[kept][None], axis=-1), axis=1)
-    np.testing.assert_allclose(out[drop], v[drop] + np.c_[0 * near, 0 * near, 0.1 * v[kept][near, 0]], atol=1e-12)
-    assert np.ptp(out[drop][:, 2] - v[drop][:, 2]) > 0.05  # not one rigid shift: the rim sheared too
+    shift = p.to_user((v[kept] + [0.3, -0.2, 0.5])[None])[0]
+    np.testing.assert_allclose(shift - v, np.broadcast_to([0.3, -0.2, 0.5], v.shape), atol=1e-12)
+    dz = 0.1 * v[kept, 0]
+    out = p.to_user((v[kept] + np.c_[0 * dz, 0 * dz, dz])[None])[0]
+    d = out[drop, 2] - v[drop, 2]
+    assert dz.min() - 1e-12 <= d.min() and d.max() <= dz.max() + 1e-12
+    assert np.ptp(d) > 0.5 * np.ptp(dz)  # not one rigid shift: the strip sheared too
+    # brute force: L u = 0 on the dropped vertices, u = dz on the kept ones
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(v), len(v))).toarray()
+    A = ((A + A.T) > 0).astype(float)
+    L = np.diag(A.sum(1)) - A
+    u = np.linalg.solve(L[np.ix_(drop, drop)], -L[np.ix_(drop, kept)] @ dz)
+    np.testing.assert_allclose(d, u, atol=1e-10)
 
 
 def _face_with_ball():
@@ -501,3 +515,37 @@ def test_blendshapes_and_retarget_files_known_answers(tmp_path, small):
     u = _pxr_read(tmp_path / "ret.usda")
     assert u["times"] == [0.0, 1.0, 2.0] and u["tcps"] == 24.0 and u["mpu"] == pytest.approx(0.01)
     np.testing.assert_allclose(u["samples"], ict_to_arkit(z[:, :53]), atol=1e-5)
+
+
+@pytest.mark.slow  # two ICT-rig fits of the frames and one of the target (~1-2 min on 2 cores)
+@pytest.mark.facekit
+def test_file_and_array_retarget_agree_on_ict_made_motion_without_a_neutral(tmp_path, facekit_dir):
+    """ICT-made frames (low template), no source neutral: ``retarget`` (files) and ``retarget_arrays``
+    share one code path, so both see that the ICT rig explains the motion, drive the target by its
+    weights and give the same frames (before, the array API transferred the motion relative to an
+    estimated neutral: 1.3 mm apart)."""
+    from nfrtool.exchange.names import AU_INDEX
+    from nfrtool.faces.ict import load_rig, make_template
+    from nfrtool.jobs.retarget import retarget, retarget_arrays
+
+    full = load_rig(facekit_dir, progress=False)
+    low = full.restrict(make_template(full, "low"))
+    rng = np.random.default_rng(0)
+    W = np.zeros((3, 53))
+    for name in ("jawOpen", "mouthSmile_L", "eyeBlink_R", "browInnerUp_L"):
+        W[:, AU_INDEX[name]] = rng.random(3) * 0.8
+    a, b = np.eye(100)[3], np.eye(100)[7]
+    for j, v in enumerate(low.evaluate(np.tile(a, (3, 1)), W)):
+        write_mesh(tmp_path / "src" / f"f{j}.obj", vertices=v, faces=low.faces)
+    write_mesh(tmp_path / "tgt.obj", vertices=low.evaluate(b), faces=low.faces)
+    opts = dict(method="transfer", facekit=facekit_dir, standardize=False, units="cm")
+    rep = retarget([str(tmp_path / "src")], tmp_path / "tgt.obj", tmp_path / "out", **opts)
+    assert rep["motion"] == "rig weights"
+    files = np.stack([read_mesh(tmp_path / "out" / f"f{j}.obj").vertices for j in range(3)])
+    src = np.stack([read_mesh(tmp_path / "src" / f"f{j}.obj").vertices for j in range(3)])  # the same input
+    tgt = read_mesh(tmp_path / "tgt.obj")
+    arrays, z = retarget_arrays(src, low.faces, tgt.vertices, tgt.faces, **opts)
+    np.testing.assert_allclose(arrays, files, atol=1e-5)  # OBJ's 8 significant digits
+    assert np.abs(z[:, :53] - W).max() < 0.01  # the rig's weights (measured 0.004)
+    gt = low.evaluate(np.tile(b, (3, 1)), W)
+    assert np.linalg.norm(arrays - gt, axis=-1).mean() < 0.01  # cm: the target posed by the same weights

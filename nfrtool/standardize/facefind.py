@@ -1,12 +1,14 @@
 """Finding the face for standardization: its landmarks give the pose search its start, and the
 fit's landmark residual and the detector's score its confidence.
 
-Without the landmark runtime (``ai-edge-litert``) the search over the 24 axis conventions and its
-own confidence remain (:mod:`nfrtool.standardize.pose`), and the report says so.
+Without the landmark runtime (``ai-edge-litert``), or with ``NFRTOOL_LANDMARKS=off`` in the
+environment, the search over the 24 axis conventions and its own confidence remain
+(:mod:`nfrtool.standardize.pose`), and the report says so.
 """
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
@@ -42,7 +44,7 @@ def find_face(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, fi
     that no view shows raises :class:`MeshError` naming --front/--up; a missing or corrupt model
     file raises its own one-line error naming the file.
     """
-    if not params.landmarks:
+    if not params.landmarks or os.environ.get("NFRTOOL_LANDMARKS", "").lower() in ("0", "off", "no"):
         return None, None, {"source": "heuristic", "reason": "landmarks off"}
     if not runtime_available():
         return None, None, {"source": "heuristic", "reason": "ai-edge-litert is not installed (pip install ai-edge-litert)"}

@@ -33,6 +33,7 @@ class CanonicalFrame:
     matrix: np.ndarray
     report: dict = field(default_factory=dict)
     _follow: tuple | None = None
+    _spread: tuple | None = None
 
     def to_canonical(self, frames_user: np.ndarray) -> np.ndarray:
         """User-topology frames (…, V, 3) -> canonical (…, V', 3)."""
@@ -53,8 +54,11 @@ class CanonicalFrame:
           (blended in between);
         * another detached shell of 4+ vertices (eyelashes, a lacrimal strip) moves rigidly by
           the rotation + translation that best fits its vertices' nearest kept vertices;
-        * other vertices (loose ones, the rims of cut openings) take their nearest kept
-          vertex's displacement.
+        * the set-aside parts joined to the kept surface (the insides of cut eye and mouth openings:
+          a mouth bag) take the harmonic interpolation of the kept surface's displacements around
+          them (uniform graph Laplacian, the kept vertices as boundary), so an opening jaw spreads
+          over the whole bag instead of tearing one row of triangles;
+        * other vertices (loose ones) take their nearest kept vertex's displacement.
         """
         c = np.asarray(canonical, np.float64)
         A = self.matrix[:3, :3]
@@ -65,6 +69,10 @@ class CanonicalFrame:
             rest_idx, near, parts, closed = self._nearest()
             U = self.user.vertices
             disp = back[..., near, :] - U[self.kept[near]]
+            harmonic = self._harmonic()
+            if harmonic is not None:  # the cut openings' insides: the rim's motion spread smoothly
+                local, solve = harmonic
+                disp[..., local, :] = solve(back - U[self.kept])
             out[..., rest_idx, :] = U[rest_idx] + disp
             skull = None
             for part, shut in zip(parts, closed):  # indices into rest_idx
@@ -77,6 +85,47 @@ class CanonicalFrame:
                 out[..., rest_idx[part], :] = _solid_follow(U[rest_idx[part]], U[self.kept[nk]], back[..., nk, :],
                                                             skull, FOLLOW)
         return out
+
+    def _harmonic(self):
+        """(positions in the set-aside list, solve(kept displacements (…, V', 3)) -> (…, A, 3)) for the
+        set-aside vertices connected through faces to the kept surface, or None when there are none."""
+        if self._spread is None:
+            import scipy.sparse as sp
+            import scipy.sparse.linalg as spla
+
+            n = self.user.n_vertices
+            rest = self._nearest()[0]
+            fu = np.asarray(self.user.faces, np.int64)
+            e = np.concatenate([fu[:, [0, 1]], fu[:, [1, 2]], fu[:, [2, 0]]])
+            A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+            A = ((A + A.T) > 0).astype(np.float64)
+            is_kept = np.zeros(n, bool)
+            is_kept[self.kept] = True
+            # the set-aside vertices reached from the kept surface through set-aside ones
+            from scipy.sparse.csgraph import connected_components
+
+            sub = A[rest][:, rest]
+            _, lab = connected_components(sub, directed=False)
+            touches = np.asarray(A[rest][:, self.kept].sum(axis=1)).ravel() > 0
+            joined = np.isin(lab, np.unique(lab[touches]))
+            if not joined.any():
+                self._spread = (None,)
+                return None
+            inner = rest[joined]
+            L = sp.diags(np.asarray(A.sum(axis=1)).ravel()) - A
+            lu = spla.splu(L[inner][:, inner].tocsc())
+            B = -L[inner][:, self.kept]
+            kept_pos = np.full(n, -1, np.int64)
+            kept_pos[self.kept] = np.arange(len(self.kept))
+
+            def solve(d_kept: np.ndarray) -> np.ndarray:
+                d = np.asarray(d_kept, np.float64)
+                flat = np.moveaxis(d, -2, 0).reshape(d.shape[-2], -1)  # (V', …*3)
+                x = lu.solve(np.asarray(B @ flat))
+                return np.moveaxis(x.reshape(len(inner), *d.shape[:-2], 3), 0, -2)
+
+            self._spread = (np.flatnonzero(joined), solve)
+        return None if self._spread[0] is None else self._spread
 
     def _nearest(self):
         if self._follow is None:
