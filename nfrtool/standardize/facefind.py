@@ -35,21 +35,24 @@ def _angle_deg(R1: np.ndarray, R2: np.ndarray) -> float:
     return math.degrees(math.acos(float(np.clip((np.trace(R1.T @ R2) - 1) / 2, -1, 1))))
 
 
-def find_face(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, fixed: bool, path: str | None,
-              params: FaceFindParams = FACE_FIND) -> tuple[FaceLandmarks | None, list | None, dict]:
+def find_face(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, given: tuple, path: str | None,
+              params: FaceFindParams | None = None) -> tuple[FaceLandmarks | None, list | None, dict]:
     """(landmarks or None, the pose search's initial poses or None, the report's ``landmarks`` entry).
 
-    v (V, 3) in the input's frame and units, f (F, 3); ``k_units``: cm per input unit; ``fixed``: the
-    user gave --front/--up, which are used as given (the landmark step then only reports). A face
+    v (V, 3) in the input's frame and units, f (F, 3); ``k_units``: cm per input unit; ``given``: the
+    user's (front, up) axes or Nones; when given they are used as given, and the landmark step only
+    checks them (:func:`_check_given_axes`). A face
     that no view shows raises :class:`MeshError` naming --front/--up; a missing or corrupt model
     file raises its own one-line error naming the file.
     """
+    params = FACE_FIND if params is None else params
+    fixed = any(a is not None for a in given)
     if not params.landmarks or os.environ.get("NFRTOOL_LANDMARKS", "").lower() in ("0", "off", "no"):
         return None, None, {"source": "heuristic", "reason": "landmarks off"}
     if not runtime_available():
         return None, None, {"source": "heuristic", "reason": "ai-edge-litert is not installed (pip install ai-edge-litert)"}
     if fixed:
-        return None, None, {"source": "given axes"}
+        return None, None, _check_given_axes(v, f, given, path, params)
     try:
         lm = detect_face_landmarks(v, f, name=path or "mesh")
     except LandmarkModelError:
@@ -72,10 +75,11 @@ def find_face(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, fi
 
 
 def landmark_confidence(lm: FaceLandmarks, entry: dict, tpl: StdTemplate, scale: float, R: np.ndarray,
-                        t: np.ndarray, R0: np.ndarray, params: FaceFindParams = FACE_FIND) -> float:
+                        t: np.ndarray, R0: np.ndarray, params: FaceFindParams | None = None) -> float:
     """Confidence in [0, 1] of a pose found from landmarks, with the fitted similarity (``scale`` =
     fit scale x cm per unit, R, t) and the landmarks' own rotation R0. Fills ``entry`` with the
     landmark residual (cm) and the fitted landmarks in the canonical frame."""
+    params = FACE_FIND if params is None else params
     c_score = _ramp(lm.score, params.score_zero, params.score_full)
     c_agree = _ramp(_angle_deg(R0, R), params.agree_zero, params.agree_full)
     entry["agreement_deg"] = round(_angle_deg(R0, R), 2)
@@ -93,3 +97,33 @@ def landmark_confidence(lm: FaceLandmarks, entry: dict, tpl: StdTemplate, scale:
     entry["confidence_terms"] = {"score": round(c_score, 3), "agreement": round(c_agree, 3),
                                  **({"residual": round(c_resid, 3)} if lm.source == "landmarks" else {})}
     return round(conf, 3)
+
+
+def _check_given_axes(v: np.ndarray, f: np.ndarray, given: tuple, path: str | None, params: FaceFindParams) -> dict:
+    """The report entry for axes the user gave: the landmarks' own score and whether they agree
+    (within ``params.given_axes_deg``) with the given front/up; a warning when they do not."""
+    front, up = given
+    try:
+        lm = detect_face_landmarks(v, f, name=path or "mesh")
+    except LandmarkModelError:
+        raise
+    except LandmarkError:
+        return {"source": "given axes", "score": 0.0, "agrees": False,
+                "warning": "no view shows a face to the landmark detector: are the given --front/--up a face's?"}
+    ok = all(a is None or _deg(a, b) <= params.given_axes_deg for a, b in ((front, lm.front), (up, lm.up)))
+    entry = {"source": "given axes", "score": round(lm.score, 3), "agrees": bool(ok),
+             "landmark_front": np.round(lm.front, 3).tolist(), "landmark_up": np.round(lm.up, 3).tolist()}
+    if not ok:
+        entry["warning"] = (f"the face landmarks (score {lm.score:.2f}) find the face looking "
+                            f"{_axis_label(lm.front)}, up {_axis_label(lm.up)}, not as given")
+    return entry
+
+
+def _deg(a: np.ndarray, b: np.ndarray) -> float:
+    return math.degrees(math.acos(float(np.clip(np.asarray(a, float) @ np.asarray(b, float)
+                                                / (np.linalg.norm(a) * np.linalg.norm(b)), -1, 1))))
+
+
+def _axis_label(v: np.ndarray) -> str:
+    k = int(np.argmax(np.abs(v)))
+    return ("+" if v[k] >= 0 else "-") + "xyz"[k]

@@ -152,6 +152,7 @@ class FaceFindParams:
     agree_full: float = 10.0
     agree_zero: float = 30.0
     detector_only_factor: float = 0.6  #: a pose from the detector's keypoints alone is worth this share
+    given_axes_deg: float = 45.0  #: given --front/--up farther than this from the landmarks' are warned about
     refuse_below: float = 0.5
 
 

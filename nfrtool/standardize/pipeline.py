@@ -143,7 +143,9 @@ def _align(v, f, tpl: StdTemplate, k_units: float, units: str, up_v, front_v, re
     if units != "auto" and not lo < ext < hi:  # the given units make it no face-sized thing
         raise MeshError(f"does not look like a face in --units {units}: {ext:.3g} cm across (a face with some "
                         f"head is {lo:g}-{hi:g} cm); check --units (or --units auto)", path)
-    lmk, inits, rep.landmarks = find_face(v, f, tpl, k_units, fixed, path)
+    lmk, inits, rep.landmarks = find_face(v, f, tpl, k_units, (front_v, up_v), path)
+    if rep.landmarks.get("warning"):
+        rep.warnings.append(rep.landmarks["warning"])
     pose, cands = align_pose(v, f, tpl, k_units, units == "auto", up_v, front_v, inits=inits)
     s, R, t, err = pose.s, pose.R, pose.t, pose.fit_cm
     rep.scale, rep.fit_error_cm = float(s), err

@@ -1,0 +1,119 @@
+"""nfrtool.standardize.facefind: standardization finds the face by its landmarks, says how sure it
+is, and writes nothing when it is not (needs OpenGL, ai-edge-litert and the ICT FaceKit)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from nfrtool.core.errors import MeshError
+from nfrtool.exchange.mesh import Mesh, read_mesh, write_mesh
+from nfrtool.standardize import landmarks as L
+from nfrtool.standardize.pipeline import standardize_mesh
+
+pytestmark = [pytest.mark.gl, pytest.mark.facekit]
+
+
+@pytest.fixture(scope="module")
+def tpl(facekit_dir):
+    from nfrtool.standardize.template import ict_template
+
+    return ict_template(facekit_dir)
+
+
+@pytest.fixture(scope="module")
+def head(tpl):
+    """The ICT face + head template in its own frame (cm, +z front, +y up)."""
+    return Mesh(tpl.vertices + tpl.offset, tpl.faces)
+
+
+def _turn(front, up) -> np.ndarray:
+    """The rotation taking +z to ``front`` and +y to ``up``."""
+    f, u = np.asarray(front, float), np.asarray(up, float)
+    return np.stack([np.cross(u, f), u, f], axis=1)
+
+
+def _deg(a, b) -> float:
+    return float(np.degrees(np.arccos(np.clip(np.asarray(a) @ np.asarray(b), -1, 1))))
+
+
+@pytest.mark.parametrize("front, up, k", [
+    ((0, 0, 1), (0, 1, 0), 1.0),
+    pytest.param((0, -1, 0), (0, 0, 1), 10.0, marks=pytest.mark.slow),   # a Z-up game avatar, in mm
+    pytest.param((-1, 0, 0), (0, -1, 0), 0.01, marks=pytest.mark.slow),  # on its side, upside down, in m
+])
+def test_pose_and_units_from_the_landmarks(head, tpl, front, up, k):
+    """Known answer: the template itself turned and scaled comes back to +z/+y at scale 1, found by
+    its landmarks (the report says so), with a small landmark residual and full confidence."""
+    R = _turn(front, up)
+    m = Mesh(k * head.vertices @ R.T, head.faces)
+    out, rep = standardize_mesh(m, tpl, quiet=True)
+    assert rep.landmarks["source"] == "landmarks"  # fails if the landmark step is skipped
+    Rf = np.asarray(rep.rotation) @ R
+    assert _deg(Rf @ [0, 0, 1], [0, 0, 1]) < 5 and _deg(Rf @ [0, 1, 0], [0, 1, 0]) < 5
+    assert abs(rep.scale * rep.units_factor * k - 1) < 0.05
+    assert rep.landmarks["residual_cm"] < 0.5 and rep.confidence >= 0.9
+    pts = np.array([p for p in rep.landmarks["points_68"] if p is not None])
+    assert len(pts) == len(L.MULTIPIE_68)
+
+
+@pytest.mark.slow  # > 5 s on 2 cores
+def test_landmarks_off_falls_back_to_the_search_and_says_so(head, tpl, monkeypatch):
+    monkeypatch.setenv("NFRTOOL_LANDMARKS", "off")
+    _, rep = standardize_mesh(head, tpl, quiet=True)
+    assert rep.landmarks["source"] == "heuristic"
+    assert "points_68" not in rep.landmarks
+
+
+@pytest.mark.slow  # > 5 s on 2 cores
+def test_given_axes_are_used_and_a_disagreeing_landmark_pose_is_said(head, tpl):
+    """--front/--up upside down on an upright face: used as given, and the landmarks' disagreement
+    is reported (not ignored)."""
+    out, rep = standardize_mesh(head, tpl, front="+z", up="-y", quiet=True)
+    assert rep.landmarks["source"] == "given axes" and rep.landmarks["agrees"] is False
+    assert rep.landmarks["score"] > 0.8
+    assert any("not as given" in w for w in rep.warnings)
+    np.testing.assert_allclose(rep.landmarks["landmark_up"], [0, 1, 0], atol=0.2)
+    assert _deg(np.asarray(rep.rotation) @ [0, -1, 0], [0, 1, 0]) < 20  # the given up is what it used
+
+
+def test_uncertain_pose_is_refused_not_written(head, tpl, monkeypatch):
+    """Below FaceFindParams.refuse_below nothing is written: the library raises, the CLI exits 1 with
+    one line naming --front/--up."""
+    import nfrtool.standardize.facefind as FF
+    from nfrtool.standardize.params import FaceFindParams
+
+    monkeypatch.setattr(FF, "FACE_FIND", FaceFindParams(residual_full=0.0, residual_zero=0.01))  # no residual passes
+    monkeypatch.setattr("nfrtool.standardize.pipeline.FACE_FIND", FF.FACE_FIND)
+    with pytest.raises(MeshError, match="uncertain pose.*--front/--up"):
+        standardize_mesh(head, tpl, quiet=True)
+
+
+def test_missing_model_file_exits_1_naming_it(head, tmp_path, facekit_dir, monkeypatch):
+    from nfrtool.cli.standardize import standardize_cmd
+
+    monkeypatch.setattr(L, "DETECTOR_FILE", "no_such_detector.tflite")
+    p = tmp_path / "head.obj"
+    write_mesh(p, head)
+    r = CliRunner().invoke(standardize_cmd, [str(p), "-o", str(tmp_path / "out"), "--facekit", str(facekit_dir)])
+    assert r.exit_code == 1
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert any("no_such_detector.tflite" in ln for ln in lines) and len(lines) == 1, r.output
+    assert not (tmp_path / "out" / "head.obj").exists()
+
+
+@pytest.mark.slow  # > 5 s on 2 cores
+def test_report_carries_the_landmarks_and_the_sheet_draws_them(head, tpl, tmp_path, facekit_dir):
+    from nfrtool.jobs.files import standardize_files
+
+    p = tmp_path / "head.obj"
+    write_mesh(p, head)
+    res = standardize_files([p], tmp_path / "out", facekit=facekit_dir, sheet=tmp_path / "sheet.png")
+    rep = res["reports"][0]
+    assert rep["landmarks"]["source"] == "landmarks" and "residual_cm" in rep["landmarks"]
+    assert read_mesh(tmp_path / "out" / "head.obj").n_vertices > 0
+    from PIL import Image
+
+    img = np.asarray(Image.open(tmp_path / "sheet.png").convert("RGB")).astype(int)
+    blue = (img[..., 2] > 200) & (img[..., 0] < 60) & (img[..., 1] < 110)
+    assert blue.sum() > 50  # the landmarks drawn on the before/after views
