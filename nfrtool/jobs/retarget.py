@@ -392,7 +392,8 @@ def retarget_arrays(source_frames: np.ndarray, source_faces: np.ndarray, target_
     source subject's neutral (recommended for a few frames).
     Returns ``(frames, codes)``: (N, V', 3) float64 in the target's own frame and units, and
     the (N, CODE_SIZE) expression codes (first 53: the named AU weights; zeros for a back end that
-    carries motion directly, ``transfer``).
+    carries motion directly, ``transfer``, unless the ICT rig explains the motion: its weights then
+    drive the target, as in :func:`retarget`; both run :func:`retarget_canonical`).
     """
     frames = np.asarray(source_frames, np.float64)
     if frames.ndim == 2:
