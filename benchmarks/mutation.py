@@ -267,15 +267,16 @@ MUTATIONS: list[Mutation] = [
                                           "weights_sum_mean": 0.0, "rig_residual_cm": float("inf"),
                                           "still_frames": _np_mut.arange(1)}
              """), first=("tests/test_backend_transfer.py::test_estimate_neutral_known_answer",), tests=("tests/test_backend_transfer.py",)),
-    Mutation("frame-to-user-forward", "nfrtool/standardize/frame.py",
-             "CanonicalFrame.to_user applies the user->canonical matrix again instead of its inverse",
-             replace_in("CanonicalFrame.to_user", "@ np.linalg.inv(A).T", "@ A.T"),
-             tests=("tests/test_retarget.py",)),
-    Mutation("frame-to-canonical-no-shift", "nfrtool/standardize/frame.py",
-             "CanonicalFrame.to_canonical drops the translation",
-             replace_in("CanonicalFrame.to_canonical", "@ self.matrix[:3, :3].T + self.matrix[:3, 3]",
-                        "@ self.matrix[:3, :3].T"),
-             tests=("tests/test_retarget.py",)),
+    Mutation("frame-to-user-forward", "nfrtool/geometry/align.py",
+             "the canonical->user map (apply_matrix_inverse: CanonicalFrame.to_user, StandardizeReport.to_user, "
+             "the demo) applies the user->canonical matrix again instead of its inverse",
+             replace_in("apply_matrix_inverse", "@ np.linalg.inv(A).T", "@ A.T"),
+             tests=("tests/test_geometry.py", "tests/test_retarget.py")),
+    Mutation("frame-to-canonical-no-shift", "nfrtool/geometry/align.py",
+             "the user->canonical map (apply_matrix: CanonicalFrame.to_canonical, StandardizeReport.transform) "
+             "drops the translation",
+             replace_in("apply_matrix", "@ M[:3, :3].T + M[:3, 3]", "@ M[:3, :3].T"),
+             tests=("tests/test_geometry.py", "tests/test_retarget.py")),
 ]
 
 

@@ -55,7 +55,7 @@ def test_make_backend_builds_the_registered_factory(monkeypatch):
     info = dataclasses.replace(B.REGISTRY["rig"], factory=lambda **kw: made.append(kw) or "built")
     monkeypatch.setitem(B.REGISTRY, "rig", info)
     assert B.make_backend("rig", facekit="/x") == "built"
-    assert made[0]["facekit"] == "/x"
+    assert made[0]["facekit"].path == Path("/x")  # a FaceKit, made once for the choice and the back end
 
 
 def test_register_adds_a_method(monkeypatch):

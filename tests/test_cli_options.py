@@ -109,7 +109,10 @@ def test_front_up_reach_the_library(name, func, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     r = CliRunner().invoke(cli, ["-q", *args, "--front", "-y", "--up", "z", "--units", "mm"])
     assert r.exit_code == 0, r.output
-    assert (seen["front"], seen["up"], seen["units"]) == ("-y", "+z", "mm")
+    from nfrtool.standardize.axes import Pose
+
+    opts = seen["options"]  # one JobOptions, its axes checked once at the edge
+    assert (opts.pose, opts.units) == (Pose("-y", "+z"), "mm")
 
 
 def test_method_choices_come_from_the_registry():

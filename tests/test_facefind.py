@@ -78,15 +78,17 @@ def test_given_axes_are_used_and_a_disagreeing_landmark_pose_is_said(head, tpl):
 
 
 def test_uncertain_pose_is_refused_not_written(head, tpl, monkeypatch):
-    """Below FaceFindParams.refuse_below nothing is written: the library raises, the CLI exits 1 with
-    one line naming --front/--up."""
+    """Below FaceFindParams.refuse_below nothing is written: the library raises asking for the axes (the
+    CLI exits 1 with one line naming --front/--up)."""
     import nfrtool.standardize.facefind as FF
+    from nfrtool.cli.base import cli_message
     from nfrtool.standardize.params import FaceFindParams
 
     monkeypatch.setattr(FF, "FACE_FIND", FaceFindParams(residual_full=0.0, residual_zero=0.01))  # no residual passes
     monkeypatch.setattr("nfrtool.standardize.pipeline.FACE_FIND", FF.FACE_FIND)
-    with pytest.raises(MeshError, match="uncertain pose.*--front/--up"):
+    with pytest.raises(MeshError, match="uncertain pose.*give its front/up axes") as exc:
         standardize_mesh(head, tpl, quiet=True)
+    assert "--" not in str(exc.value) and cli_message(str(exc.value)).endswith("pass its --front/--up")
 
 
 def test_missing_model_file_exits_1_naming_it(head, tmp_path, facekit_dir, monkeypatch):

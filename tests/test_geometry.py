@@ -208,3 +208,82 @@ def test_similarity_transform_recovers_known_motion():
     assert similarity_transform(P, Q, scale_range=(0.5, 1.2))[0] == 1.2
     moved = np.stack([P @ R.T + 3.0, P])
     assert np.allclose(rigid_fit_batched(P, moved), moved, atol=1e-9)
+
+
+def test_matrix_map_round_trip_is_identity():
+    """The one user <-> canonical map: user -> canonical -> user is the identity (1e-12), through the
+    functions and through StandardizeReport and CanonicalFrame, which use them."""
+    from nfrtool.exchange.mesh import Mesh
+    from nfrtool.geometry.align import apply_matrix, apply_matrix_inverse, similarity_matrix
+    from nfrtool.standardize.frame import CanonicalFrame
+    from nfrtool.standardize.report import StandardizeReport
+
+    rng = np.random.default_rng(5)
+    R = Rotation.from_euler("xyz", [30, -70, 115], degrees=True).as_matrix()
+    M = similarity_matrix(2.54 * 0.8, R, [3.0, -1.5, 0.25])
+    P = rng.normal(size=(3, 40, 3)) * 10
+    np.testing.assert_allclose(apply_matrix(M, P), 2.032 * P @ R.T + [3.0, -1.5, 0.25], atol=1e-12)
+    np.testing.assert_allclose(apply_matrix_inverse(M, apply_matrix(M, P)), P, atol=1e-12)
+    np.testing.assert_allclose(apply_matrix(M, apply_matrix_inverse(M, P)), P, atol=1e-12)
+    rep = StandardizeReport(matrix=M.tolist(), n_vertices_in=40, kept_vertices=np.arange(40))
+    np.testing.assert_allclose(rep.to_user(rep.apply(P)), P, atol=1e-12)
+    f = np.array([[0, 1, 2], [1, 3, 2]])
+    frame = CanonicalFrame(Mesh(P[0], f), apply_matrix(M, P[0]), f, np.arange(40), M)
+    np.testing.assert_allclose(frame.to_user(frame.to_canonical(P)), P, atol=1e-12)
+
+
+def _moving_grid(n=8, frames=4, seed=0):
+    """A regular grid template (n x n vertices, 1 cm apart) posed in ``frames`` frames by a smooth motion."""
+    x, y = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
+    v = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], 1)
+    q = np.arange(n * n).reshape(n, n)
+    a, b, c, d = q[:-1, :-1].ravel(), q[:-1, 1:].ravel(), q[1:, :-1].ravel(), q[1:, 1:].ravel()
+    f = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    rng = np.random.default_rng(seed)
+    posed = np.stack([v + 0.3 * np.sin(v[:, [1, 2, 0]] * rng.uniform(0.2, 0.6) + rng.uniform(0, 3, 3))
+                      for _ in range(frames)])
+    return posed, f
+
+
+@pytest.mark.parametrize("method", ["exact", "fast"])
+def test_embed_trajectories_recovers_known_barycentric_coordinates(method):
+    """Points riding on known template triangles at known barycentric coordinates (one corner
+    dominant, so the fast method's nearest vertex is a corner) are recovered exactly, at distance 0."""
+    from nfrtool.geometry.proximity import boundary_edge_mask, embed_trajectories
+
+    posed, f = _moving_grid()
+    rng = np.random.default_rng(1)
+    tri = rng.integers(len(f), size=60)
+    bary = rng.dirichlet([1.0, 1.0, 1.0], size=60) * 0.3
+    bary[np.arange(60), rng.integers(3, size=60)] += 0.7
+    frames = np.einsum("vk,nvkd->nvd", bary, posed[:, f[tri]])
+    c = embed_trajectories(frames, posed, f, boundary_edge_mask(f), method=method)
+    np.testing.assert_array_equal(c.triangle, tri)
+    np.testing.assert_allclose(c.bary, bary, atol=1e-9)
+    assert c.distance.max() < 1e-9
+
+
+def test_embed_trajectories_methods_agree_inside_and_reject_unknown():
+    """Exact and fast agree where a trajectory projects inside a triangle; one frame is plain closest
+    points; an unknown method is refused."""
+    from nfrtool.geometry.proximity import closest_points, embed_trajectories
+
+    posed, f = _moving_grid(frames=1, seed=2)
+    flat = posed[0].copy()
+    flat[:, 2] = 0.0
+    rng = np.random.default_rng(3)
+    tri = rng.integers(len(f), size=40)
+    bary = rng.dirichlet([1.0, 1.0, 1.0], size=40) * 0.3
+    bary[np.arange(40), rng.integers(3, size=40)] += 0.7
+    pts = np.einsum("vk,vkd->vd", bary, flat[f[tri]]) + [0.0, 0.0, 0.2]  # 2 mm above a flat grid
+    ex = embed_trajectories(pts[None], flat[None], f, method="exact")
+    fa = embed_trajectories(pts[None], flat[None], f, method="fast")
+    cp = closest_points(flat, f, pts)
+    np.testing.assert_array_equal(ex.triangle, tri)
+    np.testing.assert_array_equal(fa.triangle, tri)
+    np.testing.assert_allclose(fa.bary, ex.bary, atol=1e-12)
+    np.testing.assert_allclose(ex.distance, 0.2, atol=1e-12)
+    np.testing.assert_allclose(fa.distance, 0.2, atol=1e-12)
+    np.testing.assert_array_equal(cp.triangle, ex.triangle)
+    with pytest.raises(ValueError, match="method"):
+        embed_trajectories(pts[None], flat[None], f, method="closest")

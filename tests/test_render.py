@@ -170,3 +170,20 @@ def test_no_gl_platform_is_a_clear_error():
         "else:\n    raise SystemExit('no error')\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_look_at_known_poses():
+    """The one camera pose (the renderer's views and the landmark renders): from +z towards the
+    origin it is a pure translation; from +x the camera's -z looks along -x, +y stays up."""
+    from nfrtool.geometry.render import look_at
+
+    up = np.array([0.0, 1.0, 0.0])
+    P = look_at(np.array([0.0, 0.0, 5.0]), np.zeros(3), up)
+    expect = np.eye(4)
+    expect[2, 3] = 5.0
+    np.testing.assert_allclose(P, expect, atol=1e-15)
+    S = look_at(np.array([3.0, 0.0, 0.0]), np.zeros(3), up)
+    np.testing.assert_allclose(S[:3, :3] @ S[:3, :3].T, np.eye(3), atol=1e-15)
+    np.testing.assert_allclose(-S[:3, 2], [-1.0, 0.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(S[:3, 1], up, atol=1e-15)
+    np.testing.assert_allclose(S[:3, 3], [3.0, 0.0, 0.0])

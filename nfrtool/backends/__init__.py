@@ -72,13 +72,9 @@ def _has_model(model, facekit) -> bool:
 
 
 def _has_facekit(model, facekit) -> bool:
-    from nfrtool.core.errors import NfrError
-    from nfrtool.core.paths import resolve_facekit
+    from nfrtool.faces.facekit import FaceKit
 
-    try:
-        return resolve_facekit(facekit) is not None
-    except NfrError:
-        return False
+    return FaceKit.of(facekit).available
 
 
 #: every back end, by ``--method`` name
@@ -149,10 +145,13 @@ def auto_choice(command: str | None, model=None, facekit=None) -> str | None:
 def make_backend(method: str = "auto", model: str | Path | None = None, facekit=None,
                  command: str | None = None, device=None) -> Backend:
     """The back end for ``method`` (a :data:`REGISTRY` name or ``auto``, see :data:`AUTO_PREFERENCE`)."""
+    from nfrtool.faces.facekit import FaceKit
+
+    facekit = FaceKit.of(facekit)  # resolved once for the choice and the back end
     if method == "auto":
         name = auto_choice(command, model, facekit)
         if name is None:
-            raise UsageError("no back end available: pass --model, or point --facekit / $NFRTOOL_FACEKIT "
+            raise UsageError("no back end available: give a model, or point the FaceKit folder / $NFRTOOL_FACEKIT "
                              "at the ICT FaceKit")
     elif method in REGISTRY:
         name = method

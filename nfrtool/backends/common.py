@@ -18,11 +18,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 
 from nfrtool.backends.base import CODE_SIZE
 from nfrtool.core.progress import info
 from nfrtool.exchange.names import N_AU
+from nfrtool.geometry.proximity import embed_trajectories
 
 __all__ = ["BLENDSHAPE_FLOOR_CM", "NeutralParams", "RigTarget", "estimate_neutral", "neutral_from_rest",
            "project_to_hull", "rig_codes"]
@@ -108,46 +108,6 @@ class NeutralParams:
     hull_min_frames: int = 8
 
 
-def _trajectory_embedding(frames: np.ndarray, posed: np.ndarray, tfaces: np.ndarray):
-    """Each mesh vertex's fixed template point: trajectories frames (N, V, 3) against the rig's
-    posed template (N, Vt, 3). Returns (triangle (V,), bary (V, 3)) minimising the summed squared
-    distance over the frames (nearest template vertex by trajectory, best incident triangle)."""
-    from scipy.spatial import cKDTree
-
-    N, V, _ = frames.shape
-    a = np.moveaxis(frames, 0, 1).reshape(V, 3 * N)
-    b = np.moveaxis(posed, 0, 1).reshape(-1, 3 * N)
-    _, near = cKDTree(b).query(a)
-    # incident triangles of each template vertex (padded list)
-    Ft = len(tfaces)
-    vf = sp.csr_matrix((np.ones(3 * Ft), (tfaces.reshape(-1), np.repeat(np.arange(Ft), 3))), shape=(len(b), Ft))
-    best_t = np.zeros(V, np.int64)
-    best_b = np.zeros((V, 3))
-    best_d = np.full(V, np.inf)
-    rows = vf[near]
-    counts = np.diff(rows.indptr)
-    for k in range(int(counts.max()) if len(counts) else 0):
-        has = counts > k
-        vi = np.flatnonzero(has)
-        t = rows.indices[rows.indptr[vi] + k]
-        c0, c1, c2 = (b[tfaces[t, j]] for j in range(3))
-        e1, e2, d = c1 - c0, c2 - c0, a[vi] - c0
-        # 2x2 least squares for (u, w): point = c0 + u e1 + w e2, then clamp to the triangle
-        A11, A12, A22 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
-        b1, b2 = (e1 * d).sum(1), (e2 * d).sum(1)
-        det = np.maximum(A11 * A22 - A12 ** 2, 1e-30)
-        u = np.clip((A22 * b1 - A12 * b2) / det, 0, 1)
-        w = np.clip((A11 * b2 - A12 * b1) / det, 0, 1)
-        ssum = u + w
-        over = ssum > 1
-        u[over], w[over] = u[over] / ssum[over], w[over] / ssum[over]
-        bb = np.stack([1 - u - w, u, w], 1)
-        dist = (((c0 + u[:, None] * e1 + w[:, None] * e2) - a[vi]) ** 2).sum(1)
-        m = dist < best_d[vi]
-        best_d[vi[m]], best_t[vi[m]], best_b[vi[m]] = dist[m], t[m], bb[m]
-    return best_t, best_b
-
-
 def _rig_displacements(ef, frames: np.ndarray, rig) -> np.ndarray:
     """The rig's expression displacement (n, V, 3) at each vertex's tracked template point, for
     a joint fit ``ef`` (:class:`nfrtool.fit.ExpressionFit`) of ``frames`` (n, V, 3) (canonical, cm)."""
@@ -156,9 +116,9 @@ def _rig_displacements(ef, frames: np.ndarray, rig) -> np.ndarray:
     base = rig.neutral + np.tensordot(ef.identity, rig.identity, 1)  # (Vt, 3) rig space
     posed = s * (base[None] + np.tensordot(W, rig.expression, 1)) @ R.T + t  # (n, Vt, 3)
     neutral_t = s * base @ R.T + t
-    tri, bary = _trajectory_embedding(frames, posed, rig.faces)
-    idx = rig.faces[tri]
-    return np.einsum("vk,nvkd->nvd", bary, posed[:, idx] - neutral_t[idx])
+    emb = embed_trajectories(frames, posed, rig.faces, method="fast")  # each vertex's fixed template point
+    idx = rig.faces[emb.triangle]
+    return np.einsum("vk,nvkd->nvd", emb.bary, posed[:, idx] - neutral_t[idx])
 
 
 def _rest_weights(disp: np.ndarray, params: NeutralParams) -> np.ndarray:

@@ -16,6 +16,7 @@ from nfrtool.core.errors import UsageError
 from nfrtool.core.paths import PACKAGE_MODEL
 from nfrtool.core.progress import progress_bar
 from nfrtool.exchange.names import N_AU
+from nfrtool.faces.facekit import FaceKit
 
 
 @dataclass(frozen=True)
@@ -46,12 +47,12 @@ class NFRBackend:
 
         path = Path(model_path) if model_path else PACKAGE_MODEL
         if not path.exists():
-            raise UsageError(f"{path}: no NFR model (train one with `nfrtool train`, pass --model, or use --method rig)")
+            raise UsageError(f"{path}: no NFR model (train one with `nfrtool train`, give a model, or use the rig back end)")
         self.model = load_model(path, device=device).eval()
         self.path = path
         self.k = getattr(self.model.config, "k_eig", 128)
         self._renderer = None  # (no global torch.set_grad_enabled(False): it leaked into training in the same process)
-        self.facekit = facekit
+        self.facekit = FaceKit.of(facekit)
         self._rig = None  # the ICT rig whose dense fit places a basis model's meshes on the mean face
         self._warned = False
         self.params = params
@@ -86,9 +87,7 @@ class NFRBackend:
     def _rig_or_none(self):
         if self._rig is None:
             try:
-                from nfrtool.faces.ict import load_fit_rig
-
-                self._rig = load_fit_rig(self.facekit)
+                self._rig = self.facekit.fit_rig()
             except UsageError:
                 self._rig = False
         return self._rig or None
@@ -105,7 +104,7 @@ class NFRBackend:
                 from nfrtool.core.progress import info
 
                 info("no ICT FaceKit: the NFR basis decoder reads canonical positions instead of a dense fit to "
-                     "the ICT template (less accurate; pass --facekit)")
+                     "the ICT template (less accurate; give the FaceKit)")
                 self._warned = True
             return None
         v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from nfrtool.backends.common import BLENDSHAPE_FLOOR_CM, RigTarget, rig_codes
-from nfrtool.core.errors import UsageError
+from nfrtool.faces.facekit import FaceKit
 
 __all__ = ["BLENDSHAPE_FLOOR_CM", "RigBackend", "RigTarget"]
 
@@ -21,13 +21,10 @@ class RigBackend:
 
     name = "rig"
 
-    def __init__(self, facekit: str | Path | None = None):
-        from nfrtool.faces.ict import load_fit_rig
-
-        try:
-            self.rig = load_fit_rig(facekit)
-        except UsageError:
-            raise UsageError("--method rig needs the ICT FaceKit: pass --facekit DIR or set NFRTOOL_FACEKIT") from None
+    def __init__(self, facekit: FaceKit | str | Path | None = None):
+        self.facekit = FaceKit.of(facekit)
+        self.rig = self.facekit.fit_rig(
+            reason="the rig back end needs the ICT FaceKit: give the FaceKit folder or set NFRTOOL_FACEKIT")
 
     def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16,
                neutral: np.ndarray | None = None) -> np.ndarray:

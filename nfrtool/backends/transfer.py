@@ -29,6 +29,7 @@ from nfrtool.backends.common import (
     rig_codes,
 )
 from nfrtool.core.progress import info, progress_bar
+from nfrtool.faces.facekit import FaceKit
 from nfrtool.geometry.operators import JacobianOperator
 from nfrtool.geometry.poisson import EdgeSolver, PoissonSolver
 from nfrtool.rigfit.correspond import DenseCorrespondence, RegistrationParams, correspond
@@ -246,8 +247,8 @@ class TransferBackend:
     name = "transfer"
     carries_motion = True
 
-    def __init__(self, facekit: str | Path | None = None, params: TransferParams = TransferParams()):
-        self.facekit = facekit
+    def __init__(self, facekit: FaceKit | str | Path | None = None, params: TransferParams = TransferParams()):
+        self.facekit = FaceKit.of(facekit)
         self.params = params
         self._ict_rig = None
         self.last_estimate: dict = {}
@@ -256,15 +257,10 @@ class TransferBackend:
         """The ICT rig (:class:`nfrtool.faces.ict.ICTRig`, loaded once) for ``--codes``, neutral
         estimation and weights -> shapes."""
         if self._ict_rig is None:
-            from nfrtool.core.errors import UsageError
-            from nfrtool.faces.ict import load_fit_rig
-
-            try:
-                self._ict_rig = load_fit_rig(self.facekit)
-            except UsageError:
-                raise UsageError("--method transfer needs the ICT FaceKit (--facekit / $NFRTOOL_FACEKIT) for "
-                                 "--codes, for weights -> shapes and to estimate a source neutral; "
-                                 "or pass --source-neutral") from None
+            self._ict_rig = self.facekit.fit_rig(
+                reason="the transfer back end needs the ICT FaceKit (the FaceKit folder / $NFRTOOL_FACEKIT) for "
+                       "the codes file, for weights -> shapes and to estimate a source neutral; "
+                       "or give the source neutral")
         return self._ict_rig
 
     def encode(self, frames: np.ndarray, faces: np.ndarray, batch: int = 16,

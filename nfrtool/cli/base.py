@@ -9,6 +9,7 @@ policy holds whether a command runs under ``nfrtool`` or on its own (``CliRunner
 """
 from __future__ import annotations
 
+import re
 import traceback
 from pathlib import Path
 
@@ -17,6 +18,54 @@ import numpy as np
 
 from nfrtool.core import progress
 from nfrtool.core.errors import NfrError, UsageError, click_error
+
+#: the library's words for what the command line spells as flags (the library's error messages name
+#: no flag; :func:`cli_message` puts them in): (pattern, replacement), applied in order
+FLAG_TERMS: tuple[tuple[str, str], ...] = tuple((re.compile(p), r) for p, r in (
+    (r"\bup and front must be different axes", "--up and --front must be different axes"),
+    (r"give its front/up axes", "pass its --front/--up"),
+    (r"give its axes, e\.g\. front (\S+) up (\S+)", r"pass its axes, e.g. --front \1 --up \2"),
+    (r"\(wrong up/front axes or cut mask\?\)", "(wrong --up/--front or cut mask?)"),
+    (r"does not look like a face in units ", "does not look like a face in --units "),
+    (r"check the units \(or units auto\)", "check --units (or --units auto)"),
+    (r"use units mm\|cm\|m", "use --units mm|cm|m"),
+    (r"give a model, or point the FaceKit folder /", "pass --model, or point --facekit /"),
+    (r"give a model, or use the rig back end", "pass --model, or use --method rig"),
+    (r"the (rig|transfer) back end needs", r"--method \1 needs"),
+    (r"give the FaceKit folder or set", "pass --facekit DIR or set"),
+    (r"give the FaceKit or set", "pass --facekit or set"),
+    (r"\(the FaceKit folder / \$NFRTOOL_FACEKIT\)", "(--facekit / $NFRTOOL_FACEKIT)"),
+    (r"for the codes file,", "for --codes,"),
+    (r"or give the source neutral", "or pass --source-neutral"),
+    (r"less accurate; give the FaceKit\)", "less accurate; pass --facekit)"),
+    (r"^extended codes: (.*) for the nfr back end$", r"--extended: \1 for --method nfr"),
+    (r"^rig file format ", "--format "),
+    (r"^the contact sheet needs", "--sheet needs"),
+    (r"^the comparison ", "--compare "),
+    (r"give the correspondence file", "give --correspondence"),
+    (r"\bweight assignment ", "--set "),
+    (r"\b(identity|expression) weights\b", r"--\1-weights"),
+    (r"^identity index ", "--identity "),
+    (r"^real frames (\d+):", r"--real-frames \1:"),
+    (r"or the FaceKit to build one", "or --facekit to build one"),
+    (r"\(the basis preset\)", "(--preset basis)"),
+))
+
+
+def cli_message(text: str) -> str:
+    """A library message in the command line's words: the options it means named by their flags."""
+    for pattern, flag in FLAG_TERMS:
+        text = pattern.sub(flag, text)
+    return text
+
+
+def _in_cli_words(exc: NfrError) -> NfrError:
+    """``exc`` with its message in the command line's words (:func:`cli_message`), same type and file."""
+    problem = cli_message(exc.problem)
+    if problem != exc.problem:
+        exc.problem = problem
+        exc.args = (f"{exc.path}: {problem}" if exc.path is not None else problem, *exc.args[1:])
+    return exc
 
 
 def _apply_policy(fn, *args):
@@ -34,7 +83,7 @@ def _apply_policy(fn, *args):
     except (NfrError, OSError) as exc:  # bad data; unreadable inputs, unwritable outputs, full disks
         if progress.VERBOSITY >= 2:
             traceback.print_exc()
-        raise click_error(exc) from None
+        raise click_error(_in_cli_words(exc) if isinstance(exc, NfrError) else exc) from None
     except MemoryError:
         raise click_error(NfrError("out of memory (try smaller batches or fewer frames)")) from None
 

@@ -12,9 +12,15 @@ from nfrtool.cli.options import InputPath, OutputPath, arkit_option, job_options
 from nfrtool.core.errors import UsageError
 
 
-def _job(method, model, facekit, no_std: bool, units, front, up) -> dict:
-    """The keyword arguments every job function takes, from the options of :func:`job_options`."""
-    return dict(method=method, model=model, facekit=facekit, standardize=not no_std, units=units, front=front, up=up)
+def _job(method, model, facekit, no_std: bool, units, front, up, **more):
+    """The :class:`~nfrtool.jobs.options.JobOptions` of a command, from the options of :func:`job_options`
+    (and ``more``: batch, names, fps): the FaceKit resolved and the axes checked here, once."""
+    from nfrtool.faces.facekit import FaceKit
+    from nfrtool.jobs.options import JobOptions
+    from nfrtool.standardize.axes import Pose
+
+    return JobOptions(method=method, model=model, facekit=FaceKit.resolve(facekit), standardize=not no_std,
+                      units=units, pose=Pose(front, up), **{k: v for k, v in more.items() if v is not None})
 
 
 @command("retarget")
@@ -39,8 +45,8 @@ def retarget_cmd(src, tgt, out, codes, skip_existing, batch, source_neutral, nam
     from nfrtool.jobs.retarget import retarget
 
     check_rig_output(out)
-    done(retarget(list(src), tgt, out, codes=codes, skip_existing=skip_existing, batch=batch,
-                  source_neutral=source_neutral, names=names, fps=fps, **_job(**job)), json_path)
+    done(retarget(list(src), tgt, out, codes=codes, skip_existing=skip_existing, source_neutral=source_neutral,
+                  options=_job(**job, batch=batch, names=names, fps=fps)), json_path)
 
 
 @command("encode")
@@ -62,8 +68,8 @@ def encode_cmd(meshes, out, extended, fmt, fps, neutral, names, json_path, **job
     when you have it."""
     from nfrtool.jobs.retarget import encode
 
-    done(encode(list(meshes), out, extended=extended, fmt=fmt, fps=fps, neutral=neutral, names=names,
-                **_job(**job)), json_path)
+    done(encode(list(meshes), out, extended=extended, fmt=fmt, neutral=neutral,
+                options=_job(**job, names=names, fps=fps)), json_path)
 
 
 @command("rig")
@@ -96,8 +102,8 @@ def rig_cmd(tgt, assignments, weights, out, skip_existing, shape_names, fps, jso
     else:
         raise UsageError("give --set NAME=VALUE or --weights FILE")
     check_rig_output(out)
-    done(rig_frames(tgt, w, out, names, skip_existing=skip_existing, names=shape_names, fps=fps,
-                    **_job(**job)), json_path)
+    done(rig_frames(tgt, w, out, names, skip_existing=skip_existing,
+                    options=_job(**job, names=shape_names, fps=fps)), json_path)
 
 
 @command("animate")
@@ -125,8 +131,8 @@ def animate_cmd(tgt, arkit, out, every, start, end, skip_existing, names, fps, j
         from nfrtool.exchange.weights import recording_fps
 
         fps = recording_fps(timecodes) / every
-    done(rig_frames(tgt, w[sel], out, [f"frame_{i:05d}" for i in sel], skip_existing=skip_existing, names=names, fps=fps,
-                    **_job(**job)), json_path)
+    done(rig_frames(tgt, w[sel], out, [f"frame_{i:05d}" for i in sel], skip_existing=skip_existing,
+                    options=_job(**job, names=names, fps=fps)), json_path)
 
 
 @command("blendshapes")
@@ -145,4 +151,4 @@ def blendshapes_cmd(tgt, out, no_glb, names, formats, json_path, **job):
     if out is None:
         out = f"{Path(tgt).stem}_blendshapes"
         check_writable([out], kind="dir")
-    done(blendshapes(tgt, out, glb=not no_glb, names=names, formats=formats, **_job(**job)), json_path)
+    done(blendshapes(tgt, out, glb=not no_glb, formats=formats, options=_job(**job, names=names)), json_path)

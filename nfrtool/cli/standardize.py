@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from nfrtool.cli.base import command, write_json_report
+from nfrtool.cli.base import cli_message, command, write_json_report
 from nfrtool.cli.options import (
     InputPath,
     OutputPath,
@@ -38,12 +38,16 @@ def standardize_cmd(inputs, out_dir, units, front, up, cut_mask, no_cut, max_fac
     Inputs that fail are named one per line; the others are still written (exit 1), and with
     several inputs the --json report lists what was written and what failed."""
     from nfrtool.exchange.sequence import resolve_inputs
+    from nfrtool.faces.facekit import FaceKit
     from nfrtool.jobs.files import standardize_files
+    from nfrtool.standardize.axes import Pose
 
+    pose, kit = Pose(front, up), FaceKit.resolve(facekit)  # checked and found once, before any input is read
     paths = resolve_inputs(list(inputs), stdin=sys.stdin)
-    res = standardize_files(paths, out_dir, units=units, front=front, up=up, cut=not no_cut, cut_mask=cut_mask,
-                            max_faces=max_faces, facekit=facekit, sheet=sheet)
+    res = standardize_files(paths, out_dir, units=units, pose=pose, cut=not no_cut, cut_mask=cut_mask,
+                            max_faces=max_faces, facekit=kit, sheet=sheet)
     for f in res["failed"]:
+        f["error"] = cli_message(f["error"])
         click.echo(f"error: {f['error']}", err=True)
     for line in res["summaries"]:
         click.echo(line)

@@ -37,7 +37,7 @@ def check_face_size(vertices_cm: np.ndarray, units: str, path: str | Path | None
     lo, hi = FACE_EXTENT_CM
     if not (lo <= extent <= hi):
         raise MeshError(f"{extent:.4g} cm across when read in {units}: wrong units? (a face is 15-35 cm; "
-                        f"use --units mm|cm|m)", path)
+                        f"use units mm|cm|m)", path)
     return extent
 
 

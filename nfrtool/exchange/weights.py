@@ -32,12 +32,12 @@ def parse_assignments(items: list[str] | tuple[str, ...]) -> np.ndarray:
     lookup = ict_lookup()
     for item in items:
         if "=" not in item:
-            raise UsageError(f"--set expects NAME=VALUE, got {item!r}")
+            raise UsageError(f"weight assignment expects NAME=VALUE, got {item!r}")
         name, value = item.split("=", 1)
         try:
             val = float(value)
         except ValueError:
-            raise UsageError(f"--set {item!r}: {value!r} is not a number") from None
+            raise UsageError(f"weight assignment {item!r}: {value!r} is not a number") from None
         targets = [lookup[name.strip().lower()]] if name.strip().lower() in lookup else arkit_to_ict_names(name.strip())
         if not targets and name.strip().lower() == "tongueout":
             from nfrtool.core.progress import warn
@@ -49,7 +49,7 @@ def parse_assignments(items: list[str] | tuple[str, ...]) -> np.ndarray:
 
             close = difflib.get_close_matches(name.strip().lower(), list(lookup), n=1, cutoff=0.7)
             hint = f"; did you mean {lookup[close[0]]}?" if close else ""
-            raise UsageError(f"--set {item!r}: unknown blendshape {name!r} (see `nfrtool aus`){hint}")
+            raise UsageError(f"weight assignment {item!r}: unknown blendshape {name!r} (see `nfrtool aus`){hint}")
         for t in targets:
             w[AU_INDEX[t]] = val
     return w

@@ -458,17 +458,17 @@ def parse_weight_list(text: str | Path, k: int, what: str = "identity") -> np.nd
             else:
                 vals = np.array(p.read_bytes().decode("utf-8").replace(",", " ").split(), dtype=np.float64)
         except (ValueError, OSError, EOFError):  # UnicodeDecodeError is a ValueError
-            raise NfrError(f"--{what}-weights: not a file of numbers (binary data or text that is not numbers)",
+            raise NfrError(f"{what} weights: not a file of numbers (binary data or text that is not numbers)",
                            p) from None
         if vals.size > k:
-            raise NfrError(f"--{what}-weights: {vals.size} values, the rig has {k}", p)
+            raise NfrError(f"{what} weights: {vals.size} values, the rig has {k}", p)
     else:
         try:
             vals = np.array(s.replace(",", " ").split(), dtype=np.float64)
         except ValueError:
-            raise UsageError(f"--{what}-weights {s!r}: expected numbers separated by commas") from None
+            raise UsageError(f"{what} weights {s!r}: expected numbers separated by commas") from None
     if vals.size > k:
-        raise UsageError(f"--{what}-weights: {vals.size} values given, the rig has {k}")
+        raise UsageError(f"{what} weights: {vals.size} values given, the rig has {k}")
     out = np.zeros(k)
     out[: vals.size] = vals
     return out
@@ -485,7 +485,7 @@ def identity_vector(identity: int | None = None, identity_weights=None, random_i
         w += np.random.default_rng(int(random_identity)).standard_normal(n)
     if identity is not None:
         if not 0 <= int(identity) < n:
-            raise UsageError(f"--identity {identity}: must be 0..{n - 1}")
+            raise UsageError(f"identity index {identity}: must be 0..{n - 1}")
         w[int(identity)] += 1.0
     return w
 
@@ -511,6 +511,10 @@ def export_shape(facekit: str | Path, out: str | Path, template: str = "full", i
     return write_mesh(out, rig.mesh(verts))
 
 
+#: the one-line reason when a FaceKit is needed and none was found (the CLI names the flag)
+FACEKIT_MISSING = "this needs the ICT FaceKit: give the FaceKit folder or set NFRTOOL_FACEKIT"
+
+
 def load_fit_rig(facekit: str | Path | None = None) -> ICTRig:
     """The full rig restricted to the ``high`` template: what dense fits (rig back end, template
     points of the basis decoder) run against. ``facekit`` as :func:`nfrtool.core.paths.facekit_candidates`;
@@ -524,5 +528,5 @@ def load_fit_rig(facekit: str | Path | None = None) -> ICTRig:
         except NfrError:
             continue
     else:
-        raise UsageError("this needs the ICT FaceKit: pass --facekit DIR or set NFRTOOL_FACEKIT")
+        raise UsageError(FACEKIT_MISSING)
     return full.restrict(make_template(full, "high"))

@@ -1,7 +1,35 @@
-"""Rigid and similarity alignment: the one Kabsch/Umeyama fit (weighted, batched)."""
+"""Rigid and similarity alignment: the one Kabsch/Umeyama fit (weighted, batched), and the one
+user <-> canonical map by a 4x4 matrix (:func:`similarity_matrix`, :func:`apply_matrix`,
+:func:`apply_matrix_inverse`)."""
 from __future__ import annotations
 
 import numpy as np
+
+# --------------------------------------------------------------------------- 4x4 maps
+
+
+def similarity_matrix(scale: float, rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """The 4x4 matrix of x -> scale * rotation @ x + translation."""
+    M = np.eye(4)
+    M[:3, :3] = scale * np.asarray(rotation, np.float64)
+    M[:3, 3] = translation
+    return M
+
+
+def apply_matrix(M: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Points (…, 3) moved by the 4x4 affine matrix M (its linear part, then its translation): the
+    user -> canonical map of a standardization (:class:`nfrtool.standardize.frame.CanonicalFrame`)."""
+    M = np.asarray(M, np.float64)
+    return np.asarray(points, np.float64) @ M[:3, :3].T + M[:3, 3]
+
+
+def apply_matrix_inverse(M: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Points (…, 3) moved by the inverse of the 4x4 affine matrix M: canonical -> user, the way back
+    of :func:`apply_matrix` (M's linear part must be invertible)."""
+    M = np.asarray(M, np.float64)
+    A = M[:3, :3]
+    return (np.asarray(points, np.float64) - M[:3, 3]) @ np.linalg.inv(A).T
+
 
 # --------------------------------------------------------------------------- alignment
 

@@ -1,14 +1,16 @@
-"""Closest points on a triangle mesh (barycentric), the one proximity query."""
+"""Closest points on a triangle mesh (barycentric), the one proximity query, and the one trajectory
+embedding (a moving point's fixed place on a moving template, :func:`embed_trajectories`)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from nfrtool.geometry.mesh import face_normals
 
-__all__ = ['Correspondence', 'closest_points']
+__all__ = ['Correspondence', 'closest_points', 'embed_trajectories']
 
 
 # --------------------------------------------------------------------------- closest points
@@ -75,6 +77,15 @@ def boundary_edge_mask(faces: np.ndarray) -> np.ndarray:
     return (counts[inv.reshape(-1)] == 1).reshape(3, -1).T
 
 
+def _on_boundary(bm: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """(Q,) bool: the point at ``bary`` (Q, 3) lies on a boundary edge of its triangle, whose
+    boundary flags are ``bm`` (Q, 3): on edge k (corners k, k+1) the opposite corner's (k+2) vanishes."""
+    on_b = np.zeros(len(bary), bool)
+    for kk in range(3):
+        on_b |= bm[:, kk] & (bary[:, (kk + 2) % 3] < 1e-6)
+    return on_b
+
+
 class Surface:
     """A triangle mesh prepared for closest-point queries (KD-tree on face centroids)."""
 
@@ -126,14 +137,85 @@ class Surface:
             m = d < best_d
             best_d[m], best_t[m], best_b[m] = d[m], t[m], b[m]
         q = np.einsum("nk,nkd->nd", best_b, self.tri[best_t])
-        # on edge k (corners k, k+1) <=> bary of the opposite corner (k+2) vanishes
-        bm = self.bmask[best_t]
-        on_b = np.zeros(len(p), bool)
-        for kk in range(3):
-            on_b |= bm[:, kk] & (best_b[:, (kk + 2) % 3] < 1e-6)
-        return Correspondence(best_t, best_b, q, best_d, on_b)
+        return Correspondence(best_t, best_b, q, best_d, _on_boundary(self.bmask[best_t], best_b))
 
 
 def closest_points(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, k: int = 8) -> Correspondence:
     """Closest point on the mesh (vertices (V,3), faces (F,3)) for each of points (Q,3)."""
     return Surface(vertices, faces).query(points, k=k)
+
+
+# --------------------------------------------------------------------------- trajectory embedding
+
+def _stack_frames(x: np.ndarray) -> np.ndarray:
+    """Positions (N, V, 3) -> trajectories (V, 3N): each point's coordinates in every frame."""
+    return np.ascontiguousarray(np.transpose(x, (1, 0, 2)).reshape(x.shape[1], 3 * len(x)))
+
+
+def _embed_fast(a: np.ndarray, b: np.ndarray, tfaces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(triangle (V,), bary (V, 3), squared distance (V,)) of trajectories a (V, 3N) on the template
+    trajectories b (Vt, 3N): among the triangles incident to the nearest template vertex, the one
+    whose clamped 2x2 least-squares point (u, w clipped to [0, 1], rescaled when u + w > 1) is nearest."""
+    V = len(a)
+    _, near = cKDTree(b).query(a)
+    Ft = len(tfaces)  # incident triangles of each template vertex (sparse rows)
+    vf = sp.csr_matrix((np.ones(3 * Ft), (tfaces.reshape(-1), np.repeat(np.arange(Ft), 3))), shape=(len(b), Ft))
+    best_t = np.zeros(V, np.int64)
+    best_b = np.zeros((V, 3))
+    best_d = np.full(V, np.inf)
+    rows = vf[near]
+    counts = np.diff(rows.indptr)
+    for k in range(int(counts.max()) if len(counts) else 0):
+        vi = np.flatnonzero(counts > k)
+        t = rows.indices[rows.indptr[vi] + k]
+        c0, c1, c2 = (b[tfaces[t, j]] for j in range(3))
+        e1, e2, d = c1 - c0, c2 - c0, a[vi] - c0
+        # 2x2 least squares for (u, w): point = c0 + u e1 + w e2, then clamp to the triangle
+        A11, A12, A22 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
+        b1, b2 = (e1 * d).sum(1), (e2 * d).sum(1)
+        det = np.maximum(A11 * A22 - A12 ** 2, 1e-30)
+        u = np.clip((A22 * b1 - A12 * b2) / det, 0, 1)
+        w = np.clip((A11 * b2 - A12 * b1) / det, 0, 1)
+        ssum = u + w
+        over = ssum > 1
+        u[over], w[over] = u[over] / ssum[over], w[over] / ssum[over]
+        bb = np.stack([1 - u - w, u, w], 1)
+        dist = (((c0 + u[:, None] * e1 + w[:, None] * e2) - a[vi]) ** 2).sum(1)
+        m = dist < best_d[vi]
+        best_d[vi[m]], best_t[vi[m]], best_b[vi[m]] = dist[m], t[m], bb[m]
+    return best_t, best_b, best_d
+
+
+def embed_trajectories(frames: np.ndarray, posed_template: np.ndarray, template_faces: np.ndarray,
+                       boundary_mask: np.ndarray | None = None, method: str = "exact", k: int = 8) -> Correspondence:
+    """Each mesh vertex's fixed place on a moving template: the template triangle and barycentric
+    coordinates whose point follows the vertex best over the frames, i.e. the closest point in the
+    stacked 3N-dimensional trajectory space (the point-triangle test needs only dot products).
+
+    frames (N, V, 3): the mesh vertices in N frames; posed_template (N, Vt, 3): the template in the
+    same frames (same frame and units); template_faces (Ft, 3); boundary_mask (Ft, 3) bool: the
+    template's boundary edges (:func:`boundary_edge_mask`; None: computed).
+
+    ``method``: ``"exact"`` (the rig fit's tracking, :func:`nfrtool.rigfit.expressions.fit_expressions`):
+    the exact closest point on the ``k`` triangles with the nearest centroids (:class:`Surface`);
+    ``"fast"`` (the source-neutral estimate, :func:`nfrtool.backends.common.estimate_neutral`): the
+    best of the triangles incident to the nearest template vertex, each by a clamped 2x2 least
+    squares (no centroid tree; not the exact closest point off a triangle's interior). The two agree
+    where a vertex projects inside its triangle; elsewhere they may pick another triangle.
+
+    Returns a :class:`Correspondence` whose ``distance`` is the RMS over the frames (units), whose
+    ``point`` is the stacked (V, 3N) trajectory point and ``on_boundary`` as for closest points.
+    """
+    ns = len(frames)
+    T, Q = _stack_frames(posed_template), _stack_frames(frames)
+    if method == "exact":
+        c = Surface(T, template_faces, boundary_mask).query(Q, k=k)
+        c.distance = c.distance / np.sqrt(ns)
+        return c
+    if method != "fast":
+        raise ValueError(f"embed_trajectories: method {method!r} is not 'exact' or 'fast'")
+    f = np.asarray(template_faces, np.int64)
+    tri, bary, d2 = _embed_fast(Q, T, f)
+    bm = boundary_edge_mask(f) if boundary_mask is None else boundary_mask
+    point = np.einsum("nk,nkd->nd", bary, T[f[tri]])
+    return Correspondence(tri, bary, point, np.sqrt(d2 / ns), _on_boundary(bm[tri], bary))

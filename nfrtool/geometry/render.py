@@ -29,7 +29,7 @@ import numpy as np
 from nfrtool.core.errors import NfrError
 from nfrtool.geometry.mesh import check_arrays
 
-__all__ = ["Renderer", "gl_platform", "heatmap_colors", "contact_sheet", "save_png", "project_front", "draw_points",
+__all__ = ["Renderer", "gl_platform", "look_at", "heatmap_colors", "contact_sheet", "save_png", "project_front", "draw_points",
            "CAMERA_DISTANCE", "YFOV", "BOX_SIZE", "ALBEDO"]
 
 #: camera distance from the origin (cm)
@@ -135,6 +135,35 @@ def _create_offscreen(size: int):
     return pyrender, pyrender.OffscreenRenderer(size, size)
 
 
+def release_offscreen(renderer) -> None:
+    """Free a pyrender ``OffscreenRenderer`` without terminating the EGL display it shares with every
+    other context of the process (pyrender's own ``delete`` calls ``eglTerminate``, which leaves the
+    other renderers alive but unusable: EGL_BAD_DISPLAY). The one way contexts are freed here."""
+    platform = getattr(renderer, "_platform", None)
+    display = getattr(platform, "_egl_display", None)
+    if display is not None and getattr(platform, "_egl_context", None) is not None:
+        from OpenGL.EGL import EGL_NO_CONTEXT, EGL_NO_SURFACE, eglDestroyContext, eglMakeCurrent  # noqa: PLC0415  # noqa: PLC0415
+
+        try:
+            platform.make_current()
+            renderer._renderer.delete()  # GL objects, while the context is current
+        except Exception:
+            pass
+        try:
+            eglMakeCurrent(display, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT)
+            eglDestroyContext(display, platform._egl_context)
+        except Exception:
+            pass
+        platform._egl_context = None
+        platform._egl_display = None  # left initialised for the others
+        renderer._renderer = renderer._platform = None  # pyrender's __del__ then finds nothing to free
+        return
+    try:
+        renderer.delete()
+    except Exception:  # a context whose display is already gone
+        pass
+
+
 def _switch_to_osmesa() -> bool:
     """After EGL failed at context creation: drop the loaded GL modules and use OSMesa."""
     global _PLATFORM
@@ -150,8 +179,9 @@ def _switch_to_osmesa() -> bool:
 # --------------------------------------------------------------------------- camera & shading
 
 
-def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """4x4 camera-to-world pose (OpenGL convention: camera looks along its -z)."""
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """4x4 camera-to-world pose (OpenGL convention: camera looks along its -z, +y is image up); the
+    one camera pose of the package (this module's views, the landmark renders)."""
     z = eye - target
     z = z / np.linalg.norm(z)
     x = np.cross(up, z)
@@ -163,8 +193,8 @@ def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
 
 
 _VIEWS = {
-    "front": _look_at(np.array([0.0, 0.0, CAMERA_DISTANCE]), np.zeros(3), np.array([0.0, 1.0, 0.0])),
-    "side": _look_at(np.array([CAMERA_DISTANCE, 0.0, 0.0]), np.zeros(3), np.array([0.0, 1.0, 0.0])),
+    "front": look_at(np.array([0.0, 0.0, CAMERA_DISTANCE]), np.zeros(3), np.array([0.0, 1.0, 0.0])),
+    "side": look_at(np.array([CAMERA_DISTANCE, 0.0, 0.0]), np.zeros(3), np.array([0.0, 1.0, 0.0])),
 }
 
 
@@ -280,10 +310,7 @@ class Renderer:
         r = getattr(self, "_renderer", None)
         if r is not None:
             self._renderer = None
-            try:
-                r.delete()
-            except Exception:
-                pass
+            release_offscreen(r)
 
     def __enter__(self) -> Renderer:
         return self

@@ -19,6 +19,7 @@ from nfrtool.core.progress import info, progress_bar, warn
 from nfrtool.exchange.mesh import Mesh, read_mesh, write_mesh
 from nfrtool.exchange.weights import write_weights
 from nfrtool.faces.procedural import IDENTITIES, delaunay_face, expression_offsets, grid_face, keyframed_performance
+from nfrtool.geometry.align import apply_matrix, apply_matrix_inverse, similarity_matrix
 from nfrtool.geometry.poisson import PoissonSolver, deformation_transfer
 
 
@@ -104,10 +105,11 @@ def _demo_target(target: Path | None, front: str | None, up: str | None):
     from nfrtool.standardize.report import axes_rotation
 
     R = axes_rotation(front, up)  # the user's axes -> +z front, +y up
-    tgt_mesh = user_mesh.with_vertices((user_mesh.vertices - centre) @ R.T * k)  # cm, centred
+    M = similarity_matrix(k, R, -k * R @ centre)  # user -> demo frame: cm, centred
+    tgt_mesh = user_mesh.with_vertices(apply_matrix(M, user_mesh.vertices))
 
     def to_user(x):
-        return (x / k) @ R + centre
+        return apply_matrix_inverse(M, x)
     return tgt_mesh, user_mesh, to_user  # outputs go back to the user's frame and units
 
 

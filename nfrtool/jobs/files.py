@@ -16,8 +16,11 @@ from nfrtool.core.progress import info, progress_bar
 
 def standardize_files(paths: list[Path], out_dir: str | Path, *, units: str = "auto", front: str | None = None,
                       up: str | None = None, cut: bool = True, cut_mask=None, max_faces: int | None = None,
-                      facekit=None, sheet: str | Path | None = None) -> dict:
+                      facekit=None, sheet: str | Path | None = None, pose=None) -> dict:
     """Standardize each input into ``out_dir`` (same names). Inputs that fail are reported, not fatal.
+
+    ``front``/``up`` (or one :class:`~nfrtool.standardize.axes.Pose` ``pose``): the inputs' face axes;
+    ``facekit``: a :class:`~nfrtool.faces.facekit.FaceKit` or its folder (None: the defaults).
 
     Returns ``{"inputs", "written": [{input, output}], "failed": [{input, error, usage}],
     "reports": [StandardizeReport dict + input/output], "summaries": [line per written input]}``;
@@ -25,10 +28,12 @@ def standardize_files(paths: list[Path], out_dir: str | Path, *, units: str = "a
     """
     from nfrtool.exchange.mesh import check_surface, read_mesh, write_mesh
     from nfrtool.exchange.sequence import output_paths
+    from nfrtool.standardize.axes import Pose
     from nfrtool.standardize.cut import load_cut_mask
     from nfrtool.standardize.pipeline import standardize_mesh
     from nfrtool.standardize.template import ict_template
 
+    pose = Pose.of(pose, front=front, up=up)
     if cut_mask:
         load_cut_mask(cut_mask)  # a garbage mask fails once, before any input is read or written
     outs = output_paths(paths, Path(out_dir))
@@ -38,14 +43,14 @@ def standardize_files(paths: list[Path], out_dir: str | Path, *, units: str = "a
         try:
             from nfrtool.geometry.render import Renderer
         except ImportError as exc:
-            raise UsageError(f"--sheet needs nfrtool.render ({exc})") from None
+            raise UsageError(f"the contact sheet needs nfrtool.render ({exc})") from None
         renderer = Renderer(256)
     res: dict = {"inputs": len(paths), "written": [], "failed": [], "reports": [], "summaries": []}
     images, labels = [], []
     for p, o in progress_bar(list(zip(paths, outs)), desc="standardize", disable=len(paths) < 2):
         try:
             mesh = check_surface(read_mesh(p))
-            out, rep = standardize_mesh(mesh, tpl, units=units, up=up, front=front,
+            out, rep = standardize_mesh(mesh, tpl, units=units, pose=pose,
                                         cut="auto" if cut else "none", cut_mask=cut_mask, max_faces=max_faces)
             write_mesh(o, out)
         except (NfrError, OSError) as exc:
@@ -135,10 +140,10 @@ def render_files(paths: list[Path], out: str | Path, *, view: str = "both", comp
         raise UsageError(f"{out}: output must be .png, .gif or .mp4")
     if compare:
         if len(paths) != 1:
-            raise UsageError("--compare takes exactly one MESH")
+            raise UsageError("the comparison takes exactly one MESH")
         a, b = read_mesh(compare), read_mesh(paths[0])
         if a.n_vertices != b.n_vertices:
-            raise NfrError(f"--compare needs the same topology ({a.n_vertices} vs {b.n_vertices} vertices)", compare)
+            raise NfrError(f"the comparison needs the same topology ({a.n_vertices} vs {b.n_vertices} vertices)", compare)
         img, d = distance_heatmap(a.vertices, b.vertices, b.faces, size=size, vmax=vmax)
         save_png(out_p, img)
         info(f"wrote {out_p}: distance mean {d.mean():.4g}, max {d.max():.4g} (mesh units)")

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nfrtool.backends import make_backend
+from nfrtool.backends import make_backend  # noqa: F401  (public re-export)
 from nfrtool.backends.base import CODE_SIZE, Backend, MotionBackend
 from nfrtool.core.errors import MeshError, NfrError, UsageError
 from nfrtool.core.fs import remove_stale_temps
@@ -28,6 +28,7 @@ from nfrtool.exchange.mesh import Mesh, read_mesh, write_mesh
 from nfrtool.exchange.names import AU_NAMES, N_AU
 from nfrtool.exchange.rigfile import is_rig_file
 from nfrtool.exchange.sequence import check_writable, output_paths, read_sequence, resolve_inputs
+from nfrtool.jobs.options import JobOptions
 from nfrtool.standardize.frame import CanonicalFrame, Prepared, prepare, prepare_sequence  # noqa: F401  (public re-export)
 
 
@@ -63,11 +64,12 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
              model=None, facekit=None, standardize: bool = True, units: str = "auto",
              codes: str | Path | None = None, skip_existing: bool = False, batch: int = 16,
              source_neutral: str | Path | None = None, names: str | None = None, fps: float = 30.0,
-             front: str | None = None, up: str | None = None) -> dict:
+             front: str | None = None, up: str | None = None, options: JobOptions | None = None) -> dict:
     """Transfer the expression of each source frame onto the neutral ``target``.
 
     ``front``/``up``: the axes the faces look along and point up in the input files ('+z', '-y', ...),
-    for source and target alike; by default standardization finds them.
+    for source and target alike; by default standardization finds them. ``options``: all the shared
+    options as one :class:`~nfrtool.jobs.options.JobOptions` (it replaces method ... up, batch, names, fps).
 
     ``source_neutral``: the source subject's neutral (same topology as the frames); the rig
     back end then reads the expressions relative to it (recommended for single frames); a back
@@ -85,13 +87,13 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     from nfrtool.exchange.weights import write_weights
 
     t0 = time.perf_counter()
-    backend = make_backend(method, model, facekit, command="retarget")
+    opts = JobOptions.of(options, method=method, model=model, facekit=facekit, standardize=standardize, units=units,
+                         front=front, up=up, batch=batch, names=names, fps=fps)
+    backend = opts.backend("retarget")
     src_paths = resolve_inputs(sources)
     tgt = read_mesh(target)
     if is_rig_file(out):
-        return _retarget_rig_file(backend, src_paths, target, tgt, out, codes, t0, source_neutral=source_neutral,
-                                  standardize=standardize, units=units, facekit=facekit, front=front, up=up,
-                                  batch=batch, names=names, fps=fps)
+        return _retarget_rig_file(backend, src_paths, target, tgt, out, codes, t0, source_neutral, opts)
     outs = _mesh_outputs(src_paths, Path(out), _suffix(tgt))
     todo = [i for i, p in enumerate(outs) if not (skip_existing and p.exists())]
     check_writable([*(outs[i] for i in todo), *([codes] if codes else [])], kind="file")  # before any write
@@ -104,8 +106,8 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     every = codes or (carries and source_neutral is None and todo)
     need = list(range(len(src_paths))) if every else sorted({0, *todo})
     first, frames = read_sequence([src_paths[i] for i in need], progress=True)
-    sp, src_canon, neutral = _prepare_source(first, frames, source_neutral, standardize, units, facekit, front, up)
-    tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
+    sp, src_canon, neutral = _prepare_source(first, frames, source_neutral, opts)
+    tp = opts.prepare(tgt)
     pos = {i: k for k, i in enumerate(need)}
 
     def write(idx: list[int], canon: np.ndarray) -> None:
@@ -115,9 +117,9 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
 
     z = np.zeros((len(src_paths), CODE_SIZE))
     z[need], motion = retarget_canonical(backend, src_canon, sp.faces, tp.vertices, tp.faces, neutral=neutral,
-                                         todo=[pos[i] for i in todo], codes=bool(codes), batch=batch, emit=write)
+                                         todo=[pos[i] for i in todo], codes=bool(codes), batch=opts.batch, emit=write)
     if codes:
-        write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=names or "ict")
+        write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=opts.names or "ict")
     dt = time.perf_counter() - t0
     return {"command": "retarget", "method": backend.name, "motion": motion, "frames": len(src_paths), "written": len(todo),
             "skipped": len(outs) - len(todo), "target": str(target), "seconds": round(dt, 3),
@@ -170,22 +172,20 @@ def retarget_canonical(backend: Backend, frames: np.ndarray, faces: np.ndarray, 
 
 
 def _retarget_rig_file(backend, src_paths: list[Path], target: str | Path, tgt: Mesh, out: str | Path,
-                       codes: str | Path | None, t0: float, *, source_neutral, standardize: bool, units: str,
-                       facekit, front: str | None, up: str | None, batch: int, names: str | None,
-                       fps: float) -> dict:
+                       codes: str | Path | None, t0: float, source_neutral, opts: JobOptions) -> dict:
     """:func:`retarget` into one animated rig file (``out`` a .glb / .usd* / .fbx): the target's
     blendshapes keyed by the weights found per source frame; returns the report."""
     from nfrtool.exchange.weights import write_weights
 
     check_writable([out, *([codes] if codes else [])], kind="file")
     first, frames = read_sequence(src_paths, progress=True)
-    sp, src_canon, neutral = _prepare_source(first, frames, source_neutral, standardize, units, facekit, front, up)
-    tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
-    z = backend.encode(src_canon, sp.faces, batch=batch, neutral=neutral)
-    rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces), backend.name, names=names,
-                     animation=z[:, :N_AU], fps=fps)
+    sp, src_canon, neutral = _prepare_source(first, frames, source_neutral, opts)
+    tp = opts.prepare(tgt)
+    z = backend.encode(src_canon, sp.faces, batch=opts.batch, neutral=neutral)
+    rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces), backend.name, names=opts.names,
+                     animation=z[:, :N_AU], fps=opts.fps)
     if codes:
-        write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=names or "ict")
+        write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=opts.names or "ict")
     dt = time.perf_counter() - t0
     return {"command": "retarget", "method": backend.name, "frames": len(src_paths), "written": 1,
             "skipped": 0, "target": str(target), "seconds": round(dt, 3), **rep,
@@ -194,8 +194,7 @@ def _retarget_rig_file(backend, src_paths: list[Path], target: str | Path, tgt: 
                        f"{Path(out).suffix[1:]} ({rep['fps']:g} fps) with {backend.name} in {dt:.1f} s"}
 
 
-def _prepare_source(first: Mesh, frames: np.ndarray, neutral_path: str | Path | None, standardize: bool,
-                    units: str, facekit, front: str | None, up: str | None
+def _prepare_source(first: Mesh, frames: np.ndarray, neutral_path: str | Path | None, opts: JobOptions
                     ) -> tuple[CanonicalFrame, np.ndarray, np.ndarray | None]:
     """A subject's frames (N, V, 3) in the canonical frame, and its neutral there (or None).
 
@@ -204,33 +203,37 @@ def _prepare_source(first: Mesh, frames: np.ndarray, neutral_path: str | Path | 
     mouth, raised brows) is a worse guide to where the face is. Without, the first frame decides.
     """
     if neutral_path is None:
-        sp, canon = prepare_sequence(first, frames, standardize, units, facekit, front=front, up=up)
+        sp, canon = opts.prepare_sequence(first, frames)
         return sp, canon, None
     m = read_mesh(neutral_path)
     if m.n_vertices != first.n_vertices or not np.array_equal(m.faces, first.faces):
         raise MeshError(f"neutral topology ({m.n_vertices} vertices) differs from the frames' "
                         f"({first.n_vertices})", neutral_path)
-    sp, canon = prepare_sequence(m, frames, standardize, units, facekit, front=front, up=up)
+    sp, canon = opts.prepare_sequence(m, frames)
     return sp, canon, sp.to_canonical(m.vertices)
 
 
 def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None, facekit=None,
            standardize: bool = True, units: str = "auto", extended: bool = False, fmt: str = "csv",
            fps: float = 30.0, neutral: str | Path | None = None, names: str | None = None,
-           front: str | None = None, up: str | None = None) -> dict:
+           front: str | None = None, up: str | None = None, options: JobOptions | None = None) -> dict:
     """Inverse rig: the 53 named weights (and with ``extended`` the 75 learned extras) per mesh.
 
     ``front``/``up``: the meshes' face axes ('+z', '-y', ...); by default standardization finds them.
+    ``options``: the shared options as one :class:`~nfrtool.jobs.options.JobOptions` (replaces method ... up,
+    names, fps).
 
     ``neutral``: the subject's neutral mesh (same topology): expressions are read relative to it.
     ``names``: CSV/JSON columns ``ict`` (53, default) or ``arkit`` (52; Live Link files are always ARKit).
     """
     from nfrtool.exchange.weights import write_livelink, write_weights
 
-    backend = make_backend(method, model, facekit, command="encode")
+    opts = JobOptions.of(options, method=method, model=model, facekit=facekit, standardize=standardize, units=units,
+                         front=front, up=up, names=names, fps=fps)
+    backend = opts.backend("encode")
     check_writable([out], kind="file")
     if extended and backend.name != "nfr":
-        raise UsageError("--extended: the 75 learned entries exist only for --method nfr")
+        raise UsageError("extended codes: the 75 learned entries exist only for the nfr back end")
     paths = resolve_inputs(meshes)
     try:
         first, frames = read_sequence(paths, progress=True)
@@ -244,13 +247,13 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
              "as its own subject; give one subject's frames in one topology to fit them jointly")
     z = np.zeros((len(paths), CODE_SIZE))
     for idx, m, fr in groups:
-        p, canon, nc = _prepare_source(m, fr, neutral, standardize, units, facekit, front, up)
+        p, canon, nc = _prepare_source(m, fr, neutral, opts)
         z[idx] = backend.encode(canon, p.faces, neutral=nc)
     if fmt == "livelink":
-        write_livelink(out, z[:, :N_AU], fps=fps)
+        write_livelink(out, z[:, :N_AU], fps=opts.fps)
     else:
         write_weights(out, z[:, :N_AU], frames=[p.stem for p in paths], extra=z[:, N_AU:] if extended else None,
-                      names=names or "ict")
+                      names=opts.names or "ict")
     top = [AU_NAMES[j] for j in np.argsort(-z[:, :N_AU].mean(0))[:3]]
     return {"command": "encode", "method": backend.name, "meshes": len(paths), "output": str(out),
             "summary": f"encoded {len(paths)} mesh(es) into {out} (most active: {', '.join(top)})"}
@@ -259,17 +262,22 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
 def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_names: list[str],
                method: str = "auto", model=None, facekit=None, standardize: bool = True,
                units: str = "auto", skip_existing: bool = False, batch: int = 16,
-               names: str | None = None, fps: float = 30.0, front: str | None = None, up: str | None = None) -> dict:
+               names: str | None = None, fps: float = 30.0, front: str | None = None, up: str | None = None,
+               options: JobOptions | None = None) -> dict:
     """Deform a neutral target by AU weights (N, 53) and write one mesh per frame.
 
     ``front``/``up``: the target's face axes ('+z', '-y', ...); by default standardization finds them.
+    ``options``: the shared options as one :class:`~nfrtool.jobs.options.JobOptions` (replaces method ... up,
+    batch, names, fps).
 
     ``out`` a ``.glb`` / ``.usda`` / ``.usdc`` / ``.fbx``: one file instead — the target's 53
     blendshapes (named ``names``: ``arkit`` by default, or ``ict``) with the weights as a pose
     (one frame) or as an animation at ``fps`` (several).
     """
     t0 = time.perf_counter()
-    backend = make_backend(method, model, facekit, command="rig")
+    opts = JobOptions.of(options, method=method, model=model, facekit=facekit, standardize=standardize, units=units,
+                         front=front, up=up, batch=batch, names=names, fps=fps)
+    backend = opts.backend("rig")
     tgt = read_mesh(target)
     out = Path(out)
     if is_rig_file(out):
@@ -277,13 +285,13 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
             return {"command": "rig", "method": backend.name, "frames": len(weights), "written": 0, "skipped": 1,
                     "seconds": 0.0, "summary": f"{out} exists; skipped"}
         check_writable([out], kind="file")
-        tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
+        tp = opts.prepare(tgt)
         w = np.asarray(weights, np.float64)
         one = len(w) == 1
-        rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces), backend.name, names=names,
-                         weights=w[0] if one else None, animation=None if one else w, fps=fps)
+        rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces), backend.name, names=opts.names,
+                         weights=w[0] if one else None, animation=None if one else w, fps=opts.fps)
         dt = time.perf_counter() - t0
-        what = "a posed rig" if one else f"{len(w)} frames at {fps:g} fps"
+        what = "a posed rig" if one else f"{len(w)} frames at {opts.fps:g} fps"
         return {"command": "rig", "method": backend.name, "frames": len(w), "written": 1, "skipped": 0,
                 "seconds": round(dt, 3), **rep,
                 "summary": f"wrote {out} ({what}) of {Path(target).name} with {backend.name} in {dt:.1f} s"}
@@ -297,10 +305,11 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
     todo = [i for i, p in enumerate(outs) if not (skip_existing and p.exists())]
     check_writable([outs[i] for i in todo], kind="file")  # before any write
     remove_stale_temps([outs[i] for i in todo])  # what a killed run left half-written
-    tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
+    tp = opts.prepare(tgt)
     rig = backend.target(tp.vertices, tp.faces) if todo else None  # nothing missing: no target preparation
-    for s in progress_bar(range(0, len(todo), batch), desc="rig", total=(len(todo) + batch - 1) // batch):
-        idx = todo[s:s + batch]
+    step = opts.batch
+    for s in progress_bar(range(0, len(todo), step), desc="rig", total=(len(todo) + step - 1) // step):
+        idx = todo[s:s + step]
         user = tp.to_user(rig.deform(weights[idx]))
         for k, i in enumerate(idx):
             write_mesh(outs[i], tgt.with_vertices(user[k]))
@@ -313,10 +322,12 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
 def blendshapes(target: str | Path, out: str | Path, method: str = "auto", model=None, facekit=None,
                 standardize: bool = True, units: str = "auto", glb: bool = True, names: str | None = None,
                 formats: tuple[str, ...] | list[str] = ("glb",), front: str | None = None,
-                up: str | None = None) -> dict:
+                up: str | None = None, options: JobOptions | None = None) -> dict:
     """The blendshapes of a neutral face: one OBJ per shape + neutral.obj (+ one rig file per format).
 
     ``front``/``up``: the target's face axes ('+z', '-y', ...); by default standardization finds them.
+    ``options``: the shared options as one :class:`~nfrtool.jobs.options.JobOptions` (replaces method ... up,
+    names).
 
     ``names``: ``ict`` (53 shapes) or ``arkit`` (52: ``browInnerUp``/``cheekPuff`` merged, an empty
     ``tongueOut``); by default the OBJs get ICT names and the rig files ARKit names.
@@ -325,7 +336,10 @@ def blendshapes(target: str | Path, out: str | Path, method: str = "auto", model
     from nfrtool.exchange.names import shapes_for_names
 
     t0 = time.perf_counter()
-    backend = make_backend(method, model, facekit, command="blendshapes")
+    opts = JobOptions.of(options, method=method, model=model, facekit=facekit, standardize=standardize, units=units,
+                         front=front, up=up, names=names)
+    names = opts.names
+    backend = opts.backend("blendshapes")
     tgt = read_mesh(target)
     out = Path(out)
     if out.suffix:
@@ -333,9 +347,9 @@ def blendshapes(target: str | Path, out: str | Path, method: str = "auto", model
     formats = list(formats) if glb else []
     for fmt in formats:
         if not is_rig_file(f"x.{fmt}"):
-            raise UsageError(f"--format {fmt}: use glb, usda, usdc or fbx")
+            raise UsageError(f"rig file format {fmt}: use glb, usda, usdc or fbx")
     check_writable([out], kind="dir")
-    tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
+    tp = opts.prepare(tgt)
     rig = backend.target(tp.vertices, tp.faces)
     deltas = tp.to_user(tp.vertices[None] + rig.blendshapes()) - tgt.vertices  # (53, V, 3) user frame
     suffix = _suffix(tgt)
@@ -381,7 +395,8 @@ def _write_rig(out: str | Path, tgt: Mesh, tp: CanonicalFrame, rig, method: str,
 def retarget_arrays(source_frames: np.ndarray, source_faces: np.ndarray, target_vertices: np.ndarray,
                     target_faces: np.ndarray, method: str = "auto", *, source_neutral: np.ndarray | None = None,
                     model=None, facekit=None, standardize: bool = True, units: str = "auto",
-                    batch: int = 16, front: str | None = None, up: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    batch: int = 16, front: str | None = None, up: str | None = None,
+                    options: JobOptions | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Arrays in, arrays out: the expression of each source frame on the neutral target.
 
     ``front``/``up``: the face axes of both inputs ('+z', '-y', ...); by default standardization finds them.
@@ -400,15 +415,17 @@ def retarget_arrays(source_frames: np.ndarray, source_faces: np.ndarray, target_
         frames = frames[None]
     src = Mesh(frames[0], np.asarray(source_faces, np.int64))
     tgt = Mesh(np.asarray(target_vertices, np.float64), np.asarray(target_faces, np.int64))
-    backend = make_backend(method, model, facekit, command="retarget")
-    sp, canon = prepare_sequence(src, frames, standardize, units, facekit, front=front, up=up)
-    tp = prepare(tgt, standardize, units, facekit, front=front, up=up)
+    opts = JobOptions.of(options, method=method, model=model, facekit=facekit, standardize=standardize, units=units,
+                         front=front, up=up, batch=batch)
+    backend = opts.backend("retarget")
+    sp, canon = opts.prepare_sequence(src, frames)
+    tp = opts.prepare(tgt)
     neutral = None if source_neutral is None else sp.to_canonical(np.asarray(source_neutral, np.float64))
     out = np.empty((len(canon), len(tp.vertices), 3))
 
     def keep(idx: list[int], v: np.ndarray) -> None:
         out[idx] = v
 
-    z, _ = retarget_canonical(backend, canon, sp.faces, tp.vertices, tp.faces, neutral=neutral, batch=batch,
+    z, _ = retarget_canonical(backend, canon, sp.faces, tp.vertices, tp.faces, neutral=neutral, batch=opts.batch,
                               emit=keep, progress=False)
     return tp.to_user(out), z

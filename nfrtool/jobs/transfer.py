@@ -67,7 +67,7 @@ def transfer_files(src_neutral: str | Path, posed_specs: list[str], tgt_neutral:
     if correspondence is not None:
         corr = read_correspondence(correspondence, tgt.n_vertices, src.n_vertices)
     elif tgt.n_vertices != src.n_vertices or not np.array_equal(tgt.faces, src.faces):
-        raise UsageError(f"{tgt_neutral}: target topology differs from the source; give --correspondence")
+        raise UsageError(f"{tgt_neutral}: target topology differs from the source; give the correspondence file")
     if len(posed_paths) == 1 and out.suffix.lower() in MESH_SUFFIXES:
         if out.suffix.lower() not in WRITE_SUFFIXES:
             raise UsageError(f"{out}: can only write .obj or .ply")

@@ -235,7 +235,7 @@ def _real_au_samples(table: _SampleTable, frames, rngs, n_ids: int, n_frames: in
     W, src, frm = frames
     rng_train_id, rng_test_id, rng_real = rngs
     if n_frames > len(W):
-        raise UsageError(f"--real-frames {n_frames}: the ARKit CSVs hold only {len(W)} frames")
+        raise UsageError(f"real frames {n_frames}: the ARKit CSVs hold only {len(W)} frames")
     pick = np.unique(np.linspace(0, len(W) - 1, n_frames).round().astype(np.int64))
     perm = rng_real.permutation(len(pick))
     ntr, nva, nte = _frame_split(len(pick))

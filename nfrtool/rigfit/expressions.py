@@ -7,7 +7,7 @@ import numpy as np
 
 from nfrtool.geometry.align import similarity_transform
 from nfrtool.geometry.mesh import check_arrays, vertex_areas, vertex_normals
-from nfrtool.geometry.proximity import Surface, boundary_edge_mask
+from nfrtool.geometry.proximity import Surface, boundary_edge_mask, embed_trajectories
 from nfrtool.rigfit.blendshapes import blendshape_deltas
 from nfrtool.rigfit.neutral import NeutralFit, fit_neutral
 from nfrtool.rigfit.solve import (
@@ -44,24 +44,6 @@ class ExpressionFit:
 
     def __iter__(self):  # (weights, identity, residual) unpacking
         return iter((self.weights, self.identity, self.residual))
-
-
-def _embed_trajectories(traj: np.ndarray, X: np.ndarray, tf: np.ndarray, t_bmask: np.ndarray, k: int = 8):
-    """Material correspondence of mesh vertices on the template, shared by all frames.
-
-    traj (Ns, V, 3): mesh vertex positions in Ns frames; X (Ns, Vt, 3): the posed template
-    in the same frames (same frame/units). For every mesh vertex the template triangle and
-    barycentric coordinates whose point follows the vertex best, i.e. the closest point
-    in the stacked 3*Ns-dimensional trajectory space (the point-triangle test only needs
-    dot products). Returns a :class:`Correspondence` whose ``distance`` is the RMS over
-    frames (units) and whose ``point`` is unused (stacked coordinates).
-    """
-    ns = len(traj)
-    T = np.ascontiguousarray(np.transpose(X, (1, 0, 2)).reshape(X.shape[1], 3 * ns))
-    Q = np.ascontiguousarray(np.transpose(traj, (1, 0, 2)).reshape(traj.shape[1], 3 * ns))
-    c = Surface(T, tf, t_bmask).query(Q, k=k)
-    c.distance = c.distance / np.sqrt(ns)
-    return c
 
 
 def _interp(B: np.ndarray, idx: np.ndarray, bary: np.ndarray) -> np.ndarray:
@@ -162,7 +144,7 @@ def _track_linearise(pb: _TrackProblem, opt: _TrackOptions, Ysub: np.ndarray, s,
     robustly weighted normal equations of all frames about the current pose."""
     rig, P, Kid, Kex = pb.rig, pb.P, pb.Kid, pb.Kex
     N = len(P)
-    emb = _embed_trajectories(P[opt.sub], s * Ysub @ R.T + t, pb.tf, pb.t_bmask)
+    emb = embed_trajectories(P[opt.sub], s * Ysub @ R.T + t, pb.tf, pb.t_bmask, method="exact")
     r = emb.distance
     sigma = max(opt.robust * float(np.median(r)), opt.min_sigma)
     wv = pb.area / (1.0 + (r / sigma) ** 2)
@@ -285,7 +267,7 @@ def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, opt: _
 
     Fr (N, V, 3) frames sharing one topology (mesh frame/units); s, R, t, wid (100,),
     W (N, 53): the starting estimate; ``opt``: the tunables. Each iteration: (1) the shared
-    embedding of the mesh vertices on the template (:func:`_embed_trajectories` over the frames
+    embedding of the mesh vertices on the template (:func:`nfrtool.geometry.proximity.embed_trajectories` over the frames
     ``sub``); (2) one bounded Gauss-Newton step for [similarity (7, linearised) if ``fit_pose``,
     identity (100) if ``fit_identity``, weights of the frames ``sub`` (53 each)] on the squared
     distances between each vertex and its embedded template point in every frame. The data rows of

@@ -21,6 +21,7 @@ def standardize_cached(mesh, template=None, **options) -> tuple[Any, Any]:
     """:func:`nfrtool.standardize.standardize_mesh` (same arguments), cached by the mesh's content
     (vertices, faces, UVs) + options + template; returns (standardized Mesh, StandardizeReport)."""
     from nfrtool.exchange.mesh import Mesh
+    from nfrtool.standardize.axes import Pose
     from nfrtool.standardize.pipeline import standardize_mesh
     from nfrtool.standardize.report import StandardizeReport
 
@@ -29,7 +30,9 @@ def standardize_cached(mesh, template=None, **options) -> tuple[Any, Any]:
         arrays.append(np.zeros(0) if extra is None else extra)
     tkey = None if template is None else (getattr(template, "name", "") + ":" + hashlib.sha1(
         np.ascontiguousarray(template.vertices, np.float64).tobytes()).hexdigest())
+    pose = Pose.of(options.pop("pose", None), front=options.pop("front", None), up=options.pop("up", None))
     opts = {k: (str(v) if isinstance(v, Path) else v) for k, v in options.items() if k != "facekit"}
+    opts.update(pose.options())  # the same key for front=/up= and pose=
     key = cache_key("standardize", arrays, {"options": opts, "template": str(tkey)},
                     modules=("nfrtool.standardize", "nfrtool.geometry", "nfrtool.exchange"))
     hit = load("standardize", key)
@@ -41,7 +44,7 @@ def standardize_cached(mesh, template=None, **options) -> tuple[Any, Any]:
             return std, rep
         except (TypeError, ValueError):
             pass
-    std, rep = standardize_mesh(mesh, template=template, **options)
+    std, rep = standardize_mesh(mesh, template=template, pose=pose, **options)
     doc = {k: v for k, v in to_doc(std, "m_").items() if v is not None and k not in ("m_path", "m_meta")}
     doc.update(to_doc(rep, "r_"))
     try:

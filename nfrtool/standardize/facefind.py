@@ -59,7 +59,7 @@ def find_face(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, gi
         raise
     except LandmarkError as exc:
         what = str(exc) if exc.path is None else str(exc).split(": ", 1)[-1]
-        raise MeshError(f"does not look like a face: {what}; nothing written: if it is one, pass its --front/--up",
+        raise MeshError(f"does not look like a face: {what}; nothing written: if it is one, give its front/up axes",
                         path) from None
     if tpl.landmarks is None:
         return None, None, {"source": lm.source, "score": round(lm.score, 3), "reason": "template without landmarks"}

@@ -15,7 +15,16 @@ import numpy as np
 from nfrtool.core.progress import info
 from nfrtool.exchange.mesh import Mesh, check_surface
 from nfrtool.exchange.units import check_face_size, units_scale
-from nfrtool.geometry.align import apply_rigid, rigid_fit_batched, weighted_rigid
+from nfrtool.faces.facekit import FaceKit
+from nfrtool.geometry.align import (
+    apply_matrix,
+    apply_matrix_inverse,
+    apply_rigid,
+    rigid_fit_batched,
+    similarity_matrix,
+    weighted_rigid,
+)
+from nfrtool.standardize.axes import Pose
 
 
 @dataclass
@@ -37,8 +46,7 @@ class CanonicalFrame:
 
     def to_canonical(self, frames_user: np.ndarray) -> np.ndarray:
         """User-topology frames (…, V, 3) -> canonical (…, V', 3)."""
-        v = np.asarray(frames_user, np.float64)[..., self.kept, :]
-        return v @ self.matrix[:3, :3].T + self.matrix[:3, 3]
+        return apply_matrix(self.matrix, np.asarray(frames_user, np.float64)[..., self.kept, :])
 
     def to_user(self, canonical: np.ndarray) -> np.ndarray:
         """Canonical frames (…, V', 3) -> full user-topology frames (…, V, 3).
@@ -61,8 +69,7 @@ class CanonicalFrame:
         * other vertices (loose ones) take their nearest kept vertex's displacement.
         """
         c = np.asarray(canonical, np.float64)
-        A = self.matrix[:3, :3]
-        back = (c - self.matrix[:3, 3]) @ np.linalg.inv(A).T
+        back = apply_matrix_inverse(self.matrix, c)
         out = np.broadcast_to(self.user.vertices, (*c.shape[:-2], *self.user.vertices.shape)).copy()
         out[..., self.kept, :] = back
         if len(self.kept) < self.user.n_vertices:
@@ -216,17 +223,15 @@ def _solid_follow(points: np.ndarray, ring_rest: np.ndarray, ring_moved: np.ndar
     return a * apply_rigid(local, points) + (1.0 - a) * apply_rigid(skull, points)
 
 
-def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: str | Path | None = None, *,
-            front: str | None = None, up: str | None = None) -> CanonicalFrame:
-    """Move a user mesh into the canonical frame (see module docstring). ``front``/``up``: the face's
-    axes in the mesh ('+z', '-y', ...) when standardization should not search for them."""
+def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: FaceKit | str | Path | None = None, *,
+            front: str | None = None, up: str | None = None, pose: Pose | None = None) -> CanonicalFrame:
+    """Move a user mesh into the canonical frame (see module docstring). ``front``/``up`` (or one
+    ``pose``): the face's axes in the mesh ('+z', '-y', ...) when standardization should not search for them."""
     check_surface(mesh)
     if not standardize:
         k, unit = units_scale(units, mesh.vertices)
-        M = np.eye(4)
-        M[:3, :3] *= k
-        M[:3, 3] = -k * mesh.vertices.mean(axis=0)
-        v = mesh.vertices @ M[:3, :3].T + M[:3, 3]
+        M = similarity_matrix(k, np.eye(3), -k * mesh.vertices.mean(axis=0))
+        v = apply_matrix(M, mesh.vertices)
         check_face_size(v, unit, mesh.path)
         return CanonicalFrame(mesh, v, mesh.faces, np.arange(mesh.n_vertices), M, {"units": unit, "standardized": False})
     from nfrtool.standardize.template import ict_template
@@ -234,7 +239,7 @@ def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: 
     tpl = ict_template(facekit)
     from nfrtool.standardize.cached import standardize_cached
 
-    std, rep = standardize_cached(mesh, template=tpl, units=units, front=front, up=up,
+    std, rep = standardize_cached(mesh, template=tpl, units=units, pose=Pose.of(pose, front=front, up=up),
                                   quiet=True)  # standardize_mesh, never redone; warnings below
     info(f"{Path(mesh.path).name if mesh.path else 'mesh'}: standardized (units {rep.units}"
          f"{' guessed' if units == 'auto' else ''}, {len(rep.kept_vertices)}/{mesh.n_vertices} vertices kept)")
@@ -248,9 +253,10 @@ def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: 
 
 
 def prepare_sequence(first: Mesh, frames: np.ndarray, standardize: bool, units: str,
-                     facekit, *, front: str | None = None, up: str | None = None) -> tuple[CanonicalFrame, np.ndarray]:
+                     facekit, *, front: str | None = None, up: str | None = None,
+                     pose: Pose | None = None) -> tuple[CanonicalFrame, np.ndarray]:
     """The same transform and cut for every frame: computed on the first frame."""
-    p = prepare(first, standardize, units, facekit, front=front, up=up)
+    p = prepare(first, standardize, units, facekit, front=front, up=up, pose=pose)
     return p, p.to_canonical(frames)
 
 

@@ -38,7 +38,7 @@ from scipy import ndimage
 from nfrtool.core.errors import NfrError
 from nfrtool.geometry.mesh import check_arrays
 from nfrtool.geometry.proximity import Surface
-from nfrtool.geometry.render import gl_platform
+from nfrtool.geometry.render import gl_platform, look_at, release_offscreen
 
 __all__ = ["LandmarkParams", "FaceLandmarks", "LandmarkError", "detect_face_landmarks",
            "estimate_scale_cm", "estimate_unit", "NAMED_INDICES", "MODEL_DIR"]
@@ -188,7 +188,7 @@ _INTERPRETERS: dict[str, object] = {}
 
 
 def _renderer(size: int):
-    """(pyrender module, cached OffscreenRenderer of size x size)."""
+    """(pyrender module, the OffscreenRenderer of size x size of the call in progress)."""
     gl_platform()
     import pyrender  # noqa: PLC0415  (lazy: platform must be chosen first)
 
@@ -196,6 +196,13 @@ def _renderer(size: int):
     if r is None:
         r = _RENDERERS[size] = pyrender.OffscreenRenderer(size, size)
     return pyrender, r
+
+
+def _release_renderers() -> None:
+    """Free the call's offscreen contexts (one set per call: a context kept across calls would
+    outlive whatever else the process does with OpenGL)."""
+    while _RENDERERS:
+        release_offscreen(_RENDERERS.popitem()[1])
 
 
 def _interpreter(path: Path):
@@ -244,18 +251,6 @@ class _quiet_stderr:
 
 # ----------------------------------------------------------------------------- rendering
 
-def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """4x4 camera-to-world pose (OpenGL: camera looks along its -z, +y is image up)."""
-    z = eye - target
-    z = z / np.linalg.norm(z)
-    x = np.cross(up, z)
-    x = x / np.linalg.norm(x)
-    y = np.cross(z, x)
-    pose = np.eye(4)
-    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = x, y, z, eye
-    return pose
-
-
 @dataclass
 class _View:
     """One render: camera pose (4x4), vertical fov (rad), image (H,W) float32, depth (H,W) (0 = miss)."""
@@ -274,7 +269,7 @@ def _render(V: np.ndarray, F: np.ndarray, direction: np.ndarray, up: np.ndarray,
     yfov = math.radians(p.yfov_deg)
     dist = radius * p.frame_margin / math.sin(yfov / 2)
     eye = centre + direction * dist
-    pose = _look_at(eye, centre, up)
+    pose = look_at(eye, centre, up)
     fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
     fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-30)
     tri = V[F]
@@ -556,60 +551,68 @@ def detect_face_landmarks(vertices: np.ndarray, faces: np.ndarray, params: Landm
     Raises :class:`LandmarkError` when a model file is missing/corrupt, or when no view's
     detector score reaches ``params.min_score``.
     """
+    V, F = check_arrays(vertices, faces, name)
+    with _LOCK:
+        try:
+            return _detect_locked(V, F, params, name)
+        finally:
+            _release_renderers()
+
+
+def _detect_locked(V: np.ndarray, F: np.ndarray, params: LandmarkParams, name: str) -> FaceLandmarks:
+    """:func:`detect_face_landmarks` once the mesh is checked, under the module lock."""
     import time  # noqa: PLC0415
 
     p = params
-    V, F = check_arrays(vertices, faces, name)
     t: dict[str, float] = {}
-    with _LOCK:
-        _interpreter(Path(p.model_dir) / DETECTOR_FILE)
-        _interpreter(Path(p.model_dir) / LANDMARK_FILE)
-        lo, hi = V.min(0), V.max(0)
-        centre = 0.5 * (lo + hi)
-        radius = float(np.linalg.norm(V - centre, axis=1).max())
-        if radius <= 0:
-            raise LandmarkError(f"{name}: degenerate mesh (all vertices coincide)")
-        surf = Surface(V, F)
-        view_scores: list = []
-        det, view = _best_axis_view(V, F, centre, radius, p, t, view_scores)
-        if det.score < p.min_score:
-            raise LandmarkError(f"no face detected in any view (best detector score {det.score:.2f} "
-                                f"< {p.min_score})", name)
-        P, vis, flag = _landmark_view(view, det, surf, radius, p, t)
+    _interpreter(Path(p.model_dir) / DETECTOR_FILE)
+    _interpreter(Path(p.model_dir) / LANDMARK_FILE)
+    lo, hi = V.min(0), V.max(0)
+    centre = 0.5 * (lo + hi)
+    radius = float(np.linalg.norm(V - centre, axis=1).max())
+    if radius <= 0:
+        raise LandmarkError(f"{name}: degenerate mesh (all vertices coincide)")
+    surf = Surface(V, F)
+    view_scores: list = []
+    det, view = _best_axis_view(V, F, centre, radius, p, t, view_scores)
+    if det.score < p.min_score:
+        raise LandmarkError(f"no face detected in any view (best detector score {det.score:.2f} "
+                            f"< {p.min_score})", name)
+    P, vis, flag = _landmark_view(view, det, surf, radius, p, t)
+    if flag < p.min_face_flag:
+        if det.score < p.min_detector_only_score:
+            raise LandmarkError(f"no face detected in any view (landmark model face score {flag:.2f} < "
+                                f"{p.min_face_flag}, detector {det.score:.2f})", name)
+        coarse = _detector_only(view, det, surf, radius, p, flag, view_scores, t)
+        # the face seen obliquely from every axis: look at it from where the keypoints say it faces
+        view = _render(V, F, coarse.front, coarse.up, centre, radius, p, "keypoint front")
+        det2 = _detect(_small(view, p), p)
+        view_scores.append(("keypoint front", det2.score))
+        if det2.score < p.min_score:
+            return coarse
+        P, vis, flag = _landmark_view(view, det2, surf, radius, p, t)
         if flag < p.min_face_flag:
-            if det.score < p.min_detector_only_score:
-                raise LandmarkError(f"no face detected in any view (landmark model face score {flag:.2f} < "
-                                    f"{p.min_face_flag}, detector {det.score:.2f})", name)
-            coarse = _detector_only(view, det, surf, radius, p, flag, view_scores, t)
-            # the face seen obliquely from every axis: look at it from where the keypoints say it faces
-            view = _render(V, F, coarse.front, coarse.up, centre, radius, p, "keypoint front")
-            det2 = _detect(_small(view, p), p)
-            view_scores.append(("keypoint front", det2.score))
-            if det2.score < p.min_score:
-                return coarse
-            P, vis, flag = _landmark_view(view, det2, surf, radius, p, t)
-            if flag < p.min_face_flag:
-                return coarse
-            det = det2
-        front, up = _orientation(P, vis, view, p)
-        score = det.score
-        if p.refine:
-            t0 = time.perf_counter()
-            # re-render along the face's own plane normal (no pitch correction): the landmark
-            # model is most accurate looking straight at the face
-            nfront, nup = _orientation(P, vis, view, p, pitch=False)
-            rview = _render(V, F, nfront, nup, centre, radius, p, "refined front")
-            rdet = _detect(_small(rview, p), p)
-            t["refine_render_detect"] = 1e3 * (time.perf_counter() - t0)
-            view_scores.append(("refined front", rdet.score))
-            hollow = front @ (view.pose[:3, 3] - centre) < 0   # best view looked at the mask from behind
-            if rdet.score >= (p.min_score if hollow else max(p.min_score, score + p.refine_min_gain)):
-                rP, rvis, rflag = _landmark_view(rview, rdet, surf, radius, p, t)
-                if rflag >= p.min_face_flag:
-                    P, vis, score = rP, rvis, rdet.score
-                    front, up = _orientation(P, vis, rview, p)
+            return coarse
+        det = det2
+    front, up = _orientation(P, vis, view, p)
+    score = det.score
+    if p.refine:
+        t0 = time.perf_counter()
+        # re-render along the face's own plane normal (no pitch correction): the landmark
+        # model is most accurate looking straight at the face
+        nfront, nup = _orientation(P, vis, view, p, pitch=False)
+        rview = _render(V, F, nfront, nup, centre, radius, p, "refined front")
+        rdet = _detect(_small(rview, p), p)
+        t["refine_render_detect"] = 1e3 * (time.perf_counter() - t0)
+        view_scores.append(("refined front", rdet.score))
+        hollow = front @ (view.pose[:3, 3] - centre) < 0   # best view looked at the mask from behind
+        if rdet.score >= (p.min_score if hollow else max(p.min_score, score + p.refine_min_gain)):
+            rP, rvis, rflag = _landmark_view(rview, rdet, surf, radius, p, t)
+            if rflag >= p.min_face_flag:
+                P, vis, score = rP, rvis, rdet.score
+                front, up = _orientation(P, vis, rview, p)
     return FaceLandmarks(points=P, visible=vis, score=float(score), front=front, up=up,
-                         view_scores=view_scores, timings_ms=t, face_flag=float(flag))
+                     view_scores=view_scores, timings_ms=t, face_flag=float(flag))
 
 
 def _detector_only(view: _View, det: _Detection, surf: Surface, radius: float, p: LandmarkParams, flag: float,

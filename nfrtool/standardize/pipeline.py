@@ -41,7 +41,9 @@ from nfrtool.core.errors import MeshError, NfrError, UsageError
 from nfrtool.core.progress import warn
 from nfrtool.exchange.mesh import Mesh
 from nfrtool.exchange.units import units_scale
+from nfrtool.faces.facekit import FaceKit
 from nfrtool.geometry.mesh import boundary_loops, connected_components, face_areas, face_centroids, face_normals
+from nfrtool.standardize.axes import Pose
 from nfrtool.standardize.cut import (
     component_filter,
     component_filter_small_hidden,
@@ -54,23 +56,25 @@ from nfrtool.standardize.facefind import find_face, landmark_confidence
 from nfrtool.standardize.params import ALIGN, CUT, FACE_FIND, FACE_SIZE
 from nfrtool.standardize.pose import align_pose, pose_confidence
 from nfrtool.standardize.repair import ambient_occlusion, decimate, repair_mesh
-from nfrtool.standardize.report import StandardizeReport, parse_axis
+from nfrtool.standardize.report import StandardizeReport
 from nfrtool.standardize.template import StdTemplate, ict_template
 
 
 def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str = "auto",
                      up: str | None = None, front: str | None = None, cut: str = "auto",
                      cut_mask=None, max_faces: int | None = None,
-                     facekit: str | Path | None = None, quiet: bool = False) -> tuple[Mesh, StandardizeReport]:
+                     facekit: FaceKit | str | Path | None = None, quiet: bool = False, *,
+                     pose: Pose | None = None) -> tuple[Mesh, StandardizeReport]:
     """Standardize one face mesh (see module docstring). Returns (Mesh in cm, template frame; report).
 
-    units: 'mm'|'cm'|'m'|'auto'; up/front: axis overrides in the input frame ('+y', '-z', ...);
+    units: 'mm'|'cm'|'m'|'auto'; up/front: axis overrides in the input frame ('+y', '-z', ...), or
+    ``pose`` (:class:`~nfrtool.standardize.axes.Pose`, the same as one value; not with up/front);
     cut: 'auto' (cut eyes/mouth) or 'none'; cut_mask: vertex indices (array or file of
     integers / JSON list) to remove instead of the automatic cut; max_faces: decimate larger
     inputs first (the output keeps original vertices only, so the mapping stays exact).
     Warnings (poor fit, odd size) go to ``report.warnings`` and, unless ``quiet``, to stderr. A mesh
-    that does not look like a face, or whose pose is uncertain, raises MeshError naming --front/--up
-    (unless they are given).
+    that does not look like a face, or whose pose is uncertain, raises MeshError asking for the
+    front/up axes (unless they are given).
     """
     if cut not in ("auto", "none"):
         raise UsageError(f"cut must be 'auto' or 'none', not {cut!r}")
@@ -79,13 +83,11 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
     V0 = np.asarray(mesh.vertices, np.float64)
     F0 = np.asarray(mesh.faces, np.int64)
     rep = StandardizeReport(path=path, n_vertices_in=len(V0), n_faces_in=len(F0))
-    up_v, front_v = parse_axis(up), parse_axis(front)
-    if up_v is not None and front_v is not None and abs(float(up_v @ front_v)) > 0.5:
-        raise UsageError("--up and --front must be different axes")
+    axes = Pose.of(pose, front=front, up=up)
     k_units, uname = units_scale(units, V0[np.unique(F0)] if len(F0) else V0)
     rep.units, rep.units_factor = uname, float(k_units)
     v, f, vid, fid, ao = _clean(V0, F0, max_faces, rep, path)
-    err = _align(v, f, tpl, k_units, units, up_v, front_v, rep, path)
+    err = _align(v, f, tpl, k_units, units, axes, rep, path)
     M = rep.M
     x = v @ M[:3, :3].T + M[:3, 3]
     # outward orientation: normals point away from the head centre
@@ -132,21 +134,21 @@ def _clean(V0: np.ndarray, F0: np.ndarray, max_faces: int | None, rep: Standardi
     return v, f, vid, fid, ao
 
 
-def _align(v, f, tpl: StdTemplate, k_units: float, units: str, up_v, front_v, rep: StandardizeReport,
+def _align(v, f, tpl: StdTemplate, k_units: float, units: str, axes: Pose, rep: StandardizeReport,
            path) -> float:
     """Step 4: the pose (from the face's landmarks where the runtime is installed, else the search),
     its confidence and the refusals; fills the report's pose, rotation, translation and matrix.
     Returns the median fit (cm)."""
-    fixed = up_v is not None or front_v is not None
+    fixed = axes.fixed
     ext = float(np.max(np.ptp(v[np.unique(f)], axis=0))) * k_units if len(f) else 0.0
     lo, hi = FACE_SIZE.explicit_extent_cm
     if units != "auto" and not lo < ext < hi:  # the given units make it no face-sized thing
-        raise MeshError(f"does not look like a face in --units {units}: {ext:.3g} cm across (a face with some "
-                        f"head is {lo:g}-{hi:g} cm); check --units (or --units auto)", path)
-    lmk, inits, rep.landmarks = find_face(v, f, tpl, k_units, (front_v, up_v), path)
+        raise MeshError(f"does not look like a face in units {units}: {ext:.3g} cm across (a face with some "
+                        f"head is {lo:g}-{hi:g} cm); check the units (or units auto)", path)
+    lmk, inits, rep.landmarks = find_face(v, f, tpl, k_units, (axes.front_vector, axes.up_vector), path)
     if rep.landmarks.get("warning"):
         rep.warnings.append(rep.landmarks["warning"])
-    pose, cands = align_pose(v, f, tpl, k_units, units == "auto", up_v, front_v, inits=inits)
+    pose, cands = align_pose(v, f, tpl, k_units, units == "auto", axes, inits=inits)
     s, R, t, err = pose.s, pose.R, pose.t, pose.fit_cm
     rep.scale, rep.fit_error_cm = float(s), err
     rep.pose = {**pose.summary(), "face_evidence": round(pose.evidence, 3)}
@@ -158,11 +160,11 @@ def _align(v, f, tpl: StdTemplate, k_units: float, units: str, up_v, front_v, re
         what = (f"no face found (nose, eye and mouth relief {pose.relief_scaled:.2f}, template face coverage "
                 f"{pose.coverage_cm:.2f} cm, fit {pose.fit_cm:.2f} cm)")
         if not fixed:  # with the user's axes it is taken as a face, with a warning
-            raise MeshError(f"does not look like a face: {what}; if it is one, pass its --front/--up", path)
+            raise MeshError(f"does not look like a face: {what}; if it is one, give its front/up axes", path)
         rep.warnings.append(f"{what}: is the mesh a face?")
     if rep.confidence < FACE_FIND.refuse_below and not fixed:
-        hint = (f"pass its axes, e.g. --front {other.summary()['front']} --up {other.summary()['up']} if that is it"
-                if other is not None and lmk is None else "pass its --front/--up")
+        hint = (f"give its axes, e.g. front {other.summary()['front']} up {other.summary()['up']} if that is it"
+                if other is not None and lmk is None else "give its front/up axes")
         raise MeshError(f"uncertain pose (confidence {rep.confidence:.2f}): the face looks {rep.pose['front']}, up "
                         f"{rep.pose['up']}?; nothing written: {hint}", path)
     if rep.confidence < ALIGN.confidence_warn:
@@ -200,7 +202,7 @@ def _cut(x, f, vid, fid, ao, tpl: StdTemplate, cut: str, cut_mask, n_in: int, re
         keep = component_filter(x, f, None, min_area=CUT.post_cut_min_area)
         x, f, vid, fid, used = subset(x, f, vid, fid, keep)
     if len(f) == 0:
-        raise MeshError("nothing left after standardization (wrong --up/--front or cut mask?)", path)
+        raise MeshError("nothing left after standardization (wrong up/front axes or cut mask?)", path)
     return x, f, vid, fid
 
 

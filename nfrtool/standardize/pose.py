@@ -7,27 +7,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from nfrtool.core.errors import UsageError
 from nfrtool.geometry.align import icp
+from nfrtool.standardize.axes import CUBE_ROTATIONS, Pose
 from nfrtool.standardize.params import ALIGN, FACE_SIZE, RELIEF, AlignParams, FaceSize, ReliefParams
 from nfrtool.standardize.repair import sample_surface
 from nfrtool.standardize.template import StdTemplate
-
-
-def _cube_rotations() -> list[np.ndarray]:
-    out = []
-    for perm in ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)):
-        for sx in (1, -1):
-            for sy in (1, -1):
-                for sz in (1, -1):
-                    R = np.zeros((3, 3))
-                    R[0, perm[0]], R[1, perm[1]], R[2, perm[2]] = sx, sy, sz
-                    if np.linalg.det(R) > 0:
-                        out.append(R)
-    return out
-
-
-CUBE_ROTATIONS = _cube_rotations()
 
 
 class _Fitter:
@@ -223,8 +207,7 @@ def _axis_name(v: np.ndarray) -> str:
 
 
 def align_pose(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, units_auto: bool,
-               up: np.ndarray | None, front: np.ndarray | None,
-               params: AlignParams = ALIGN, inits: list | None = None) -> tuple[_Pose, list[_Pose]]:
+               axes: Pose = Pose(), params: AlignParams = ALIGN, inits: list | None = None) -> tuple[_Pose, list[_Pose]]:
     """Similarity (s, R, t) mapping user-frame (cm-converted) points onto the template.
 
     Returns the chosen pose and every distinct candidate (best first). Each candidate is scored
@@ -232,28 +215,19 @@ def align_pose(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, u
     sockets, mouth: independent of the ICP's own objective); the lowest score wins.
     ``inits``: the initial poses [(s, R, t)] to refine (e.g. the one the face landmarks give, which
     also skips the search over axis conventions and crops); None: every axis convention (or those
-    ``up``/``front`` allow).
+    the given ``axes`` allow).
     """
     search = _PoseSearch(v * k_units, f, tpl, params)
-    return search.run(units_auto, _initial_rotations(search.pts, up, front, inits), inits)
+    return search.run(units_auto, _initial_rotations(search.pts, axes, inits), inits)
 
 
-def _initial_rotations(pts: np.ndarray, up, front, inits) -> list[np.ndarray]:
+def _initial_rotations(pts: np.ndarray, axes: Pose, inits) -> list[np.ndarray]:
     """The rotations the search starts from: the given poses', those the user's axes allow, or every
     axis convention in the input's own axes and in the principal axes of its samples ``pts``."""
     if inits is not None:
         return [np.asarray(R, np.float64) for _, R, _ in inits]
-    rots: list[np.ndarray] = []
-    if up is not None or front is not None:
-        for R in CUBE_ROTATIONS:
-            if up is not None and not np.allclose(R @ up, [0, 1, 0]):
-                continue
-            if front is not None and not np.allclose(R @ front, [0, 0, 1]):
-                continue
-            rots.append(R)
-        if not rots:
-            raise UsageError("--up and --front must be different axes")
-        return rots
+    if axes.fixed:
+        return axes.rotations()  # (never empty: a Pose's axes differ)
     C = np.cov((pts - pts.mean(axis=0)).T)
     _, E = np.linalg.eigh(C)
     E = E[:, ::-1]

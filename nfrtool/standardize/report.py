@@ -7,8 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from nfrtool.core.errors import MeshError, UsageError
-from nfrtool.standardize.pose import CUBE_ROTATIONS
+from nfrtool.core.errors import MeshError
+from nfrtool.geometry.align import apply_matrix, apply_matrix_inverse
+from nfrtool.standardize.axes import axes_rotation, parse_axis  # noqa: F401  (public re-export)
 
 # --------------------------------------------------------------------------- report
 
@@ -63,13 +64,11 @@ class StandardizeReport:
 
     def transform(self, vertices: np.ndarray) -> np.ndarray:
         """User-frame points (…,3) -> standardized frame."""
-        M = self.M
-        return np.asarray(vertices, np.float64) @ M[:3, :3].T + M[:3, 3]
+        return apply_matrix(self.M, vertices)
 
     def to_user(self, vertices: np.ndarray) -> np.ndarray:
         """Standardized-frame points (…,3) -> the user's frame and units."""
-        M = self.M
-        return (np.asarray(vertices, np.float64) - M[:3, 3]) @ np.linalg.inv(M[:3, :3]).T
+        return apply_matrix_inverse(self.M, vertices)
 
     def apply(self, vertices: np.ndarray) -> np.ndarray:
         """A frame with the input's topology, (V,3) or (B,V,3) -> standardized (…, V', 3)."""
@@ -95,31 +94,3 @@ class StandardizeReport:
                 f"units {self.units}, scale {self.scale:.3g}, fit {self.fit_error_cm:.2f} cm, "
                 f"dropped {self.removed_components} parts, cut {self.cut_faces} faces, "
                 f"{self.n_boundary_loops} loops (openings {ops})")
-
-
-# --------------------------------------------------------------------------- small helpers
-
-def parse_axis(spec: str | None) -> np.ndarray | None:
-    """'+y', '-z', 'x' ... -> unit vector, or None."""
-    if spec is None or spec == "":
-        return None
-    s = spec.strip().lower()
-    sign = -1.0 if s.startswith("-") else 1.0
-    s = s.lstrip("+-")
-    if s not in ("x", "y", "z"):
-        raise UsageError(f"axis {spec!r} must be one of +x -x +y -y +z -z")
-    a = np.zeros(3)
-    a["xyz".index(s)] = sign
-    return a
-
-
-def axes_rotation(front: str | None = None, up: str | None = None) -> np.ndarray:
-    """The axis rotation (3, 3) taking the input's ``front`` axis to +z and ``up`` to +y
-    ('+x', '-z', ...; either may be None: the first matching axis rotation is taken)."""
-    f, u = parse_axis(front), parse_axis(up)
-    if f is not None and u is not None and abs(float(f @ u)) > 0.5:
-        raise UsageError("--up and --front must be different axes")
-    for R in CUBE_ROTATIONS:
-        if (u is None or np.allclose(R @ u, [0, 1, 0])) and (f is None or np.allclose(R @ f, [0, 0, 1])):
-            return R
-    raise UsageError("--up and --front must be different axes")  # unreachable for valid axes

@@ -8,6 +8,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from nfrtool.core.errors import UsageError
+from nfrtool.faces.facekit import FaceKit
 from nfrtool.faces.ict import REGIONS as ICT_REGIONS
 from nfrtool.geometry.mesh import boundary_loops
 from nfrtool.standardize.params import CUT
@@ -84,18 +85,17 @@ def make_std_template(vertices: np.ndarray, faces: np.ndarray, core: np.ndarray 
 _TEMPLATE_CACHE: dict[str, StdTemplate] = {}
 
 
-def ict_template(facekit: str | Path | None = None) -> StdTemplate:
+def ict_template(facekit: FaceKit | str | Path | None = None) -> StdTemplate:
     """The ICT ``high`` template (Face + Head and Neck, vertices 0..11247) as a StdTemplate.
 
-    ``facekit``: ICT-FaceKit root or its FaceXModel folder; default ``$NFRTOOL_FACEKIT``
-    or an extracted copy under the nfrtool cache.
+    ``facekit``: a :class:`~nfrtool.faces.facekit.FaceKit`, or the ICT-FaceKit root or its FaceXModel
+    folder; default ``$NFRTOOL_FACEKIT`` or an extracted copy under the nfrtool cache.
     """
-    from nfrtool.core.paths import resolve_facekit
     from nfrtool.faces.ict import LANDMARKS_68
 
-    model = resolve_facekit(facekit)
+    model = FaceKit.of(facekit).model_dir
     if model is None:
-        raise UsageError("no ICT FaceKit found for the standardization template: pass --facekit "
+        raise UsageError("no ICT FaceKit found for the standardization template: give the FaceKit "
                          "or set NFRTOOL_FACEKIT to the ICT-FaceKit folder")
     key = str(model.resolve())
     if key in _TEMPLATE_CACHE:

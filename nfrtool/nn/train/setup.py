@@ -173,7 +173,7 @@ def _build_data_if_needed(cfg: TrainConfig, out: Path) -> None:
                 raise NfrError("not an nfrtool dataset folder (no manifest.json)", p)
         return
     if not cfg.facekit:
-        raise UsageError("give dataset folders (data) or --facekit to build one")
+        raise UsageError("give dataset folders (data) or the FaceKit to build one")
     from nfrtool.nn.data import build_dataset
 
     folder = out / "data"
@@ -265,7 +265,7 @@ def setup_run(cfg: TrainConfig) -> Run:
         if bad:
             raise UsageError(f"rigs entries need exactly the keys neutral and targets, not {bad[0]!r}")
         if cfg.objective != "basis":
-            raise UsageError("rigs (stage 2 on artist rigs) need the basis objective (--preset basis)")
+            raise UsageError("rigs (stage 2 on artist rigs) need the basis objective (the basis preset)")
         cfg.rig_extras = len(ARKIT_NAMES)
         from nfrtool.exchange.mesh import read_blendshape_set, read_mesh
 
