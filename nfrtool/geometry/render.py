@@ -142,7 +142,10 @@ def release_offscreen(renderer) -> None:
     platform = getattr(renderer, "_platform", None)
     display = getattr(platform, "_egl_display", None)
     if display is not None and getattr(platform, "_egl_context", None) is not None:
-        from OpenGL.EGL import EGL_NO_CONTEXT, EGL_NO_SURFACE, eglDestroyContext, eglMakeCurrent  # noqa: PLC0415  # noqa: PLC0415
+        try:
+            from OpenGL import EGL  # noqa: PLC0415  (loaded already: the renderer runs on it)
+        except ImportError:  # the interpreter is shutting down
+            return
 
         try:
             platform.make_current()
@@ -150,8 +153,8 @@ def release_offscreen(renderer) -> None:
         except Exception:
             pass
         try:
-            eglMakeCurrent(display, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT)
-            eglDestroyContext(display, platform._egl_context)
+            EGL.eglMakeCurrent(display, EGL.EGL_NO_SURFACE, EGL.EGL_NO_SURFACE, EGL.EGL_NO_CONTEXT)
+            EGL.eglDestroyContext(display, platform._egl_context)
         except Exception:
             pass
         platform._egl_context = None
