@@ -50,8 +50,27 @@ def test_tiny_training_loss_falls(tiny_run):
     assert not torch.allclose(model.jac_std, torch.ones(9))  # normalisation stats were fitted
     assert (out / "summary.json").is_file() and (out / "checkpoint.pt").is_file()
     m = model.meta["metrics"]  # validation stores whether the codes move (nfrtool info reports it)
-    assert 0.0 <= m["code_motion_ratio"] < 10 and isinstance(m["codes_static"], bool)
-    assert m["codes_static"] == (m["code_motion_ratio"] < 0.25) and m["code_motion_frames"] == 6
+    assert m["code_motion_frames"] == 6 and {"code_motion_ratio", "code_motion_corr", "codes_static"} <= set(m)
+    assert m["val_mean_mm"] == pytest.approx(float(rows[-1]["val_mm"]), abs=1e-3)
+
+
+def test_stored_metrics_known_answer():
+    """What a checkpoint stores (``nfrtool info``): the last validation, the best over the run and a
+    resumed run's prior best, and the code motion copied from the validation's own measure."""
+    from nfrtool.nn.evaluate import code_motion
+    from nfrtool.nn.train.loop import _metrics
+
+    assert _metrics([], {"val_best_mm": 1.5}) == {"val_best_mm": 1.5}
+    out = _metrics([(60, 2.0), (120, 1.25)], {"val_best_mm": 1.5})
+    assert out == {"val_mean_mm": 1.25, "val_step": 120, "val_best_mm": 1.25}
+    assert _metrics([(60, 2.0)], {"val_best_mm": 1.5})["val_best_mm"] == 1.5
+    true = np.tile(np.linspace(0, 1, 6)[:, None], (1, 53))
+    motion = code_motion(0.2 * true, true)  # moves a fifth as much as the truth: static
+    out = _metrics([(10, 3.0)], None, {**motion, "n_frames": 6})
+    assert out["code_motion_ratio"] == pytest.approx(0.2) and out["codes_static"] is True
+    assert out["code_motion_corr"] == pytest.approx(1.0) and out["code_motion_frames"] == 6
+    moving = _metrics([(10, 3.0)], None, code_motion(0.9 * true, true))
+    assert moving["code_motion_ratio"] == pytest.approx(0.9) and moving["codes_static"] is False
 
 
 @pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
