@@ -319,16 +319,17 @@ def test_source_standardization_is_computed_on_the_given_neutral(tmp_path):
     """With --source-neutral the source's transform comes from the neutral, not the (expressive) first frame."""
     from nfrtool.exchange.mesh import Mesh, write_mesh
     from nfrtool.faces.procedural import grid_face
+    from nfrtool.jobs.options import JobOptions
     from nfrtool.jobs.retarget import _prepare_source
 
+    opts = JobOptions(standardize=False, units="cm")
     v, f = grid_face(n=12)
     write_mesh(tmp_path / "neutral.obj", Mesh(v, f))
     frames = np.stack([v + [0.0, 0.0, 3.0], v + [0.0, 1.0, 3.0]])  # both far from the neutral
-    sp, canon, neutral = _prepare_source(Mesh(frames[0], f), frames, tmp_path / "neutral.obj", False, "cm",
-                                         None, None, None)
+    sp, canon, neutral = _prepare_source(Mesh(frames[0], f), frames, tmp_path / "neutral.obj", opts)
     assert np.allclose(neutral.mean(axis=0), 0.0, atol=1e-6)  # centred on the neutral
     assert np.allclose(canon[0] - neutral, [0.0, 0.0, 3.0], atol=1e-5)  # OBJ stores ~7 digits
-    sp2, canon2, n2 = _prepare_source(Mesh(frames[0], f), frames, None, False, "cm", None, None, None)
+    sp2, canon2, n2 = _prepare_source(Mesh(frames[0], f), frames, None, opts)
     assert n2 is None and np.allclose(canon2[0].mean(axis=0), 0.0, atol=1e-9)
 
 

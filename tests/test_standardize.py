@@ -175,8 +175,11 @@ def test_explicit_units_are_never_overridden_silently(facekit_dir):
     m = Mesh(tpl.vertices + tpl.offset, tpl.faces)
     _, ok = standardize_mesh(m, tpl, units="cm", quiet=True)
     assert abs(ok.scale - 1) < 0.05 and not any("--units" in w for w in ok.warnings)
-    with pytest.raises(MeshError, match="--units mm"):
+    with pytest.raises(MeshError, match="in units mm") as exc:  # (the CLI says --units, cli_message)
         standardize_mesh(m, tpl, units="mm", quiet=True)
+    from nfrtool.cli.base import cli_message
+
+    assert "check --units (or --units auto)" in cli_message(str(exc.value))
     big = Mesh((tpl.vertices + tpl.offset) * 2.5, tpl.faces)  # a 2.5x head in cm: fitted, but said
     _, warned = standardize_mesh(big, tpl, units="cm", quiet=True)
     assert warned.scale < 0.5 and any("units are probably wrong" in w for w in warned.warnings)
