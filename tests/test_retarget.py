@@ -550,3 +550,31 @@ def test_file_and_array_retarget_agree_on_ict_made_motion_without_a_neutral(tmp_
     assert np.abs(z[:, :53] - W).max() < 0.01  # the rig's weights (measured 0.004)
     gt = low.evaluate(np.tile(b, (3, 1)), W)
     assert np.linalg.norm(arrays - gt, axis=-1).mean() < 0.01  # cm: the target posed by the same weights
+
+
+def test_json_reports_name_their_command_and_the_standardization(tmp_path, tiny_model, faces_dir, arkit_csv):
+    """rig / animate / blendshapes --json: the command that ran (animate used to say 'rig') and what
+    standardization did to the target (here none: --no-standardize)."""
+    tgt = str(faces_dir / "tgt.obj")
+    common = ["--model", str(tiny_model), "--no-standardize"]
+    _run(["rig", tgt, "--set", "jawOpen=0.5", "-o", str(tmp_path / "r.obj"), "--json", str(tmp_path / "r.json"), *common])
+    _run(["animate", tgt, "--arkit", str(arkit_csv), "--every", "500", "--end", "1000", "-o", str(tmp_path / "a"),
+          "--json", str(tmp_path / "a.json"), *common])
+    _run(["blendshapes", tgt, "-o", str(tmp_path / "b"), "--no-glb", "--json", str(tmp_path / "b.json"), *common])
+    for name, command in (("r", "rig"), ("a", "animate"), ("b", "blendshapes")):
+        rep = json.loads((tmp_path / f"{name}.json").read_text())
+        assert rep["command"] == command and rep["target_standardization"] == {"standardized": False}, rep
+    assert json.loads((tmp_path / "a.json").read_text())["recording"] == str(arkit_csv)
+
+
+def test_standardization_summary_carries_pose_confidence_and_landmarks():
+    from nfrtool.standardize.frame import CanonicalFrame
+
+    report = {"standardized": True, "pose": {"front": "-y", "up": "+z", "score": 1.2}, "confidence": 0.91,
+              "units": "cm", "landmarks": {"source": "landmarks", "score": 0.93, "residual_cm": 0.6,
+                                           "points_68": [[0, 0, 0]] * 68}}
+    frame = CanonicalFrame(Mesh(np.zeros((3, 3)), np.array([[0, 1, 2]])), np.zeros((3, 3)), np.array([[0, 1, 2]]),
+                           np.arange(3), np.eye(4), report)
+    assert frame.summary() == {"standardized": True, "pose": {"front": "-y", "up": "+z"}, "confidence": 0.91,
+                               "units": "cm", "landmarks": {"source": "landmarks", "score": 0.93, "residual_cm": 0.6},
+                               "lips_split": False}

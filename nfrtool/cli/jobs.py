@@ -131,8 +131,9 @@ def animate_cmd(tgt, arkit, out, every, start, end, skip_existing, names, fps, j
         from nfrtool.exchange.weights import recording_fps
 
         fps = recording_fps(timecodes) / every
-    done(rig_frames(tgt, w[sel], out, [f"frame_{i:05d}" for i in sel], skip_existing=skip_existing,
-                    options=_job(**job, names=names, fps=fps)), json_path)
+    report = rig_frames(tgt, w[sel], out, [f"frame_{i:05d}" for i in sel], skip_existing=skip_existing,
+                        options=_job(**job, names=names, fps=fps))
+    done({**report, "command": "animate", "recording": str(arkit)}, json_path)
 
 
 @command("blendshapes")

@@ -293,7 +293,7 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
         dt = time.perf_counter() - t0
         what = "a posed rig" if one else f"{len(w)} frames at {opts.fps:g} fps"
         return {"command": "rig", "method": backend.name, "frames": len(w), "written": 1, "skipped": 0,
-                "seconds": round(dt, 3), **rep,
+                "seconds": round(dt, 3), **rep, "target_standardization": tp.summary(),
                 "summary": f"wrote {out} ({what}) of {Path(target).name} with {backend.name} in {dt:.1f} s"}
     suffix = _suffix(tgt)
     if len(weights) == 1 and out.suffix.lower() in (".obj", ".ply"):
@@ -315,7 +315,7 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
             write_mesh(outs[i], tgt.with_vertices(user[k]))
     dt = time.perf_counter() - t0
     return {"command": "rig", "method": backend.name, "frames": len(outs), "written": len(todo),
-            "skipped": len(outs) - len(todo), "seconds": round(dt, 3),
+            "skipped": len(outs) - len(todo), "seconds": round(dt, 3), "target_standardization": tp.summary(),
             "summary": f"wrote {len(todo)} frame(s) of {Path(target).name} with {backend.name} in {dt:.1f} s"}
 
 
@@ -358,7 +358,7 @@ def blendshapes(target: str | Path, out: str | Path, method: str = "auto", model
     for j, name in enumerate(progress_bar(obj_names, desc="blendshapes")):
         write_mesh(out / f"{name}{suffix}", tgt.with_vertices(tgt.vertices + d_obj[j]))
     report = {"command": "blendshapes", "method": backend.name, "shapes": len(obj_names), "names": names or "ict",
-              "output": str(out)}
+              "output": str(out), "target_standardization": tp.summary()}
     for k, fmt in enumerate(formats):  # (with --names arkit the OBJs already said that tongueOut is empty)
         rep = _write_rig(out / f"{Path(target).stem}_blendshapes.{fmt}", tgt, tp, rig, backend.name, names=names,
                          deltas=deltas, warn_tongue=k == 0 and names != "arkit")

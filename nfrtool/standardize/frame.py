@@ -44,6 +44,19 @@ class CanonicalFrame:
     _follow: tuple | None = None
     _spread: tuple | None = None
 
+    def summary(self) -> dict:
+        """What the reports of the commands that standardize carry about it: whether it ran, the pose
+        found (front/up in the user's axes), its confidence, the units, and how the face was found
+        (landmark source, detector score, landmark residual in cm); JSON-able."""
+        r = self.report
+        if not r.get("standardized"):
+            return {"standardized": False}
+        lm = r.get("landmarks") or {}
+        return {"standardized": True, "pose": {k: r.get("pose", {}).get(k) for k in ("front", "up")},
+                "confidence": r.get("confidence"), "units": r.get("units"),
+                "landmarks": {k: lm[k] for k in ("source", "score", "residual_cm", "agrees") if k in lm},
+                "lips_split": False}
+
     def to_canonical(self, frames_user: np.ndarray) -> np.ndarray:
         """User-topology frames (…, V, 3) -> canonical (…, V', 3)."""
         return apply_matrix(self.matrix, np.asarray(frames_user, np.float64)[..., self.kept, :])
