@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from nfrtool.geometry.align import apply_matrix
+
 REPO = Path(__file__).resolve().parents[1]
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
 
@@ -64,7 +66,7 @@ def main() -> None:
             continue
         dt = time.process_time() - t0
         M = np.asarray(rep.matrix)
-        before = mesh.vertices @ M[:3, :3].T + M[:3, 3]
+        before = apply_matrix(M, mesh.vertices)
         images.append(renderer.render(before, mesh.faces)[0])
         images.append(renderer.render(out.vertices, out.faces, color=loop_colors(len(out.vertices), out.faces))[0])
         labels += [f"{p.stem[:22]} in", f"std {rep.pose['front']}/{rep.pose['up']} c{rep.confidence:.2f}"]

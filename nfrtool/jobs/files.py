@@ -62,8 +62,10 @@ def standardize_files(paths: list[Path], out_dir: str | Path, *, units: str = "a
         res["written"].append({"input": str(p), "output": str(o)})
         res["summaries"].append(rep.summary())
         if renderer is not None:
-            m = np.asarray(rep.matrix)  # the whole input (cut parts too) in the canonical frame
-            before = renderer.render(mesh.vertices @ m[:3, :3].T + m[:3, 3], mesh.faces)[0]
+            from nfrtool.geometry.align import apply_matrix
+
+            # the whole input (cut parts too) in the canonical frame
+            before = renderer.render(apply_matrix(rep.matrix, mesh.vertices), mesh.faces)[0]
             after = renderer.render(out.vertices, out.faces, color=_rim_colors(out))[0]
             images += [_with_landmarks(before, rep), _with_landmarks(after, rep)]
             labels += [f"{p.stem[:18]} before", "after"]

@@ -42,6 +42,7 @@ from nfrtool.core.progress import warn
 from nfrtool.exchange.mesh import Mesh
 from nfrtool.exchange.units import units_scale
 from nfrtool.faces.facekit import FaceKit
+from nfrtool.geometry.align import apply_matrix, similarity_matrix
 from nfrtool.geometry.mesh import boundary_loops, connected_components, face_areas, face_centroids, face_normals
 from nfrtool.standardize.axes import Pose
 from nfrtool.standardize.cut import (
@@ -88,8 +89,7 @@ def standardize_mesh(mesh: Mesh, template: StdTemplate | None = None, units: str
     rep.units, rep.units_factor = uname, float(k_units)
     v, f, vid, fid, ao = _clean(V0, F0, max_faces, rep, path)
     err = _align(v, f, tpl, k_units, units, axes, rep, path)
-    M = rep.M
-    x = v @ M[:3, :3].T + M[:3, 3]
+    x = apply_matrix(rep.M, v)
     # outward orientation: normals point away from the head centre
     if float(np.sum(face_areas(x, f) * np.einsum("ij,ij->i", face_normals(x, f), face_centroids(x, f)))) < 0:
         f = f[:, [0, 2, 1]]
@@ -172,10 +172,7 @@ def _align(v, f, tpl: StdTemplate, k_units: float, units: str, axes: Pose, rep: 
                             f"(landmarks: {rep.landmarks.get('source')}, score {rep.landmarks.get('score', 0):.2f})")
     rep.rotation = R.tolist()
     rep.translation = t.tolist()
-    M = np.eye(4)
-    M[:3, :3] = s * k_units * R
-    M[:3, 3] = t
-    rep.matrix = M.tolist()
+    rep.matrix = similarity_matrix(s * k_units, R, t).tolist()
     return err
 
 
