@@ -56,6 +56,14 @@ def pair():
     return sv, sf, warp(dv), df
 
 
+@pytest.fixture(scope="module")
+def pair_dc(pair):
+    """``correspond`` of the pair, computed once for the tests that use it (deterministic: same inputs,
+    same map; the map itself is checked in test_correspondence_through_a_change_of_proportions)."""
+    sv, sf, tv, tf = pair
+    return correspond(sv, sf, tv, tf)
+
+
 @pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_retriangulated_self_correspondence():
     """A mesh against itself retriangulated: every target vertex maps onto itself (measured 0.28 mm
@@ -70,11 +78,11 @@ def test_retriangulated_self_correspondence():
 
 
 @pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
-def test_correspondence_through_a_change_of_proportions(pair):
+def test_correspondence_through_a_change_of_proportions(pair, pair_dc):
     """Warped and retriangulated target: the map lands on the true pre-images (measured median
     0.86 mm, p95 2.4 mm; closest points would be off by 2.1 mm median)."""
     sv, sf, tv, tf = pair
-    dc = correspond(sv, sf, tv, tf)
+    dc = pair_dc
     truth = unwarp(tv, sv, sf)
     err = np.linalg.norm(dc.vertex_map @ sv - truth, axis=1)
     naive = np.linalg.norm(closest_points(sv, sf, tv).point - truth, axis=1)
@@ -84,13 +92,13 @@ def test_correspondence_through_a_change_of_proportions(pair):
     assert info["residual"] < 0.01  # the registered source lies on the target (cm)
 
 
-def test_deformation_transfer_reproduces_a_known_deformation(pair):
+def test_deformation_transfer_reproduces_a_known_deformation(pair, pair_dc):
     """An affine deformation of the source (stretch + shear) is reproduced on the target, which has
     other proportions and triangles (measured relative error 0.014)."""
     sv, sf, tv, tf = pair
     A = np.array([[1.08, 0.05, 0.0], [0.0, 0.95, 0.04], [0.02, 0.0, 1.03]])
     frames = np.stack([sv @ A.T, sv @ np.linalg.matrix_power(A, 2).T])
-    dc = correspond(sv, sf, tv, tf)
+    dc = pair_dc
     out = transfer_frames(sv, frames, sf, dc, PoissonSolver(tv, tf), tv, progress=False)
     for k, M in enumerate((A, A @ A)):
         want = tv @ M.T
@@ -112,7 +120,7 @@ def test_edge_solver_reproduces_affine_maps():
     assert np.abs(X[1] - (want - want.mean(0))).max() < 1e-6
 
 
-def test_subspace_solve_matches_solving_every_frame(pair):
+def test_subspace_solve_matches_solving_every_frame(pair, pair_dc):
     """A long sequence solved in its own subspace gives the per-frame solve's result (measured 7e-5
     of the displacement at most, 10 solves instead of 120)."""
     from nfrtool.backends.transfer import TransferParams
@@ -125,7 +133,7 @@ def test_subspace_solve_matches_solving_every_frame(pair):
              np.stack([0.3 * np.exp(-((x - 3) / 2) ** 2), 0 * x, 0 * x], 1),
              np.stack([0 * x, 0 * x, 0.3 * np.exp(-(x / 2) ** 2 - ((y - 4) / 2) ** 2)], 1)]
     frames = sv + np.einsum("nk,kvd->nvd", rng.random((120, 3)), np.stack(modes))
-    dc = correspond(sv, sf, tv, tf)
+    dc = pair_dc
     es = EdgeSolver(tv, tf)
     t_all, t_sub = {}, {}
     X0 = transfer_frames(sv, frames, sf, dc, es, tv, progress=False, timings=t_all,

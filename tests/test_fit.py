@@ -96,14 +96,29 @@ def sequence(rigs):
     wid = _identity(2)
     f, idx, bary = _resample(high, 8000, 1)
     frames = _apply(high.evaluate(np.tile(wid, (6, 1)), W), idx, bary)
-    return frames, f, W, wid
+    return frames, f, W, wid, idx, bary
+
+
+@pytest.fixture(scope="module")
+def retargeted(rigs, sequence):
+    """``retarget_with_rig`` of the sequence onto identity 3 on an 11k-face triangulation, with its
+    details: its ExpressionFit is ``fit_expressions(frames, f, low)`` with no options (the call
+    test_fit_expressions_recovers_weights checks), so the two tests share that fit instead of running it twice."""
+    full, low, high = rigs
+    frames, f, W, _, _, _ = sequence
+    wid_b = _identity(3)
+    f2, idx2, bary2 = _resample(high, 11000, 2)
+    tgt = _apply(high.evaluate(wid_b), idx2, bary2)
+    gt = _apply(high.evaluate(np.tile(wid_b, (len(W), 1)), W), idx2, bary2)
+    out, ef, nf, D = retarget_with_rig(frames, f, tgt, f2, low, return_details=True)
+    return out, ef, tgt, gt
 
 
 @pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
-def test_fit_expressions_recovers_weights(rigs, sequence):
+def test_fit_expressions_recovers_weights(rigs, sequence, retargeted):
     full, low, high = rigs
-    frames, f, W, wid = sequence
-    ef = fit_expressions(frames, f, low)
+    frames, f, W, wid, _, _ = sequence
+    ef = retargeted[1]  # = fit_expressions(frames, f, low), run inside retarget_with_rig
     weights, identity, residual = ef
     assert weights.shape == (6, 53) and weights.min() >= 0 and weights.max() <= 1
     # no neutral given: identity, pose and weights from the frames alone (vertex-tracked)
@@ -119,23 +134,16 @@ def test_fit_expressions_recovers_weights(rigs, sequence):
 @pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_fit_expressions_with_known_neutral(rigs, sequence):
     full, low, high = rigs
-    frames, f, W, wid = sequence
-    f0, idx, bary = _resample(high, 8000, 1)
-    nf = fit_neutral(_apply(high.evaluate(wid), idx, bary), f0, low)
+    frames, f, W, wid, idx, bary = sequence
+    nf = fit_neutral(_apply(high.evaluate(wid), idx, bary), f, low)  # the neutral on the frames' triangulation
     ef = fit_expressions(frames, f, low, neutral_fit=nf, fit_identity=False)
     mae = np.abs(ef.weights - W).mean()
     assert mae < 0.013, mae  # measured 0.0065
 
 
 @pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')
-def test_retarget_between_identities(rigs, sequence):
-    full, low, high = rigs
-    frames, f, W, _ = sequence
-    wid_b = _identity(3)
-    f2, idx2, bary2 = _resample(high, 11000, 2)
-    tgt = _apply(high.evaluate(wid_b), idx2, bary2)
-    gt = _apply(high.evaluate(np.tile(wid_b, (len(W), 1)), W), idx2, bary2)
-    out = retarget_with_rig(frames, f, tgt, f2, low)
+def test_retarget_between_identities(retargeted):
+    out, _, tgt, gt = retargeted
     assert out.shape == gt.shape
     err = np.linalg.norm(out - gt, axis=-1).mean()
     nothing = np.linalg.norm(tgt[None] - gt, axis=-1).mean()

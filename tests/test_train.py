@@ -328,9 +328,33 @@ def test_basis_objective_trains_bases_encoder_and_full_steps(tmp_path, tiny_data
                                       progress=False, objective="magic"))
 
 
-def test_basis_fine_tune_from_init_on_retriangulated_identities(tmp_path, tiny_data):
+def _memoized_retriangulate(monkeypatch):
+    """``nfrtool.faces.augment.retriangulate`` remembered by its inputs (it is deterministic:
+    test_augment.py::test_retriangulate_carries_every_shape checks that), so two runs that draw the same
+    identity on the same triangulation pay for it once; returns the list of computed calls."""
+    import hashlib
+
+    import nfrtool.faces.augment as augment
+
+    real, memo, calls = augment.retriangulate, {}, []
+
+    def retriangulate(shapes, faces, ratio=1.5, **kw):
+        h = hashlib.sha1(np.ascontiguousarray(shapes, np.float64).tobytes())
+        h.update(np.ascontiguousarray(faces, np.int64).tobytes())
+        key = (h.hexdigest(), float(ratio), tuple(sorted(kw.items())))
+        if key not in memo:
+            calls.append(key)
+            memo[key] = real(shapes, faces, ratio, **kw)
+        return memo[key]
+
+    monkeypatch.setattr(augment, "retriangulate", retriangulate)
+    return calls
+
+
+def test_basis_fine_tune_from_init_on_retriangulated_identities(tmp_path, tiny_data, monkeypatch):
     """--init starts from a checkpoint's weights and config (its normalisation kept); retriangulate 1
     trains only on identities on their own new triangulations (subjects cached per triangulation)."""
+    retri_calls = _memoized_retriangulate(monkeypatch)  # the final train() redraws identity 0 (~15 s each)
     small = dict(width=16, k_eig=16, image_size=32, dec_width=32, dec_depth=3, groups=4, n_freq=3,
                  local_features=8, residual_width=16)
     base = dict(data=[str(tiny_data)], threads=1, progress=False, basis_pool=1, basis_triangles=128,
@@ -355,6 +379,7 @@ def test_basis_fine_tune_from_init_on_retriangulated_identities(tmp_path, tiny_d
     assert _basis_subject(run, 0, None, True) is subj
     s = train(cfg)
     assert s["steps"] == 2
+    assert len(retri_calls) == 1  # train() retriangulated the same identity with the same ratio (memo hit)
     with pytest.raises(Exception, match="weights do not fit"):
         train(TrainConfig.from_preset("basis", out=str(tmp_path / "c"), steps=1, init=str(tmp_path / "a" / "model.pt"),
                                       **(base | {"model": {"dec_width": 64}})))
