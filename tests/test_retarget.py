@@ -232,13 +232,35 @@ def test_neutral_options(tmp_path, tiny_model, faces_dir):
     assert not (tmp_path / "o.obj").exists()
 
 
-def test_cut_rims_follow_the_kept_surface_smoothly():
+def test_cut_rims_follow_vertex_by_vertex():
+    """Set-aside faces attached to the kept surface (a cut opening's rim) are not rigid."""
+    from nfrtool.faces.procedural import grid_face
+
+    v, f = grid_face(n=12)
+    user = Mesh(v, f)
+    drop = np.flatnonzero(v[:, 1] > np.percentile(v[:, 1], 80))  # the top rows are "cut"
+    kept = np.setdiff1d(np.arange(len(v)), drop)
+    p = Prepared(user, v[kept], f[np.isin(f, kept).all(axis=1)], kept, np.eye(4))
+    moved = v[kept] + np.c_[np.zeros(len(kept)), np.zeros(len(kept)), 0.1 * v[kept, 0]]  # a shear
+    out = p.to_user(moved[None])[0]
+    # expected, computed here by brute force: each dropped vertex takes the shear of its nearest kept one
+    near = np.argmin(np.linalg.norm(v[drop][:, None] - v[kept][None], axis=-1), axis=1)
+    np.testing.assert_allclose(out[drop], v[drop] + np.c_[0 * near, 0 * near, 0.1 * v[kept][near, 0]], atol=1e-12)
+    assert np.ptp(out[drop][:, 2] - v[drop][:, 2]) > 0.05  # not one rigid shift: the rim sheared too
+
+
+def test_cut_rims_follow_the_kept_surface_smoothly(monkeypatch):
     """Set-aside faces attached to the kept surface (a cut opening's inside, a cut-off strip) are not
     rigid: they take the harmonic interpolation of the kept surface's motion (uniform graph
     Laplacian, the kept vertices as boundary). Known answers: a translation comes back exactly; a
     shear stays within the kept displacements (maximum principle), varies across the strip, and
-    matches the brute-force harmonic solve."""
+    matches the brute-force harmonic solve (FollowParams.spread_cut_insides, off by default)."""
     import scipy.sparse as sp
+
+    import nfrtool.standardize.frame as frame_module
+    from nfrtool.standardize.frame import FollowParams
+
+    monkeypatch.setattr(frame_module, "FOLLOW", FollowParams(spread_cut_insides=True))
 
     from nfrtool.faces.procedural import grid_face
 

@@ -34,17 +34,15 @@ def apply_matrix_inverse(M: np.ndarray, points: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- alignment
 
 
-def kabsch_rotation(H: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The proper rotation R (…, 3, 3) maximising trace(R H) for the covariance H (…, 3, 3) =
-    sum w (src - c_src)(dst - c_dst)^T: R (src - c_src) ≈ dst - c_dst. Also returns the singular
-    values S (…, 3) and the reflection guard D's diagonal (…, 3) (+1, +1, ±1) for Umeyama's scale.
-    The one Kabsch solve of the package."""
-    U, S, Vt = np.linalg.svd(H)
-    d = np.where(np.linalg.det(np.einsum("...ij,...jk->...ik", U, Vt)) < 0, -1.0, 1.0)
-    D = np.broadcast_to(np.eye(3), H.shape).copy()
-    D[..., 2, 2] = d
-    R = np.einsum("...ji,...jk,...kl->...il", Vt, D, np.swapaxes(U, -1, -2))
-    return R, S, np.diagonal(D, axis1=-2, axis2=-1)
+def kabsch_rotation(C: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The proper rotation R (…, 3, 3) with R (src - c_src) ≈ dst - c_dst for the covariance C (…, 3, 3)
+    = sum w (dst - c_dst)(src - c_src)^T (Umeyama's form). Also returns the singular values S (…, 3) and
+    the reflection guard's diagonal (…, 3) (+1, +1, ±1) for Umeyama's scale. The one Kabsch solve of
+    the package (its arithmetic is the one the ICP fits were tuned with: they amplify round-off)."""
+    U, S, Vt = np.linalg.svd(C)
+    D = np.broadcast_to(np.eye(3), C.shape).copy()
+    D[..., 2, 2] = np.where(np.linalg.det(U) * np.linalg.det(Vt) < 0, -1.0, 1.0)
+    return U @ D @ Vt, S, np.diagonal(D, axis1=-2, axis2=-1)
 
 
 def similarity_transform(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None, *,
@@ -61,11 +59,11 @@ def similarity_transform(src: np.ndarray, dst: np.ndarray, weights: np.ndarray |
     w = w / max(float(w.sum()), 1e-300)
     ms, md = w @ src, w @ dst
     a, b = src - ms, dst - md
-    R, S, d = kabsch_rotation((a * w[:, None]).T @ b)
+    R, S, d = kabsch_rotation((b * w[:, None]).T @ a)
     s = 1.0
     if scale:
         var = float(w @ np.einsum("ij,ij->i", a, a))
-        s = float(S @ d / var) if var > 0 else 1.0
+        s = float(np.trace(np.diag(S) @ np.diag(d)) / var) if var > 0 else 1.0
         if scale_range is not None:
             s = float(np.clip(s, *scale_range))
     return s, R, md - s * R @ ms
@@ -80,8 +78,8 @@ def weighted_rigid(rest: np.ndarray, moved: np.ndarray, w: np.ndarray | None = N
     ws = w / np.maximum(w.sum(axis=-1, keepdims=True), 1e-300)
     c0 = np.einsum("...p,pi->...i", ws, rest)
     c1 = np.einsum("...p,...pi->...i", ws, moved)
-    H = np.einsum("...p,...pi,...pj->...ij", ws, rest - c0[..., None, :], moved - c1[..., None, :])
-    return kabsch_rotation(H)[0], c0, c1
+    C = np.einsum("...p,...pi,...pj->...ij", ws, moved - c1[..., None, :], rest - c0[..., None, :])
+    return kabsch_rotation(C)[0], c0, c1
 
 
 def apply_rigid(motion: tuple[np.ndarray, np.ndarray, np.ndarray], points: np.ndarray) -> np.ndarray:

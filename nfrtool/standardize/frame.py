@@ -75,11 +75,10 @@ class CanonicalFrame:
           (blended in between);
         * another detached shell of 4+ vertices (eyelashes, a lacrimal strip) moves rigidly by
           the rotation + translation that best fits its vertices' nearest kept vertices;
-        * the set-aside parts joined to the kept surface (the insides of cut eye and mouth openings:
-          a mouth bag) take the harmonic interpolation of the kept surface's displacements around
-          them (uniform graph Laplacian, the kept vertices as boundary), so an opening jaw spreads
-          over the whole bag instead of tearing one row of triangles;
-        * other vertices (loose ones) take their nearest kept vertex's displacement.
+        * other vertices (loose ones, the rims and insides of cut openings) take their nearest kept
+          vertex's displacement; with ``FollowParams.spread_cut_insides`` the set-aside parts joined
+          to the kept surface (a cut mouth's inside) take the harmonic interpolation of the kept
+          surface's displacements instead (uniform graph Laplacian, the kept vertices as boundary).
         """
         c = np.asarray(canonical, np.float64)
         back = apply_matrix_inverse(self.matrix, c)
@@ -89,7 +88,7 @@ class CanonicalFrame:
             rest_idx, near, parts, closed = self._nearest()
             U = self.user.vertices
             disp = back[..., near, :] - U[self.kept[near]]
-            harmonic = self._harmonic()
+            harmonic = self._harmonic() if FOLLOW.spread_cut_insides else None
             if harmonic is not None:  # the cut openings' insides: the rim's motion spread smoothly
                 local, solve = harmonic
                 disp[..., local, :] = solve(back - U[self.kept])
@@ -201,6 +200,10 @@ class FollowParams:
     skull_iters: int = 12
     skull_max_points: int = 20000
     local_threshold: float = 0.7
+    #: off by default: on the Rocketbox head it halves the torn rim of an opening jaw (13 -> 2 edges over
+    #: 3x), but on crosstopo's ICT targets the cut-away vertices land farther from the truth (mean 1.73 ->
+    #: 1.96 mm, max 22.4 -> 7.0 mm) and, centred with them, the median error doubles (0.0044 -> 0.011 mm)
+    spread_cut_insides: bool = False
 
 
 FOLLOW = FollowParams()
