@@ -90,6 +90,7 @@ def test_midpoint_subdivision_keeps_the_surface():
     assert len(m) == 1 and np.sum(sub == m[0]) == 6
 
 
+@pytest.mark.slow  # > 10 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_retriangulate_carries_every_shape(pair):
     """A new triangulation of the same surface: face count near ratio x input, boundaries kept,
     each shape's new vertices the same barycentric combination of its input vertices, so the

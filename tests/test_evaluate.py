@@ -75,6 +75,7 @@ def test_bounded_ls_recovers_aus_on_rig_output(facekit_dir):
     assert vertex_errors_mm(rig.evaluate(ident, w), target).max() < 1e-5
 
 
+@pytest.mark.slow  # > 10 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_evaluate_end_to_end(tmp_path, facekit_dir, arkit_csv):
     from nfrtool.nn.checkpoint import save_checkpoint
     from nfrtool.nn.data import build_dataset

@@ -72,6 +72,7 @@ def test_fit_neutral_recovers_identity(rigs):
     assert 10 * np.median(np.linalg.norm(nf.transfer(nf.vertices) - P, axis=1)) < 0.1
 
 
+@pytest.mark.slow  # > 10 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_blendshape_deltas_on_template_itself(rigs):
     full, low, high = rigs
     nf = fit_neutral(low.neutral, low.faces, low, n_iter=6)

@@ -766,6 +766,7 @@ def test_killed_write_leaves_no_file_skip_existing_would_accept(six, corpus, tmp
         assert np.all(np.isfinite(read_mesh(out / f"f{i}.obj").vertices))
 
 
+@pytest.mark.slow  # > 10 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_sigkill_halfway_then_resume(corpus, tmp_path):
     """A real ``kill -9`` of ``nfrtool retarget`` mid-sequence: what is left is complete, the resume fills the rest."""
     import signal

@@ -351,6 +351,7 @@ def _memoized_retriangulate(monkeypatch):
     return calls
 
 
+@pytest.mark.slow  # > 10 s on 2 cores (quick tier: pytest -m 'not slow')
 def test_basis_fine_tune_from_init_on_retriangulated_identities(tmp_path, tiny_data, monkeypatch):
     """--init starts from a checkpoint's weights and config (its normalisation kept); retriangulate 1
     trains only on identities on their own new triangulations (subjects cached per triangulation)."""
