@@ -23,6 +23,7 @@ _PUBLIC = {
     "NfrError": "nfrtool.core.errors",
     "MeshError": "nfrtool.core.errors",
     "UsageError": "nfrtool.core.errors",
+    "MissingComponentError": "nfrtool.core.errors",
     "Mesh": "nfrtool.exchange.mesh",
     "read_mesh": "nfrtool.exchange.mesh",
     "write_mesh": "nfrtool.exchange.mesh",

@@ -691,7 +691,8 @@ def test_rig_file_errors(tiny, tmp_path, monkeypatch):
     monkeypatch.setenv("NFRTOOL_BLENDER", str(tmp_path / "no-blender"))
     r = CliRunner().invoke(cli, ["blendshapes", str(tiny / "tgt.obj"), "-o", str(tmp_path / "b"), "--format", "fbx",
                                  *map(str, _opts(tiny))])
-    assert r.exit_code == 2 and "Blender" in r.output and not (tmp_path / "b").exists()
+    # a missing optional component: exit 3, the install command, nothing written (tests/test_reports.py has more)
+    assert r.exit_code == 3 and "apt-get install blender" in r.output and not (tmp_path / "b").exists()
     r = CliRunner().invoke(cli, ["blendshapes", str(tiny / "tgt.obj"), "-o", str(tmp_path / "b"), "--format", "obj"])
     assert r.exit_code == 2
     r = CliRunner().invoke(cli, ["view", str(tiny / "tgt.obj")])

@@ -617,7 +617,8 @@ def test_standardize_some_inputs_fail(corpus, wild_dir, facekit_dir, tmp_path):
     summary = [ln for ln in r.output.splitlines() if ln.startswith("standardize: ")]
     assert len(summary) == 1 and "2 of 3 inputs failed" in summary[0] and str(out / good.name) in summary[0]
     rep = json.loads(report.read_text())
-    assert rep["inputs"] == 3
+    assert rep["count"] == 3 and len(rep["inputs"]) == 3 and rep["command"] == "standardize"
+    assert rep["outputs"] == [str(out / good.name)] and len(rep["standardization"]) == 1
     assert rep["written"] == [{"input": str(good), "output": str(out / good.name)}]
     assert [f["input"] for f in rep["failed"]] == [str(corpus / "nan.obj"), str(corpus / "garbage.obj")]
     assert "NaN" in rep["failed"][0]["error"] and "binary" in rep["failed"][1]["error"]

@@ -10,7 +10,9 @@ policy holds whether a command runs under ``nfrtool`` or on its own (``CliRunner
 from __future__ import annotations
 
 import re
+import time
 import traceback
+from collections.abc import Iterable
 from pathlib import Path
 
 import click
@@ -128,6 +130,27 @@ def group(name: str, **kwargs):
 # --------------------------------------------------------------------------- shared helpers
 
 
+#: the keys every command's ``--json`` report carries (the README's *Reports*; tests/test_reports.py):
+#: the command, its input and output files, the back end (None where there is no choice), each
+#: standardized mesh's pose and confidence (an entry per mesh: mesh, standardized, pose, confidence,
+#: units), and the wall-clock seconds
+REPORT_KEYS = ("command", "inputs", "outputs", "method", "standardization", "seconds")
+
+
+def report_of(command: str, report: dict, *, inputs: Iterable = (), outputs: Iterable = (), method: str | None = None,
+              standardization: Iterable[dict] = (), t0: float | None = None) -> dict:
+    """``report`` with every key of :data:`REPORT_KEYS` first: its own values where it has them (an
+    ``outputs`` string becomes a list), else these; ``seconds`` since ``t0`` (``time.perf_counter``)."""
+    out = report.get("outputs", [str(p) for p in outputs])
+    head = {"command": report.get("command", command),
+            "inputs": report.get("inputs", [str(p) for p in inputs]),
+            "outputs": [out] if isinstance(out, str) else [str(p) for p in out],
+            "method": report.get("method", method),
+            "standardization": report.get("standardization", list(standardization)),
+            "seconds": report.get("seconds", None if t0 is None else round(time.perf_counter() - t0, 3))}
+    return {**head, **{k: v for k, v in report.items() if k not in head}}
+
+
 def write_json_report(path: str | Path | None, report) -> None:
     """Write a machine-readable report (atomic, numpy-aware) when ``--json PATH`` was given."""
     if not path:
@@ -138,8 +161,8 @@ def write_json_report(path: str | Path | None, report) -> None:
 
 
 def done(report: dict, json_path: str | None) -> None:
-    """The end of a job command: the ``--json`` report, then its one-line summary."""
-    write_json_report(json_path, report)
+    """The end of a job command: the ``--json`` report (with :data:`REPORT_KEYS`), then its one-line summary."""
+    write_json_report(json_path, report_of(report.get("command", ""), report))
     progress.info(report["summary"])
 
 

@@ -38,14 +38,12 @@ def _split_formats(ctx, param, value) -> tuple[str, ...]:
                 continue
             if f not in RIG_FORMATS:
                 raise click.BadParameter(f"{f!r}: use {', '.join(RIG_FORMATS)} (comma-separated or repeated)")
-            if f == "fbx":
-                from nfrtool.exchange.fbx import find_blender
-
-                if find_blender() is None:
-                    raise UsageError("--format fbx needs Blender (apt-get install blender, or set NFRTOOL_BLENDER); "
-                                     "write glb or usda and convert it in your 3D package")
             out.append(f)
-    return tuple(dict.fromkeys(out)) or ("glb",)
+    out = list(dict.fromkeys(out)) or ["glb"]
+    from nfrtool.exchange.rigfile import check_rig_outputs
+
+    check_rig_outputs([f".{f}" for f in out], name_files=False)  # every format's component, before any work (exit 3)
+    return tuple(out)
 
 
 def formats_option(f):
@@ -56,19 +54,11 @@ def formats_option(f):
 
 
 def check_rig_output(out) -> None:
-    """A one-file output whose format cannot be written here is a usage error before any work."""
-    suffix = Path(str(out)).suffix.lower()
-    if suffix == ".fbx":
-        from nfrtool.exchange.fbx import find_blender
+    """A one-file output whose optional component (usd-core, Blender) is missing fails before any work:
+    :class:`~nfrtool.core.errors.MissingComponentError`, exit 3, the install command."""
+    from nfrtool.exchange.rigfile import check_rig_outputs
 
-        if find_blender() is None:
-            raise UsageError(f"{out}: FBX needs Blender (apt-get install blender, or set NFRTOOL_BLENDER); "
-                             "write .glb or .usda and convert it in your 3D package")
-    if suffix in (".usda", ".usdc", ".usd"):
-        try:
-            import pxr  # noqa: F401
-        except ImportError:
-            raise UsageError(f"{out}: USD output needs usd-core (pip install 'nfrtool[usd]')") from None
+    check_rig_outputs([str(out)])
 
 
 @command("view")

@@ -133,7 +133,8 @@ def animate_cmd(tgt, arkit, out, every, start, end, skip_existing, names, fps, j
         fps = recording_fps(timecodes) / every
     report = rig_frames(tgt, w[sel], out, [f"frame_{i:05d}" for i in sel], skip_existing=skip_existing,
                         options=_job(**job, names=names, fps=fps))
-    done({**report, "command": "animate", "recording": str(arkit)}, json_path)
+    done({**report, "command": "animate", "recording": str(arkit), "inputs": [*report["inputs"], str(arkit)]},
+         json_path)
 
 
 @command("blendshapes")

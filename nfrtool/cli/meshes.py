@@ -1,11 +1,12 @@
 """CLI: demo, transfer, render, check, aus (meshes in, meshes or pictures out)."""
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import click
 
-from nfrtool.cli.base import command, done, write_json_report
+from nfrtool.cli.base import command, done, report_of, write_json_report
 from nfrtool.cli.options import InputPath, json_option, model_option, orientation_options, out_option
 from nfrtool.core.errors import NfrError, UsageError
 
@@ -24,13 +25,15 @@ def demo_cmd(out_dir: str, target: str | None, model: str | None, no_model: bool
     """Run the whole chain on built-in procedural faces (no data needed)."""
     from nfrtool.jobs.demo import run_demo
 
+    t0 = time.perf_counter()
     if model and not no_model:  # a bad checkpoint fails before the demo writes anything
         from nfrtool.nn.checkpoint import load_checkpoint
 
         load_checkpoint(model)
     report = run_demo(Path(out_dir), target=Path(target) if target else None, model=model, use_model=not no_model,
                       front=front, up=up)
-    write_json_report(json_path, report)
+    write_json_report(json_path, report_of("demo", report, inputs=[target] if target else [], outputs=[out_dir],
+                                           t0=t0))
     click.echo(report["summary"])
 
 
@@ -53,8 +56,10 @@ def transfer_cmd(meshes: tuple[str, ...], out: str, correspondence: str | None, 
 
     if len(meshes) < 3:
         raise UsageError("transfer needs SRC_NEUTRAL SRC_POSED... TGT_NEUTRAL (at least 3 arguments)")
-    done(transfer_files(meshes[0], list(meshes[1:-1]), meshes[-1], Path(out), correspondence=correspondence,
-                        skip_existing=skip_existing), json_path)
+    report = transfer_files(meshes[0], list(meshes[1:-1]), meshes[-1], Path(out), correspondence=correspondence,
+                            skip_existing=skip_existing)
+    done(report_of("transfer", report, inputs=[*meshes, *([correspondence] if correspondence else [])],
+                   method="deformation transfer"), json_path)
 
 
 @command("render")
@@ -86,7 +91,9 @@ def check_cmd(meshes: tuple[str, ...], json_path: str | None) -> None:
     Every file is checked and reported; the exit code is 1 when any could not be read or used."""
     from nfrtool.exchange.sequence import check_files, resolve_inputs
 
-    rows = check_files(resolve_inputs(meshes))
+    t0 = time.perf_counter()
+    paths = resolve_inputs(meshes)
+    rows = check_files(paths)
     if len(rows) == 1 and not rows[0]["ok"]:  # one mesh: one error line and no report, as every command
         raise NfrError(rows[0]["problem"], rows[0]["file"])
     for r in rows:
@@ -96,7 +103,7 @@ def check_cmd(meshes: tuple[str, ...], json_path: str | None) -> None:
         warn = "; ".join(r["warnings"]) or "ok"
         click.echo(f"{r['file']}: {r['vertices']} vertices, {r['faces']} triangles, {r['components']} components, "
                    f"{r['boundary_edges']} boundary edges: {warn}")
-    write_json_report(json_path, {"meshes": rows})
+    write_json_report(json_path, report_of("check", {"meshes": rows}, inputs=paths, t0=t0))
     bad = [r["file"] for r in rows if not r["ok"]]
     if bad:
         raise NfrError(f"{len(bad)} of {len(rows)} mesh(es) failed the check")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from nfrtool.cli.base import cli_message, command, write_json_report
+from nfrtool.cli.base import cli_message, command, report_of, write_json_report
 from nfrtool.cli.options import (
     InputPath,
     OutputPath,
@@ -53,18 +53,28 @@ def standardize_cmd(inputs, out_dir, units, front, up, cut_mask, no_cut, max_fac
         click.echo(line)
     written, failed = res["written"], res["failed"]
     if written:  # nothing standardized: no report file
+        head = {"command": "standardize", "inputs": [str(p) for p in paths], "outputs": [w["output"] for w in written],
+                "method": None, "standardization": [_entry(r) for r in res["reports"]], "seconds": res["seconds"]}
         if len(paths) == 1:
-            write_json_report(json_path, res["reports"][0])
+            write_json_report(json_path, report_of("standardize", {**head, **res["reports"][0]}))
         else:
-            write_json_report(json_path, {"inputs": len(paths), "written": written,
-                                          "failed": [{k: f[k] for k in ("input", "error")} for f in failed],
-                                          "reports": res["reports"]})
+            write_json_report(json_path, report_of("standardize", {
+                **head, "count": len(paths), "written": written,
+                "failed": [{k: f[k] for k in ("input", "error")} for f in failed], "reports": res["reports"]}))
     if failed:
         if len(paths) > 1:
             click.echo(f"standardize: {len(failed)} of {len(paths)} inputs failed (above); "
                        f"{len(written)} written" + (": " + ", ".join(w["output"] for w in written) if written else ""),
                        err=True)
         raise SystemExit(2 if all(f["usage"] for f in failed) else 1)
+
+
+def _entry(report: dict) -> dict:
+    """The ``standardization`` entry of one standardized input's report: mesh, pose (front/up),
+    confidence, units."""
+    pose = report.get("pose") or {}
+    return {"mesh": report.get("input"), "standardized": True, "pose": {k: pose.get(k) for k in ("front", "up")},
+            "confidence": report.get("confidence"), "units": report.get("units")}
 
 
 @command("augment")

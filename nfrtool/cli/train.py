@@ -5,11 +5,12 @@ import contextlib
 import json
 import os
 import shutil
+import time
 from pathlib import Path
 
 import click
 
-from nfrtool.cli.base import command, read_table, write_json_report
+from nfrtool.cli.base import command, read_table, report_of, write_json_report
 from nfrtool.cli.options import (
     InputPath,
     OutputPath,
@@ -88,6 +89,7 @@ def train_cmd(preset, facekit, arkit, data, scans, out, config_file, resume, ini
     from nfrtool.nn.train.config import TrainConfig, load_config_file
     from nfrtool.nn.train.loop import train
 
+    t0 = time.perf_counter()
     for a in arkit:  # a bad recording fails before anything is built
         read_table(read_livelink, a)
     opts = load_config_file(config_file) if config_file else {}
@@ -102,7 +104,10 @@ def train_cmd(preset, facekit, arkit, data, scans, out, config_file, resume, ini
         s = train(TrainConfig.from_preset(p, **opts))
     progress.info(f"trained {s['steps']} steps in {s['time_s']:.0f} s; loss {s['first_loss']:.4g} -> "
                   f"{s['last_loss']:.4g}; model {s['model']}")
-    write_json_report(json_path, s)
+    ins = [*arkit, *data, *scans, *([config_file] if config_file else []), *([init] if init else []),
+           *(p for pair in rigs for p in pair)]
+    write_json_report(json_path, report_of("train", s, inputs=ins, outputs=[s.get("model") or out], method="nfr",
+                                           t0=t0))
 
 
 @command("eval")
@@ -121,6 +126,7 @@ def eval_cmd(model_path, data, split, dataset, max_samples, facekit, no_baseline
     from nfrtool.core.paths import PACKAGE_MODEL
     from nfrtool.nn.evaluate import evaluate
 
+    t0 = time.perf_counter()
     path = model_path or PACKAGE_MODEL
     if not Path(path).exists():
         raise UsageError(f"{path}: no model shipped in this install; pass --model")
@@ -139,7 +145,8 @@ def eval_cmd(model_path, data, split, dataset, max_samples, facekit, no_baseline
                    + (" — STATIC" if ma["static"] else ""))
     for w in r["warnings"]:
         progress.warn(w)
-    write_json_report(json_path, r)
+    write_json_report(json_path, report_of("eval", r, inputs=[path, data], outputs=[heatmaps] if heatmaps else [],
+                                           method="nfr", t0=t0))
 
 
 @command("info")
@@ -155,6 +162,7 @@ def info_cmd(model_path, n_faces, probe, facekit, json_path):
     """Parameter counts, FLOPs per frame, training metadata and code motion of a checkpoint."""
     from nfrtool.nn.checkpoint import count_parameters, flops_per_frame, load_checkpoint, load_model
 
+    t0 = time.perf_counter()
     doc = load_checkpoint(model_path)
     model = load_model(model_path, device="cpu")
     params = count_parameters(model)
@@ -187,7 +195,7 @@ def info_cmd(model_path, n_faces, probe, facekit, json_path):
     click.echo("metrics: " + (", ".join(f"{k} {v}" for k, v in m.items()) if m else
                               "none stored (checkpoint written before nfrtool stored validation metrics)"))
     report["code_motion"] = _code_motion_report(model, m or {}, probe, facekit)
-    write_json_report(json_path, report)
+    write_json_report(json_path, report_of("info", report, inputs=[model_path], method="nfr", t0=t0))
 
 
 def _code_motion_report(model, metrics: dict, probe: bool | None, facekit) -> dict:

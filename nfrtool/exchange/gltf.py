@@ -12,7 +12,10 @@ What an animator's tools need from the file (Blender, three.js, Unreal, Babylon,
 * a plain PBR **material** (``pbrMetallicRoughness``), textured with the image the OBJ's ``.mtl``
   names (``map_Kd``, PNG or JPEG) when there is one;
 * optionally default morph **weights** (a posed rig) and a morph-weight **animation** (one value per
-  target per frame, linear interpolation, times at the recording's frame rate).
+  target per frame, linear interpolation, times at the recording's frame rate);
+* glTF's axes (Y up, the face looking +Z) whatever the input's: the vertices stay in the input's
+  coordinates and the root node carries the **rotation** from the input's axes to glTF's (and the
+  scale to metres), so a Y-up, +Z-facing input gives the same bytes as before.
 
 The file is written by hand (JSON + one binary chunk) and checked by the Khronos glTF validator
 in the tests; :func:`read_glb` reads it back (sparse accessors included) without other libraries.
@@ -212,18 +215,77 @@ class _Builder:
         return self.accessor(np.where(moved[:, None], dense, 0.0), "VEC3", _ARRAY_BUFFER, minmax)
 
 
+# --------------------------------------------------------------------------- axes
+
+
+def check_axes(axes) -> np.ndarray | None:
+    """``axes`` as a (3, 3) proper rotation (orthonormal, det +1), or None; ValueError otherwise."""
+    if axes is None:
+        return None
+    R = np.asarray(axes, np.float64)
+    if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0:
+        raise ValueError(f"axes must be a 3x3 rotation, got {R.tolist()}")
+    return R
+
+
+def rotation_quaternion(R: np.ndarray) -> list[float]:
+    """The unit quaternion ``[x, y, z, w]`` (glTF's order) of the rotation matrix R (3, 3), w >= 0."""
+    R = np.asarray(R, np.float64)
+    w = np.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+    x = np.sqrt(max(0.0, 1.0 + R[0, 0] - R[1, 1] - R[2, 2])) / 2
+    y = np.sqrt(max(0.0, 1.0 - R[0, 0] + R[1, 1] - R[2, 2])) / 2
+    z = np.sqrt(max(0.0, 1.0 - R[0, 0] - R[1, 1] + R[2, 2])) / 2
+    x, y, z = np.copysign(x, R[2, 1] - R[1, 2]), np.copysign(y, R[0, 2] - R[2, 0]), np.copysign(z, R[1, 0] - R[0, 1])
+    if w < 1e-12:  # a half turn: the signs come from the off-diagonal products
+        k = int(np.argmax([x * x, y * y, z * z]))
+        q = np.array([abs(x), abs(y), abs(z)])
+        for j in range(3):
+            if j != k:
+                q[j] = np.copysign(q[j], R[k, j] + R[j, k])
+        x, y, z = q
+    q = np.array([x, y, z, w]) / np.linalg.norm([x, y, z, w])
+    return [float(c) for c in np.round(q, 12)]
+
+
+def quaternion_matrix(q) -> np.ndarray:
+    """The rotation matrix (3, 3) of a unit quaternion ``[x, y, z, w]``."""
+    x, y, z, w = np.asarray(q, np.float64) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def node_matrix(node: dict) -> np.ndarray:
+    """A glTF node's local transform (4, 4), column vectors: ``matrix``, or T * R * S."""
+    if "matrix" in node:
+        return np.asarray(node["matrix"], np.float64).reshape(4, 4).T  # glTF stores column-major
+    M = np.eye(4)
+    M[:3, :3] = quaternion_matrix(node.get("rotation", [0, 0, 0, 1])) * np.asarray(node.get("scale", [1, 1, 1]))
+    M[:3, 3] = node.get("translation", [0, 0, 0])
+    return M
+
+
+def axis_name(v: np.ndarray) -> str:
+    """'+x', '-z', ... of an axis-aligned vector (3,) (its largest component)."""
+    k = int(np.argmax(np.abs(v)))
+    return ("+" if v[k] > 0 else "-") + "xyz"[k]
+
+
 def write_glb(path: str | Path, mesh: Mesh, deltas: np.ndarray, names: list[str] | tuple[str, ...], *,
               weights: np.ndarray | None = None, animation: np.ndarray | None = None,
               fps: float = 30.0, texture: str | Path | None | bool = True, unit_m: float | None = None,
-              params: GltfParams = GLTF) -> Path:
+              axes: np.ndarray | None = None, params: GltfParams = GLTF) -> Path:
     """Write ``mesh`` (the neutral) with morph targets, atomically; returns ``path``.
 
     deltas: (S, V, 3) displacements (mesh units) of the S targets named ``names``;
     weights: (S,) default morph weights (a pose; zeros when None);
     animation: (N, S) morph weights per frame, played at ``fps`` (frame i at i / fps seconds);
     texture: True = the image the OBJ's ``.mtl`` names (if any), a path = that PNG/JPEG, False/None = none;
-    unit_m: metres per mesh unit (0.01 for cm) written as the node's scale, glTF being in metres.
+    unit_m: metres per mesh unit (0.01 for cm) written as the node's scale, glTF being in metres;
+    axes: (3, 3) rotation taking the input's axes to glTF's (its front to +Z, its up to +Y), written as
+    the node's rotation (None or identity: none); the vertices stay in the input's coordinates.
     """
+    R = check_axes(axes)
     v = np.asarray(mesh.vertices, np.float64)
     d = np.asarray(deltas, np.float64)
     S = len(names)
@@ -250,6 +312,9 @@ def write_glb(path: str | Path, mesh: Mesh, deltas: np.ndarray, names: list[str]
     doc["meshes"] = [{"name": name, "primitives": [prim], "weights": [float(x) for x in w0],
                       "extras": {"targetNames": list(names)}}]
     node = {"name": name, "mesh": 0}
+    if R is not None and not np.allclose(R, np.eye(3)):
+        node["rotation"] = rotation_quaternion(R)
+        node["extras"] = {"nfrtool": {"inputFront": axis_name(R.T[:, 2]), "inputUp": axis_name(R.T[:, 1])}}
     if unit_m is not None and unit_m != 1.0:
         node["scale"] = [float(unit_m)] * 3
     doc["nodes"] = [node]
@@ -333,7 +398,8 @@ class GlbContents:
 
     vertices (V', 3); faces (F, 3); normals (V', 3) or None; uv (V', 2) (glTF origin) or None;
     deltas / normal_deltas (S, V', 3); names (S,); weights (S,); times (N,) s and
-    animation (N, S) or None; n_input: V (rows ``:V`` are the input's vertices in its order).
+    animation (N, S) or None; n_input: V (rows ``:V`` are the input's vertices in its order);
+    matrix (4, 4): the mesh node's transform (glTF's scene frame, metres, column vectors).
     """
 
     vertices: np.ndarray
@@ -348,6 +414,13 @@ class GlbContents:
     animation: np.ndarray | None = None
     n_input: int = 0
     doc: dict = field(default_factory=dict)
+    matrix: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    def world(self, points: np.ndarray | None = None) -> np.ndarray:
+        """``points`` (…, 3) (default the vertices) through the node's transform: where a glTF client
+        puts them (metres, Y up, the face looking +Z)."""
+        p = self.vertices if points is None else np.asarray(points, np.float64)
+        return p @ self.matrix[:3, :3].T + self.matrix[:3, 3]
 
 
 def _split_glb(raw: bytes, path) -> tuple[dict, bytes]:
@@ -415,9 +488,10 @@ def read_glb(path: str | Path) -> GlbContents:
                 anim = acc(smp["output"]).reshape(len(times), -1)
                 break
     n_input = int(((prim.get("extras") or {}).get("nfrtool") or {}).get("inputVertices", len(v)))
+    node = next((n for n in doc.get("nodes", []) if n.get("mesh") == 0), {})
     return GlbContents(v, faces, acc(at["NORMAL"]) if "NORMAL" in at else None,
                        acc(at["TEXCOORD_0"]) if "TEXCOORD_0" in at else None, deltas, nd, names, weights,
-                       times, anim, n_input, doc)
+                       times, anim, n_input, doc, node_matrix(node))
 
 
 def read_glb_targets(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[str]]:

@@ -2,7 +2,9 @@
 
 Layout (what Omniverse / Audio2Face, Unreal, Houdini and Apple's tools read)::
 
-    /<Name>            SkelRoot (default prim; stage up axis Y, metersPerUnit from the mesh's units)
+    /<Name>            SkelRoot (default prim; stage upAxis and metersPerUnit from the data, see
+                       :func:`usd_axes`: a rotation on it only when the input is in neither
+                       convention)
       Skel             Skeleton with one joint ``root`` (identity), the mesh rigidly bound to it
         Anim           SkelAnimation: ``blendShapes`` (names) and ``blendShapeWeights``
                        (a default pose, and time samples at the recording's frame rate)
@@ -17,17 +19,41 @@ Needs ``usd-core`` (``pip install 'nfrtool[usd]'``); imported lazily.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from nfrtool.core.errors import NfrError, UsageError
+from nfrtool.core.errors import MissingComponentError, NfrError, UsageError
 from nfrtool.core.fs import atomic_path
 from nfrtool.exchange.gltf import check_animation
 from nfrtool.exchange.mesh import Mesh
 
 USD_SUFFIXES = (".usda", ".usdc", ".usd")
+
+#: the rotation (3, 3) from glTF's / the canonical axes (up +Y, front +Z) to USD's Z-up convention
+#: (up +Z, front -Y: a quarter turn about +X)
+Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def usd_axes(axes: np.ndarray | None) -> tuple[str, np.ndarray | None]:
+    """(stage upAxis ``"Y"`` or ``"Z"``, the root's rotation (3, 3) or None) for an input whose axes
+    ``axes`` (3, 3) takes to up +Y, front +Z (None: it is in them already).
+
+    USD stages are Y-up or Z-up; the vertices stay in the input's coordinates. An input whose up is
+    its ±z axis gets ``upAxis = Z`` (and, unless it faces -y, the rotation about that axis which
+    turns it to face -y: the Z-up convention); any other gets ``upAxis = Y`` (and, unless it is up +y,
+    facing +z, the rotation that makes it so). None: no rotation is needed.
+    """
+    if axes is None:
+        return "Y", None
+    R = np.asarray(axes, np.float64)
+    up_in = R.T[:, 1]  # the input's up axis, in its coordinates
+    if abs(up_in[2]) > 0.5:
+        token, rot = "Z", Y_UP_TO_Z_UP @ R
+    else:
+        token, rot = "Y", R
+    return token, None if np.allclose(rot, np.eye(3)) else rot
 
 
 @dataclass(frozen=True)
@@ -45,11 +71,24 @@ class UsdParams:
 USD = UsdParams()
 
 
+#: the exact command that installs what USD output needs
+USD_INSTALL = "pip install usd-core"
+
+
+def require_usd(path: str | Path | None = None) -> None:
+    """Raise :class:`MissingComponentError` (exit 3) when usd-core (``pxr``) is not installed; imports nothing."""
+    import importlib.util
+
+    if importlib.util.find_spec("pxr") is None:
+        raise MissingComponentError("USD output needs usd-core", USD_INSTALL, path)
+
+
 def _pxr():
+    require_usd()
     try:
         from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
-    except ImportError:
-        raise UsageError("USD output needs usd-core: pip install 'nfrtool[usd]' (or pip install usd-core)") from None
+    except ImportError as exc:  # installed but broken
+        raise MissingComponentError(f"USD output needs a working usd-core ({exc})", USD_INSTALL) from None
     return Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
 
 
@@ -63,13 +102,15 @@ def _prim_name(name: str) -> str:
 def write_usd(path: str | Path, mesh: Mesh, deltas: np.ndarray, names: list[str] | tuple[str, ...], *,
               weights: np.ndarray | None = None, animation: np.ndarray | None = None, fps: float = 30.0,
               texture: str | Path | None | bool = True, unit_m: float | None = None,
-              params: UsdParams = USD) -> Path:
+              axes: np.ndarray | None = None, params: UsdParams = USD) -> Path:
     """Write ``mesh`` (the neutral) with UsdSkel blendshapes, atomically; returns ``path``.
 
     deltas: (S, V, 3) displacements (mesh units) named ``names``; weights: (S,) default pose;
     animation: (N, S) weights per frame at ``fps`` (time code i = frame i, timeCodesPerSecond = fps);
     texture: True = the image the OBJ's .mtl names, a path, or False/None;
-    unit_m: metres per mesh unit (``metersPerUnit``; 0.01 when None — nfrtool's canonical cm).
+    unit_m: metres per mesh unit (``metersPerUnit``; 0.01 when None — nfrtool's canonical cm);
+    axes: (3, 3) rotation taking the input's axes to up +Y, front +Z (None: they are those): the stage's
+    ``upAxis`` and the SkelRoot's rotation follow :func:`usd_axes`.
     """
     Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt = _pxr()
     from nfrtool.exchange.gltf import gltf_normals
@@ -91,9 +132,14 @@ def write_usd(path: str | Path, mesh: Mesh, deltas: np.ndarray, names: list[str]
     root_name = _prim_name(path.stem.split(".")[0]) or "Face"
     with atomic_path(path) as tmp:
         stage = Usd.Stage.CreateNew(str(tmp))
-        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+        up_token, rot = usd_axes(axes)
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z if up_token == "Z" else UsdGeom.Tokens.y)
         UsdGeom.SetStageMetersPerUnit(stage, float(unit_m) if unit_m else 0.01)
         root = UsdSkel.Root.Define(stage, f"/{root_name}")
+        if rot is not None:
+            m = np.eye(4)
+            m[:3, :3] = rot.T  # Gf matrices act on row vectors
+            UsdGeom.Xformable(root.GetPrim()).AddTransformOp().Set(Gf.Matrix4d(m.tolist()))
         stage.SetDefaultPrim(root.GetPrim())
         skel, wattr = _usd_skeleton(stage, root_name, prim_names, weights)
         geo, has_uv = _usd_face_mesh(stage, root_name, mesh, v, faces, n0)
@@ -230,7 +276,8 @@ class UsdContents:
     """What :func:`read_usd` returns: points (V, 3); faces (F, 3); names (S,); shapes (S, V, 3)
     = each blendshape evaluated at weight 1 by UsdSkel (deltas from the points); weights (S,)
     the default pose; animation (N, S) or None; fps; uv (V_uv, 2) / face_uv (F, 3) or None;
-    meters_per_unit; up_axis."""
+    meters_per_unit; up_axis; world (4, 4): the mesh's local-to-world transform (column vectors);
+    time_range: (startTimeCode, endTimeCode) or None when the stage authors none."""
 
     points: np.ndarray
     faces: np.ndarray
@@ -243,6 +290,8 @@ class UsdContents:
     face_uv: np.ndarray | None
     meters_per_unit: float
     up_axis: str
+    world: np.ndarray = field(default_factory=lambda: np.eye(4))
+    time_range: tuple[float, float] | None = None
 
 
 def read_usd(path: str | Path) -> UsdContents:
@@ -282,5 +331,11 @@ def read_usd(path: str | Path) -> UsdContents:
     if st and st.HasValue():
         uv = np.array(st.Get(), np.float64)
         face_uv = np.array(st.GetIndices(), np.int64).reshape(-1, 3)
+    world = np.array(UsdGeom.Xformable(mesh.GetPrim()).ComputeLocalToWorldTransform(Usd.TimeCode.Default()),
+                     np.float64).T  # Gf: row vectors
+    layer = stage.GetRootLayer()
+    span = ((float(stage.GetStartTimeCode()), float(stage.GetEndTimeCode()))
+            if layer.HasStartTimeCode() and layer.HasEndTimeCode() else None)
     return UsdContents(pts, faces, names, deltas, weights, animation, float(stage.GetTimeCodesPerSecond()),
-                       uv, face_uv, float(UsdGeom.GetStageMetersPerUnit(stage)), str(UsdGeom.GetStageUpAxis(stage)))
+                       uv, face_uv, float(UsdGeom.GetStageMetersPerUnit(stage)), str(UsdGeom.GetStageUpAxis(stage)),
+                       world, span)

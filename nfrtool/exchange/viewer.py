@@ -7,8 +7,10 @@ slider per morph target, and play/pause + a time slider for a file with a morph-
 
 The URL fragment sets the state (for links and for tests): ``page.html#jawOpen=1&eyeBlinkLeft=0.5``
 sets weights; ``#t=1.5`` shows the animation paused at 1.5 s; ``#play`` starts it; ``#az=30`` turns
-the camera 30 degrees about the vertical. When the page is ready ``document.body.dataset.ready``
-is ``"1"`` and ``window.nfrViewer`` holds ``names``, ``setWeight(name, w)``, ``weights()``.
+the camera 30 degrees about the vertical; ``#probe=12,40`` puts the world positions (three.js's scene
+frame: Y up, the face looking +Z, metres) of those vertices in ``document.body.dataset.probe`` (JSON):
+how a test reads where a real glTF client puts the face. When the page is ready ``document.body.dataset.ready`` is ``"1"`` and
+``window.nfrViewer`` holds ``names``, ``setWeight(name, w)``, ``weights()``.
 """
 from __future__ import annotations
 
@@ -112,7 +114,13 @@ try {
     const dict = meshes.length ? meshes[0].morphTargetDictionary : {};
     const names = Object.keys(dict).sort((a, b) => dict[a] - dict[b]);
     // frame the face: camera in front (+z), looking at the bounding box centre
+    root.updateMatrixWorld(true);
     const box = new THREE.Box3().setFromObject(root);
+    if (params.has('probe') && meshes.length) {
+      const pos = meshes[0].geometry.attributes.position;
+      document.body.dataset.probe = JSON.stringify(params.get('probe').split(',').map((i) =>
+        meshes[0].localToWorld(new THREE.Vector3().fromBufferAttribute(pos, parseInt(i))).toArray()));
+    }
     const size = box.getSize(new THREE.Vector3()), centre = box.getCenter(new THREE.Vector3());
     const radius = Math.max(size.x, size.y, size.z) * 0.5 || 1;
     const dist = radius / Math.sin(THREE.MathUtils.degToRad(camera.fov * 0.5)) * 1.05;
@@ -170,7 +178,7 @@ try {
     let touched = false;
     for (const [k, v] of params) {
       if (k === 't') { seek(parseFloat(v)); touched = true; }
-      else if (k !== 'play' && k !== 'az' && setWeight(k, parseFloat(v))) touched = true;
+      else if (k !== 'play' && k !== 'az' && k !== 'probe' && setWeight(k, parseFloat(v))) touched = true;
     }
     if (mixer && (params.has('play') || !touched)) playButton.onclick();
 

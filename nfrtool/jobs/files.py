@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nfrtool.core.errors import NfrError, UsageError, error_message, one_line
+from nfrtool.core.errors import MissingComponentError, NfrError, UsageError, error_message, one_line
 from nfrtool.core.progress import info, progress_bar
 
 
@@ -23,17 +23,23 @@ def standardize_files(paths: list[Path], out_dir: str | Path, *, units: str = "a
     ``facekit``: a :class:`~nfrtool.faces.facekit.FaceKit` or its folder (None: the defaults).
 
     Returns ``{"inputs", "written": [{input, output}], "failed": [{input, error, usage}],
-    "reports": [StandardizeReport dict + input/output], "summaries": [line per written input]}``;
-    ``sheet``: a before/after contact sheet PNG of the written ones.
+    "reports": [StandardizeReport dict + input/output], "summaries": [line per written input], "seconds"}``;
+    ``sheet``: a before/after contact sheet PNG of the written ones. The landmark model files (and the
+    renderer, for ``sheet``) are checked before any input is read.
     """
+    import time
+
     from nfrtool.exchange.mesh import check_surface, read_mesh, write_mesh
     from nfrtool.exchange.sequence import output_paths
+    from nfrtool.jobs.options import check_landmark_models
     from nfrtool.standardize.axes import Pose
     from nfrtool.standardize.cut import load_cut_mask
     from nfrtool.standardize.pipeline import standardize_mesh
     from nfrtool.standardize.template import ict_template
 
+    t0 = time.perf_counter()
     pose = Pose.of(pose, front=front, up=up)
+    check_landmark_models()
     if cut_mask:
         load_cut_mask(cut_mask)  # a garbage mask fails once, before any input is read or written
     outs = output_paths(paths, Path(out_dir))
@@ -43,7 +49,8 @@ def standardize_files(paths: list[Path], out_dir: str | Path, *, units: str = "a
         try:
             from nfrtool.geometry.render import Renderer
         except ImportError as exc:
-            raise UsageError(f"the contact sheet needs nfrtool.render ({exc})") from None
+            raise MissingComponentError(f"the contact sheet needs the renderer ({exc})",
+                                        "pip install pyrender-maintained") from None
         renderer = Renderer(256)
     res: dict = {"inputs": len(paths), "written": [], "failed": [], "reports": [], "summaries": []}
     images, labels = [], []
@@ -74,6 +81,7 @@ def standardize_files(paths: list[Path], out_dir: str | Path, *, units: str = "a
 
         save_png(sheet, contact_sheet(images, 2, labels))
         info(f"wrote {sheet}")
+    res["seconds"] = round(time.perf_counter() - t0, 3)
     return res
 
 

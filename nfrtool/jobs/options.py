@@ -6,6 +6,8 @@ library's job functions keep their keyword arguments and build it once at the en
 """
 from __future__ import annotations
 
+import os
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,7 +20,28 @@ from nfrtool.faces.facekit import FaceKit
 from nfrtool.standardize.axes import Pose
 from nfrtool.standardize.frame import CanonicalFrame, prepare, prepare_sequence
 
-__all__ = ["JobOptions"]
+__all__ = ["JobOptions", "LANDMARK_INSTALL", "check_landmark_models"]
+
+#: the exact command that puts the packaged landmark model files back
+LANDMARK_INSTALL = "pip install --force-reinstall --no-deps nfrtool"
+
+
+def check_landmark_models() -> None:
+    """Before any work: the two landmark model files standardization runs (when the face is found by
+    its landmarks: the LiteRT runtime installed and ``NFRTOOL_LANDMARKS`` not off) exist and are not
+    empty; else :class:`~nfrtool.core.errors.MissingComponentError` (exit 3) naming the file."""
+    from nfrtool.core.errors import MissingComponentError
+    from nfrtool.standardize import landmarks
+    from nfrtool.standardize.params import FACE_FIND
+
+    if not FACE_FIND.landmarks or os.environ.get("NFRTOOL_LANDMARKS", "").lower() in ("0", "off", "no"):
+        return
+    if not landmarks.runtime_available():  # standardization falls back to the axis search (and says so)
+        return
+    for name in (landmarks.DETECTOR_FILE, landmarks.LANDMARK_FILE):
+        f = Path(landmarks.MODEL_DIR) / name
+        if not f.is_file() or f.stat().st_size == 0:
+            raise MissingComponentError("landmark model file missing (standardization needs it)", LANDMARK_INSTALL, f)
 
 
 @dataclass(frozen=True)
@@ -60,6 +83,16 @@ class JobOptions:
     def backend(self, command: str) -> Backend:
         """The back end of ``method`` for ``command`` (``auto``: the one measured best among those available)."""
         return make_backend(self.method, self.model, self.facekit, command=command)
+
+    def check_components(self, outputs: Iterable[str | Path] = ()) -> None:
+        """Before any work: every optional component this job needs is installed -- the landmark model
+        files when it standardizes, usd-core / Blender for the rig files among ``outputs`` -- else
+        :class:`~nfrtool.core.errors.MissingComponentError` (exit 3, the install command)."""
+        from nfrtool.exchange.rigfile import check_rig_outputs
+
+        check_rig_outputs(list(outputs))
+        if self.standardize:
+            check_landmark_models()
 
     def prepare(self, mesh: Mesh) -> CanonicalFrame:
         """``mesh`` in the canonical frame (:func:`nfrtool.standardize.frame.prepare`)."""

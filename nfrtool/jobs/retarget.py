@@ -12,8 +12,9 @@ array-level API beside the file jobs.
 """
 from __future__ import annotations
 
+import contextlib
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,7 @@ from nfrtool.exchange.names import AU_NAMES, N_AU
 from nfrtool.exchange.rigfile import is_rig_file
 from nfrtool.exchange.sequence import check_writable, output_paths, read_sequence, resolve_inputs
 from nfrtool.jobs.options import JobOptions
+from nfrtool.standardize.axes import Pose, axes_rotation
 from nfrtool.standardize.frame import CanonicalFrame, Prepared, prepare, prepare_sequence  # noqa: F401  (public re-export)
 
 
@@ -58,6 +60,49 @@ def _mesh_outputs(inputs: list[Path], out: Path, suffix: str) -> list[Path]:
 
 def _suffix(m: Mesh) -> str:
     return m.path.suffix.lower() if m.path is not None and m.path.suffix.lower() in (".obj", ".ply") else ".obj"
+
+
+def standardized_entry(frame: CanonicalFrame, path: str | Path | None) -> dict:
+    """The report's entry for one standardized (or not) mesh: ``mesh``, ``standardized``, ``pose``
+    (front/up in the mesh's axes), ``confidence`` (0..1), ``units`` (None/None when not standardized)."""
+    s = frame.summary()
+    return {"mesh": None if path is None else str(path), "standardized": bool(s.get("standardized")),
+            "pose": s.get("pose"), "confidence": s.get("confidence"), "units": frame.report.get("units")}
+
+
+def output_axes(frame: CanonicalFrame, pose: Pose) -> tuple[np.ndarray | None, dict]:
+    """(the rotation (3, 3) from the mesh's axes to up +Y, front +Z, or None; the report's ``axes``).
+
+    The axes are the pose standardization found, else the ones given (``pose``, ``--front/--up``),
+    else the canonical ones (an input given as already standardized)."""
+    found = (frame.report.get("pose") or {}) if frame.report.get("standardized") else {}
+    if found.get("front") and found.get("up"):
+        front, up, source = found["front"], found["up"], "standardization"
+    elif pose.fixed:
+        front, up, source = pose.front, pose.up, "given"
+    else:
+        return None, {"front": "+z", "up": "+y", "source": "canonical"}
+    R = axes_rotation(front, up)
+    from nfrtool.exchange.gltf import axis_name
+
+    return R, {"front": axis_name(R.T[:, 2]), "up": axis_name(R.T[:, 1]), "source": source}
+
+
+@contextlib.contextmanager
+def all_or_nothing(folder: Path | None = None) -> Iterator[list[Path]]:
+    """Yield a list the caller appends each file it writes to; when the block fails, those files (and
+    ``folder``, when this run made it and it is left empty) are removed: outputs are all there or none."""
+    made = folder is not None and not folder.exists()
+    written: list[Path] = []
+    try:
+        yield written
+    except BaseException:
+        for p in written:
+            Path(p).unlink(missing_ok=True)
+        if made:
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
 
 
 def retarget(sources: list[str], target: str | Path, out: str | Path, method: str = "auto",
@@ -90,6 +135,7 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     opts = JobOptions.of(options, method=method, model=model, facekit=facekit, standardize=standardize, units=units,
                          front=front, up=up, batch=batch, names=names, fps=fps)
     backend = opts.backend("retarget")
+    opts.check_components([out])  # usd-core / Blender / the landmark models, before any work
     src_paths = resolve_inputs(sources)
     tgt = read_mesh(target)
     if is_rig_file(out):
@@ -123,8 +169,21 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     dt = time.perf_counter() - t0
     return {"command": "retarget", "method": backend.name, "motion": motion, "frames": len(src_paths), "written": len(todo),
             "skipped": len(outs) - len(todo), "target": str(target), "seconds": round(dt, 3),
+            **_io(src_paths, target, source_neutral, [*(outs[i] for i in todo), *([codes] if codes else [])]),
+            "standardization": _entries(sp, src_paths[0] if source_neutral is None else source_neutral, tp, target),
             "source_standardization": sp.report, "target_standardization": tp.report,
             "summary": f"retargeted {len(todo)} frame(s) onto {Path(target).name} with {backend.name} in {dt:.1f} s"}
+
+
+def _io(src_paths: list[Path], target, source_neutral, outputs: list) -> dict:
+    """The report's ``inputs`` (sources, the target, the source neutral) and ``outputs`` (as strings)."""
+    ins = [*map(str, src_paths), str(target), *([str(source_neutral)] if source_neutral is not None else [])]
+    return {"inputs": ins, "outputs": [str(o) for o in outputs]}
+
+
+def _entries(sp: CanonicalFrame, source, tp: CanonicalFrame, target) -> list[dict]:
+    """The report's ``standardization``: the source (the mesh that fixed its frame) and the target."""
+    return [standardized_entry(sp, source), standardized_entry(tp, target)]
 
 
 def carries_motion(backend: Backend) -> bool:
@@ -183,12 +242,14 @@ def _retarget_rig_file(backend, src_paths: list[Path], target: str | Path, tgt: 
     tp = opts.prepare(tgt)
     z = backend.encode(src_canon, sp.faces, batch=opts.batch, neutral=neutral)
     rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces), backend.name, names=opts.names,
-                     animation=z[:, :N_AU], fps=opts.fps)
+                     animation=z[:, :N_AU], fps=opts.fps, pose=opts.pose)
     if codes:
         write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=opts.names or "ict")
     dt = time.perf_counter() - t0
     return {"command": "retarget", "method": backend.name, "frames": len(src_paths), "written": 1,
             "skipped": 0, "target": str(target), "seconds": round(dt, 3), **rep,
+            **_io(src_paths, target, source_neutral, [out, *([codes] if codes else [])]),
+            "standardization": _entries(sp, src_paths[0] if source_neutral is None else source_neutral, tp, target),
             "source_standardization": sp.report, "target_standardization": tp.report,
             "summary": f"retargeted {len(src_paths)} frame(s) onto {Path(target).name} as one animated "
                        f"{Path(out).suffix[1:]} ({rep['fps']:g} fps) with {backend.name} in {dt:.1f} s"}
@@ -228,10 +289,12 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
     """
     from nfrtool.exchange.weights import write_livelink, write_weights
 
+    t0 = time.perf_counter()
     opts = JobOptions.of(options, method=method, model=model, facekit=facekit, standardize=standardize, units=units,
                          front=front, up=up, names=names, fps=fps)
     backend = opts.backend("encode")
     check_writable([out], kind="file")
+    opts.check_components()
     if extended and backend.name != "nfr":
         raise UsageError("extended codes: the 75 learned entries exist only for the nfr back end")
     paths = resolve_inputs(meshes)
@@ -246,9 +309,11 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
         warn(f"{len(paths)} meshes do not share one topology ({exc.problem}): each is standardized and fitted "
              "as its own subject; give one subject's frames in one topology to fit them jointly")
     z = np.zeros((len(paths), CODE_SIZE))
+    entries = []
     for idx, m, fr in groups:
         p, canon, nc = _prepare_source(m, fr, neutral, opts)
         z[idx] = backend.encode(canon, p.faces, neutral=nc)
+        entries.append(standardized_entry(p, paths[idx[0]] if neutral is None else neutral))
     if fmt == "livelink":
         write_livelink(out, z[:, :N_AU], fps=opts.fps)
     else:
@@ -256,6 +321,8 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
                       names=opts.names or "ict")
     top = [AU_NAMES[j] for j in np.argsort(-z[:, :N_AU].mean(0))[:3]]
     return {"command": "encode", "method": backend.name, "meshes": len(paths), "output": str(out),
+            "inputs": [*map(str, paths), *([str(neutral)] if neutral is not None else [])], "outputs": [str(out)],
+            "standardization": entries, "seconds": round(time.perf_counter() - t0, 3),
             "summary": f"encoded {len(paths)} mesh(es) into {out} (most active: {', '.join(top)})"}
 
 
@@ -280,20 +347,23 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
     backend = opts.backend("rig")
     tgt = read_mesh(target)
     out = Path(out)
+    head = {"command": "rig", "method": backend.name, "inputs": [str(target)]}
     if is_rig_file(out):
         if skip_existing and out.exists():
-            return {"command": "rig", "method": backend.name, "frames": len(weights), "written": 0, "skipped": 1,
+            return {**head, "frames": len(weights), "written": 0, "skipped": 1, "outputs": [], "standardization": [],
                     "seconds": 0.0, "summary": f"{out} exists; skipped"}
         check_writable([out], kind="file")
+        opts.check_components([out])
         tp = opts.prepare(tgt)
         w = np.asarray(weights, np.float64)
         one = len(w) == 1
         rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces), backend.name, names=opts.names,
-                         weights=w[0] if one else None, animation=None if one else w, fps=opts.fps)
+                         weights=w[0] if one else None, animation=None if one else w, fps=opts.fps, pose=opts.pose)
         dt = time.perf_counter() - t0
         what = "a posed rig" if one else f"{len(w)} frames at {opts.fps:g} fps"
-        return {"command": "rig", "method": backend.name, "frames": len(w), "written": 1, "skipped": 0,
-                "seconds": round(dt, 3), **rep, "target_standardization": tp.summary(),
+        return {**head, "frames": len(w), "written": 1, "skipped": 0, "outputs": [str(out)],
+                "seconds": round(dt, 3), **rep, "standardization": [standardized_entry(tp, target)],
+                "target_standardization": tp.summary(),
                 "summary": f"wrote {out} ({what}) of {Path(target).name} with {backend.name} in {dt:.1f} s"}
     suffix = _suffix(tgt)
     if len(weights) == 1 and out.suffix.lower() in (".obj", ".ply"):
@@ -304,6 +374,7 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
         outs = [out / f"{n}{suffix}" for n in frame_names]
     todo = [i for i, p in enumerate(outs) if not (skip_existing and p.exists())]
     check_writable([outs[i] for i in todo], kind="file")  # before any write
+    opts.check_components()
     remove_stale_temps([outs[i] for i in todo])  # what a killed run left half-written
     tp = opts.prepare(tgt)
     rig = backend.target(tp.vertices, tp.faces) if todo else None  # nothing missing: no target preparation
@@ -314,8 +385,9 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
         for k, i in enumerate(idx):
             write_mesh(outs[i], tgt.with_vertices(user[k]))
     dt = time.perf_counter() - t0
-    return {"command": "rig", "method": backend.name, "frames": len(outs), "written": len(todo),
-            "skipped": len(outs) - len(todo), "seconds": round(dt, 3), "target_standardization": tp.summary(),
+    return {**head, "frames": len(outs), "written": len(todo), "skipped": len(outs) - len(todo),
+            "outputs": [str(outs[i]) for i in todo], "seconds": round(dt, 3),
+            "standardization": [standardized_entry(tp, target)], "target_standardization": tp.summary(),
             "summary": f"wrote {len(todo)} frame(s) of {Path(target).name} with {backend.name} in {dt:.1f} s"}
 
 
@@ -331,16 +403,15 @@ def blendshapes(target: str | Path, out: str | Path, method: str = "auto", model
 
     ``names``: ``ict`` (53 shapes) or ``arkit`` (52: ``browInnerUp``/``cheekPuff`` merged, an empty
     ``tongueOut``); by default the OBJs get ICT names and the rig files ARKit names.
-    ``formats``: rig files ``<stem>_blendshapes.<fmt>`` for ``glb``, ``usda``, ``usdc``, ``fbx`` (Blender).
+    ``formats``: rig files ``<stem>_blendshapes.<fmt>`` for ``glb``, ``usda``, ``usdc``, ``fbx`` (Blender):
+    their optional components are checked before any work, and when a writer fails midway what this
+    run wrote is removed (all the files or none).
     """
-    from nfrtool.exchange.names import shapes_for_names
-
     t0 = time.perf_counter()
     opts = JobOptions.of(options, method=method, model=model, facekit=facekit, standardize=standardize, units=units,
                          front=front, up=up, names=names)
     names = opts.names
     backend = opts.backend("blendshapes")
-    tgt = read_mesh(target)
     out = Path(out)
     if out.suffix:
         raise UsageError(f"{out}: blendshapes are written into a folder")
@@ -349,33 +420,54 @@ def blendshapes(target: str | Path, out: str | Path, method: str = "auto", model
         if not is_rig_file(f"x.{fmt}"):
             raise UsageError(f"rig file format {fmt}: use glb, usda, usdc or fbx")
     check_writable([out], kind="dir")
+    rig_paths = [out / f"{Path(target).stem}_blendshapes.{fmt}" for fmt in formats]
+    opts.check_components(rig_paths)  # every format's component, before any work: all formats or none
+    tgt = read_mesh(target)
     tp = opts.prepare(tgt)
     rig = backend.target(tp.vertices, tp.faces)
     deltas = tp.to_user(tp.vertices[None] + rig.blendshapes()) - tgt.vertices  # (53, V, 3) user frame
-    suffix = _suffix(tgt)
-    d_obj, obj_names = shapes_for_names(deltas, names or "ict")
-    write_mesh(out / f"neutral{suffix}", tgt)
-    for j, name in enumerate(progress_bar(obj_names, desc="blendshapes")):
-        write_mesh(out / f"{name}{suffix}", tgt.with_vertices(tgt.vertices + d_obj[j]))
-    report = {"command": "blendshapes", "method": backend.name, "shapes": len(obj_names), "names": names or "ict",
-              "output": str(out), "target_standardization": tp.summary()}
-    for k, fmt in enumerate(formats):  # (with --names arkit the OBJs already said that tongueOut is empty)
-        rep = _write_rig(out / f"{Path(target).stem}_blendshapes.{fmt}", tgt, tp, rig, backend.name, names=names,
-                         deltas=deltas, warn_tongue=k == 0 and names != "arkit")
-        report.setdefault("files", []).append(rep["file"])
-        report.setdefault("glb", rep["file"]) if fmt == "glb" else None
+    report = {"command": "blendshapes", "method": backend.name, "inputs": [str(target)], "names": names or "ict",
+              "output": str(out), "standardization": [standardized_entry(tp, target)],
+              "target_standardization": tp.summary()}
+    with all_or_nothing(out) as written:  # a writer failing midway: nothing of this run stays
+        report["shapes"] = _write_shape_meshes(out, tgt, deltas, names or "ict", written)
+        for k, path in enumerate(rig_paths):  # (with --names arkit the OBJs already said that tongueOut is empty)
+            rep = _write_rig(path, tgt, tp, rig, backend.name, names=names, deltas=deltas,
+                             warn_tongue=k == 0 and names != "arkit", pose=opts.pose)
+            written.append(path)
+            report.setdefault("files", []).append(rep["file"])
+            report.setdefault("glb", rep["file"]) if path.suffix == ".glb" else None
+            report["axes"] = rep["axes"]
     dt = time.perf_counter() - t0
-    report["summary"] = (f"wrote {len(obj_names)} blendshapes of {Path(target).name} into {out}/ with "
+    report["outputs"] = [str(p) for p in written]
+    report["seconds"] = round(dt, 3)
+    report["summary"] = (f"wrote {report['shapes']} blendshapes of {Path(target).name} into {out}/ with "
                          f"{backend.name} in {dt:.1f} s")
     return report
 
 
+def _write_shape_meshes(out: Path, tgt: Mesh, deltas: np.ndarray, names: str, written: list[Path]) -> int:
+    """``out/neutral.<ext>`` and one mesh per shape (``names``: ict|arkit) of the user-frame ``deltas``
+    (53, V, 3), each appended to ``written`` once written (atomically); returns the number of shapes."""
+    from nfrtool.exchange.names import shapes_for_names
+
+    suffix = _suffix(tgt)
+    d_obj, obj_names = shapes_for_names(deltas, names)
+    write_mesh(out / f"neutral{suffix}", tgt)
+    written.append(out / f"neutral{suffix}")
+    for j, name in enumerate(progress_bar(obj_names, desc="blendshapes")):
+        write_mesh(out / f"{name}{suffix}", tgt.with_vertices(tgt.vertices + d_obj[j]))
+        written.append(out / f"{name}{suffix}")
+    return len(obj_names)
+
+
 def _write_rig(out: str | Path, tgt: Mesh, tp: CanonicalFrame, rig, method: str, *, names: str | None,
                weights: np.ndarray | None = None, animation: np.ndarray | None = None, fps: float = 30.0,
-               deltas: np.ndarray | None = None, warn_tongue: bool = True) -> dict:
-    """One rig file (:func:`nfrtool.gltf.write_rig_file`) of the target: its 53 blendshapes in the
-    user's frame, ARKit-named unless ``names`` says ``ict``, with a pose or an animation (ICT weights)."""
-    from nfrtool.exchange.rigfile import write_rig_file
+               deltas: np.ndarray | None = None, warn_tongue: bool = True, pose: Pose | None = None) -> dict:
+    """One rig file (:func:`nfrtool.exchange.rigfile.write_rig_file`) of the target: its 53 blendshapes in
+    the user's frame, ARKit-named unless ``names`` says ``ict``, with a pose or an animation (ICT weights),
+    in the format's axes (:func:`output_axes`: the pose standardization found, or ``pose``)."""
+    from nfrtool.exchange.rigfile import describe_axes, write_rig_file
     from nfrtool.exchange.units import UNIT_TO_CM
 
     if deltas is None:
@@ -384,9 +476,13 @@ def _write_rig(out: str | Path, tgt: Mesh, tp: CanonicalFrame, rig, method: str,
         info(f"{Path(out).name}: the file blends the 53 {method} blendshapes linearly (the OBJ frames of "
              f"--method {method} can differ where the model is not linear in the weights)")
     unit = tp.report.get("units")
+    axes, axes_report = output_axes(tp, pose or Pose())
     write_rig_file(out, tgt, deltas, names=names or "arkit", weights=weights, animation=animation, fps=fps,
-                   unit_m=UNIT_TO_CM[unit] / 100.0 if unit in UNIT_TO_CM else None, warn_tongue=warn_tongue)
-    return {"file": str(out), "names": names or "arkit", "fps": float(fps), "bytes": Path(out).stat().st_size}
+                   unit_m=UNIT_TO_CM[unit] / 100.0 if unit in UNIT_TO_CM else None, warn_tongue=warn_tongue,
+                   axes=axes)
+    take = None if animation is None else {"start": 0, "end": int(len(animation)) - 1, "fps": float(fps)}
+    return {"file": str(out), "names": names or "arkit", "fps": float(fps), "bytes": Path(out).stat().st_size,
+            "axes": {"input": axes_report, **describe_axes(out, axes)}, "take": take}
 
 
 # --------------------------------------------------------------------------- array-level API
@@ -418,6 +514,7 @@ def retarget_arrays(source_frames: np.ndarray, source_faces: np.ndarray, target_
     opts = JobOptions.of(options, method=method, model=model, facekit=facekit, standardize=standardize, units=units,
                          front=front, up=up, batch=batch)
     backend = opts.backend("retarget")
+    opts.check_components()
     sp, canon = opts.prepare_sequence(src, frames)
     tp = opts.prepare(tgt)
     neutral = None if source_neutral is None else sp.to_canonical(np.asarray(source_neutral, np.float64))
