@@ -135,3 +135,54 @@ def test_noise_floor_shrinks_lengths():
     assert np.allclose(out[0, 0], 0.0) and np.allclose(out[0, 2], 0.0)
     assert np.isclose(np.linalg.norm(out[0, 1]), 0.47) and np.allclose(out[0, 1] / 0.47, d[0, 1] / 0.5)
     assert np.array_equal(noise_floor(d, 0.0), d)
+
+
+def _eye_plane(n=41):
+    """A plane (cm) with one lens-shaped eye hole: (vertices, faces, upper rim, lower rim), rims ordered
+    from the -x corner to the +x corner, corners in both."""
+    from nfrtool.geometry.mesh import boundary_loops
+
+    x, y = np.meshgrid(np.linspace(-3, 3, n), np.linspace(-3, 3, n))
+    V = np.c_[x.ravel(), y.ravel(), np.zeros(n * n)]
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    F = np.r_[np.c_[a, b, d], np.c_[a, d, c]]
+    cen = V[F].mean(axis=1)
+    hole = (np.abs(cen[:, 0]) < 1.2) & (np.abs(cen[:, 1]) < 0.45 * (1 - (cen[:, 0] / 1.2) ** 2))
+    F = F[~hole]
+    loop = max(boundary_loops(F), key=lambda L: np.abs(V[L, :2]).max() < 2.5 and len(L))
+    i0, i1 = int(np.argmin(V[loop, 0])), int(np.argmax(V[loop, 0]))
+    m = len(loop)
+    fwd = loop[np.arange(i0, i0 + ((i1 - i0) % m) + 1) % m]
+    bwd = loop[np.arange(i1, i1 + ((i0 - i1) % m) + 1) % m][::-1]
+    upper, lower = (fwd, bwd) if V[fwd, 1].mean() > V[bwd, 1].mean() else (bwd, fwd)
+    return V, F, upper, lower
+
+
+def test_blink_closes_the_heads_own_aperture():
+    """A blink that stops halfway is closed to the residual gap (<= 10 % of the open gap), the upper lid
+    comes down as a smooth sheet (no crossing: every upper rim vertex stays above the lower rim), the
+    lower rim and everything beyond the lid's reach stay as the shape had them."""
+    from types import SimpleNamespace
+
+    from nfrtool.exchange.names import AU_INDEX
+    from nfrtool.rigfit.blendshapes import LIDS, close_lids, lid_gaps
+
+    V, F, upper, lower = _eye_plane()
+    width = float(np.ptp(V[upper, 0]))
+    fit = SimpleNamespace(info={"rims": {"eye_pos_x": {"upper": upper.tolist(), "lower": lower.tolist(),
+                                                       "width": width}}})
+    d = np.zeros((53, len(V), 3))
+    k = AU_INDEX["eyeBlink_L"]
+    lid = (V[:, 1] > 0) & (np.abs(V[:, 0]) < 1.6) & (V[:, 1] < 1.2)
+    d[k, lid, 1] = -0.5 * np.clip(0.45 * (1 - (V[lid, 0] / 1.2) ** 2), 0, None)  # halfway down
+    assert lid_gaps(V, d, fit)["eyeBlink_L"] > 0.4
+    out = close_lids(V, F, fit, d)
+    gap = lid_gaps(V, out, fit)["eyeBlink_L"]
+    assert gap <= 0.1 and abs(gap - LIDS.residual) < 0.02
+    inner = upper[1:-1]
+    assert np.all((V + out[k])[inner, 1] >= (V + out[k])[lower, 1].min() - 1e-9)
+    far = np.linalg.norm(V[:, :2], axis=1) > LIDS.reach * width + 1.3
+    assert np.abs(out[k][far] - d[k][far]).max() < 1e-9
+    assert np.abs(out[k][lower] - d[k][lower]).max() < 1e-9
+    assert np.array_equal(out[AU_INDEX["eyeBlink_R"]], d[AU_INDEX["eyeBlink_R"]])  # no right eye: unchanged

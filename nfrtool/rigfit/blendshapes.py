@@ -1,6 +1,8 @@
 """ICT blendshape deltas carried onto a fitted mesh (barycentric transfer, stretch relaxation, noise floor)."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -13,7 +15,7 @@ from nfrtool.rigfit.neutral import NeutralFit
 from nfrtool.rigfit.openings import OPENING_LABELS, face_labels, query_sided
 from nfrtool.rigfit.solve import falloff_weights
 
-__all__ = ['blendshape_deltas', 'relax_stretch', 'noise_floor']
+__all__ = ['LidParams', 'blendshape_deltas', 'close_lids', 'lid_gaps', 'relax_stretch', 'noise_floor']
 
 
 # --------------------------------------------------------------------------- blendshapes
@@ -74,6 +76,115 @@ def relax_stretch(vertices: np.ndarray, faces: np.ndarray, deltas: np.ndarray, l
     return out
 
 
+# --------------------------------------------------------------------------- eyelids
+
+
+@dataclass(frozen=True)
+class LidParams:
+    """How a blink closes the head's own lid aperture (:func:`close_lids`).
+
+    residual: share of the open gap left at weight 1 (the lids meet, not cross); reach: the closure's
+    correction fades out within this many eye widths of the upper rim; shapes: (opening name of
+    :data:`nfrtool.rigfit.openings.OPENING_LABELS`, ICT blink slot) pairs (+x is the character's left)."""
+
+    residual: float = 0.05
+    reach: float = 0.6
+    shapes: tuple = (("eye_pos_x", "eyeBlink_L"), ("eye_neg_x", "eyeBlink_R"))
+
+
+LIDS = LidParams()
+
+
+def _on_polyline(points: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closest points of ``points`` (n, 3) on the polyline ``poly`` (m, 3): (segment (n,), parameter
+    t in [0, 1] (n,), distance (n,))."""
+    a, b = poly[:-1], poly[1:]
+    ab = b - a
+    t = np.einsum("nsd,sd->ns", points[:, None] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-300)
+    t = np.clip(t, 0.0, 1.0)
+    q = a[None] + t[..., None] * ab[None]
+    d = np.linalg.norm(points[:, None] - q, axis=2)
+    seg = np.argmin(d, axis=1)
+    rows = np.arange(len(points))
+    return seg, t[rows, seg], d[rows, seg]
+
+
+def _at(poly: np.ndarray, seg: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return poly[seg] * (1.0 - t)[:, None] + poly[seg + 1] * t[:, None]
+
+
+def lid_gaps(vertices: np.ndarray, deltas: np.ndarray, fit: NeutralFit, params: LidParams = LIDS) -> dict:
+    """{blink slot: median gap between the lids at weight 1 / the open gap} for each eye opening the
+    fit matched (``fit.info["rims"]``); gaps measured from the upper rim's inner vertices to the lower
+    rim (polyline), each at the point its rest position faces. vertices (V, 3), deltas (53, V, 3)."""
+    from nfrtool.exchange.names import AU_INDEX
+
+    P = np.asarray(vertices, np.float64)
+    out = {}
+    for name, slot in params.shapes:
+        r = (fit.info.get("rims") or {}).get(name)
+        if not r or len(r["upper"]) < 3:
+            continue
+        up, lo = np.asarray(r["upper"])[1:-1], np.asarray(r["lower"])
+        seg, t, rest = _on_polyline(P[up], P[lo])
+        d = deltas[AU_INDEX[slot]]
+        moved = np.linalg.norm(P[up] + d[up] - _at(P[lo] + d[lo], seg, t), axis=1)
+        out[slot] = float(np.median(moved) / max(float(np.median(rest)), 1e-300))
+    return out
+
+
+def _harmonic_spread(P: np.ndarray, F: np.ndarray, fixed: np.ndarray, values: np.ndarray,
+                     free: np.ndarray) -> np.ndarray:
+    """(len(free), 3): the harmonic interpolation (edge weights 1 / rest length^2) at the ``free``
+    vertices of ``values`` (len(fixed), 3) held at the ``fixed`` ones (the rest of the mesh fixed at 0)."""
+    e, _ = edges_with_counts(F)
+    le = np.linalg.norm(P[e[:, 0]] - P[e[:, 1]], axis=1)
+    w = 1.0 / np.maximum(le, 1e-9 * max(float(le.max(initial=0.0)), 1e-300)) ** 2
+    V = len(P)
+    W = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(V, V)).tocsr()
+    L = (sp.diags(np.asarray(W.sum(axis=1)).ravel()) - W).tocsr()
+    x = np.zeros((V, 3))
+    x[fixed] = values
+    rhs = -(L[free] @ x)
+    try:
+        return spla.splu(L[free][:, free].tocsc()).solve(rhs)
+    except RuntimeError:  # a free component without a fixed vertex: leave it
+        return np.zeros((len(free), 3))
+
+
+def close_lids(vertices: np.ndarray, faces: np.ndarray, fit: NeutralFit, deltas: np.ndarray,
+               params: LidParams = LIDS) -> np.ndarray:
+    """Blinks that close this head's own lid aperture: deltas (53, V, 3) with each blink slot's upper
+    rim moved onto the lower rim as that shape leaves it (``residual`` of the open gap kept, each rim
+    vertex to the point it faces at rest), the correction spread harmonically over the upper lid
+    (within ``reach`` eye widths of the rim; the lower lid and the rest held). Eye openings as the fit
+    matched them (``fit.info["rims"]``); a head without eye openings is returned unchanged. ARKit face
+    mesh: the gap at eyeBlink 1.0 goes from (ICT's shape carried) to the residual."""
+    from nfrtool.exchange.names import AU_INDEX
+
+    P, F = check_arrays(vertices, faces)
+    out = np.array(deltas, np.float64, copy=True)
+    for name, slot in params.shapes:
+        r = (fit.info.get("rims") or {}).get(name)
+        if not r or len(r["upper"]) < 3:
+            continue
+        up, lo = np.asarray(r["upper"])[1:-1], np.asarray(r["lower"])
+        k = AU_INDEX[slot]
+        d = out[k]
+        seg, t, _ = _on_polyline(P[up], P[lo])
+        target = _at(P[lo] + d[lo], seg, t) + params.residual * (P[up] - _at(P[lo], seg, t))
+        corr = target - (P[up] + d[up])
+        du = _on_polyline(P, P[np.asarray(r["upper"])])[2]
+        dl = _on_polyline(P, P[lo])[2]
+        near = du < params.reach * r["width"]
+        free = np.flatnonzero(near & (du < dl))
+        free = np.setdiff1d(free, np.r_[up, lo])
+        fixed = up
+        d[free] += _harmonic_spread(P, F, fixed, corr, free) if len(free) else 0.0
+        d[up] += corr
+    return out
+
+
 def _lip_mask(fit: NeutralFit, faces: np.ndarray | None = None, rings: int = 2) -> np.ndarray | None:
     """(V,) bool: the mesh's lip vertices (labels of the mouth's two sides, grown by ``rings``
     rings over ``faces`` so the free vertices at the corners count); None without labels.
@@ -108,7 +219,8 @@ def _relax_lips(fit: NeutralFit, P, F, deltas, limit):
 
 def blendshape_deltas(fit: NeutralFit, rig, vertices: np.ndarray, faces: np.ndarray, method: str = "barycentric",
                       near: float = 0.3, far: float = 1.5, anchor: float = 0.05,
-                      expression_ids=None, stretch_limit: float | None = 2.5) -> np.ndarray:
+                      expression_ids=None, stretch_limit: float | None = 2.5,
+                      shapes: np.ndarray | None = None) -> np.ndarray:
     """The ICT expression displacements (53, V, 3) carried onto the input mesh (mesh frame/units).
 
     ``method``: ``"barycentric"`` copies the (scaled, rotated) template displacements at
@@ -121,11 +233,14 @@ def blendshape_deltas(fit: NeutralFit, rig, vertices: np.ndarray, faces: np.ndar
     this factor (:func:`relax_stretch` on the mouth's side-labelled vertices; None = off).
     On the ARKit face mesh this takes mouthFunnel from 14 edges stretched over 3x to 3 (the
     artist's own: 2); ICT's lips unroll their inner surface, which a narrow lip strip cannot.
+    ``shapes`` (53, Vt, 3) rig-space fields carried instead of ICT's expressions (a learned
+    :class:`nfrtool.rigfit.convention.Convention`'s ``fields``).
     """
     P, F = check_arrays(vertices, faces)
     if len(P) != len(fit.triangle):
         raise UsageError(f"the fit has {len(fit.triangle)} mesh vertices, got {len(P)}")
-    E = rig.expression if expression_ids is None else rig.expression[np.asarray(expression_ids)]
+    src = rig.expression if shapes is None else np.asarray(shapes, np.float64)
+    E = src if expression_ids is None else src[np.asarray(expression_ids)]
     Et = fit.to_mesh_frame(E)  # (K, Vt, 3)
     wv = falloff_weights(fit.distance, near, far)
     bary = fit.transfer(Et) * wv[None, :, None]  # (K, V, 3)

@@ -35,9 +35,14 @@ def blendshape_deltas_cached(fit, rig, vertices: np.ndarray, faces: np.ndarray, 
 
     v = np.ascontiguousarray(vertices, np.float64)
     f = np.ascontiguousarray(faces, np.int64)
-    key = cache_key("deltas", [v, f, np.asarray(fit.vertices), np.asarray(fit.triangle), np.asarray(fit.bary)],
+    shapes = options.get("shapes")
+    arrays = [v, f, np.asarray(fit.vertices), np.asarray(fit.triangle), np.asarray(fit.bary)]
+    if shapes is not None:  # a learned convention's fields: hashed as an array, not listed in the options
+        arrays.append(np.ascontiguousarray(shapes, np.float32))
+    key = cache_key("deltas", arrays,
                     {"rig": rig_key(rig), **{k: (v_ if not isinstance(v_, np.ndarray) else v_.tolist())
-                                              for k, v_ in options.items()}},
+                                              for k, v_ in options.items() if k != "shapes"},
+                     "shapes": shapes is not None},
                     modules=("nfrtool.rigfit", "nfrtool.geometry"))
     doc = memo("deltas", key, lambda: {"deltas": blendshape_deltas(fit, rig, v, f, **options)})
     return np.asarray(doc["deltas"])

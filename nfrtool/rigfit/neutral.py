@@ -187,13 +187,17 @@ def _sided_openings(P, F, Xm, R, rig, tf, t_bmask, prm: FitParams):
     """Lips and eyelids: the openings whose fitted-model rims miss the mesh's are kept apart.
 
     Returns (sides (template labels, mesh labels) or None, the mesh's kept openings, the template's
-    matching openings, rim gaps by name, median rim distance to the model by name)."""
+    matching openings, rim gaps by name, median rim distance to the model by name, every matched
+    opening's rims by name)."""
     sides, m_open, t_use = None, [], []
     gaps: dict = {}
     on_model: dict = {}
+    rims: dict = {}
     t_open = openings_of_template(rig.neutral, tf) if prm.sided else []
     if t_open:
         m_open = find_openings(P, F, Xm, t_open, R, prm)
+        rims = {o.name: {"upper": o.upper.tolist(), "lower": o.lower.tolist(), "width": float(o.width)}
+                for o in m_open}
         gaps = rim_gaps(Xm, t_open, P, m_open)
         xs = Surface(Xm, tf, t_bmask)
         on_model = {o.name: float(np.median(xs.query(P[o.loop]).distance)) for o in m_open}
@@ -204,7 +208,7 @@ def _sided_openings(P, F, Xm, R, rig, tf, t_bmask, prm: FitParams):
             t_lab = np.where(np.isin(t_lab, [lab for o in t_open if o.name in names for lab in o.labels]), t_lab, 0)
             sides = (t_lab.astype(np.int8), side_labels(P, F, m_open, prm))
             t_use = [o for o in t_open if o.name in names]
-    return sides, m_open, t_use, gaps, on_model
+    return sides, m_open, t_use, gaps, on_model, rims
 
 
 def _mesh_on_template(X, tf, t_bmask, P, sides, t_use, m_open, prm: FitParams):
@@ -249,7 +253,9 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
     the other mesh, and the refinement pulls the template's rims onto the mesh's (arc length
     along each side) -- for openings whose rims the fitted model misses (``rim_tol``). The
     openings kept apart, the rim gaps (``rim_gaps``) are in ``info``; labels in
-    :attr:`NeutralFit.labels`.
+    :attr:`NeutralFit.labels`. ``info["rims"]``: every matched opening's rim vertices
+    ({name: {upper, lower (ordered corner to corner), width}}), kept apart or not (the eyelids'
+    closure of :func:`nfrtool.rigfit.blendshapes.close_lids` reads them).
     """
     prm = DEFAULT_PARAMS if params is None else params
     P, F = check_arrays(vertices, faces)
@@ -276,7 +282,7 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
     Y = model.shape(c)
     Xm = s * Y @ R.T + t
     # --- lips and eyelids: where the fitted model's rims miss the mesh's, keep the sides apart
-    sides, m_open, t_use, gaps, on_model = _sided_openings(P, F, Xm, R, rig, tf, t_bmask, prm)
+    sides, m_open, t_use, gaps, on_model, rims = _sided_openings(P, F, Xm, R, rig, tf, t_bmask, prm)
     contours = (lambda X_: contour_pairs(X_, t_use, P, m_open, prm.rim_mode)) \
         if t_use and prm.contour_weight > 0 else None
     X = _refine(Xm, tf, mesh, mesh_vn, t_bmask, normal_cos, refine_steps, m_sub, t_sub, sides=sides,
@@ -287,7 +293,7 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
     wex = c[~is_id] if expression else np.zeros(rig.expression.shape[0])
     info = {"model_median": float(np.median(Surface(Xm, tf, t_bmask).query(P).distance)),
             "openings": [o.name for o in m_open], "rim_gaps": gaps,
-            "rim_on_model": on_model}
+            "rim_on_model": on_model, "rims": rims}
     return NeutralFit(float(s), R, t, wid, wex, Xm, X, tf.copy(), corr.triangle, corr.bary, corr.distance,
                       pr.median, info=info, labels=None if sides is None else sides[1],
                       template_labels=None if sides is None else sides[0])

@@ -43,6 +43,7 @@ class CanonicalFrame:
     report: dict = field(default_factory=dict)
     _follow: tuple | None = None
     _spread: tuple | None = None
+    _body_list: list | None = None
 
     def summary(self) -> dict:
         """What the reports of the commands that standardize carry about it: whether it ran, the pose
@@ -67,12 +68,17 @@ class CanonicalFrame:
         Vertices not kept (parts standardization set aside: eyeballs, teeth, lashes…) follow
         the kept surface (:class:`FollowParams`):
 
-        * a detached *closed* shell (an eyeball, a tooth: a solid body) moves rigidly with the
-          skull — the rigid motion of the most rigid share of the kept surface (least trimmed
-          squares), so a blink, whose lids are the eyeball's nearest kept vertices, leaves the
-          eyeball where it is — unless its nearest kept vertices move rigidly together in a
-          way the skull does not explain (a jaw under the lower teeth): then it follows them
-          (blended in between);
+        * a detached solid (a closed shell, or an open one whose smallest extent is at least
+          ``FollowParams.solid_ratio`` of its largest: an eyeball cap) moves rigidly with the skull --
+          the rigid motion of the most rigid share of the kept surface (least trimmed squares), so a
+          blink, whose lids are the eyeball's nearest kept vertices, leaves the eyeball where it is --
+          unless its nearest kept vertices (``FollowParams.ring_neighbours`` per point) move rigidly
+          together in a way the skull does not explain: then it follows them (blended in between);
+        * inside the mouth (placed by the landmarks) the solids are the teeth, gums and tongue: split at
+          the widest gap between the teeth's heights (the occlusal gap; a part straddling it is split
+          there vertex by vertex) into one upper body, which moves with the skull, and one lower body,
+          which moves as one with its nearest skin where that moves rigidly (the jaw) and with the
+          skull elsewhere -- not tooth by tooth;
         * another detached shell of 4+ vertices (eyelashes, a lacrimal strip) moves rigidly by
           the rotation + translation that best fits its vertices' nearest kept vertices;
         * other vertices (loose ones, the rims and insides of cut openings) take their nearest kept
@@ -85,7 +91,7 @@ class CanonicalFrame:
         out = np.broadcast_to(self.user.vertices, (*c.shape[:-2], *self.user.vertices.shape)).copy()
         out[..., self.kept, :] = back
         if len(self.kept) < self.user.n_vertices:
-            rest_idx, near, parts, closed = self._nearest()
+            rest_idx, near, _parts, _closed = self._nearest()
             U = self.user.vertices
             disp = back[..., near, :] - U[self.kept[near]]
             harmonic = self._harmonic() if FOLLOW.spread_cut_insides else None
@@ -94,16 +100,54 @@ class CanonicalFrame:
                 disp[..., local, :] = solve(back - U[self.kept])
             out[..., rest_idx, :] = U[rest_idx] + disp
             skull = None
-            for part, shut in zip(parts, closed):  # indices into rest_idx
-                if not shut:
-                    out[..., rest_idx[part], :] = rigid_fit_batched(U[rest_idx[part]], U[rest_idx[part]] + disp[..., part, :])
+            for body in self._bodies():
+                pts = U[rest_idx[body.part]]
+                if body.kind == "strip":  # lashes, a lacrimal strip: the rigid motion of their nearest skin
+                    out[..., rest_idx[body.part], :] = rigid_fit_batched(pts, pts + disp[..., body.part, :])
                     continue
                 if skull is None:
                     skull = _skull_motion(U[self.kept], back, FOLLOW)
-                nk = np.unique(near[part])
-                out[..., rest_idx[part], :] = _solid_follow(U[rest_idx[part]], U[self.kept[nk]], back[..., nk, :],
-                                                            skull, FOLLOW)
+                if body.kind == "upper":  # upper teeth and gums: the skull
+                    out[..., rest_idx[body.part], :] = apply_rigid(skull, pts)
+                    continue
+                out[..., rest_idx[body.part], :] = _solid_follow(pts, U[self.kept[body.ring]],
+                                                                 back[..., body.ring, :], skull, FOLLOW)
         return out
+
+    def _bodies(self) -> list[_Body]:
+        """The detached set-aside parts as bodies that move as one (see :meth:`to_user`): strips
+        (lashes), solids (eyeballs, teeth, closed shells), and -- where the landmarks place the mouth --
+        the mouth interior's solids split at the teeth's occlusal gap into one ``upper`` body (moves with
+        the skull) and one ``lower`` body (moves rigidly with the nearest skin where that moves rigidly:
+        the jaw). Each body's ``ring``: the kept vertices nearest its points (indices into ``kept``)."""
+        if self._body_list is None:
+            from scipy.spatial import cKDTree
+
+            rest, _near, parts, closed = self._nearest()
+            U = self.user.vertices
+            tree = cKDTree(U[self.kept])
+            canon = apply_matrix(self.matrix, U[rest])
+            bodies: list[_Body] = []
+            solids = []
+            for part, shut in zip(parts, closed):
+                ext = np.ptp(U[rest[part]], axis=0)
+                if shut or ext.min() >= FOLLOW.solid_ratio * max(ext.max(), 1e-300):
+                    solids.append(part)
+                else:
+                    bodies.append(_Body(part, "strip", np.zeros(0, np.int64)))
+            mouth = _mouth_of(self.report)
+            groups = _mouth_groups(canon, solids, mouth, FOLLOW) if mouth is not None else None
+            if groups is not None:
+                solids = groups[2]
+                chin = _chin_ring(apply_matrix(self.matrix, U[self.kept]), mouth, FOLLOW)
+                for kind, part in (("upper", groups[0]), ("lower", groups[1])):
+                    if len(part):
+                        ring = chin if len(chin) >= 3 else _ring(tree, U[rest[part]], len(self.kept))
+                        bodies.append(_Body(part, kind, ring))
+            for part in solids:
+                bodies.append(_Body(part, "solid", _ring(tree, U[rest[part]], len(self.kept))))
+            self._body_list = bodies
+        return self._body_list
 
     def _harmonic(self):
         """(positions in the set-aside list, solve(kept displacements (…, V', 3)) -> (…, A, 3)) for the
@@ -204,6 +248,20 @@ class FollowParams:
     #: 3x), but on crosstopo's ICT targets the cut-away vertices land farther from the truth (mean 1.73 ->
     #: 1.96 mm, max 22.4 -> 7.0 mm) and, centred with them, the median error doubles (0.0044 -> 0.011 mm)
     spread_cut_insides: bool = False
+    #: a set-aside part's driving skin: this many nearest kept vertices per point (a rigid fit needs a patch)
+    ring_neighbours: int = 4
+    #: an open detached part whose smallest extent is at least this share of its largest is a solid
+    #: (an eyeball cap, a tooth): it moves as a body, not with its nearest skin (lashes are strips)
+    solid_ratio: float = 0.3
+    #: the mouth interior, in mouth widths from the landmark mouth centre: |x|, |y|, and how far in
+    #: front of it (z) a part's centre may be
+    mouth_box: tuple = (0.9, 0.9, 0.3)
+    #: the chin skin that carries the lower teeth, in mouth widths from the mouth centre: |x|, y below
+    #: (from, to), and how far behind the centre (z)
+    chin_box: tuple = (0.45, (0.3, 1.0), 0.3)
+    #: a mouth part at least this many mouth widths across (gums, a mouth bag; not a tooth) that
+    #: straddles the occlusal gap is split there vertex by vertex
+    span_split: float = 0.5
 
 
 FOLLOW = FollowParams()
@@ -237,6 +295,73 @@ def _solid_follow(points: np.ndarray, ring_rest: np.ndarray, ring_moved: np.ndar
     gain = 1.0 - rms(local) / np.maximum(rms(skull), 1e-300)
     a = np.clip((gain - params.local_threshold) / (1.0 - params.local_threshold), 0.0, 1.0)[..., None, None]
     return a * apply_rigid(local, points) + (1.0 - a) * apply_rigid(skull, points)
+
+
+@dataclass
+class _Body:
+    """A set-aside part that moves as one: ``part`` (indices into the set-aside list), ``kind`` (strip,
+    solid, upper, lower), ``ring`` (the kept vertices, as indices into ``kept``, that drive it)."""
+
+    part: np.ndarray
+    kind: str
+    ring: np.ndarray
+
+
+def _ring(tree, points: np.ndarray, n_kept: int) -> np.ndarray:
+    """The kept vertices nearest ``points`` (P, 3): the union of each point's ``ring_neighbours``."""
+    k = min(FOLLOW.ring_neighbours, n_kept)
+    _, idx = tree.query(points, k=k)
+    return np.unique(np.asarray(idx).reshape(-1))
+
+
+def _mouth_of(report: dict) -> tuple[np.ndarray, float] | None:
+    """(mouth centre (3,), mouth width) in the canonical frame from the report's landmarks (Multi-PIE
+    48..67), or None without them."""
+    pts = (report.get("landmarks") or {}).get("points_68")
+    if not pts or len(pts) < 68:
+        return None
+    P = np.array([[np.nan] * 3 if p is None else p for p in pts[48:68]], np.float64)
+    if not np.isfinite(P[[0, 6]]).all():
+        return None
+    return np.nanmean(P, axis=0), float(np.linalg.norm(P[6] - P[0]))
+
+
+def _chin_ring(kept_canon: np.ndarray, mouth, params: FollowParams) -> np.ndarray:
+    """The kept vertices (indices into ``kept``) of the chin below the mouth ``(centre, width)``
+    (canonical): the skin that moves with the jaw, which drives the lower teeth."""
+    centre, width = mouth
+    d = (kept_canon - centre) / np.maximum(width, 1e-9)
+    x, y, z = params.chin_box
+    return np.flatnonzero((np.abs(d[:, 0]) <= x) & (d[:, 1] <= -y[0]) & (d[:, 1] >= -y[1]) & (d[:, 2] >= -z))
+
+
+def _mouth_groups(canon: np.ndarray, solids: list, mouth, params: FollowParams):
+    """(upper, lower, other solids) of the solids (index arrays into the set-aside list, canonical
+    points ``canon``) inside the mouth box around ``mouth`` = (centre, width): split at the widest gap
+    between the parts' centre heights (each part whole by its centre, vertex by vertex for a part
+    spanning the mouth -- gums, a mouth bag -- whose middle half straddles the gap); None when fewer than two parts are inside."""
+    centre, width = mouth
+    inside, others = [], []
+    for part in solids:
+        c = canon[part].mean(axis=0)
+        d = np.abs(c - centre) / np.maximum(width, 1e-9)
+        (inside if d[0] <= params.mouth_box[0] and d[1] <= params.mouth_box[1] and
+         c[2] <= centre[2] + params.mouth_box[2] * width else others).append(part)
+    if len(inside) < 2:
+        return None
+    ys = np.sort([canon[p, 1].mean() for p in inside])
+    gap = int(np.argmax(np.diff(ys)))
+    split = 0.5 * (ys[gap] + ys[gap + 1])
+    upper, lower = [], []
+    for part in inside:  # whole by its centre; a part reaching well across the gap (gums) vertex by vertex
+        y = canon[part, 1]
+        lo_q, hi_q = np.quantile(y, [0.25, 0.75])
+        if lo_q < split < hi_q and np.ptp(canon[part, 0]) >= params.span_split * width:
+            upper.append(part[y >= split])
+            lower.append(part[y < split])
+        else:
+            (upper if y.mean() >= split else lower).append(part)
+    return np.concatenate(upper), np.concatenate(lower), others
 
 
 def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: FaceKit | str | Path | None = None, *,

@@ -1,0 +1,75 @@
+"""Contact sheets of auto-rigged shapes beside an artist's: look before trusting a score.
+
+    python benchmarks/rig_sheets.py NEUTRAL GT OURS_DIR OUT.png [--front -y --up +z] [--shapes a,b,...]
+
+NEUTRAL: the head's rest mesh; GT: the artist's targets (a .zip of ARKit_blendshapes/<name>.obj or
+an .npz {names, deltas}); OURS_DIR: what ``nfrtool blendshapes NEUTRAL -o OURS_DIR --names arkit``
+wrote. Each row is one shape: artist front, ours front, artist side, ours side, coloured by the
+displacement length (same colour scale per row, yellow = the row's largest artist motion).
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from nfrtool.exchange.mesh import read_mesh
+from nfrtool.geometry.render import Renderer, contact_sheet, fit_to_box, heatmap_colors, save_png
+from nfrtool.standardize.axes import axes_rotation
+
+DEFAULT_SHAPES = "jawOpen,eyeBlinkLeft,mouthSmileLeft,mouthFunnel,eyeLookOutLeft"
+
+
+def artist_deltas(gt: str, neutral: np.ndarray) -> dict[str, np.ndarray]:
+    """{lower-case ARKit name: (V, 3) deltas} of the artist's targets."""
+    out = {}
+    if gt.endswith(".zip"):
+        z = zipfile.ZipFile(gt)
+        for n in z.namelist():
+            if n.endswith(".obj") and "neutral" not in n.lower():
+                txt = z.read(n).decode()
+                v = np.loadtxt(io.StringIO("\n".join(l[2:] for l in txt.splitlines() if l.startswith("v "))))
+                out[Path(n).stem.lower()] = v[:, :3] - neutral
+    else:
+        d = np.load(gt)
+        out = {str(n).lower(): np.asarray(dv, np.float64) for n, dv in zip(d["names"], d["deltas"])}
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("neutral")
+    ap.add_argument("gt")
+    ap.add_argument("ours")
+    ap.add_argument("out")
+    ap.add_argument("--front", default="+z")
+    ap.add_argument("--up", default="+y")
+    ap.add_argument("--shapes", default=DEFAULT_SHAPES)
+    a = ap.parse_args(argv)
+    m = read_mesh(a.neutral)
+    R = axes_rotation(a.front, a.up)
+    P = m.vertices @ R.T
+    gt = artist_deltas(a.gt, m.vertices)
+    ours = {p.stem.lower(): read_mesh(p).vertices - m.vertices for p in Path(a.ours).glob("*.obj")}
+    cells, labels = [], []
+    with Renderer(size=256, flat=False) as r:
+        for name in a.shapes.split(","):
+            k = name.lower()
+            g = gt.get(k, np.zeros_like(P))
+            o = ours.get(k, np.zeros_like(P))
+            vmax = max(float(np.linalg.norm(g, axis=1).max()), 1e-9)
+            for view in ("front", "side"):
+                for lab, d in (("artist", g), ("ours", o)):
+                    X = fit_to_box(P + d @ R.T, reference=P)
+                    img, _ = r.render(X, m.faces, view=view, color=heatmap_colors(np.linalg.norm(d, axis=1), vmax))
+                    cells.append(img)
+                    labels.append(f"{name} {lab} {view}")
+    save_png(a.out, contact_sheet(cells, 4, labels))
+    print(a.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,227 @@
+"""ARKit conventions learned from several artist rigs: per shape, a displacement field on the ICT template.
+
+ICT's 53 expressions carried one-to-one onto a head move the regions and amounts ICT's scans moved.
+Artists' ARKit targets differ: localised (bones, sculpted falloffs), often smaller, and their own
+idea of each name. A :class:`Convention` is, per ARKit name, one field C (Vt, 3) on the ICT fit
+template (rig space, cm) that the head's dense correspondence carries over exactly as it carries
+ICT's shapes (:func:`nfrtool.rigfit.blendshapes.blendshape_deltas` with ``shapes=``).
+
+:func:`learn_convention` fits C jointly to every example rig (each head's artist deltas, pulled into
+rig space through its :class:`~nfrtool.rigfit.neutral.NeutralFit`) and to ICT's own shape, minimising
+the sum over rigs of each rig's *relative L1* error -- sum_v |T_r C - D_r|_v / sum_v |D_r|_v, the score
+of ``tools/check_blendshapes.py`` -- plus a smoothness term on C minus ICT's shape. Iteratively
+reweighted least squares; each step is one sparse SPD solve (conjugate gradients, Jacobi
+preconditioned, warm started). The L1 form is what makes it a consensus: where most rigs keep a
+vertex still the field is exactly still there, and where the rigs disagree on an amount it takes the
+(weighted) median amount, which costs least when the next head's convention is unknown.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from nfrtool.core.errors import NfrError
+from nfrtool.core.progress import progress_bar
+from nfrtool.exchange.names import AU_NAMES, ict_to_arkit_name
+from nfrtool.rigfit.neutral import NeutralFit
+from nfrtool.rigfit.solve import falloff_weights, uniform_laplacian
+
+__all__ = ["Convention", "ConventionParams", "RigExample", "default_convention", "learn_convention",
+           "template_operator"]
+
+#: the packaged convention (learned by ``benchmarks/conventions.py --write-asset``)
+ASSET = Path(__file__).resolve().parents[1] / "assets" / "conventions" / "arkit-convention.npz"
+
+
+@dataclass(frozen=True)
+class ConventionParams:
+    """Tunables of :func:`learn_convention`.
+
+    smooth: weight of |L (C - E)|^2 (uniform template Laplacian, E = ICT's shape) relative to the mean
+    data weight; ict_weight: ICT's own shapes count as this many rigs; iters: IRLS steps; eps: the
+    IRLS floor of a residual, as a fraction of the rig's mean displacement length; near, far (cm): the
+    correspondence falloff of :func:`nfrtool.rigfit.blendshapes.blendshape_deltas` (vertices beyond
+    ``far`` from the fitted template carry nothing); cg_iters, cg_tol: each step's solve.
+    """
+
+    smooth: float = 1.0
+    ict_weight: float = 1.0
+    iters: int = 10
+    eps: float = 0.02
+    near: float = 0.3
+    far: float = 1.5
+    cg_iters: int = 300
+    cg_tol: float = 1e-7
+
+
+@dataclass
+class RigExample:
+    """One artist-rigged head: its neutral ``fit`` (canonical frame) and ``deltas`` {ARKit name (any
+    case): (V, 3) canonical-frame cm displacements of the fitted mesh's vertices}; ``name`` for reports."""
+
+    fit: NeutralFit
+    deltas: dict
+    name: str = ""
+
+
+def template_operator(fit: NeutralFit, near: float = 0.3, far: float = 1.5) -> sp.csr_matrix:
+    """(V, Vt) sparse: template fields -> the fitted mesh's vertices (barycentric on each vertex's
+    closest fitted-template triangle, faded to 0 between ``near`` and ``far`` cm away)."""
+    idx = fit.faces[fit.triangle]
+    w = fit.bary * falloff_weights(fit.distance, near, far)[:, None]
+    rows = np.repeat(np.arange(len(idx)), 3)
+    return sp.csr_matrix((w.reshape(-1), (rows, idx.reshape(-1))), shape=(len(idx), int(fit.vertices.shape[0])))
+
+
+def _arkit_key(name: str) -> str:
+    return name.lower().replace("_", "")
+
+
+def _ict_slots() -> dict[str, list[int]]:
+    """{lower-case ARKit name: the ICT slots (1 or 2) it feeds}."""
+    slots: dict[str, list[int]] = {}
+    for i, n in enumerate(AU_NAMES):
+        slots.setdefault(ict_to_arkit_name(n).lower(), []).append(i)
+    return slots
+
+
+def rig_checksum(rig) -> str:
+    """A short hash of the fit template (vertex count and rounded neutral) a convention belongs to."""
+    v = np.round(np.asarray(rig.neutral, np.float64), 3)
+    return hashlib.sha1(v.tobytes() + np.asarray(rig.faces, np.int64).tobytes()).hexdigest()[:16]
+
+
+@dataclass
+class Convention:
+    """Per ICT slot a field (53, Vt, 3) float32 on the ICT fit template (rig space, cm): what each
+    shape moves on the template. ``learned`` (53,) bool: slots fitted to artist rigs (the others are
+    ICT's own shape); ``sources``: the rigs it was learned from; ``checksum``: :func:`rig_checksum`."""
+
+    fields: np.ndarray
+    learned: np.ndarray
+    sources: list = field(default_factory=list)
+    checksum: str = ""
+    params: dict = field(default_factory=dict)
+
+    def save(self, path: str | Path) -> Path:
+        """Write the convention (float16 differences from ICT are not used: exact float32 fields)."""
+        from nfrtool.core.fs import save_npz
+
+        return save_npz(path, fields=self.fields.astype(np.float32), learned=self.learned,
+                        sources=np.asarray(self.sources, dtype=str), checksum=np.asarray(self.checksum),
+                        params=np.asarray(repr(self.params)))
+
+    @classmethod
+    def load(cls, path: str | Path) -> Convention:
+        """Read a convention file; NfrError naming the file when it is missing or broken."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                return cls(np.asarray(z["fields"], np.float32), np.asarray(z["learned"], bool),
+                           [str(s) for s in z["sources"]], str(z["checksum"]), {"repr": str(z["params"])})
+        except (OSError, KeyError, ValueError) as err:
+            raise NfrError(f"{path}: not a readable ARKit convention file ({err})") from err
+
+    def matches(self, rig) -> bool:
+        """Whether the fields belong to this fit template."""
+        return self.fields.shape[1] == len(rig.neutral) and self.checksum == rig_checksum(rig)
+
+
+_DEFAULT: dict = {}
+
+
+def default_convention(rig) -> Convention | None:
+    """The packaged convention when it belongs to ``rig``'s template (else None: ICT's shapes are used)."""
+    key = rig_checksum(rig)
+    if key not in _DEFAULT:
+        conv = Convention.load(ASSET) if ASSET.exists() else None
+        _DEFAULT[key] = conv if conv is not None and conv.matches(rig) else None
+    return _DEFAULT[key]
+
+
+@dataclass
+class _Term:
+    """One rig's data for one name: operator T (V, Vt), rig-space target D (V, 3), its L1 size N."""
+
+    T: sp.csr_matrix
+    D: np.ndarray
+    N: float
+
+
+def _terms(examples: list[RigExample], key: str, ops: list[sp.csr_matrix]) -> list[_Term]:
+    out = []
+    for ex, T in zip(examples, ops):
+        d = {_arkit_key(k): v for k, v in ex.deltas.items()}.get(key)
+        if d is None:
+            continue
+        D = np.asarray(d, np.float64) @ ex.fit.rotation / ex.fit.scale  # canonical -> rig space
+        D = D * (np.asarray(T.sum(axis=1)).ravel() > 0)[:, None]  # only where the template reaches
+        N = float(np.linalg.norm(D, axis=1).sum())
+        if N > 0:
+            out.append(_Term(T, D, N))
+    return out
+
+
+def _irls(E: np.ndarray, terms: list[_Term], LtL: sp.csr_matrix, prm: ConventionParams) -> np.ndarray:
+    """The field C (Vt, 3) minimising sum_r |T_r C - D_r|_1 / N_r + ict_weight |C - E|_1 / N_E
+    + smooth |L (C - E)|^2 (see the module docstring)."""
+    Vt = len(E)
+    NE = max(float(np.linalg.norm(E, axis=1).sum()), 1e-12)
+    C = E.copy()
+    TtT = [t.T.T.tocsr() for t in terms]
+    for it in range(prm.iters + 1):  # step 0: least squares (IRLS from C = E would stay at E)
+        A = sp.csr_matrix((Vt, Vt))
+        rhs = np.zeros((Vt, 3))
+        for t, Tt in zip(terms, TtT):
+            floor = prm.eps * t.N / len(t.D)
+            r = np.linalg.norm(t.T @ C - t.D, axis=1) if it else np.full(len(t.D), t.N / len(t.D))
+            om = 1.0 / (t.N * np.maximum(r, floor))
+            A = A + Tt @ sp.diags(om) @ t.T
+            rhs += Tt @ (om[:, None] * t.D)
+        r = np.linalg.norm(C - E, axis=1) if it else np.full(Vt, NE / Vt)
+        om = prm.ict_weight / (NE * np.maximum(r, prm.eps * NE / Vt))
+        A = A + sp.diags(om)
+        rhs += om[:, None] * E
+        if not it:  # the smoothness scale: the least-squares step's mean data weight, then fixed
+            s = float(A.diagonal().mean()) * prm.smooth
+        A = (A + s * LtL).tocsr()
+        rhs += s * (LtL @ E)
+        M = sp.diags(1.0 / np.maximum(A.diagonal(), 1e-300))
+        for j in range(3):
+            C[:, j], _ = spla.cg(A, rhs[:, j], x0=C[:, j], rtol=prm.cg_tol, maxiter=prm.cg_iters, M=M)
+    return C
+
+
+def learn_convention(examples: list[RigExample], rig, params: ConventionParams | None = None,
+                     progress: bool = True) -> Convention:
+    """Fit one field per ARKit name to the ``examples`` and ICT's ``rig`` (see the module docstring):
+    a :class:`Convention`. Names no example has keep ICT's shape. ``browInnerUp`` / ``cheekPuff``
+    (one ARKit name, two ICT slots) are learned whole and split by ICT's own left/right shares."""
+    prm = ConventionParams() if params is None else params
+    Vt = len(rig.neutral)
+    LtL = uniform_laplacian(rig.faces, Vt)
+    LtL = (LtL.T @ LtL).tocsr()
+    ops = [template_operator(ex.fit, prm.near, prm.far) for ex in examples]
+    E_all = np.asarray(rig.expression, np.float64)
+    fields = E_all.astype(np.float32).copy()
+    learned = np.zeros(len(E_all), bool)
+    for key, slots in progress_bar(list(_ict_slots().items()), desc="convention", disable=not progress):
+        terms = _terms(examples, key, ops)
+        if not terms:
+            continue
+        E = E_all[slots].sum(axis=0)
+        C = _irls(E, terms, LtL, prm)
+        if len(slots) == 1:
+            fields[slots[0]] = C
+        else:  # split by ICT's per-vertex shares of the pair
+            mag = np.stack([np.linalg.norm(E_all[i], axis=1) for i in slots])
+            share = np.where(mag.sum(0) > 0, mag / np.maximum(mag.sum(0), 1e-300), 1.0 / len(slots))
+            for i, sh in zip(slots, share):
+                fields[i] = C * sh[:, None]
+        learned[slots] = True
+    return Convention(fields, learned, [ex.name for ex in examples], rig_checksum(rig),
+                      {k: getattr(prm, k) for k in prm.__dataclass_fields__})

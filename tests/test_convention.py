@@ -1,0 +1,99 @@
+"""ARKit conventions learned from artist rigs (nfrtool.rigfit.convention)."""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from nfrtool.exchange.names import AU_NAMES
+from nfrtool.rigfit.convention import (
+    Convention,
+    ConventionParams,
+    RigExample,
+    learn_convention,
+    rig_checksum,
+    template_operator,
+)
+from nfrtool.rigfit.neutral import NeutralFit
+
+
+def _grid(n=12):
+    x, y = np.meshgrid(np.linspace(-5, 5, n), np.linspace(-5, 5, n))
+    V = np.c_[x.ravel(), y.ravel(), np.zeros(n * n)]
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    return V, np.r_[np.c_[a, b, d], np.c_[a, d, c]]
+
+
+def _identity_fit(V, F):
+    """A fit whose mesh is the template itself: each vertex on a triangle corner."""
+    tri = np.array([np.flatnonzero((F == v).any(axis=1))[0] for v in range(len(V))])
+    bary = (F[tri] == np.arange(len(V))[:, None]).astype(np.float64)
+    return NeutralFit(1.0, np.eye(3), np.zeros(3), np.zeros(100), np.zeros(53), V, V, F, tri, bary,
+                      np.zeros(len(V)))
+
+
+@pytest.fixture(scope="module")
+def toy():
+    V, F = _grid()
+    rng = np.random.default_rng(0)
+    E = rng.normal(0, 0.3, (53, len(V), 3))  # ICT: motion everywhere
+    rig = SimpleNamespace(neutral=V, faces=F, expression=E)
+    local = np.zeros((len(V), 3))
+    near = np.linalg.norm(V[:, :2] - [2.0, 1.0], axis=1) < 2.5
+    local[near, 2] = 0.5  # the artists' jawOpen: one patch, pushed out
+    return V, F, rig, local, near
+
+
+def test_operator_reproduces_template_fields(toy):
+    V, F, rig, local, _ = toy
+    T = template_operator(_identity_fit(V, F))
+    assert np.allclose(T @ local, local)
+
+
+def test_consensus_of_artists_is_learned_where_they_agree(toy):
+    """Two artist rigs agree on a local jawOpen (one patch, still elsewhere); ICT moves everywhere: the
+    L1 consensus keeps the artists' patch and is still where they are (known answer), not ICT's shape."""
+    V, F, rig, local, near = toy
+    fit = _identity_fit(V, F)
+    ex = [RigExample(fit, {"jawOpen": local}, "a"), RigExample(fit, {"JawOpen": local * 1.0}, "b")]
+    conv = learn_convention(ex, rig, ConventionParams(iters=25, smooth=0.01), progress=False)
+    k = AU_NAMES.index("jawOpen")
+    C = conv.fields[k]
+    assert conv.learned[k] and conv.learned.sum() == 1
+    assert np.abs(C[~near]).max() < 0.05  # still where the artists are still (ICT: ~0.3 rms there)
+    assert np.abs(C[near, 2] - 0.5).mean() < 0.05
+    other = AU_NAMES.index("mouthSmile_L")
+    assert np.array_equal(conv.fields[other], rig.expression[other].astype(np.float32))  # no data: ICT's
+
+
+def test_pairs_split_by_ict_shares(toy):
+    """browInnerUp (one ARKit name, two ICT slots) is learned whole; the halves sum to it."""
+    V, F, rig, local, _ = toy
+    fit = _identity_fit(V, F)
+    conv = learn_convention([RigExample(fit, {"browInnerUp": local})], rig, ConventionParams(iters=5),
+                            progress=False)
+    L, R = AU_NAMES.index("browInnerUp_L"), AU_NAMES.index("browInnerUp_R")
+    assert conv.learned[L] and conv.learned[R]
+    whole = learn_convention([RigExample(fit, {"browInnerUp": local})], rig, ConventionParams(iters=5),
+                             progress=False).fields[L] + conv.fields[R]
+    assert np.allclose(conv.fields[L] + conv.fields[R], whole, atol=1e-5)
+
+
+def test_save_load_round_trip_and_checksum(toy, tmp_path):
+    V, F, rig, local, _ = toy
+    conv = Convention(rig.expression.astype(np.float32), np.zeros(53, bool), ["x"], rig_checksum(rig))
+    back = Convention.load(conv.save(tmp_path / "c.npz"))
+    assert np.array_equal(back.fields, conv.fields) and back.sources == ["x"] and back.matches(rig)
+    other = SimpleNamespace(neutral=V + 1.0, faces=F, expression=rig.expression)
+    assert not back.matches(other)
+
+
+def test_broken_convention_file_names_it(tmp_path):
+    from nfrtool.core.errors import NfrError
+
+    p = tmp_path / "bad.npz"
+    p.write_bytes(b"not a zip")
+    with pytest.raises(NfrError, match="bad.npz"):
+        Convention.load(p)
