@@ -2,41 +2,23 @@
 
     python benchmarks/rig_sheets.py NEUTRAL GT OURS_DIR OUT.png [--front -y --up +z] [--shapes a,b,...]
 
-NEUTRAL: the head's rest mesh; GT: the artist's targets (a .zip of ARKit_blendshapes/<name>.obj or
-an .npz {names, deltas}); OURS_DIR: what ``nfrtool blendshapes NEUTRAL -o OURS_DIR --names arkit``
+NEUTRAL: the head's rest mesh; GT: the artist's targets (a .zip or folder of <name>.obj, or an .npz
+{names, deltas}; ``-``: none, ours only); OURS_DIR: what ``nfrtool blendshapes NEUTRAL -o OURS_DIR --names arkit``
 wrote. Each row is one shape: artist front, ours front, artist side, ours side, coloured by the
 displacement length (same colour scale per row, yellow = the row's largest artist motion).
 """
 from __future__ import annotations
 
 import argparse
-import io
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
-from nfrtool.exchange.mesh import read_mesh
+from nfrtool.exchange.mesh import read_mesh, read_target_deltas
 from nfrtool.geometry.render import Renderer, contact_sheet, fit_to_box, heatmap_colors, save_png
 from nfrtool.standardize.axes import axes_rotation
 
 DEFAULT_SHAPES = "jawOpen,eyeBlinkLeft,mouthSmileLeft,mouthFunnel,eyeLookOutLeft"
-
-
-def artist_deltas(gt: str, neutral: np.ndarray) -> dict[str, np.ndarray]:
-    """{lower-case ARKit name: (V, 3) deltas} of the artist's targets."""
-    out = {}
-    if gt.endswith(".zip"):
-        z = zipfile.ZipFile(gt)
-        for n in z.namelist():
-            if n.endswith(".obj") and "neutral" not in n.lower():
-                txt = z.read(n).decode()
-                v = np.loadtxt(io.StringIO("\n".join(l[2:] for l in txt.splitlines() if l.startswith("v "))))
-                out[Path(n).stem.lower()] = v[:, :3] - neutral
-    else:
-        d = np.load(gt)
-        out = {str(n).lower(): np.asarray(dv, np.float64) for n, dv in zip(d["names"], d["deltas"])}
-    return out
 
 
 def main(argv=None) -> None:
@@ -52,7 +34,7 @@ def main(argv=None) -> None:
     m = read_mesh(a.neutral)
     R = axes_rotation(a.front, a.up)
     P = m.vertices @ R.T
-    gt = artist_deltas(a.gt, m.vertices)
+    gt = {k.lower(): v for k, v in read_target_deltas(a.gt, m.vertices).items()} if a.gt != "-" else {}
     ours = {p.stem.lower(): read_mesh(p).vertices - m.vertices for p in Path(a.ours).glob("*.obj")}
     cells, labels = [], []
     with Renderer(size=256, flat=False) as r:

@@ -85,7 +85,8 @@ def test_save_load_round_trip_and_checksum(toy, tmp_path):
     V, F, rig, local, _ = toy
     conv = Convention(rig.expression.astype(np.float32), np.zeros(53, bool), ["x"], rig_checksum(rig))
     back = Convention.load(conv.save(tmp_path / "c.npz"))
-    assert np.array_equal(back.fields, conv.fields) and back.sources == ["x"] and back.matches(rig)
+    assert back.fields.dtype == np.float32  # stored as float16: 1e-3 relative
+    assert np.allclose(back.fields, conv.fields, rtol=1e-3, atol=1e-4) and back.sources == ["x"] and back.matches(rig)
     other = SimpleNamespace(neutral=V + 1.0, faces=F, expression=rig.expression)
     assert not back.matches(other)
 
@@ -97,3 +98,45 @@ def test_broken_convention_file_names_it(tmp_path):
     p.write_bytes(b"not a zip")
     with pytest.raises(NfrError, match="bad.npz"):
         Convention.load(p)
+
+
+def _median_error(tp, deltas, targets):
+    from nfrtool.exchange.names import shapes_for_names
+
+    user = tp.to_user(tp.vertices[None] + deltas) - tp.user.vertices
+    arr, names = shapes_for_names(user, "arkit", warn_tongue=False)
+    ours = {n.lower(): a for n, a in zip(names, arr)}
+    err = [np.linalg.norm(ours[k.lower()] - g, axis=1).sum() / np.linalg.norm(g, axis=1).sum()
+           for k, g in targets.items() if k.lower() in ours and np.abs(g).sum() > 0]
+    return float(np.median(err)), int((np.array(err) < 1).sum())
+
+
+@pytest.mark.slow
+@pytest.mark.facekit
+@pytest.mark.parametrize("head, axes", [("unity_sloth", {"front": "+z", "up": "+y"}),
+                                        ("rocketbox_f002_head", {})])
+def test_packaged_convention_beats_icts_shapes(facekit_dir, wild_dir, head, axes):
+    """The exported shapes follow the packaged convention, not ICT's shapes one-to-one: on the sloth
+    (held out of the package) and the Rocketbox head its artist's targets are matched better
+    (measured: sloth 1.65 -> 1.26, Rocketbox 2.68 -> 0.26 in-sample; benchmarks/conventions.py)."""
+    from nfrtool.backends.common import RigTarget
+    from nfrtool.exchange.mesh import read_mesh, read_target_deltas
+    from nfrtool.faces.facekit import FaceKit
+    from nfrtool.rigfit.convention import default_convention
+    from nfrtool.standardize.frame import prepare
+
+    fk = FaceKit.of(facekit_dir)
+    rig = fk.fit_rig()
+    conv = default_convention(rig)
+    assert conv is not None and conv.learned.sum() >= 51 and "sloth" not in conv.sources
+    mesh = read_mesh(wild_dir / "rigged" / f"{head}_neutral.obj")
+    targets = {k: v for k, v in read_target_deltas(wild_dir / "rigged" / f"{head}_blendshapes.npz",
+                                                   mesh.vertices).items() if k.lower() != "tongueout"}
+    tp = prepare(mesh, True, "auto", fk, **axes)
+    learned = RigTarget(rig, tp.vertices, tp.faces)
+    one_to_one = RigTarget(rig, tp.vertices, tp.faces, convention=None)
+    m_l, better_l = _median_error(tp, learned.blendshapes(), targets)
+    m_i, better_i = _median_error(tp, one_to_one.blendshapes(), targets)
+    assert m_l < 0.85 * m_i, (m_l, m_i)
+    assert better_l >= better_i
+    assert np.array_equal(learned.deform(np.eye(53)[:2]), one_to_one.deform(np.eye(53)[:2]))  # frames: ICT's

@@ -130,6 +130,12 @@ def test_fit_expressions_recovers_weights(rigs, sequence, retargeted):
     gt = low.evaluate(np.tile(wid, (len(W), 1)), W)
     moved = 10 * np.linalg.norm((gt - gt.mean(1, keepdims=True)) - (est - est.mean(1, keepdims=True)), axis=-1)
     assert np.median(moved) < 0.42, np.median(moved)  # measured 0.212 mm
+    # the fit's FrameSolver (tracking, identity and pose fixed) reads its own frames back, and a new
+    # frame of the subject (a mix of two) with one bounded least squares: no refit
+    W2, r2 = ef.solver.solve(frames)
+    assert np.abs(W2 - weights).max() < 1e-9 and np.allclose(r2, residual)
+    mix, _ = ef.solver.solve(0.5 * (frames[:1] + frames[1:2]))
+    assert np.abs(mix[0] - 0.5 * (W[0] + W[1])).mean() < 0.01
 
 
 @pytest.mark.slow  # > 3 s on 2 cores (quick tier: pytest -m 'not slow')

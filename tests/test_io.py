@@ -169,3 +169,32 @@ def test_check_writable_probes_folders_permission_bits_do_not_tell():
 
     with pytest.raises(NfrError, match="cannot write here"):
         check_writable([Path("/proc/x.obj")], kind="file")
+
+
+def test_read_sequence_fast_path_matches_full_reader(tmp_path):
+    """OBJ frames sharing the first frame's bytes outside the vertex block parse only that block: the same
+    positions as the full reader; a frame with other faces, a NaN or a short vertex line still fails naming it."""
+    import pytest
+
+    from nfrtool.core.errors import MeshError
+    from nfrtool.exchange.mesh import read_mesh, write_mesh
+    from nfrtool.exchange.sequence import ObjLayout, read_sequence
+    from nfrtool.faces.procedural import IDENTITIES, grid_face
+
+    v, f = grid_face(IDENTITIES["ada"], n=12)
+    rng = np.random.default_rng(0)
+    paths = []
+    for i in range(5):
+        paths.append(write_mesh(tmp_path / f"f{i}.obj", vertices=v + 0.1 * rng.standard_normal(v.shape), faces=f))
+    assert ObjLayout.of(paths[0], len(v)) is not None
+    first, frames = read_sequence(paths)
+    assert np.array_equal(frames, np.stack([read_mesh(p).vertices for p in paths]))
+    text = paths[2].read_text().splitlines()
+    k = next(i for i, ln in enumerate(text) if ln.startswith("v "))
+    (tmp_path / "nan.obj").write_text("\n".join(text[:k] + ["v nan 0 0"] + text[k + 1:]) + "\n")
+    (tmp_path / "short.obj").write_text("\n".join(text[:k] + ["v 1 2"] + text[k + 1:]) + "\n")
+    write_mesh(tmp_path / "other.obj", vertices=v, faces=f[::-1])
+    for bad, word in (("nan.obj", "NaN"), ("short.obj", "vertex"), ("other.obj", "topology")):
+        with pytest.raises(MeshError, match=word) as e:
+            read_sequence([paths[0], tmp_path / bad])
+        assert bad in str(e.value.path)

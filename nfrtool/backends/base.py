@@ -57,8 +57,8 @@ class MotionBackend(Backend, Protocol):
     def rig_explains(self) -> bool:
         """Whether the last estimate found ICT-made motion (its rig weights then carry it better than a transfer)."""
 
-    def estimate_codes(self, n_frames: int) -> np.ndarray | None:
-        """The last estimate's codes (n_frames, CODE_SIZE), or None unless it fitted every one of n_frames frames."""
+    def estimate_codes(self, n_frames: int, frames: np.ndarray | None = None) -> np.ndarray | None:
+        """The last estimate's codes (n_frames, CODE_SIZE), from its fit (held fixed for ``frames`` it did not use), or None."""
 
     def transfer(self, src_neutral: np.ndarray | None, src_frames: np.ndarray, src_faces: np.ndarray,
                  target: Target, progress: bool = True) -> np.ndarray:

@@ -49,33 +49,48 @@ def rig_codes(rig, frames: np.ndarray, faces: np.ndarray, neutral: np.ndarray | 
 
 
 class RigTarget:
-    """A neutral target (V, 3) fitted once with the ICT ``rig``: its (53, V, 3) blendshape displacements."""
+    """A neutral target (V, 3) fitted once with the ICT ``rig``: its (53, V, 3) blendshape displacements.
 
-    def __init__(self, rig, vertices: np.ndarray, faces: np.ndarray):
+    ``convention``: the ARKit convention its exported shapes follow (:meth:`blendshapes`):
+    ``"default"`` the packaged one learned from artist rigs (:func:`nfrtool.rigfit.convention.default_convention`;
+    ICT's own shapes when it does not belong to this rig), None ICT's shapes one-to-one, or a
+    :class:`~nfrtool.rigfit.convention.Convention`."""
+
+    def __init__(self, rig, vertices: np.ndarray, faces: np.ndarray, convention="default"):
+        from nfrtool.rigfit.convention import default_convention
         from nfrtool.rigfit.fitcache import blendshape_deltas_cached, fit_neutral_cached
 
         self.vertices = np.asarray(vertices, np.float64)
+        self.faces = np.asarray(faces, np.int64)
+        self.rig = rig
         info(f"fitting the ICT rig to the target ({len(self.vertices)} vertices)")
-        fit = fit_neutral_cached(self.vertices, faces, rig)  # fit_neutral, never redone
-        self.deltas = blendshape_deltas_cached(fit, rig, self.vertices, faces)  # (53, V, 3)
+        self.fit = fit_neutral_cached(self.vertices, faces, rig)  # fit_neutral, never redone
+        self.deltas = blendshape_deltas_cached(self.fit, rig, self.vertices, faces)  # (53, V, 3)
+        self.convention = default_convention(rig) if isinstance(convention, str) else convention
+        self._exported: np.ndarray | None = None
 
     def deform(self, codes: np.ndarray, batch: int = 0) -> np.ndarray:
         """Codes (N, CODE_SIZE) or AU weights (N, 53) -> vertices (N, V, 3): the neutral plus the
-        weighted exact deltas (``batch`` unused)."""
+        weighted exact ICT deltas (``batch`` unused): what the ICT inverse rig's codes mean."""
         w = np.atleast_2d(np.asarray(codes, np.float64))[:, :N_AU]
         return self.vertices + np.einsum("nk,kvd->nvd", w, self.deltas)
 
     def blendshapes(self) -> np.ndarray:
-        """(53, V, 3) exported blendshapes: the deltas less ICT's sub-millimetre far-field motion
-        (:func:`nfrtool.fit.noise_floor`, ``BLENDSHAPE_FLOOR_CM``; ARKit face mesh vs its artist's
-        targets: median 0.685 -> 0.604, 43 -> 46 of 51 better than nothing; 0.606, 47/51 with the
-        eyelids kept apart). ``deform`` keeps the exact deltas (a floor costs the ICT cross-topology
-        retarget 0.03 -> 0.33 mm). What is left is ICT's shapes against an artist's, not how they are
-        carried: no carrying of each ICT shape onto its ARKit namesake beats 0.556 there, even at the
-        best amplitude per shape (``benchmarks/blendshapes.py --ceiling``)."""
-        from nfrtool.rigfit.blendshapes import noise_floor
+        """(53, V, 3) exported blendshapes: the convention's shapes carried like ICT's (leave-one-out
+        over the dev artist rigs: ``benchmarks/conventions.py``), less the sub-millimetre far-field
+        motion (:func:`nfrtool.rigfit.blendshapes.noise_floor`, ``BLENDSHAPE_FLOOR_CM``; ARKit face
+        mesh vs its artist's targets with ICT's shapes: median 0.685 -> 0.604). ``deform`` keeps ICT's
+        exact deltas (a floor costs the ICT cross-topology retarget 0.03 -> 0.33 mm). Blinks close the
+        head's own lid aperture (:func:`nfrtool.rigfit.blendshapes.close_lids`)."""
+        from nfrtool.rigfit.blendshapes import close_lids, noise_floor
+        from nfrtool.rigfit.fitcache import blendshape_deltas_cached
 
-        return noise_floor(self.deltas, BLENDSHAPE_FLOOR_CM)
+        if self._exported is None:
+            d = self.deltas if self.convention is None else blendshape_deltas_cached(
+                self.fit, self.rig, self.vertices, self.faces, shapes=self.convention.fields)
+            d = close_lids(self.vertices, self.faces, self.fit, d)
+            self._exported = noise_floor(d, BLENDSHAPE_FLOOR_CM)
+        return self._exported
 
 
 @dataclass(frozen=True)
@@ -180,7 +195,8 @@ def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: Neutral
     keeps only what lies in the frames' affine hull. Motion the rig fits to within
     ``params.rig_explains_cm`` (ICT-made) is exact: each frame minus its rig displacement.
     ``fit``: an :class:`nfrtool.fit.ExpressionFit` of those frames already made. Returns
-    (neutral, info); info's ``weights`` and ``rig_residual_cm`` are the first fit's.
+    (neutral, info); info's ``weights`` and ``rig_residual_cm`` are the first fit's, its ``solver`` that
+    fit's :class:`~nfrtool.rigfit.expressions.FrameSolver` (the weights of any frame of the subject).
     """
     from nfrtool.rigfit.expressions import fit_expressions
     from nfrtool.rigfit.neutral import NeutralFit
@@ -206,6 +222,6 @@ def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: Neutral
         est = neutral_from_rest(Fs, disp, Fs[still], still_disp, params)
     return est, {"frames": len(sub), "weights_sum_mean": float(W.sum(axis=1).mean()),
                  "rig_residual_cm": float(np.median(ef.residual)), "frame_ids": sub, "weights": W,
-                 "still_frames": sub[still]}
+                 "still_frames": sub[still], "solver": getattr(ef, "solver", None)}
 
 

@@ -44,14 +44,20 @@ class TransferParams(NeutralParams):
     of a missing source neutral; its ``rig_explains_cm`` also decides :meth:`TransferBackend.rig_explains`).
 
     registration: :class:`nfrtool.correspond.RegistrationParams`; batch: frames per Poisson
-    solve; chunk, subspace_min_frames, subspace_tol, frame_tol, max_rank_fraction: the
-    subspace solve of long sequences (see :func:`transfer_frames`; relative Frobenius norms);
+    solve (their right-hand sides built at once, back-substituted one frame's columns at a time);
+    subspace (off by default), chunk, subspace_min_frames, subspace_tol, frame_tol, max_rank_fraction: the
+    subspace solve of long sequences (see :func:`transfer_frames`; relative Frobenius norms). Off since
+    the batched solve got cheaper: on 120 real-speech frames onto 10k triangles (2-core sandbox) the
+    exact batched solve takes 4.7 ms per frame, the subspace path 12.9 ms (its eigen-decomposition, then
+    its rank test sends the frames to the exact solve anyway), and only the exact solve gives every
+    frame's own answer to rounding;
     solver: ``edges`` (:class:`EdgeSolver`, Sumner & Popovic's form) or ``gradients``
     (:class:`nfrtool.geometry.PoissonSolver`).
     """
 
     registration: RegistrationParams = field(default_factory=RegistrationParams)
     batch: int = 32
+    subspace: bool = False
     chunk: int = 512
     subspace_min_frames: int = 48
     subspace_tol: float = 1e-4
@@ -132,7 +138,7 @@ def transfer_frames(src_neutral: np.ndarray, src_frames: np.ndarray, src_faces: 
     target triangles (``corr.face_map``), one pre-factored Poisson solve; the translation is
     the source's mean displacement at the corresponded points.
 
-    The transfer is linear in the Jacobians, so a long sequence is solved in its own subspace:
+    The transfer is linear in the Jacobians, so with ``params.subspace`` a long sequence is solved in its own subspace:
     per chunk of ``params.chunk`` frames, the Jacobians' mean and principal directions (up to
     relative residual ``params.subspace_tol``) are solved once and every frame is their
     combination; a frame the subspace does not hold (residual above ``params.frame_tol``) is
@@ -157,7 +163,7 @@ def transfer_frames(src_neutral: np.ndarray, src_frames: np.ndarray, src_faces: 
         """(B, Fs*9) conjugated source Jacobians -> zero-mean target vertices (B, Vt, 3)."""
         return _solve_jacobians(Jc, fm, solver, (Fs, Ft, Vt), batch, clock)
 
-    chunk = max(int(prm.chunk), 1)
+    chunk = max(int(prm.chunk if prm.subspace else batch), 1)  # without the subspace: one batch's Jacobians at a time
     rng = range(0, N, chunk)
     it = progress_bar(rng, desc="transfer", total=len(rng)) if progress and len(rng) > 1 else rng
     base = np.asarray(tgt_vertices, np.float64)[solver.referenced].mean(axis=0)
@@ -165,7 +171,7 @@ def transfer_frames(src_neutral: np.ndarray, src_frames: np.ndarray, src_faces: 
         P = Fr[s:s + chunk]
         n = len(P)
         J = _conjugated_jacobians(P, R, jop.faces, Einv, jop.ok)
-        X = _subspace_transfer(J, prm, exact) if n >= prm.subspace_min_frames else None
+        X = _subspace_transfer(J, prm, exact) if prm.subspace and n >= prm.subspace_min_frames else None
         if X is None:
             X = exact(J)
         shift = np.einsum("v,bvd->bd", vm_mean, P - sv) @ R.T
@@ -209,9 +215,11 @@ def _solve_jacobians(Jc: np.ndarray, fm, solver, sizes: tuple[int, int, int], ba
         Jb = Jc[a:a + batch]
         B = len(Jb)
         Jt = fm @ Jb.reshape(B, Fs, 9).transpose(1, 0, 2).reshape(Fs, 9 * B)  # (Ft, 9B)
-        Jt = np.moveaxis(Jt.reshape(Ft, B, 3, 3), 1, 0)
         t = time.perf_counter()
-        res[a:a + B] = solver.solve(Jt)
+        if hasattr(solver, "solve_faces_major"):  # the edge form takes (Ft, B, 3, 3) as the mixing gives it
+            res[a:a + B] = solver.solve_faces_major(Jt.reshape(Ft, B, 3, 3))
+        else:
+            res[a:a + B] = solver.solve(np.moveaxis(Jt.reshape(Ft, B, 3, 3), 1, 0))
         clock["poisson_s"] += time.perf_counter() - t
         clock["solves"] += B
     return res
@@ -277,12 +285,20 @@ class TransferBackend:
         est, self.last_estimate = estimate_neutral(frames, faces, self.ict_rig(), self.params)
         return est
 
-    def estimate_codes(self, n_frames: int) -> np.ndarray | None:
-        """The last estimate's rig codes (n_frames, 128) when it used every one of ``n_frames`` frames."""
+    def estimate_codes(self, n_frames: int, frames: np.ndarray | None = None) -> np.ndarray | None:
+        """The last estimate's rig codes (n_frames, 128): its weights when it used every one of ``n_frames``
+        frames, else, given the ``frames`` (n_frames, V, 3) it was estimated from, every frame read by its
+        fit's :class:`~nfrtool.rigfit.expressions.FrameSolver` (identity, pose and tracking fixed: one bounded
+        least squares per frame, no refit); None otherwise."""
         e = self.last_estimate
-        if e.get("weights") is None or len(e.get("frame_ids", [])) != n_frames:
+        if e.get("weights") is None:
             return None
-        W = np.asarray(e["weights"])
+        if len(e.get("frame_ids", [])) == n_frames:
+            W = np.asarray(e["weights"])
+        elif frames is not None and e.get("solver") is not None and len(frames) == n_frames:
+            W, _ = e["solver"].solve(frames)
+        else:
+            return None
         return np.concatenate([W, np.zeros((len(W), CODE_SIZE - W.shape[1]))], axis=1)
 
     def rig_explains(self) -> bool:

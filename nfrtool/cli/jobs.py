@@ -59,17 +59,23 @@ def retarget_cmd(src, tgt, out, codes, skip_existing, batch, source_neutral, nam
 @click.option("--neutral", type=InputPath("file"), default=None,
               help="The subject's neutral mesh (same topology): weights relative to it (best for few meshes).")
 @names_option
+@click.option("--jobs", "-j", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Worker processes for meshes of different topologies (one subject each; the same weights).")
+@click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
+              help="Fit them on this Dask distributed scheduler instead (pip install 'nfrtool[dask]').")
 @job_options
-def encode_cmd(meshes, out, extended, fmt, fps, neutral, names, json_path, **job):
+def encode_cmd(meshes, out, extended, fmt, fps, neutral, names, jobs, scheduler, json_path, **job):
     """Inverse rig: the 53 named blendshape weights of each mesh.
 
     Meshes of one topology are read as one subject (identity shared by all); without
     --neutral a single mesh's identity and expression can trade off, so give the neutral
-    when you have it."""
+    when you have it. Meshes of different topologies are fitted one by one (--jobs N: N at once)."""
+    from nfrtool.jobs.batch import BatchOptions
     from nfrtool.jobs.retarget import encode
 
     done(encode(list(meshes), out, extended=extended, fmt=fmt, neutral=neutral,
-                options=_job(**job, names=names, fps=fps)), json_path)
+                options=_job(**job, names=names, fps=fps), batch=BatchOptions(jobs=jobs, scheduler=scheduler)),
+         json_path)
 
 
 @command("rig")

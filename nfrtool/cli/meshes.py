@@ -73,13 +73,18 @@ def transfer_cmd(meshes: tuple[str, ...], out: str, correspondence: str | None, 
 @click.option("--fps", type=float, default=24.0, show_default=True, help="Animation frame rate.")
 @click.option("--size", type=int, default=256, show_default=True, help="Pixels per image.")
 @click.option("--every", type=click.IntRange(min=1), default=1, show_default=True, help="Use every N-th mesh only.")
-def render_cmd(meshes, out, view, compare, vmax, cols, fps, size, every) -> None:
+@click.option("--jobs", "-j", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Worker processes rendering the previews (the same images as with 1).")
+@click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
+              help="Render the previews on this Dask distributed scheduler (pip install 'nfrtool[dask]').")
+def render_cmd(meshes, out, view, compare, vmax, cols, fps, size, every, jobs, scheduler) -> None:
     """Shaded previews, distance heatmaps, contact sheets and GIF/MP4 of meshes."""
     from nfrtool.exchange.sequence import resolve_inputs
+    from nfrtool.jobs.batch import BatchOptions
     from nfrtool.jobs.files import render_files
 
     render_files(resolve_inputs(meshes)[::every], out, view=view, compare=compare, vmax=vmax, cols=cols, fps=fps,
-                 size=size)
+                 size=size, batch=BatchOptions(jobs=jobs, scheduler=scheduler))
 
 
 @command("check")

@@ -195,6 +195,29 @@ def job_options(f):
     return f
 
 
+def batch_options(f):
+    """``--jobs N``, ``--scheduler tcp://HOST:PORT`` and ``--skip-existing`` of the per-file folder commands
+    (:class:`nfrtool.jobs.batch.BatchOptions`)."""
+    f = click.option("--manifest", type=OutputPath("file"), default=None,
+                     help="Write the batch's manifest (done / failed / skipped) here (default with --jobs, "
+                          "--scheduler or --skip-existing: OUT/nfrtool-manifest.json).")(f)
+    f = click.option("--skip-existing", is_flag=True,
+                     help="Leave inputs whose output already exists (resume a killed batch).")(f)
+    f = click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                     help="Run the per-file jobs on this Dask distributed scheduler (pip install 'nfrtool[dask]').")(f)
+    f = click.option("--jobs", "-j", type=click.IntRange(min=1), default=1, show_default=True,
+                     help="Worker processes (one file each at a time; outputs are the same as with 1).")(f)
+    return f
+
+
+def batch_of(jobs: int, scheduler: str | None, skip_existing: bool, manifest: str | None = None):
+    """The :class:`~nfrtool.jobs.batch.BatchOptions` of the ``batch_options`` values."""
+    from nfrtool.jobs.batch import BatchOptions
+
+    return BatchOptions(jobs=jobs, scheduler=scheduler, skip_existing=skip_existing,
+                        manifest=None if manifest is None else Path(manifest))
+
+
 __all__ = ["InputPath", "OutputPath", "AxisType", "AliasOption", "out_option", "facekit_option", "json_option",
            "units_option", "orientation_options", "method_option", "model_option", "arkit_option", "job_options",
-           "methods", "FACEKIT_HELP"]
+           "batch_options", "batch_of", "methods", "FACEKIT_HELP"]

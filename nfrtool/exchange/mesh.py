@@ -321,6 +321,24 @@ def read_blendshape_set(path: str | Path, n_vertices: int) -> dict[str, np.ndarr
     return out
 
 
+def read_target_deltas(path: str | Path, neutral: np.ndarray) -> dict[str, np.ndarray]:
+    """An artist's blendshape targets as displacements {name: (V, 3)} from the rest ``neutral`` (V, 3):
+    a folder or zip of target meshes (:func:`read_blendshape_set`) or an ``.npz`` with ``names`` (S,)
+    and ``deltas`` (S, V, 3) (already displacements). :class:`MeshError` naming the file otherwise."""
+    nv = np.asarray(neutral, np.float64)
+    path = Path(path)
+    if path.suffix.lower() != ".npz":
+        return {k: v - nv for k, v in read_blendshape_set(path, len(nv)).items()}
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            names, deltas = [str(n) for n in z["names"]], np.asarray(z["deltas"], np.float64)
+    except (OSError, KeyError, ValueError) as err:
+        raise MeshError(f"not an npz of blendshape deltas with 'names' and 'deltas' ({err})", path) from err
+    if deltas.shape != (len(names), len(nv), 3):
+        raise MeshError(f"deltas have shape {deltas.shape}, expected ({len(names)}, {len(nv)}, 3)", path)
+    return dict(zip(names, deltas))
+
+
 #: largest share of non-manifold edges (shared by 3+ triangles) a mesh may have and still count as a surface
 MAX_NON_MANIFOLD = 0.05
 

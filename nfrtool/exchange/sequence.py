@@ -4,6 +4,8 @@ from __future__ import annotations
 import glob as _glob
 import os
 import sys
+import threading
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -55,10 +57,50 @@ def resolve_inputs(specs: list[str] | tuple[str, ...], stdin=None) -> list[Path]
     return out
 
 
+@dataclass(frozen=True)
+class ObjLayout:
+    """The byte layout of an OBJ frame whose ``v`` lines form one block: the bytes before it (``head``)
+    and after it (``tail``: texture coordinates, faces, ...) and its vertex count. A frame of the same
+    sequence with the same head and tail bytes has the same topology and UVs, so only its vertex block
+    needs parsing (:meth:`read`); a frame that does not match takes the general reader."""
+
+    head: bytes
+    tail: bytes
+    n_vertices: int
+
+    @classmethod
+    def of(cls, path: Path, n_vertices: int) -> ObjLayout | None:
+        """The layout of the OBJ at ``path`` (its reader found ``n_vertices``), or None (not an OBJ, or its
+        ``v`` lines are not one block)."""
+        if path.suffix.lower() != ".obj":
+            return None
+        lines = path.read_bytes().splitlines(keepends=True)
+        vl = [i for i, ln in enumerate(lines) if ln.startswith(b"v ")]
+        if len(vl) != n_vertices or not vl or vl[-1] - vl[0] + 1 != len(vl):
+            return None
+        return cls(b"".join(lines[:vl[0]]), b"".join(lines[vl[-1] + 1:]), n_vertices)
+
+    def read(self, path: Path) -> np.ndarray | None:
+        """(V, 3) float64 vertices of a frame with this layout (every ``v`` line exactly 3 numbers), or None."""
+        data = path.read_bytes()
+        if len(data) < len(self.head) + len(self.tail) or not (data.startswith(self.head) and data.endswith(self.tail)):
+            return None
+        tok = data[len(self.head):len(data) - len(self.tail)].split()
+        if len(tok) != 4 * self.n_vertices or tok[0::4].count(b"v") != self.n_vertices:
+            return None
+        del tok[0::4]
+        try:
+            return np.array(tok, dtype=np.float64).reshape(self.n_vertices, 3)
+        except ValueError:
+            return None
+
+
 def read_sequence(paths: list[Path], progress: bool = False) -> tuple[Mesh, np.ndarray]:
     """Read frames sharing one topology: (first frame's Mesh, (N, V, 3) float64 positions).
 
-    Raises :class:`MeshError` naming the first frame whose topology differs from the first.
+    OBJ frames whose bytes outside the vertex block equal the first frame's (:class:`ObjLayout`: what
+    a sequence exporter writes) parse only their vertex block, vectorised; others are read in full and
+    compared. Raises :class:`MeshError` naming the first frame whose topology differs from the first.
     """
     from nfrtool.core.progress import progress_bar
 
@@ -67,8 +109,14 @@ def read_sequence(paths: list[Path], progress: bool = False) -> tuple[Mesh, np.n
     first = read_mesh(paths[0])
     frames = np.empty((len(paths), first.n_vertices, 3))
     frames[0] = first.vertices
+    layout = ObjLayout.of(Path(paths[0]), first.n_vertices) if len(paths) > 1 else None
     for i, p in enumerate(progress_bar(paths[1:], desc="reading", disable=not progress, total=len(paths), initial=1),
                           start=1):
+        v = layout.read(Path(p)) if layout is not None and Path(p).is_file() else None
+        if v is not None:
+            check_positions(v, first.faces, p)
+            frames[i] = v
+            continue
         m = read_mesh(p, check=False)  # the topology checks were done on the first frame
         if m.n_vertices != first.n_vertices or m.n_faces != first.n_faces or not np.array_equal(m.faces, first.faces):
             read_mesh(p)  # a broken frame says what is broken rather than "topology differs"
@@ -169,3 +217,56 @@ def check_files(paths: list[str | Path]) -> list[dict]:
         rep = m.meta["validation"]
         rows.append({"file": str(p), "ok": True, "vertices": m.n_vertices, "faces": m.n_faces, **rep.as_dict()})
     return rows
+
+
+class BackgroundWriter:
+    """Runs write jobs (callables) in order on one thread while the caller computes the next batch.
+
+    At most ``max_pending`` jobs wait (the caller blocks beyond that: memory stays bounded). Use as a
+    context manager: leaving it waits for every job and raises the first job's error; leaving it by an
+    error drops the jobs not yet started. numpy and the sparse solves release the GIL, so a frame's
+    formatting overlaps the next batch's solve.
+    """
+
+    def __init__(self, max_pending: int = 2):
+        import queue
+
+        self._jobs: queue.Queue = queue.Queue(maxsize=max(int(max_pending), 1))
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="nfrtool-writer", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            if self._error is None:
+                try:
+                    job()
+                except BaseException as exc:  # re-raised in the caller's thread
+                    self._error = exc
+
+    def submit(self, job) -> None:
+        """Queue ``job()`` (raises a failed earlier job's error at once: no more work after a failed write)."""
+        if self._error is not None:
+            raise self._error
+        self._jobs.put(job)
+
+    def close(self) -> None:
+        """Wait for every queued job; raise the first error."""
+        self._jobs.put(None)
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+
+    def __enter__(self) -> BackgroundWriter:
+        return self
+
+    def __exit__(self, kind, value, tb) -> None:
+        if kind is not None:
+            self._error = self._error or value  # skip what is queued
+            self._jobs.put(None)
+            self._thread.join()
+            return
+        self.close()

@@ -34,6 +34,10 @@ class FaceKit:
         self._rigs: dict[str, ICTRig] = {}
         self._fit_rig: ICTRig | None = None
 
+    def __reduce__(self):
+        """A FaceKit pickles as its path: a worker process (``--jobs``, Dask) finds and loads it itself."""
+        return (type(self), (self.path,))
+
     @classmethod
     def of(cls, value: FaceKit | str | Path | None) -> FaceKit:
         """``value`` itself when it is a FaceKit, else a FaceKit of that path (None: the defaults)."""

@@ -29,9 +29,24 @@ def _factorize(A: sp.csc_matrix):
         return spla.splu(A, permc_spec="COLAMD", options={"SymmetricMode": True}), "superlu"
 
 
+#: columns per back-substitution of a factored sparse system (one frame's x, y, z): measured on a 10k-triangle
+#: face, SuperLU takes 2.4 ms per frame this way and 28 ms per frame given 32 frames' 96 columns at once
+RHS_BLOCK = 3
+
+
+def blocked_solve(solve, b: np.ndarray, block: int = RHS_BLOCK) -> np.ndarray:
+    """``solve`` (a factor's back-substitution, (n, k) -> (n, k)) applied to b (n, m) ``block`` columns at a time."""
+    if b.ndim == 1 or b.shape[1] <= block:
+        return solve(b)
+    out = np.empty(b.shape, np.result_type(b, np.float64))
+    for c in range(0, b.shape[1], block):
+        out[:, c:c + block] = solve(np.asfortranarray(b[:, c:c + block]))
+    return out
+
+
 def _factor_solve(lu, backend: str, b: np.ndarray) -> np.ndarray:
-    """Solve with a factor from :func:`_factorize`."""
-    return lu.solve(b) if backend == "superlu" else lu(b)
+    """Solve with a factor from :func:`_factorize` (SuperLU: :data:`RHS_BLOCK` columns at a time)."""
+    return blocked_solve(lu.solve, b) if backend == "superlu" else lu(b)
 
 
 def _as_batch(J: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -266,6 +281,7 @@ class EdgeSolver:
         A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * nF, nV))
         self.At = A.T.tocsr()
         self._lu = spla.splu((A.T @ A + sp.identity(nV) * reg).tocsc(), permc_spec="COLAMD")
+        self._Ew: np.ndarray | None = None
         self.backend = "superlu-edges"
         ncomp, labels = connected_components(self.faces, nV)
         self.referenced = labels >= 0
@@ -275,9 +291,21 @@ class EdgeSolver:
     def solve(self, J: np.ndarray) -> np.ndarray:
         """Jacobians (B, F, 3, 3) -> vertices (B, V, 3), zero mean over the referenced vertices."""
         J = np.asarray(J, np.float64)
-        B, F = len(J), len(self.faces)
-        r = np.einsum("bfij,kfj->kfbi", J, self.E) * self.w[None, :, None, None]  # (3, F, B, 3)
-        X = self._lu.solve(self.At @ r.reshape(3 * F, 3 * B)).reshape(len(self.rest), B, 3).transpose(1, 0, 2)
+        return self.solve_faces_major(np.ascontiguousarray(J.transpose(1, 0, 2, 3)))
+
+    def solve_faces_major(self, Jf: np.ndarray) -> np.ndarray:
+        """Jacobians laid out faces first, (F, B, 3, 3) -> vertices (B, V, 3), as :meth:`solve`.
+
+        The right-hand sides of all B frames are one batched product, back-substituted
+        ``RHS_BLOCK`` columns (one frame) at a time: SuperLU's many-column solve is several times
+        slower per column than its three-column one."""
+        Jf = np.asarray(Jf, np.float64)
+        F, B = Jf.shape[:2]
+        if self._Ew is None:
+            self._Ew = np.ascontiguousarray((self.E * self.w[None, :, None]).transpose(1, 2, 0))  # (F, 3 j, 3 k)
+        r = np.matmul(Jf.reshape(F, 3 * B, 3), self._Ew)  # (F, 3B (b, i), 3 k): w_f J_f e_k
+        b = self.At @ np.ascontiguousarray(r.transpose(2, 0, 1)).reshape(3 * F, 3 * B)
+        X = blocked_solve(self._lu.solve, b).reshape(len(self.rest), B, 3).transpose(1, 0, 2)
         for part in self._parts:
             X[:, part] += (self.rest_offset[part].mean(axis=0) - X[:, part].mean(axis=1))[:, None, :]
         X -= X[:, self.referenced].mean(axis=1, keepdims=True)

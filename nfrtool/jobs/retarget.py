@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,10 +29,24 @@ from nfrtool.core.progress import info, progress_bar, warn
 from nfrtool.exchange.mesh import Mesh, read_mesh, write_mesh
 from nfrtool.exchange.names import AU_NAMES, N_AU
 from nfrtool.exchange.rigfile import is_rig_file
-from nfrtool.exchange.sequence import check_writable, output_paths, read_sequence, resolve_inputs
+from nfrtool.exchange.sequence import BackgroundWriter, check_writable, output_paths, read_sequence, resolve_inputs
+from nfrtool.jobs.batch import BatchOptions, check_scheduler, run_batch
 from nfrtool.jobs.options import JobOptions
 from nfrtool.standardize.axes import Pose, axes_rotation
 from nfrtool.standardize.frame import CanonicalFrame, Prepared, prepare, prepare_sequence  # noqa: F401  (public re-export)
+
+
+@dataclass(frozen=True)
+class StreamParams:
+    """How the retarget loop streams frames: ``motion_run`` frames per call of a back end that carries the
+    motion (a subspace solve, ``TransferParams.subspace``, sees runs that long), ``write_ahead`` computed
+    runs waiting for the writer thread at most (memory: write_ahead x run x target vertices x 24 bytes)."""
+
+    motion_run: int = 64
+    write_ahead: int = 2
+
+
+STREAM = StreamParams()
 
 
 def __getattr__(name: str):
@@ -151,28 +166,47 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     carries = carries_motion(backend)
     every = codes or (carries and source_neutral is None and todo)
     need = list(range(len(src_paths))) if every else sorted({0, *todo})
+    clock = {"read_s": time.perf_counter()}
     first, frames = read_sequence([src_paths[i] for i in need], progress=True)
+    clock["standardize_s"] = time.perf_counter()
+    clock["read_s"] = clock["standardize_s"] - clock["read_s"]
     sp, src_canon, neutral = _prepare_source(first, frames, source_neutral, opts)
     tp = opts.prepare(tgt)
+    clock["standardize_s"] = time.perf_counter() - clock["standardize_s"]
     pos = {i: k for k, i in enumerate(need)}
 
-    def write(idx: list[int], canon: np.ndarray) -> None:
+    def write_run(idx: list[int], canon: np.ndarray) -> None:
         user = tp.to_user(canon)
         for k, j in enumerate(idx):
             write_mesh(outs[need[j]], tgt.with_vertices(user[k]))
 
     z = np.zeros((len(src_paths), CODE_SIZE))
-    z[need], motion = retarget_canonical(backend, src_canon, sp.faces, tp.vertices, tp.faces, neutral=neutral,
-                                         todo=[pos[i] for i in todo], codes=bool(codes), batch=opts.batch, emit=write)
+    with BackgroundWriter(STREAM.write_ahead) as writer:  # a run is written while the next one is computed
+        z[need], motion = retarget_canonical(
+            backend, src_canon, sp.faces, tp.vertices, tp.faces, neutral=neutral, todo=[pos[i] for i in todo],
+            codes=bool(codes), batch=opts.batch, emit=lambda idx, canon: writer.submit(lambda: write_run(idx, canon)),
+            timings=clock)
+        t = time.perf_counter()
+    clock["frames_s"] += time.perf_counter() - t  # the last run's writing
     if codes:
         write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=opts.names or "ict")
     dt = time.perf_counter() - t0
     return {"command": "retarget", "method": backend.name, "motion": motion, "frames": len(src_paths), "written": len(todo),
+            "timings": _timings(clock, dt, len(todo)),
             "skipped": len(outs) - len(todo), "target": str(target), "seconds": round(dt, 3),
             **_io(src_paths, target, source_neutral, [*(outs[i] for i in todo), *([codes] if codes else [])]),
             "standardization": _entries(sp, src_paths[0] if source_neutral is None else source_neutral, tp, target),
             "source_standardization": sp.report, "target_standardization": tp.report,
             "summary": f"retargeted {len(todo)} frame(s) onto {Path(target).name} with {backend.name} in {dt:.1f} s"}
+
+
+def _timings(clock: dict, seconds: float, frames: int) -> dict:
+    """The report's ``timings``: the steps' seconds (read, standardize, fit, target, frames), the
+    preparation (everything but the frames) and the cost per frame written (ms: solve or deform + write)."""
+    out = {k: round(v, 3) for k, v in clock.items()}
+    out["preparation_s"] = round(seconds - clock["frames_s"], 3)
+    out["per_frame_ms"] = round(1000 * clock["frames_s"] / max(frames, 1), 2)
+    return out
 
 
 def _io(src_paths: list[Path], target, source_neutral, outputs: list) -> dict:
@@ -194,7 +228,7 @@ def carries_motion(backend: Backend) -> bool:
 def retarget_canonical(backend: Backend, frames: np.ndarray, faces: np.ndarray, target_vertices: np.ndarray,
                        target_faces: np.ndarray, *, neutral: np.ndarray | None = None, todo: list[int] | None = None,
                        codes: bool = False, batch: int = 16, emit: Callable[[list[int], np.ndarray], None],
-                       progress: bool = True) -> tuple[np.ndarray, str]:
+                       progress: bool = True, timings: dict | None = None) -> tuple[np.ndarray, str]:
     """The retarget in the canonical frame (cm), shared by :func:`retarget` and :func:`retarget_arrays`.
 
     ``frames`` (N, V, 3) of one subject sharing ``faces`` (F, 3), its ``neutral`` (V, 3) or None; the
@@ -204,29 +238,47 @@ def retarget_canonical(backend: Backend, frames: np.ndarray, faces: np.ndarray, 
     A back end that carries motion, given no neutral, estimates it; when the ICT rig explains the motion
     its weights drive the target instead. Returns (codes (N, CODE_SIZE), motion: ``codes``, ``transfer``
     or ``rig weights``); the codes are zeros where the motion was carried and ``codes`` is False.
+    ``timings``: filled with the seconds of the fits (``fit_s``: encode, neutral estimate), the target's
+    preparation (``target_s``) and the frames (``frames_s``: transfer or deform, and emit).
     """
     todo = list(range(len(frames))) if todo is None else list(todo)
+    clock = timings if timings is not None else {}
     carries = carries_motion(backend)
+    given = neutral
     z = np.zeros((len(frames), CODE_SIZE))
-    if codes or not carries:
+    t = time.perf_counter()
+    have = not carries
+    if have:
         z[:] = backend.encode(frames, faces, batch=batch, neutral=neutral)
+    clock["fit_s"] = time.perf_counter() - t
+    t = time.perf_counter()
     rig = backend.target(target_vertices, target_faces) if todo else None
+    clock["target_s"] = time.perf_counter() - t
     motion = "transfer" if carries else "codes"
+    t = time.perf_counter()
     if carries and todo and neutral is None:
         neutral = backend.estimate_neutral(frames, faces)
         if backend.rig_explains():  # ICT-made motion: the rig's weights carry it exactly
             info(f"the ICT rig explains the source motion (residual {10 * backend.last_estimate['rig_residual_cm']:.3f} mm): "
                  "its weights drive the target (give --source-neutral to transfer the motion itself)")
-            carries, motion = False, "rig weights"
-            if not codes:
-                est = backend.estimate_codes(len(frames))  # the estimate's fit read every frame already
-                z[:] = est if est is not None else backend.encode(frames, faces, batch=batch)
-    # a back end that carries motion gets long runs of frames at once (it solves a sequence in its subspace)
-    step = max(batch, 512) if carries else batch
+            carries, motion, have = False, "rig weights", True
+            est = backend.estimate_codes(len(frames), frames)  # the estimate's fit, held fixed, reads every frame
+            z[:] = est if est is not None else backend.encode(frames, faces, batch=batch)
+    if codes and not have:  # the codes of motion that is carried: the rig fit's, as without an estimate
+        z[:] = backend.encode(frames, faces, batch=batch, neutral=given)
+    clock["fit_s"] += time.perf_counter() - t
+    if carries and todo:  # the source's one-time work (its correspondence to the target): preparation, not frames
+        t = time.perf_counter()
+        backend.transfer(neutral, frames[:0], faces, rig, progress=False)
+        clock["target_s"] += time.perf_counter() - t
+    # a back end that carries motion gets runs of frames at once (each written while the next is solved)
+    step = max(batch, STREAM.motion_run) if carries else batch
     runs = range(0, len(todo), step)
+    t = time.perf_counter()
     for s in progress_bar(runs, desc="retarget", total=len(runs)) if progress else runs:
         idx = todo[s:s + step]
         emit(idx, backend.transfer(neutral, frames[idx], faces, rig, progress=False) if carries else rig.deform(z[idx]))
+    clock["frames_s"] = time.perf_counter() - t
     return z, motion
 
 
@@ -277,8 +329,12 @@ def _prepare_source(first: Mesh, frames: np.ndarray, neutral_path: str | Path | 
 def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None, facekit=None,
            standardize: bool = True, units: str = "auto", extended: bool = False, fmt: str = "csv",
            fps: float = 30.0, neutral: str | Path | None = None, names: str | None = None,
-           front: str | None = None, up: str | None = None, options: JobOptions | None = None) -> dict:
+           front: str | None = None, up: str | None = None, options: JobOptions | None = None,
+           batch: BatchOptions | None = None) -> dict:
     """Inverse rig: the 53 named weights (and with ``extended`` the 75 learned extras) per mesh.
+
+    ``batch`` (:class:`~nfrtool.jobs.batch.BatchOptions`): meshes of different topologies (one subject
+    each) are fitted by worker processes or a Dask cluster (one back end per worker), the same codes.
 
     ``front``/``up``: the meshes' face axes ('+z', '-y', ...); by default standardization finds them.
     ``options``: the shared options as one :class:`~nfrtool.jobs.options.JobOptions` (replaces method ... up,
@@ -295,6 +351,7 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
     backend = opts.backend("encode")
     check_writable([out], kind="file")
     opts.check_components()
+    check_scheduler(batch or BatchOptions())
     if extended and backend.name != "nfr":
         raise UsageError("extended codes: the 75 learned entries exist only for the nfr back end")
     paths = resolve_inputs(meshes)
@@ -310,10 +367,9 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
              "as its own subject; give one subject's frames in one topology to fit them jointly")
     z = np.zeros((len(paths), CODE_SIZE))
     entries = []
-    for idx, m, fr in groups:
-        p, canon, nc = _prepare_source(m, fr, neutral, opts)
-        z[idx] = backend.encode(canon, p.faces, neutral=nc)
-        entries.append(standardized_entry(p, paths[idx[0]] if neutral is None else neutral))
+    for (idx, _, _), row in zip(groups, _encode_groups(groups, paths, neutral, opts, backend, batch or BatchOptions())):
+        z[idx] = row["codes"]
+        entries.append(row["entry"])
     if fmt == "livelink":
         write_livelink(out, z[:, :N_AU], fps=opts.fps)
     else:
@@ -324,6 +380,39 @@ def encode(meshes: list[str], out: str | Path, method: str = "auto", model=None,
             "inputs": [*map(str, paths), *([str(neutral)] if neutral is not None else [])], "outputs": [str(out)],
             "standardization": entries, "seconds": round(time.perf_counter() - t0, 3),
             "summary": f"encoded {len(paths)} mesh(es) into {out} (most active: {', '.join(top)})"}
+
+
+def _encode_groups(groups: list, paths: list[Path], neutral, opts: JobOptions, backend: Backend,
+                   batch: BatchOptions) -> list[dict]:
+    """Per group (positions, first Mesh, frames (n, V, 3)) of :func:`encode`, its :func:`encode_group`
+    row: in this process with ``backend``, or by ``batch``'s workers when there are several groups."""
+    items = [(str(paths[idx[0]]), m, fr) for idx, m, fr in groups]
+    if len(groups) < 2 or (int(batch.jobs) <= 1 and batch.scheduler is None):
+        return [encode_group(opts, neutral, item, backend=backend) for item in items]
+    from functools import partial
+
+    # (the options' FaceKit pickles as its path: each worker loads its own)
+    return run_batch(partial(encode_group, opts, neutral), items, batch, desc="encode", command="encode")
+
+
+#: per process: the back end a worker of a parallel encode made (one at a time)
+_WORKER_BACKENDS: dict[tuple, Backend] = {}
+
+
+def encode_group(opts: JobOptions, neutral, item: tuple, backend: Backend | None = None) -> dict:
+    """One subject's codes: ``item`` = (its first path, first Mesh, frames (n, V, 3)); standardized (on
+    ``neutral``, a path, when given) and encoded by ``backend`` (None: ``opts``'s, made once per process).
+    Returns ``{"input", "ok", "codes" (n, CODE_SIZE), "entry"}``; bad data raises naming the file."""
+    path, m, fr = item
+    if backend is None:
+        key = (opts.method, str(opts.model), str(opts.facekit.path))
+        if key not in _WORKER_BACKENDS:
+            _WORKER_BACKENDS.clear()
+            _WORKER_BACKENDS[key] = opts.backend("encode")
+        backend = _WORKER_BACKENDS[key]
+    p, canon, nc = _prepare_source(m, fr, neutral, opts)
+    return {"input": path, "ok": True, "codes": backend.encode(canon, p.faces, neutral=nc),
+            "entry": standardized_entry(p, path if neutral is None else neutral)}
 
 
 def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_names: list[str],
@@ -379,11 +468,16 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
     tp = opts.prepare(tgt)
     rig = backend.target(tp.vertices, tp.faces) if todo else None  # nothing missing: no target preparation
     step = opts.batch
-    for s in progress_bar(range(0, len(todo), step), desc="rig", total=(len(todo) + step - 1) // step):
-        idx = todo[s:s + step]
-        user = tp.to_user(rig.deform(weights[idx]))
+
+    def write_run(idx: list[int], user: np.ndarray) -> None:
         for k, i in enumerate(idx):
             write_mesh(outs[i], tgt.with_vertices(user[k]))
+
+    with BackgroundWriter(STREAM.write_ahead) as writer:  # a batch is written while the next one is deformed
+        for s in progress_bar(range(0, len(todo), step), desc="rig", total=(len(todo) + step - 1) // step):
+            idx = todo[s:s + step]
+            user = tp.to_user(rig.deform(weights[idx]))
+            writer.submit(lambda idx=idx, user=user: write_run(idx, user))
     dt = time.perf_counter() - t0
     return {**head, "frames": len(outs), "written": len(todo), "skipped": len(outs) - len(todo),
             "outputs": [str(outs[i]) for i in todo], "seconds": round(dt, 3),

@@ -9,7 +9,7 @@ import numpy as np
 from nfrtool.core.errors import NfrError, UsageError
 from nfrtool.core.progress import progress_bar
 from nfrtool.exchange.mesh import MESH_SUFFIXES, WRITE_SUFFIXES, read_mesh, write_mesh
-from nfrtool.exchange.sequence import output_paths, read_sequence, resolve_inputs
+from nfrtool.exchange.sequence import BackgroundWriter, output_paths, read_sequence, resolve_inputs
 from nfrtool.geometry.poisson import PoissonSolver, deformation_transfer
 
 
@@ -79,12 +79,17 @@ def transfer_files(src_neutral: str | Path, posed_specs: list[str], tgt_neutral:
         outs = output_paths(posed_paths, out, suffix=suffix)
     todo = [i for i, p in enumerate(outs) if not (skip_existing and p.exists())]
     solver = PoissonSolver(tgt.vertices, tgt.faces)
-    for s in progress_bar(range(0, len(todo), batch), desc="transfer", total=(len(todo) + batch - 1) // batch):
-        idx = todo[s:s + batch]
-        X = deformation_transfer(src.vertices, src.faces, frames[idx], tgt.vertices, tgt.faces,
-                                 correspondence=corr, solver=solver)
+
+    def write_run(idx: list[int], X: np.ndarray) -> None:
         for k, i in enumerate(idx):
             write_mesh(outs[i], tgt.with_vertices(X[k]))
+
+    with BackgroundWriter() as writer:  # a batch is written while the next one is solved
+        for s in progress_bar(range(0, len(todo), batch), desc="transfer", total=(len(todo) + batch - 1) // batch):
+            idx = todo[s:s + batch]
+            X = deformation_transfer(src.vertices, src.faces, frames[idx], tgt.vertices, tgt.faces,
+                                     correspondence=corr, solver=solver)
+            writer.submit(lambda idx=idx, X=X: write_run(idx, X))
     dt = time.perf_counter() - t0
     return {
         "command": "transfer", "source_neutral": str(src_neutral), "target_neutral": str(tgt_neutral),

@@ -46,7 +46,8 @@ class ConventionParams:
     data weight; ict_weight: ICT's own shapes count as this many rigs; iters: IRLS steps; eps: the
     IRLS floor of a residual, as a fraction of the rig's mean displacement length; near, far (cm): the
     correspondence falloff of :func:`nfrtool.rigfit.blendshapes.blendshape_deltas` (vertices beyond
-    ``far`` from the fitted template carry nothing); cg_iters, cg_tol: each step's solve.
+    ``far`` from the fitted template carry nothing); cg_iters, cg_tol: each step's solve; rings: the
+    unknowns are the template vertices some rig reaches, grown by this many rings (ICT's shape beyond).
     """
 
     smooth: float = 1.0
@@ -55,8 +56,9 @@ class ConventionParams:
     eps: float = 0.02
     near: float = 0.3
     far: float = 1.5
-    cg_iters: int = 300
+    cg_iters: int = 150
     cg_tol: float = 1e-7
+    rings: int = 3
 
 
 @dataclass
@@ -109,10 +111,11 @@ class Convention:
     params: dict = field(default_factory=dict)
 
     def save(self, path: str | Path) -> Path:
-        """Write the convention (float16 differences from ICT are not used: exact float32 fields)."""
+        """Write the convention, compressed, fields as float16 (cm: 1e-3 relative, far below a
+        blendshape's 0.3 mm noise floor)."""
         from nfrtool.core.fs import save_npz
 
-        return save_npz(path, fields=self.fields.astype(np.float32), learned=self.learned,
+        return save_npz(path, compressed=True, fields=self.fields.astype(np.float16), learned=self.learned,
                         sources=np.asarray(self.sources, dtype=str), checksum=np.asarray(self.checksum),
                         params=np.asarray(repr(self.params)))
 
@@ -166,33 +169,45 @@ def _terms(examples: list[RigExample], key: str, ops: list[sp.csr_matrix]) -> li
     return out
 
 
-def _irls(E: np.ndarray, terms: list[_Term], LtL: sp.csr_matrix, prm: ConventionParams) -> np.ndarray:
+def _irls(E: np.ndarray, terms: list[_Term], LtL: sp.csr_matrix, prm: ConventionParams,
+          A_graph: sp.csr_matrix) -> np.ndarray:
     """The field C (Vt, 3) minimising sum_r |T_r C - D_r|_1 / N_r + ict_weight |C - E|_1 / N_E
-    + smooth |L (C - E)|^2 (see the module docstring)."""
+    + smooth |L (C - E)|^2 (see the module docstring). Solved for R = C - E on the template vertices
+    some rig reaches (grown by ``rings`` rings of ``A_graph``); R = 0 elsewhere, where nothing but ICT
+    speaks (exactly the optimum there)."""
     Vt = len(E)
+    reach = np.zeros(Vt, bool)
+    for t in terms:
+        reach |= np.asarray(abs(t.T).sum(axis=0)).ravel() > 0
+    for _ in range(prm.rings):
+        reach |= (A_graph @ reach.astype(np.float64)) > 0
+    S = np.flatnonzero(reach)
     NE = max(float(np.linalg.norm(E, axis=1).sum()), 1e-12)
-    C = E.copy()
-    TtT = [t.T.T.tocsr() for t in terms]
+    TS = [t.T[:, S].tocsr() for t in terms]
+    TSt = [T.T.tocsr() for T in TS]
+    res0 = [t.D - t.T @ E for t in terms]  # what the rig wants beyond ICT's shape
+    LSS = LtL[S][:, S].tocsr()
+    R = np.zeros((len(S), 3))
+    s = 0.0
     for it in range(prm.iters + 1):  # step 0: least squares (IRLS from C = E would stay at E)
-        A = sp.csr_matrix((Vt, Vt))
-        rhs = np.zeros((Vt, 3))
-        for t, Tt in zip(terms, TtT):
+        A = sp.csr_matrix((len(S), len(S)))
+        rhs = np.zeros((len(S), 3))
+        for t, T, Tt, b in zip(terms, TS, TSt, res0):
             floor = prm.eps * t.N / len(t.D)
-            r = np.linalg.norm(t.T @ C - t.D, axis=1) if it else np.full(len(t.D), t.N / len(t.D))
+            r = np.linalg.norm(T @ R - b, axis=1) if it else np.full(len(t.D), t.N / len(t.D))
             om = 1.0 / (t.N * np.maximum(r, floor))
-            A = A + Tt @ sp.diags(om) @ t.T
-            rhs += Tt @ (om[:, None] * t.D)
-        r = np.linalg.norm(C - E, axis=1) if it else np.full(Vt, NE / Vt)
-        om = prm.ict_weight / (NE * np.maximum(r, prm.eps * NE / Vt))
-        A = A + sp.diags(om)
-        rhs += om[:, None] * E
+            A = A + Tt @ sp.diags(om) @ T
+            rhs += Tt @ (om[:, None] * b)
+        r = np.linalg.norm(R, axis=1) if it else np.full(len(S), NE / Vt)
+        A = A + sp.diags(prm.ict_weight / (NE * np.maximum(r, prm.eps * NE / Vt)))
         if not it:  # the smoothness scale: the least-squares step's mean data weight, then fixed
             s = float(A.diagonal().mean()) * prm.smooth
-        A = (A + s * LtL).tocsr()
-        rhs += s * (LtL @ E)
+        A = (A + s * LSS).tocsr()
         M = sp.diags(1.0 / np.maximum(A.diagonal(), 1e-300))
         for j in range(3):
-            C[:, j], _ = spla.cg(A, rhs[:, j], x0=C[:, j], rtol=prm.cg_tol, maxiter=prm.cg_iters, M=M)
+            R[:, j], _ = spla.cg(A, rhs[:, j], x0=R[:, j], rtol=prm.cg_tol, maxiter=prm.cg_iters, M=M)
+    C = E.copy()
+    C[S] += R
     return C
 
 
@@ -203,8 +218,9 @@ def learn_convention(examples: list[RigExample], rig, params: ConventionParams |
     (one ARKit name, two ICT slots) are learned whole and split by ICT's own left/right shares."""
     prm = ConventionParams() if params is None else params
     Vt = len(rig.neutral)
-    LtL = uniform_laplacian(rig.faces, Vt)
-    LtL = (LtL.T @ LtL).tocsr()
+    Lu = uniform_laplacian(rig.faces, Vt)
+    LtL = (Lu.T @ Lu).tocsr()
+    A_graph = (abs(Lu) > 0).astype(np.float64).tocsr()
     ops = [template_operator(ex.fit, prm.near, prm.far) for ex in examples]
     E_all = np.asarray(rig.expression, np.float64)
     fields = E_all.astype(np.float32).copy()
@@ -214,7 +230,7 @@ def learn_convention(examples: list[RigExample], rig, params: ConventionParams |
         if not terms:
             continue
         E = E_all[slots].sum(axis=0)
-        C = _irls(E, terms, LtL, prm)
+        C = _irls(E, terms, LtL, prm, A_graph)
         if len(slots) == 1:
             fields[slots[0]] = C
         else:  # split by ICT's per-vertex shares of the pair

@@ -20,7 +20,7 @@ from nfrtool.rigfit.solve import (
     subsample,
 )
 
-__all__ = ['ExpressionFit', 'fit_expressions', 'retarget_with_rig']
+__all__ = ['ExpressionFit', 'FrameSolver', 'bounded_solve_many', 'fit_expressions', 'retarget_with_rig']
 
 
 # --------------------------------------------------------------------------- expressions
@@ -41,9 +41,45 @@ class ExpressionFit:
     rotation: np.ndarray
     translation: np.ndarray
     residual: np.ndarray
+    solver: FrameSolver | None = None
 
     def __iter__(self):  # (weights, identity, residual) unpacking
         return iter((self.weights, self.identity, self.residual))
+
+
+@dataclass
+class FrameSolver:
+    """What a tracked fit fixed, kept to read more frames of the same subject (same topology) with one
+    bounded least squares each: the tracked mesh vertices ``vi`` (v,), the pose (s, R (3, 3), t (3,)), each
+    tracked point's rig-frame neutral + identity ``base`` (v, 3) and the expression bases there
+    ``Jex`` (v*3, 53), the squared robust weights ``sw2`` (v,), the Gram matrix ``Hee`` (53, 53) and the
+    constant part of the gradient ``offset`` (53,) (the L1 weight)."""
+
+    vi: np.ndarray
+    scale: float
+    rotation: np.ndarray
+    translation: np.ndarray
+    base: np.ndarray
+    Jex: np.ndarray
+    sw2: np.ndarray
+    Hee: np.ndarray
+    offset: np.ndarray
+
+    def solve(self, frames: np.ndarray, start: np.ndarray | None = None, chunk: int = 256
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """Frames (N, V, 3) cm canonical -> (weights (N, 53) in [0, 1], residual (N,): median distance (cm)
+        of the tracked vertices to their tracked points), ``chunk`` frames at a time (memory); ``start``
+        (N, 53): warm starts of the frames that meet a bound (the answer does not depend on them)."""
+        s, R, t = self.scale, self.rotation, self.translation
+        P = np.asarray(frames, np.float64)[:, self.vi]
+        Gq = (P - t) @ R / s - self.base[None]  # (N, v, 3) rig frame, less the tracked neutral + identity
+        ge = (Gq * self.sw2[None, :, None]).reshape(len(P), -1) @ self.Jex - self.offset[None]
+        W = bounded_solve_many(self.Hee, ge, 0.0, 1.0, np.zeros_like(ge) if start is None else start)
+        d = np.empty((len(P), len(self.vi)))
+        for a in range(0, len(P), chunk):
+            Xe = s * (self.base[None] + (W[a:a + chunk] @ self.Jex.T).reshape(-1, *self.base.shape)) @ R.T + t
+            d[a:a + chunk] = np.linalg.norm(Xe - P[a:a + chunk], axis=-1)
+        return W, np.median(d, axis=1)
 
 
 def _interp(B: np.ndarray, idx: np.ndarray, bary: np.ndarray) -> np.ndarray:
@@ -96,6 +132,7 @@ class _TrackProblem:
     W0: int
     nv: int
     ns: int
+    vi: np.ndarray | None = None
 
 
 @dataclass
@@ -131,7 +168,7 @@ def _track_problem(Fr: np.ndarray, faces: np.ndarray, rig, opt: _TrackOptions) -
     nid = Kid if opt.fit_identity else 0
     I0, W0 = npo, npo + nid
     return _TrackProblem(rig, tf, boundary_edge_mask(tf), Ball, Fr[:, vi], area, Kid, Kex, npo, nid, I0, W0,
-                         W0 + ns * Kex, ns)
+                         W0 + ns * Kex, ns, vi=vi)
 
 
 def _rig_shapes(rig, wid: np.ndarray, Wrows: np.ndarray) -> np.ndarray:
@@ -139,11 +176,14 @@ def _rig_shapes(rig, wid: np.ndarray, Wrows: np.ndarray) -> np.ndarray:
     return rig.neutral[None] + np.tensordot(wid, rig.identity, 1)[None] + np.tensordot(Wrows, rig.expression, 1)
 
 
-def _track_linearise(pb: _TrackProblem, opt: _TrackOptions, Ysub: np.ndarray, s, R, t) -> _Linearised:
+def _track_linearise(pb: _TrackProblem, opt: _TrackOptions, Ysub: np.ndarray, s, R, t,
+                     rows: np.ndarray | None = None) -> _Linearised:
     """Track the subset frames' vertices on the rig at ``Ysub`` (ns, Vt, 3) and build the
-    robustly weighted normal equations of all frames about the current pose."""
+    robustly weighted normal equations about the current pose of the frames ``rows`` (default all;
+    the other frames' rows of G and ``gall`` stay zero: the Gauss-Newton steps read the subset's only)."""
     rig, P, Kid, Kex = pb.rig, pb.P, pb.Kid, pb.Kex
     N = len(P)
+    rows = np.arange(N) if rows is None else np.asarray(rows, dtype=np.int64)
     emb = embed_trajectories(P[opt.sub], s * Ysub @ R.T + t, pb.tf, pb.t_bmask, method="exact")
     r = emb.distance
     sigma = max(opt.robust * float(np.median(r)), opt.min_sigma)
@@ -155,8 +195,11 @@ def _track_linearise(pb: _TrackProblem, opt: _TrackOptions, Ysub: np.ndarray, s,
     base = np.einsum("vk,vkd->vd", emb.bary, rig.neutral[idx])
     Jw = (J * sw[:, None, None]).reshape(-1, J.shape[2])
     Hfull = Jw.T @ Jw
-    G = (P - t) @ R / s - base[None]  # (N, v, 3): rig-frame targets minus the neutral
-    gall = (G * (sw * sw)[None, :, None]).reshape(N, -1) @ J.reshape(-1, J.shape[2])  # (N, K)
+    G = np.zeros(P.shape)  # (N, v, 3): rig-frame targets minus the neutral
+    G[rows] = (P[rows] - t) @ R / s - base[None]
+    gall = np.zeros((N, J.shape[2]))  # (N, K)
+    if len(rows):
+        gall[rows] = (G[rows] * (sw * sw)[None, :, None]).reshape(len(rows), -1) @ J.reshape(-1, J.shape[2])
     msr = float(wv @ (r * r))
     lam_ex = min(opt.lam_expression, opt.lam_relative * msr)
     lam_sp = opt.lam_sparse + opt.sparse_relative * msr
@@ -249,17 +292,31 @@ def _track_slide(pb: _TrackProblem, opt: _TrackOptions, lin: _Linearised, Ysub, 
     return H, g
 
 
-def _track_all_frames(pb: _TrackProblem, opt: _TrackOptions, s, R, t, wid, W):
-    """Every frame's weights (W updated in place) with embedding, identity and pose fixed; returns
-    the per-frame residual: median distance of each vertex to its tracked template point."""
-    lin = _track_linearise(pb, opt, _rig_shapes(pb.rig, wid, W[opt.sub]), s, R, t)
-    lo_ex, hi_ex = np.zeros(pb.Kex), np.ones(pb.Kex)
-    ge = lin.gall[:, pb.Kid:] - (lin.Hie.T @ wid)[None] - lin.lam_sp
-    for i in range(len(W)):
-        W[i] = bounded_solve(lin.Hee, ge[i], lo_ex, hi_ex, W[i])
-    Xe = s * np.einsum("vk,nvkd->nvd", lin.emb.bary, _rig_shapes(pb.rig, wid, W)[:, lin.idx]) @ R.T + t
-    d = np.linalg.norm(Xe - pb.P, axis=-1)
-    return np.median(d, axis=1)
+def _track_all_frames(pb: _TrackProblem, opt: _TrackOptions, s, R, t, wid, W) -> FrameSolver:
+    """Every frame's weights (W updated in place) with embedding, identity and pose fixed: one bounded
+    least squares per frame with one factor (:class:`FrameSolver`, returned for more frames)."""
+    lin = _track_linearise(pb, opt, _rig_shapes(pb.rig, wid, W[opt.sub]), s, R, t, rows=[])
+    base = np.einsum("vk,vkd->vd", lin.emb.bary, pb.rig.neutral[lin.idx]) + lin.J[:, :, :pb.Kid] @ wid
+    fs = FrameSolver(pb.vi, float(s), np.asarray(R), np.asarray(t), base,
+                     np.ascontiguousarray(lin.J[:, :, pb.Kid:].reshape(-1, pb.Kex)), lin.sw * lin.sw, lin.Hee,
+                     np.full(pb.Kex, lin.lam_sp))
+    return fs
+
+
+def bounded_solve_many(H: np.ndarray, G: np.ndarray, lo: float, hi: float, X0: np.ndarray) -> np.ndarray:
+    """Every row of G (N, K) solved as ``min 1/2 x^T H x - g^T x`` subject to lo <= x <= hi, one matrix H
+    (K, K) SPD for all: H is factored once and all frames' unconstrained minimisers come from one
+    back-substitution; the frames whose minimiser lies inside the bounds are done (it is the bounded
+    minimiser), the others run :func:`bounded_solve` from ``X0`` (N, K) (their warm start). (N, K)."""
+    import scipy.linalg as sla
+
+    Hs = 0.5 * (H + H.T)
+    X = sla.cho_solve(sla.cho_factor(Hs), G.T).T  # (N, K)
+    out = (X >= lo) & (X <= hi)
+    lo_v, hi_v = np.full(H.shape[0], lo), np.full(H.shape[0], hi)
+    for i in np.flatnonzero(~out.all(axis=1)):
+        X[i] = bounded_solve(Hs, G[i], lo_v, hi_v, X0[i])
+    return X
 
 
 def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, opt: _TrackOptions):
@@ -284,14 +341,14 @@ def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, opt: _
     cannot explain (other faces, noise) prefers sparse weights over a constant offset that
     mimics the identity. The last iteration
     also solves every frame's weights with the embedding, identity and pose fixed.
-    Returns (s, R, t, wid, W, residual (N,) median tracked distance).
+    Returns (s, R, t, wid, W, residual (N,) median tracked distance, the :class:`FrameSolver`).
     """
     pb = _track_problem(Fr, faces, rig, opt)
     W = W.copy()
     sub, W0, Kex, ns = opt.sub, pb.W0, pb.Kex, pb.ns
     for _ in range(opt.n_iter):
         Ysub = _rig_shapes(rig, wid, W[sub])  # (ns, Vt, 3) rig frame
-        lin = _track_linearise(pb, opt, Ysub, s, R, t)
+        lin = _track_linearise(pb, opt, Ysub, s, R, t, rows=sub)  # the steps read the subset's rows only
         H, g, x0 = _track_joint_system(pb, opt, lin, wid, W)
         Jp, c0 = _track_pose_block(pb, opt, lin, Ysub, H, g) if pb.npo else ([], None)
         if opt.slide:
@@ -304,8 +361,9 @@ def _fit_tracked(Fr: np.ndarray, faces: np.ndarray, rig, s, R, t, wid, W, opt: _
         W[sub] = x[W0:].reshape(ns, Kex)
         if pb.npo:
             s, R, t = apply_pose_step(s, R, t, x[:7], c0)
-    resid = _track_all_frames(pb, opt, s, R, t, wid, W)
-    return s, R, t, wid, W, resid
+    fs = _track_all_frames(pb, opt, s, R, t, wid, W)
+    W[:], resid = fs.solve(Fr, start=W)
+    return s, R, t, wid, W, resid, fs
 
 
 @dataclass
@@ -331,6 +389,21 @@ class _FramePairs:
             self.vn_cache[i] = vertex_normals(self.Fr[i], self.faces)
         return find_pairs(X, rig.faces, mesh, self.vn_cache[i], thr, self.normal_cos, self.t_bmask, self.m_sub,
                           self.t_sub), X
+
+
+@dataclass
+class _FrameSubset:
+    """:class:`_FramePairs` of the frames ``sub`` only, numbered 0..len(sub)-1."""
+
+    fp: _FramePairs
+    sub: np.ndarray
+
+    @property
+    def rig(self):
+        return self.fp.rig
+
+    def __call__(self, j: int, thr: float, s, R, t, wid, w):
+        return self.fp(int(self.sub[j]), thr, s, R, t, wid, w)
 
 
 def _joint_identity_round(fp: _FramePairs, sub, thr: dict, s, R, t, wid, W, lam_identity: float,
@@ -452,14 +525,23 @@ def fit_expressions(frames: np.ndarray, faces: np.ndarray, rig, neutral_fit: Neu
         for _ in range(n_outer):
             s, R, t, wid = _joint_identity_round(fp, sub, thr, s, R, t, wid, W, lam_identity, lam_expression,
                                                  lam_sparse)
-    # --- per-frame expressions, identity fixed
-    resid = _per_frame_rounds(fp, thr, s, R, t, wid, W, n_inner, lam_expression, lam_sparse, not tracked)
+    # --- per-frame expressions, identity fixed; tracked, only the subset's start matters (every other
+    # frame's weights are one bounded least squares on the tracked points at the end, :func:`_track_all_frames`)
+    if tracked:
+        Ws = W[sub]
+        _per_frame_rounds(_FrameSubset(fp, sub), {j: thr[i] for j, i in enumerate(sub)}, s, R, t, wid, Ws, n_inner,
+                          lam_expression, lam_sparse, False)
+        W[sub] = Ws
+        resid = np.zeros(N)
+    else:
+        resid = _per_frame_rounds(fp, thr, s, R, t, wid, W, n_inner, lam_expression, lam_sparse, True)
     if tracked:
         opt = _TrackOptions(fit_identity=fit_identity, fit_pose=fit_identity, sub=sub, n_iter=n_track,
                             lam_identity=lam_identity, lam_expression=lam_expression, lam_sparse=lam_sparse,
                             max_points=max_points, robust=robust, min_sigma=min_sigma,
                             sparse_relative=sparse_relative)
-        s, R, t, wid, W, resid = _fit_tracked(Fr, faces, rig, s, R, t, wid, W, opt)
+        s, R, t, wid, W, resid, fs = _fit_tracked(Fr, faces, rig, s, R, t, wid, W, opt)
+        return ExpressionFit(W, wid, float(s), R, t, resid, fs)
     return ExpressionFit(W, wid, float(s), R, t, resid)
 
 
