@@ -373,8 +373,10 @@ def test_blendshapes_arkit_face_mesh(arkit_face, facekit_dir, tmp_path):
     print(f"blendshapes: median {np.median(vals):.3f}, mean {vals.mean():.3f}, "
           f"{(vals < 1).sum()}/{len(vals)} better than nothing")
     assert len(scores) == 51
-    assert np.median(vals) < 0.70, np.median(vals)  # measured 0.606 (0.695 before the noise floor; nothing: 1.0)
-    assert (vals < 1).sum() >= 42, (vals < 1).sum()  # measured 47/51 better than doing nothing
+    # measured 0.697 with the packaged ARKit convention (learned from ICT, this head and the Rocketbox
+    # head: a consensus, so worse here than ICT's own shapes one-to-one, 0.606; leave-one-out 0.836)
+    assert np.median(vals) < 0.76, np.median(vals)
+    assert (vals < 1).sum() >= 45, (vals < 1).sum()  # measured 51/51 better than doing nothing
     # jawOpen opens the mouth downwards: the lower lip moves, the upper lip (nearly) stays
     upper, lower = _lip_rows(m.vertices, m.faces)
     jaw = read_mesh(outs["jawopen"]).vertices - m.vertices
