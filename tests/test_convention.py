@@ -58,7 +58,7 @@ def test_consensus_of_artists_is_learned_where_they_agree(toy):
     V, F, rig, local, near = toy
     fit = _identity_fit(V, F)
     ex = [RigExample(fit, {"jawOpen": local}, "a"), RigExample(fit, {"JawOpen": local * 1.0}, "b")]
-    conv = learn_convention(ex, rig, ConventionParams(iters=25, smooth=0.01), progress=False)
+    conv = learn_convention(ex, rig, ConventionParams(iters=25, smooth=0.01, post_smooth=0.0), progress=False)
     k = AU_NAMES.index("jawOpen")
     C = conv.fields[k]
     assert conv.learned[k] and conv.learned.sum() == 1

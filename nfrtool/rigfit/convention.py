@@ -47,7 +47,11 @@ class ConventionParams:
     IRLS floor of a residual, as a fraction of the rig's mean displacement length; near, far (cm): the
     correspondence falloff of :func:`nfrtool.rigfit.blendshapes.blendshape_deltas` (vertices beyond
     ``far`` from the fitted template carry nothing); cg_iters, cg_tol: each step's solve; rings: the
-    unknowns are the template vertices some rig reaches, grown by this many rings (ICT's shape beyond).
+    unknowns are the template vertices some rig reaches, grown by this many rings (ICT's shape beyond);
+    post_smooth: the learned difference from ICT's shape is then diffused, (I + post_smooth L^T L)^-1
+    (uniform template Laplacian): the per-vertex L1 consensus switches between rigs from vertex to
+    vertex, which crumpled the ARKit face mesh's jawOpen and smile (0 = off; 30: its jawOpen 6 -> 0
+    edges stretched over 3x, median 0.697 -> 0.707).
     """
 
     smooth: float = 1.0
@@ -59,6 +63,7 @@ class ConventionParams:
     cg_iters: int = 150
     cg_tol: float = 1e-7
     rings: int = 3
+    post_smooth: float = 30.0
 
 
 @dataclass
@@ -239,5 +244,9 @@ def learn_convention(examples: list[RigExample], rig, params: ConventionParams |
             for i, sh in zip(slots, share):
                 fields[i] = C * sh[:, None]
         learned[slots] = True
+    if prm.post_smooth > 0:
+        lu = spla.splu((sp.eye(Vt) + prm.post_smooth * LtL).tocsc())
+        for k in np.flatnonzero(learned):
+            fields[k] = E_all[k] + lu.solve(fields[k] - E_all[k])
     return Convention(fields, learned, [ex.name for ex in examples], rig_checksum(rig),
                       {k: getattr(prm, k) for k in prm.__dataclass_fields__})
