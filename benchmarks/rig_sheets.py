@@ -5,7 +5,8 @@
 NEUTRAL: the head's rest mesh; GT: the artist's targets (a .zip or folder of <name>.obj, or an .npz
 {names, deltas}; ``-``: none, ours only); OURS_DIR: what ``nfrtool blendshapes NEUTRAL -o OURS_DIR --names arkit``
 wrote. Each row is one shape: artist front, ours front, artist side, ours side, coloured by the
-displacement length (same colour scale per row, yellow = the row's largest artist motion).
+displacement length (same colour scale per row, yellow = the row's largest artist motion, or
+ours without targets).
 """
 from __future__ import annotations
 
@@ -42,7 +43,7 @@ def main(argv=None) -> None:
             k = name.lower()
             g = gt.get(k, np.zeros_like(P))
             o = ours.get(k, np.zeros_like(P))
-            vmax = max(float(np.linalg.norm(g, axis=1).max()), 1e-9)
+            vmax = float(np.linalg.norm(g, axis=1).max()) or float(np.linalg.norm(o, axis=1).max()) or 1.0
             for view in ("front", "side"):
                 for lab, d in (("artist", g), ("ours", o)):
                     X = fit_to_box(P + d @ R.T, reference=P)

@@ -6,7 +6,7 @@ and exit 1; usage errors exit 2; ``--verbose`` shows the traceback (see :mod:`nf
 One module per command family (imports stay light: torch, pymeshlab and pyrender load inside the
 commands): :mod:`~nfrtool.cli.meshes` (demo, transfer, render, check, aus),
 :mod:`~nfrtool.cli.standardize` (standardize, augment), :mod:`~nfrtool.cli.jobs` (retarget, encode,
-rig, animate, blendshapes), :mod:`~nfrtool.cli.exchange` (view; the rig-file output options),
+rig, animate, blendshapes), :mod:`~nfrtool.cli.exchange` (view; the rig-file output options), :mod:`~nfrtool.cli.live` (live),
 :mod:`~nfrtool.cli.train` (train, eval, info), :mod:`~nfrtool.cli.ict` (``ict``), :mod:`~nfrtool.cli.data`
 (``data``). Shared options live in :mod:`~nfrtool.cli.options`. To add a command: write it in its
 family's module with ``@command(...)`` from :mod:`.base`, take its options from :mod:`.options`
@@ -39,6 +39,7 @@ def _register_commands() -> None:
     from nfrtool.cli.data import data_group
     from nfrtool.cli.exchange import view_cmd
     from nfrtool.cli.ict import ict_group
+    from nfrtool.cli.live import live_cmd
     from nfrtool.cli.jobs import animate_cmd, blendshapes_cmd, encode_cmd, retarget_cmd, rig_cmd
     from nfrtool.cli.meshes import aus_cmd, check_cmd, demo_cmd, render_cmd, transfer_cmd
     from nfrtool.cli.standardize import augment_cmd, standardize_cmd
@@ -46,7 +47,7 @@ def _register_commands() -> None:
 
     for c in (demo_cmd, transfer_cmd, render_cmd, check_cmd, aus_cmd, standardize_cmd, augment_cmd, retarget_cmd,
               encode_cmd, rig_cmd, animate_cmd, blendshapes_cmd, train_cmd, eval_cmd, info_cmd, ict_group,
-              data_group, view_cmd):
+              data_group, view_cmd, live_cmd):
         cli.add_command(c)
 
 

@@ -11,6 +11,14 @@ the camera 30 degrees about the vertical; ``#probe=12,40`` puts the world positi
 frame: Y up, the face looking +Z, metres) of those vertices in ``document.body.dataset.probe`` (JSON):
 how a test reads where a real glTF client puts the face. When the page is ready ``document.body.dataset.ready`` is ``"1"`` and
 ``window.nfrViewer`` holds ``names``, ``setWeight(name, w)``, ``weights()``.
+
+Live mode (``nfrtool live``): ``#live=ws://127.0.0.1:PORT`` connects to that WebSocket. Its first
+message ``{"names": [...], "ict": {ictName: index}}`` names the values; each later one
+``{"seq": n, "t": ms, "w": [...]}`` sets the morph targets by name (case-insensitive; an ICT-named rig
+through ``ict``), and the page answers ``{"ack": n, "lat": ms, "w": [...]}``: the influences it
+applied, read back from the mesh, and the milliseconds since ``t`` (the server's wall clock at the
+UDP receive). ``window.nfrLive`` holds ``connected``, ``frames``, ``seq``, ``weights`` (the last
+applied, by name) and ``latency`` (the last 1000, ms).
 """
 from __future__ import annotations
 
@@ -70,6 +78,7 @@ _PAGE = r"""<!doctype html>
  <div id="panel">
   <h1 id="title">__TITLE__</h1>
   <div class="meta" id="meta"></div>
+  <div class="meta" id="live" hidden></div>
   <div id="anim" hidden>
    <button id="play" type="button">play</button> <span id="clock">0.00 s</span>
    <input id="time" type="range" min="0" max="1" step="0.001" value="0" aria-label="time">
@@ -180,7 +189,7 @@ try {
       if (k === 't') { seek(parseFloat(v)); touched = true; }
       else if (k !== 'play' && k !== 'az' && k !== 'probe' && setWeight(k, parseFloat(v))) touched = true;
     }
-    if (mixer && (params.has('play') || !touched)) playButton.onclick();
+    if (mixer && !params.has('live') && (params.has('play') || !touched)) playButton.onclick();
 
     function resize() {
       const w = view.clientWidth, h = view.clientHeight;
@@ -195,6 +204,40 @@ try {
     });
     window.nfrViewer = { names, setWeight, weights: () => Object.fromEntries(names.map((n) => [n, meshes[0].morphTargetInfluences[dict[n]]])),
                          seek, animated: !!mixer };
+    if (params.has('live')) live(params.get('live'));
+
+    function live(url) {  // nfrtool live: weights from a WebSocket, acknowledged with what was applied
+      const state = window.nfrLive = { url, connected: false, frames: 0, seq: -1, names: [], weights: {}, latency: [] };
+      const status = document.getElementById('live'); status.hidden = false;
+      const show = (s) => { status.textContent = 'live: ' + s; };
+      const lower = Object.fromEntries(names.map((n) => [n.toLowerCase(), n]));
+      let targets = null;  // per value: the morph target names it sets
+      const now = () => performance.timeOrigin + performance.now();
+      const ws = new WebSocket(url);
+      ws.onopen = () => { state.connected = true; show('connected to ' + url); };
+      ws.onclose = () => { state.connected = false; show(`closed (${state.frames} frames)`); };
+      ws.onerror = () => show('cannot connect to ' + url);
+      ws.onmessage = (ev) => {
+        const msg = JSON.parse(ev.data);
+        if (msg.names) {
+          targets = msg.names.map((n) => (lower[n.toLowerCase()] !== undefined ? [lower[n.toLowerCase()]] : []));
+          for (const [ict, j] of Object.entries(msg.ict || {})) {
+            const k = lower[ict.toLowerCase()]; if (k !== undefined && !targets[j].includes(k)) targets[j].push(k);
+          }
+          state.names = msg.names; return;
+        }
+        if (!targets || !msg.w) return;
+        pause();
+        msg.w.forEach((w, j) => { for (const k of targets[j] || []) setWeight(k, w); });
+        const read = targets.map((ks) => (ks.length ? meshes[0].morphTargetInfluences[dict[ks[0]]] : null));
+        const lat = now() - msg.t;
+        state.weights = Object.fromEntries(state.names.map((n, j) => [n, read[j]]));
+        state.seq = msg.seq; state.frames += 1; state.latency.push(lat);
+        if (state.latency.length > 1000) state.latency.shift();
+        ws.send(JSON.stringify({ ack: msg.seq, lat, w: read }));
+        if (state.frames % 15 === 1) show(`${state.frames} frames, ${lat.toFixed(1)} ms`);
+      };
+    }
     requestAnimationFrame(() => requestAnimationFrame(() => { document.body.dataset.ready = '1'; }));
   }
 } catch (e) { fail(e); }
@@ -205,7 +248,15 @@ try {
 
 def write_viewer(glb: str | Path, out: str | Path, title: str | None = None) -> Path:
     """Write a self-contained HTML viewer page for ``glb`` to ``out`` (atomically); returns ``out``."""
-    glb, out = Path(glb), Path(out)
+    page = viewer_page(glb, title)
+    with atomic_path(out) as tmp:
+        tmp.write_text(page, encoding="utf-8")
+    return Path(out)
+
+
+def viewer_page(glb: str | Path, title: str | None = None) -> str:
+    """The self-contained HTML viewer page for ``glb`` (a string; :class:`MeshError` when not a .glb)."""
+    glb = Path(glb)
     if not glb.is_file():
         raise MeshError("no such file", glb)
     raw = glb.read_bytes()
@@ -216,6 +267,4 @@ def write_viewer(glb: str | Path, out: str | Path, title: str | None = None) -> 
             .replace("__THREE__", THREE_VERSION)
             .replace("__TITLE__", html.escape(title or glb.stem))
             .replace("__GLB__", base64.b64encode(raw).decode("ascii")))
-    with atomic_path(out) as tmp:
-        tmp.write_text(page, encoding="utf-8")
-    return out
+    return page
