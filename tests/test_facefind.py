@@ -91,14 +91,17 @@ def test_uncertain_pose_is_refused_not_written(head, tpl, monkeypatch):
     assert "--" not in str(exc.value) and cli_message(str(exc.value)).endswith("pass its --front/--up")
 
 
-def test_missing_model_file_exits_1_naming_it(head, tmp_path, facekit_dir, monkeypatch):
+def test_missing_model_file_exits_3_naming_it(head, tmp_path, facekit_dir, monkeypatch):
+    """A missing landmark model is a missing optional component (issue 25's contract: exit 3, checked
+    before any work), named in one line; nothing written."""
     from nfrtool.cli.standardize import standardize_cmd
+    from nfrtool.core.errors import EXIT_MISSING
 
     monkeypatch.setattr(L, "DETECTOR_FILE", "no_such_detector.tflite")
     p = tmp_path / "head.obj"
     write_mesh(p, head)
     r = CliRunner().invoke(standardize_cmd, [str(p), "-o", str(tmp_path / "out"), "--facekit", str(facekit_dir)])
-    assert r.exit_code == 1
+    assert r.exit_code == EXIT_MISSING == 3
     lines = [ln for ln in r.output.splitlines() if ln.strip()]
     assert any("no_such_detector.tflite" in ln for ln in lines) and len(lines) == 1, r.output
     assert not (tmp_path / "out" / "head.obj").exists()

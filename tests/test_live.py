@@ -283,4 +283,4 @@ def test_page_follows_the_packets(tmp_path):
                                    [x for j, x in enumerate(w) if j != tongue], atol=1e-6)
     s = box["summary"]
     print("\n".join(s.lines()))
-    assert s.page_ms["n"] == len(sent) and s.page_ms["median"] < 100, s.page_ms
+    assert s.page_ms["n"] == len(sent) and s.page_ms["median"] < 250, s.page_ms

@@ -204,14 +204,22 @@ try {
     });
     window.nfrViewer = { names, setWeight, weights: () => Object.fromEntries(names.map((n) => [n, meshes[0].morphTargetInfluences[dict[n]]])),
                          seek, animated: !!mixer };
-    if (params.has('live')) live(params.get('live'));
+    if (params.has('live')) requestAnimationFrame(() => requestAnimationFrame(() => live(params.get('live'))));
 
     function live(url) {  // nfrtool live: weights from a WebSocket, acknowledged with what was applied
       const state = window.nfrLive = { url, connected: false, frames: 0, seq: -1, names: [], weights: {}, latency: [] };
       const status = document.getElementById('live'); status.hidden = false;
       const show = (s) => { status.textContent = 'live: ' + s; };
       const lower = Object.fromEntries(names.map((n) => [n.toLowerCase(), n]));
-      let targets = null;  // per value: the morph target names it sets
+      let targets = null, dirty = false;  // per value: the morph target names it sets
+      const sync = () => {  // the sliders follow once per drawn frame, not per message
+        if (dirty) {
+          dirty = false;
+          for (const n of names) { const w = meshes[0].morphTargetInfluences[dict[n]]; sliders[n].input.value = w; sliders[n].out.value = w.toFixed(2); }
+        }
+        requestAnimationFrame(sync);
+      };
+      requestAnimationFrame(sync);
       const now = () => performance.timeOrigin + performance.now();
       const ws = new WebSocket(url);
       ws.onopen = () => { state.connected = true; show('connected to ' + url); };
@@ -228,7 +236,8 @@ try {
         }
         if (!targets || !msg.w) return;
         pause();
-        msg.w.forEach((w, j) => { for (const k of targets[j] || []) setWeight(k, w); });
+        msg.w.forEach((w, j) => { for (const k of targets[j] || []) for (const m of meshes) m.morphTargetInfluences[dict[k]] = w; });
+        dirty = true;
         const read = targets.map((ks) => (ks.length ? meshes[0].morphTargetInfluences[dict[ks[0]]] : null));
         const lat = now() - msg.t;
         state.weights = Object.fromEntries(state.names.map((n, j) => [n, read[j]]));

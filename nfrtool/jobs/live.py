@@ -266,7 +266,7 @@ class LiveServer:
                 self.on_ready(self.ports)
             try:
                 await asyncio.wait_for(self._stop.wait(), self.params.seconds)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 pass
             self._stopping = True
             if self._clients and self.params.drain_s > 0:
@@ -348,7 +348,7 @@ class LiveServer:
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
             ok = await asyncio.wait_for(self._handshake(reader, writer), self.params.handshake_timeout_s)
-        except (asyncio.TimeoutError, asyncio.IncompleteReadError, asyncio.LimitOverrunError, ConnectionError):
+        except (TimeoutError, asyncio.IncompleteReadError, asyncio.LimitOverrunError, ConnectionError):
             ok = False
         if not ok or self._stopping:
             writer.close()
@@ -366,8 +366,8 @@ class LiveServer:
                     writer.write(ws_frame(data, 10))
                 elif op == 1:
                     self._on_ack(data)
-        except (asyncio.IncompleteReadError, ConnectionError):
-            pass
+        except (asyncio.IncompleteReadError, ConnectionError, asyncio.CancelledError):
+            pass  # the page went away, or the run ended
         finally:
             self._clients.discard(writer)
             writer.close()
