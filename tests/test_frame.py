@@ -67,7 +67,7 @@ def test_ict_head_teeth_move_as_two_rigid_sets_and_eyes_stay(facekit_dir):
     eyes = np.flatnonzero(np.isin(lab, [c for c in range(len(sizes)) if 700 <= sizes[c] <= 900 and cent[c, 1] > 2]))
     assert len(upper) > 1000 and len(lower) > 1000 and len(eyes) > 2000
     tp = prepare(m, facekit=fk)
-    t = RigTarget(fk.fit_rig(), tp.vertices, tp.faces)
+    t = RigTarget(fk.fit_rig(), tp.vertices, tp.faces, convention=None)  # ICT's shapes: its jaw drops 2.9 cm
     X = tp.to_user(tp.vertices[None] + t.blendshapes())  # (53, V, 3)
     for ids in (upper, lower):
         dev = np.linalg.norm(rigid_fit_batched(m.vertices[ids], X[:, ids]) - X[:, ids], axis=-1).max(axis=1)
