@@ -138,8 +138,10 @@ bpy.ops.wm.read_factory_settings(use_empty=True)
 bpy.ops.import_scene.fbx(filepath=src)
 ob = next(o for o in bpy.context.scene.objects if o.type == "MESH")
 pts = [list(ob.matrix_world @ v.co) for v in ob.data.vertices]
-sc = bpy.context.scene
-json.dump({"points": pts, "start": sc.frame_start, "end": sc.frame_end}, open(out, "w"))
+keys = ob.data.shape_keys
+act = keys.animation_data.action if keys is not None and keys.animation_data is not None else None
+rng = list(act.frame_range) if act is not None else [None, None]
+json.dump({"points": pts, "start": rng[0], "end": rng[1]}, open(out, "w"))
 """
 
 
@@ -147,7 +149,8 @@ json.dump({"points": pts, "start": sc.frame_start, "end": sc.frame_end}, open(ou
 @pytest.mark.skipif(shutil.which("blender") is None, reason="Blender not installed (apt-get install blender)")
 def test_fbx_of_a_z_up_head_imports_upright_in_blender(tmp_path):
     """Real client: Blender imports the FBX of the Z-up head looking -Y, top +Z (Blender's own
-    convention), and the take's 12 frames as the scene's range."""
+    convention), and the take's 12 frames as the shape-key action's range (Blender's FBX importer
+    leaves the scene range alone; the file carries the take's)."""
     from nfrtool.exchange.fbx import NUMPY_SHIM, run_blender
 
     v, f, d = _face(14)
@@ -159,7 +162,7 @@ def test_fbx_of_a_z_up_head_imports_upright_in_blender(tmp_path):
     pts = np.asarray(r["points"])
     nose, top = int(np.argmax(v[:, 2])), int(np.argmax(v[:, 1]))
     assert pts[nose, 1] == pytest.approx(pts[:, 1].min()) and pts[top, 2] == pytest.approx(pts[:, 2].max())  # -Y, +Z
-    assert r["end"] - r["start"] == 11
+    assert r["end"] is not None and r["end"] - r["start"] == pytest.approx(11)
 
 
 @pytest.mark.slow
