@@ -237,7 +237,7 @@ class LiveServer:
         try:
             http = ThreadingHTTPServer(("127.0.0.1", self.params.http_port), handler)
         except OSError as exc:
-            raise UsageError(f"HTTP port {self.params.http_port}: {exc.strerror} (choose another: --http-port)") from None
+            raise UsageError(f"HTTP port {self.params.http_port}: {exc.strerror} (choose another HTTP port)") from None
         http.daemon_threads = True
         threading.Thread(target=http.serve_forever, kwargs={"poll_interval": 0.1}, daemon=True).start()
         return http
@@ -248,12 +248,12 @@ class LiveServer:
             udp, _ = await loop.create_datagram_endpoint(lambda: _Udp(self), local_addr=(p.udp_host, p.port),
                                                          family=socket.AF_INET)
         except OSError as exc:
-            raise UsageError(f"UDP port {p.port}: {exc.strerror} (choose another: --port)") from None
+            raise UsageError(f"UDP port {p.port}: {exc.strerror} (choose another UDP port)") from None
         try:
             ws = await asyncio.start_server(self._client, "127.0.0.1", p.ws_port)
         except OSError as exc:
             udp.close()
-            raise UsageError(f"WebSocket port {p.ws_port}: {exc.strerror} (choose another: --ws-port)") from None
+            raise UsageError(f"WebSocket port {p.ws_port}: {exc.strerror} (choose another WebSocket port)") from None
         return udp, ws
 
     async def _main(self, http_port: int) -> None:
