@@ -111,3 +111,25 @@ def arkit_csv() -> Path:
 @pytest.fixture(scope="session")
 def wild_dir() -> Path:
     return require_shared("data/wild")
+
+
+def write_plumbing_files(d: Path, n_points: int, grid_n: int, frames: int = 4):
+    """Into folder ``d``: an untrained tiny NFR checkpoint ``tiny.pt`` (plumbing), a procedural target
+    ``tgt.obj`` (``n_points`` Delaunay points) and ``frames`` source frames ``src/f{i}.obj`` (one grid
+    topology, ``grid_n`` per side). Returns the frames' weights (frames, 53)."""
+    import torch
+
+    from nfrtool.exchange.mesh import write_mesh
+    from nfrtool.faces.procedural import IDENTITIES, delaunay_face, expression_offsets, grid_face, keyframed_performance
+    from nfrtool.nn.checkpoint import save_checkpoint
+    from nfrtool.nn.model import NFR, preset
+
+    torch.manual_seed(0)
+    save_checkpoint(d / "tiny.pt", NFR(preset("tiny", use_image=False)), step=0, meta={"note": "plumbing"})
+    tv, tf = delaunay_face(IDENTITIES["bo"], n_points=n_points)
+    write_mesh(d / "tgt.obj", vertices=tv, faces=tf)
+    sv, sf = grid_face(IDENTITIES["ada"], n=grid_n)
+    w = keyframed_performance(frames)
+    for i in range(frames):
+        write_mesh(d / "src" / f"f{i}.obj", vertices=sv + expression_offsets(sv, w[i]), faces=sf)
+    return w

@@ -574,21 +574,10 @@ def test_blender_imports_arkit_shape_keys(tmp_path):
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """An untrained tiny NFR checkpoint (plumbing) and a procedural target + source frames."""
-    import torch
-
-    from nfrtool.faces.procedural import delaunay_face, keyframed_performance
-    from nfrtool.nn.checkpoint import save_checkpoint
-    from nfrtool.nn.model import NFR, preset
+    from conftest import write_plumbing_files
 
     d = tmp_path_factory.mktemp("cli")
-    torch.manual_seed(0)
-    save_checkpoint(d / "tiny.pt", NFR(preset("tiny", use_image=False)), step=0, meta={"note": "plumbing"})
-    tv, tf = delaunay_face(IDENTITIES["bo"], n_points=700)
-    write_mesh(d / "tgt.obj", vertices=tv, faces=tf)
-    sv, sf = grid_face(IDENTITIES["ada"], n=24)
-    w = keyframed_performance(4)
-    for i in range(4):
-        write_mesh(d / "src" / f"f{i}.obj", vertices=sv + expression_offsets(sv, w[i]), faces=sf)
+    write_plumbing_files(d, n_points=700, grid_n=24)
     return d
 
 

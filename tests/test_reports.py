@@ -19,29 +19,17 @@ from click.testing import CliRunner
 from nfrtool.cli import cli
 from nfrtool.cli.base import REPORT_KEYS
 from nfrtool.core.errors import EXIT_MISSING
-from nfrtool.exchange.mesh import write_mesh
 from nfrtool.exchange.names import ARKIT_NAMES
 from nfrtool.exchange.weights import write_weights
-from nfrtool.faces.procedural import IDENTITIES, delaunay_face, expression_offsets, grid_face, keyframed_performance
 
 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     """A tiny NFR checkpoint, a target, 4 source frames (one topology), weights, a Live Link take."""
-    import torch
-
-    from nfrtool.nn.checkpoint import save_checkpoint
-    from nfrtool.nn.model import NFR, preset
+    from conftest import write_plumbing_files
 
     d = tmp_path_factory.mktemp("reports")
-    torch.manual_seed(0)
-    save_checkpoint(d / "tiny.pt", NFR(preset("tiny", use_image=False)), step=0, meta={"note": "plumbing"})
-    tv, tf = delaunay_face(IDENTITIES["bo"], n_points=600)
-    write_mesh(d / "tgt.obj", vertices=tv, faces=tf)
-    sv, sf = grid_face(IDENTITIES["ada"], n=20)
-    w = keyframed_performance(4)
-    for i in range(4):
-        write_mesh(d / "src" / f"f{i}.obj", vertices=sv + expression_offsets(sv, w[i]), faces=sf)
+    w = write_plumbing_files(d, n_points=600, grid_n=20)
     write_weights(d / "w.csv", w[:3], frames=["a", "b", "c"])
     rows = ["Timecode,BlendShapeCount," + ",".join(ARKIT_NAMES)]
     rows += [f"10:00:00:{i:02d}.000,52," + ",".join(["0.1"] * 52) for i in range(5)]
