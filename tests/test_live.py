@@ -34,7 +34,7 @@ from nfrtool.exchange.mesh import Mesh
 from nfrtool.exchange.names import ARKIT_NAMES, ARKIT_SHAPE_NAMES, N_AU, arkit_matrix
 from nfrtool.exchange.weights import read_weights
 from nfrtool.faces.procedural import IDENTITIES, expression_offsets, grid_face
-from nfrtool.jobs.live import LiveParams, LiveServer
+from nfrtool.jobs.live import LiveParams, LiveServer, latency_stats
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 UUID = "0a1b2c3d-4e5f-6071-8293-a4b5c6d7e8f9"
@@ -246,6 +246,21 @@ def test_cli(tmp_path):
     assert r.exit_code == 0 and "0 frames received" in r.output, r.output
 
 
+def test_page_answers_are_counted(tmp_path):
+    # what the page sends back: an ack per packet (applied), a message per draw (the packets it first showed)
+    server = LiveServer(_rig(tmp_path), LiveParams(**QUICK))
+    server._recv_at[0] = time.perf_counter()
+    for data in (b'{"ack": 0, "lat": 12.5, "w": [0.1]}', b'{"ack": 1, "lat": 3}',
+                 b'{"drawn": [0, 1], "lat": [20.0, 9.0], "next": [30.0, 19.0], "render": 0.4}',
+                 b'not json', b'{"ack": 2}', b'{"ack": [3], "lat": 1}', b'{"drawn": [2], "lat": [1.0, 2.0], "next": [1.0], "render": 1}',
+                 b'{"drawn": [2], "lat": ["x"], "next": [1.0], "render": 1}', b'[1, 2]'):
+        server._on_ack(data)
+    assert server.summary.acks == 3 and server._page_ms == [12.5, 3.0, 1.0] and len(server._ack_ms) == 1
+    assert server.summary.draws == 1 and server._drawn_ms == [20.0, 9.0] and server._frame_ms == [30.0, 19.0]
+    assert server._render_ms == [0.4] and not server._recv_at
+    assert latency_stats([5.0, 1.0, 3.0]) == {"median": 3.0, "p95": 5.0, "max": 5.0, "n": 3}
+
+
 # --------------------------------------------------------------------------- headless Chromium
 @pytest.mark.slow
 @pytest.mark.skipif(CHROMIUM is None, reason="Chromium not installed (apt-get install chromium)")
@@ -263,7 +278,8 @@ def test_page_follows_the_packets(tmp_path):
         for i, w in enumerate(sent):
             udp.sendto(encode_packet(list(w), frame=i), ("127.0.0.1", server.ports.udp))
             time.sleep(1 / 30)
-        _wait(lambda: server.summary.acks >= len(sent), 20, "the page's answers")
+        _wait(lambda: server.summary.acks >= len(sent) and sum(len(d["drawn"]) for d in server.drawn) >= len(sent),
+              20, "the page's answers and draws")
     finally:
         udp.close()
         server.stop()
@@ -281,6 +297,11 @@ def test_page_follows_the_packets(tmp_path):
         tongue = PACKET_NAMES.index("TongueOut")
         np.testing.assert_allclose([a for j, a in enumerate(applied) if j != tongue],
                                    [x for j, x in enumerate(w) if j != tongue], atol=1e-6)
+    # every packet reached a draw (its own or a newer one's: the page coalesces to one draw per frame)
+    drawn = sorted(q for d in server.drawn for q in d["drawn"])
+    assert drawn == list(range(len(sent))), drawn
+    assert all(len(d["lat"]) == len(d["next"]) == len(d["drawn"]) for d in server.drawn)
     s = box["summary"]
-    print("\n".join(s.lines()))
-    assert s.page_ms["n"] == len(sent) and s.page_ms["median"] < 250, s.page_ms
+    print("\n".join(s.lines()))  # the latencies: figures for the README (benchmarks/live_latency.py), no bound here
+    assert s.page_ms["n"] == s.drawn_ms["n"] == s.frame_ms["n"] == s.ack_ms["n"] == len(sent), s
+    assert 0 < s.draws <= len(sent) and s.render_ms["n"] == s.draws

@@ -17,8 +17,14 @@ message ``{"names": [...], "ict": {ictName: index}}`` names the values; each lat
 ``{"seq": n, "t": ms, "w": [...]}`` sets the morph targets by name (case-insensitive; an ICT-named rig
 through ``ict``), and the page answers ``{"ack": n, "lat": ms, "w": [...]}``: the influences it
 applied, read back from the mesh, and the milliseconds since ``t`` (the server's wall clock at the
-UDP receive). ``window.nfrLive`` holds ``connected``, ``frames``, ``seq``, ``weights`` (the last
-applied, by name) and ``latency`` (the last 1000, ms).
+UDP receive). The page draws on demand (only when weights, camera, animation or size changed), so
+in live mode many packets make one draw per animation frame; after each draw that showed new packets it
+sends ``{"drawn": [seq...], "lat": [ms...], "next": [ms...], "render": ms}``: per packet the ms from
+``t`` to that draw's ``renderer.render`` returning and to the start of the next animation frame, and
+the render call's ms. Live mode draws cheaply: no antialiasing, pixel ratio 1, no preserved drawing
+buffer; the sliders follow at most 10 times a second. ``window.nfrLive`` holds ``connected``,
+``frames``, ``seq``, ``weights`` (the last applied, by name), ``latency`` (applied, the last 1000, ms),
+``drawn`` (the last 1000, ms) and ``draws``; ``window.nfrDraw`` ``frames`` and ``ms`` (render times).
 """
 from __future__ import annotations
 
@@ -97,8 +103,12 @@ import { OrbitControls } from 'nfrtool/OrbitControls';
 const view = document.getElementById('view');
 const fail = (e) => { document.getElementById('error').textContent = 'error: ' + e; document.body.dataset.ready = 'error'; };
 try {
-  const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
-  renderer.setPixelRatio(window.devicePixelRatio || 1);
+  const params = new URLSearchParams(location.hash.slice(1));
+  const liveMode = params.has('live');
+  // live mode: the cheapest draw (no MSAA, one pixel per CSS pixel, an opaque canvas the compositor takes
+  // without a copy), so the main thread stays free for the messages
+  const renderer = new THREE.WebGLRenderer({ antialias: !liveMode, alpha: false, preserveDrawingBuffer: !liveMode });
+  renderer.setPixelRatio(liveMode ? 1 : (window.devicePixelRatio || 1));
   renderer.outputColorSpace = THREE.SRGBColorSpace;
   view.appendChild(renderer.domElement);
   const scene = new THREE.Scene();
@@ -110,7 +120,6 @@ try {
   const controls = new OrbitControls(camera, renderer.domElement);
   const b64 = document.getElementById('glb').textContent.trim();
   const bytes = Uint8Array.from(atob(b64), (c) => c.charCodeAt(0));
-  const params = new URLSearchParams(location.hash.slice(1));
   new GLTFLoader().parse(bytes.buffer, '', (gltf) => {
     try { setup(gltf); } catch (e) { fail(e); }
   }, fail);
@@ -138,12 +147,19 @@ try {
     camera.near = dist / 100; camera.far = dist * 100; camera.updateProjectionMatrix();
     controls.target.copy(centre); controls.update();
 
+    // render on demand: a frame is drawn only when something changed (weights, camera, animation, size)
+    let needsDraw = true;
+    const invalidate = () => { needsDraw = true; };
+    const afterDraw = [];  // hooks called with (start, end) of each draw, performance.now() ms
+    const drawStats = window.nfrDraw = { frames: 0, ms: [] };  // draws so far, the last 1000 render() times
+    controls.addEventListener('change', invalidate);
     const list = document.getElementById('names');
     const sliders = {};
     const setWeight = (name, w) => {
       const i = dict[name]; if (i === undefined) return false;
       for (const m of meshes) m.morphTargetInfluences[i] = w;
       const s = sliders[name]; s.input.value = w; s.out.value = Number(w).toFixed(2);
+      invalidate();
       return true;
     };
     for (const name of names) {
@@ -173,7 +189,7 @@ try {
       timeInput.value = action.time; clockOut.textContent = action.time.toFixed(2) + ' s';
       for (const n of names) { const w = meshes[0].morphTargetInfluences[dict[n]]; sliders[n].input.value = w; sliders[n].out.value = w.toFixed(2); }
     }
-    function seek(t) { if (!mixer) return; action.paused = false; action.time = t; mixer.update(0); showTime(); }
+    function seek(t) { if (!mixer) return; action.paused = false; action.time = t; mixer.update(0); showTime(); invalidate(); }
     if (gltf.animations.length) {
       document.getElementById('anim').hidden = false;
       mixer = new THREE.AnimationMixer(root);
@@ -193,39 +209,62 @@ try {
 
     function resize() {
       const w = view.clientWidth, h = view.clientHeight;
-      renderer.setSize(w, h, false); camera.aspect = w / h; camera.updateProjectionMatrix();
+      renderer.setSize(w, h, false); camera.aspect = w / h; camera.updateProjectionMatrix(); invalidate();
     }
     window.addEventListener('resize', resize); resize();
     renderer.setAnimationLoop(() => {
       const dt = clock.getDelta();
-      if (mixer && playing) { mixer.update(dt); showTime(); }
-      controls.update();
+      if (mixer && playing) { mixer.update(dt); showTime(); needsDraw = true; }
+      controls.update();  // 'change' (and so a draw) only when the camera moved
+      if (!needsDraw) return;
+      needsDraw = false;
+      const t0 = performance.now();
       renderer.render(scene, camera);
+      const t1 = performance.now();
+      drawStats.frames += 1; drawStats.ms.push(t1 - t0);
+      if (drawStats.ms.length > 1000) drawStats.ms.shift();
+      for (const f of afterDraw) f(t0, t1);
     });
     window.nfrViewer = { names, setWeight, weights: () => Object.fromEntries(names.map((n) => [n, meshes[0].morphTargetInfluences[dict[n]]])),
                          seek, animated: !!mixer };
     if (params.has('live')) requestAnimationFrame(() => requestAnimationFrame(() => live(params.get('live'))));
 
     function live(url) {  // nfrtool live: weights from a WebSocket, acknowledged with what was applied
-      const state = window.nfrLive = { url, connected: false, frames: 0, seq: -1, names: [], weights: {}, latency: [] };
+      const state = window.nfrLive = { url, connected: false, frames: 0, seq: -1, names: [], weights: {}, latency: [],
+                                       drawn: [], draws: 0 };
       const status = document.getElementById('live'); status.hidden = false;
       const show = (s) => { status.textContent = 'live: ' + s; };
       const lower = Object.fromEntries(names.map((n) => [n.toLowerCase(), n]));
-      let targets = null, dirty = false;  // per value: the morph target names it sets
-      const sync = () => {  // the sliders follow once per drawn frame, not per message
-        if (dirty) {
-          dirty = false;
-          for (const n of names) { const w = meshes[0].morphTargetInfluences[dict[n]]; sliders[n].input.value = w; sliders[n].out.value = w.toFixed(2); }
-        }
-        requestAnimationFrame(sync);
-      };
-      requestAnimationFrame(sync);
+      let targets = null;  // per value: the morph target names it sets
+      let pending = [];    // [seq, t] of the packets applied since the last draw
       const now = () => performance.timeOrigin + performance.now();
+      let slidersAt = -1e9, slidersTimer = 0;
+      const syncSliders = () => {
+        slidersTimer = 0; slidersAt = performance.now();
+        for (const n of names) { const w = meshes[0].morphTargetInfluences[dict[n]]; sliders[n].input.value = w; sliders[n].out.value = w.toFixed(2); }
+      };
       const ws = new WebSocket(url);
+      afterDraw.push((t0, t1) => {  // the first draw after a packet: its "drawn" latency, one message per draw
+        if (!pending.length) return;
+        const at = performance.timeOrigin + t1, seqs = pending.map((p) => p[0]), ts = pending.map((p) => p[1]);
+        const lat = ts.map((t) => at - t);
+        pending = [];
+        state.draws += 1;
+        for (const l of lat) state.drawn.push(l);
+        if (state.drawn.length > 1000) state.drawn.splice(0, state.drawn.length - 1000);
+        // and the next animation frame's start: by then this frame has gone to the compositor
+        requestAnimationFrame(() => {
+          const at2 = now();
+          if (ws.readyState === 1) ws.send(JSON.stringify({ drawn: seqs, lat, next: ts.map((t) => at2 - t), render: t1 - t0 }));
+        });
+        // the sliders follow at most 10 times a second (the last state always): their layout and paint
+        // would compete with the messages for the main thread
+        if (!slidersTimer) slidersTimer = setTimeout(syncSliders, Math.max(0, 100 - (t1 - slidersAt)));
+      });
       ws.onopen = () => { state.connected = true; show('connected to ' + url); };
       ws.onclose = () => { state.connected = false; show(`closed (${state.frames} frames)`); };
       ws.onerror = () => show('cannot connect to ' + url);
-      ws.onmessage = (ev) => {
+      ws.onmessage = (ev) => {  // apply at once; the draw waits for the next animation frame (one per frame)
         const msg = JSON.parse(ev.data);
         if (msg.names) {
           targets = msg.names.map((n) => (lower[n.toLowerCase()] !== undefined ? [lower[n.toLowerCase()]] : []));
@@ -237,9 +276,9 @@ try {
         if (!targets || !msg.w) return;
         pause();
         msg.w.forEach((w, j) => { for (const k of targets[j] || []) for (const m of meshes) m.morphTargetInfluences[dict[k]] = w; });
-        dirty = true;
         const read = targets.map((ks) => (ks.length ? meshes[0].morphTargetInfluences[dict[ks[0]]] : null));
         const lat = now() - msg.t;
+        invalidate(); pending.push([msg.seq, msg.t]);
         state.weights = Object.fromEntries(state.names.map((n, j) => [n, read[j]]));
         state.seq = msg.seq; state.frames += 1; state.latency.push(lat);
         if (state.latency.length > 1000) state.latency.shift();

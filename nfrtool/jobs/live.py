@@ -5,8 +5,9 @@ interface by default, so the phone reaches it), a WebSocket on ``127.0.0.1:ws_po
 pages: the ``Origin`` must be this server's page, a ``file://`` page or none), and an HTTP server
 (stdlib ``http.server``) on ``127.0.0.1:http_port`` with the page (``/``) and the rig (``/target.glb``).
 Each packet's 52 blendshapes go to every page as one JSON text frame (RFC 6455, server frames
-unmasked); the page answers with the influences it applied and its latency (see
-:mod:`nfrtool.exchange.viewer`). ``record`` writes the frames as a Live Link Face CSV
+unmasked); the page answers with the influences it applied and its latency, and after each draw
+with the latency to that draw (see :mod:`nfrtool.exchange.viewer`); the round trip to the page's
+answer is timed here on one clock. ``record`` writes the frames as a Live Link Face CSV
 (``nfrtool animate`` reads it). Stdlib only.
 """
 from __future__ import annotations
@@ -81,6 +82,11 @@ class LiveSummary:
     acks: int = 0
     send_ms: dict = field(default_factory=dict)     # UDP receive -> WebSocket frame written
     page_ms: dict = field(default_factory=dict)     # UDP receive -> the page applied the weights
+    ack_ms: dict = field(default_factory=dict)      # UDP receive -> the page's ack back here (round trip)
+    drawn_ms: dict = field(default_factory=dict)    # UDP receive -> the page's next draw returned
+    frame_ms: dict = field(default_factory=dict)    # UDP receive -> the animation frame after that draw began
+    render_ms: dict = field(default_factory=dict)   # the page's renderer.render() per draw
+    draws: int = 0                                  # the page's draws that showed new weights
     seconds: float = 0.0
     record: str | None = None
     last_error: str | None = None
@@ -89,10 +95,16 @@ class LiveSummary:
         """The summary as printable lines."""
         out = [f"{self.frames} frames received ({self.malformed} malformed), {self.sent} WebSocket messages "
                f"to {self.clients} page(s), {self.seconds:.1f} s"]
-        for what, st in (("UDP receive -> WebSocket send", self.send_ms), ("UDP receive -> page applied", self.page_ms)):
+        for what, st in (("UDP receive -> WebSocket send", self.send_ms), ("UDP receive -> page applied", self.page_ms),
+                         ("UDP receive -> page drawn", self.drawn_ms), ("UDP receive -> next page frame", self.frame_ms),
+                         ("UDP receive -> page's ack back", self.ack_ms)):
             if st:
                 out.append(f"latency {what}: median {st['median']:.2f} ms, p95 {st['p95']:.2f} ms, "
                            f"max {st['max']:.2f} ms ({st['n']} frames)")
+        if self.render_ms:
+            st = self.render_ms
+            out.append(f"page draws: {self.draws} for {self.acks} applied frames, render median {st['median']:.2f} ms, "
+                       f"p95 {st['p95']:.2f} ms, max {st['max']:.2f} ms")
         if self.record:
             out.append(f"recorded {self.frames} frames to {self.record}")
         if self.last_error:
@@ -184,7 +196,8 @@ class LiveServer:
     """One live session: :meth:`run` blocks until ``frames``/``seconds``, :meth:`stop` or Ctrl-C.
 
     ``ready`` is set once the sockets are bound (then ``ports`` holds them); ``connected`` once a
-    page has connected; ``acks`` holds the pages' answers (``ack``: seq, ``lat``: ms, ``w``: applied).
+    page has connected; ``acks`` holds the pages' answers (``ack``: seq, ``lat``: ms, ``w``: applied),
+    ``drawn`` their draws' messages (``drawn``: seqs, ``lat`` / ``next``: ms each, ``render``: ms).
     """
 
     def __init__(self, target: str | Path, params: LiveParams = LiveParams(), on_ready=None):
@@ -201,6 +214,12 @@ class LiveServer:
         self.frames: list[LiveLinkFrame] = []
         self._send_ms: list[float] = []
         self._page_ms: list[float] = []
+        self._drawn_ms: list[float] = []
+        self._frame_ms: list[float] = []
+        self._ack_ms: list[float] = []
+        self._recv_at: dict[int, float] = {}  # seq -> perf_counter at the UDP receive, until the page's ack
+        self._render_ms: list[float] = []
+        self.drawn: list[dict] = []
         self._clients: set[asyncio.StreamWriter] = set()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
@@ -221,6 +240,10 @@ class LiveServer:
         self.summary.seconds = time.perf_counter() - t0
         self.summary.send_ms = latency_stats(self._send_ms)
         self.summary.page_ms = latency_stats(self._page_ms)
+        self.summary.drawn_ms = latency_stats(self._drawn_ms)
+        self.summary.frame_ms = latency_stats(self._frame_ms)
+        self.summary.ack_ms = latency_stats(self._ack_ms)
+        self.summary.render_ms = latency_stats(self._render_ms)
         if self.params.record and self.frames:
             write_text(self.params.record, livelink_csv(self.frames))
         elif self.params.record:
@@ -297,6 +320,10 @@ class LiveServer:
         if p.record:
             self.frames.append(fr)
         msg = {"seq": s.frames, "t": wall_ms, "frame": fr.frame, "w": [round(x, 6) for x in fr.blendshapes]}
+        if self._clients:
+            self._recv_at[s.frames] = t_recv
+            if len(self._recv_at) > 10_000:  # never answered (a page gone)
+                self._recv_at.pop(next(iter(self._recv_at)))
         s.frames += 1
         frame = ws_frame(json.dumps(msg, separators=(",", ":")).encode("utf-8"))
         for w in list(self._clients):
@@ -315,13 +342,31 @@ class LiveServer:
     def _on_ack(self, data: bytes) -> None:
         try:
             msg = json.loads(data)
-            lat = float(msg["lat"])
-        except (ValueError, KeyError, TypeError):
+            if "drawn" in msg:  # one per draw: the packets it first showed, their latencies, render() ms
+                seqs, lats, render = list(msg["drawn"]), [float(x) for x in msg["lat"]], float(msg["render"])
+                nexts = [float(x) for x in msg["next"]]
+                if not len(seqs) == len(lats) == len(nexts):
+                    raise ValueError
+            else:
+                lat = float(msg["lat"])
+        except (ValueError, KeyError, TypeError, AttributeError):
+            return
+        if "drawn" in msg:
+            self.summary.draws += 1
+            if len(self.drawn) < 100_000:
+                self.drawn.append(msg)
+                self._drawn_ms.extend(lats)
+                self._frame_ms.extend(nexts)
+                self._render_ms.append(render)
             return
         self.summary.acks += 1
+        seq = msg.get("ack")
+        t_recv = self._recv_at.pop(seq, None) if isinstance(seq, int) else None
         if len(self.acks) < 100_000:
             self.acks.append(msg)
             self._page_ms.append(lat)
+            if t_recv is not None:  # the round trip, on this process's clock alone
+                self._ack_ms.append((time.perf_counter() - t_recv) * 1000.0)
 
     # ------------------------------------------------------------------ WebSocket
     def _origin_ok(self, origin: str | None) -> bool:
