@@ -2,7 +2,7 @@
 
 Run by hand (not a test; needs ../shared and the ICT FaceKit ($NFRTOOL_FACEKIT)):
 
-    python benchmarks/batch.py WORK [--meshes 8] [--jobs 2]
+    python benchmarks/batch.py WORK [--meshes 40] [--jobs 2]
     OPENBLAS_NUM_THREADS=1 python benchmarks/batch.py WORK --worker-threads 1   # one BLAS thread everywhere
 
 The folder: ``--meshes`` copies of the ARKit face mesh (../shared/data/wild), each moved, turned a few
@@ -45,7 +45,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("work", type=Path)
-    ap.add_argument("--meshes", type=int, default=8)
+    ap.add_argument("--meshes", type=int, default=40, help="the issue's figure is for 40 (issue 24)")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--worker-threads", type=int, default=None,
                     help="BLAS threads per worker (run the script under OPENBLAS_NUM_THREADS=1 to match the serial run)")

@@ -31,7 +31,6 @@ import argparse
 import json
 import sys
 import time
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -46,19 +45,13 @@ WILD = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "wild"
 GATED = ("jawOpen", "mouthFunnel", "mouthPucker", "eyeBlinkLeft", "eyeBlinkRight")
 
 
-def read_targets(path: Path, n_vertices: int) -> dict[str, np.ndarray]:
-    """ARKit-named target meshes (name -> (V, 3)) from a zip of ``<dir>/<name>.obj``."""
-    out = {}
-    with zipfile.ZipFile(path) as z:
-        for n in z.namelist():
-            name = Path(n).stem
-            if not n.endswith(".obj") or name.lower() == "neutral":
-                continue
-            txt = z.read(n).decode()
-            v = np.array([[float(x) for x in ln.split()[1:4]] for ln in txt.splitlines() if ln.startswith("v ")])
-            if v.shape == (n_vertices, 3):
-                out[name] = v
-    return out
+def read_targets(path: Path, neutral: np.ndarray) -> dict[str, np.ndarray]:
+    """ARKit-named target meshes (name -> (V, 3)) from a zip or folder of ``<name>.obj`` or an ``.npz``
+    of deltas (:func:`nfrtool.exchange.mesh.read_target_deltas`); the neutral and visemes left out."""
+    from nfrtool.exchange.mesh import read_target_deltas
+
+    return {k: neutral + d for k, d in read_target_deltas(path, neutral).items()
+            if k.lower() != "neutral" and not k.lower().startswith("viseme")}
 
 
 def ceiling(nv: np.ndarray, shapes: np.ndarray, targets: dict, col: dict, n_iter: int = 15) -> dict:
@@ -100,31 +93,37 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     mesh = read_mesh(a.neutral)
     t0 = time.perf_counter()
-    tp = prepare(mesh, True, "auto", a.facekit)
+    tp = prepare(mesh, True, "auto", a.facekit, split_lips=True)  # as the CLI prepares a head to rig
     backend = make_backend(a.method, facekit=a.facekit, command="blendshapes")
-    deltas = backend.target(tp.vertices, tp.faces).blendshapes()
-    shapes = tp.to_user(tp.vertices[None] + deltas)
+    deltas = backend.target(tp.vertices, tp.faces, landmarks=tp.landmarks()).blendshapes()
+    split = tp.user.vertices  # the head as rigged: the input, or its sealed lips split (copies appended)
+    shapes_split = tp.to_user(tp.vertices[None] + deltas)
+    shapes = shapes_split[:, :mesh.n_vertices]  # the input's own vertices, compared with the artist's
+    if len(split) > mesh.n_vertices:
+        print(f"sealed lips split: {len(split) - mesh.n_vertices} vertices added (stretch counted on the split mesh)")
     dt = time.perf_counter() - t0
     col = {n: i for i, n in enumerate(AU_NAMES)}
     nv = mesh.vertices
     if a.no_targets:
-        st = edge_stretch(nv, shapes, mesh.faces, a.threshold)
+        st = edge_stretch(split, shapes_split, tp.user.faces, a.threshold)
         for k in np.argsort(-st.count):
             if st.count[k]:
                 print(f"{AU_NAMES[k]:22s} {int(st.count[k]):5d} edges > {a.threshold:g}x (worst {st.worst[k]:.1f})")
         print(f"{int(st.count.sum())} edges > {a.threshold:g}x over {len(shapes)} shapes; {dt:.0f} s")
         return 0
     rows = []
-    for name, art in sorted(read_targets(Path(a.targets), len(nv)).items()):
+    for name, art in sorted(read_targets(Path(a.targets), nv).items()):
         ict = arkit_to_ict_names(name)
         if not ict:
             continue
         ours = nv + sum(shapes[col[n]] - nv for n in ict)
+        ours_split = split + sum(shapes_split[col[n]] - split for n in ict)
         g = art - nv
         den = float(np.linalg.norm(g, axis=1).sum())
         if den == 0:
             continue
-        so, sa = edge_stretch(nv, ours, mesh.faces, a.threshold), edge_stretch(nv, art, mesh.faces, a.threshold)
+        so = edge_stretch(split, ours_split, tp.user.faces, a.threshold)
+        sa = edge_stretch(nv, art, mesh.faces, a.threshold)
         rows.append({"shape": name, "error": float(np.linalg.norm(ours - art, axis=1).sum() / den),
                      "stretched": int(so.count), "worst": float(so.worst),
                      "artist_stretched": int(sa.count), "artist_worst": float(sa.worst)})
@@ -140,7 +139,7 @@ def main(argv=None) -> int:
           f"than doing nothing; stretch gate {'pass' if all(gate.values()) else 'FAIL'} "
           f"({', '.join(k for k, v in gate.items() if not v) or 'all of ' + ', '.join(gate)}); {dt:.0f} s")
     if a.ceiling:
-        summary["ceiling"] = ceiling(nv, shapes, read_targets(Path(a.targets), len(nv)), col)
+        summary["ceiling"] = ceiling(nv, shapes, read_targets(Path(a.targets), nv), col)
         print("ceiling (oracles against the artist's targets): best amplitude per shape median {scale:.3f}, "
               "best non-negative mixture of all {n} shapes median {mix:.3f}".format(n=len(shapes), **summary["ceiling"]))
     if a.json:

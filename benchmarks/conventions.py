@@ -3,8 +3,8 @@
     python benchmarks/conventions.py [--facekit DIR] [--json OUT.json] [--write-asset]
 
 The dev rigs (``../shared/data/wild``): the ARKit face mesh (51 targets), a Rocketbox game avatar
-(Z-up, 52) and a stylised sloth (50; its axes given: no view of it shows a face to the landmark
-detector). Each is standardized and fitted through the same calls as ``nfrtool blendshapes``; for each
+(Z-up, 52) and a stylised sloth (50). Each is standardized (sealed lips split) and fitted through the
+same calls as ``nfrtool blendshapes`` (:class:`~nfrtool.backends.common.RigTarget`, its landmarks); for each
 head the convention (:func:`nfrtool.rigfit.convention.learn_convention`) is learned from ICT and the
 *other* heads, and that head's shapes are made with it exactly as ``nfrtool blendshapes`` makes them
 (carried, lip stretch relaxed, noise floor, back into the user's frame). Printed per head: median
@@ -26,13 +26,11 @@ from pathlib import Path
 
 import numpy as np
 
-from nfrtool.backends.common import BLENDSHAPE_FLOOR_CM
+from nfrtool.backends.common import RigTarget
 from nfrtool.exchange.mesh import read_mesh, read_target_deltas
 from nfrtool.exchange.names import shapes_for_names
 from nfrtool.faces.facekit import FaceKit
-from nfrtool.rigfit.blendshapes import blendshape_deltas, noise_floor
-from nfrtool.rigfit.convention import ASSET, ConventionParams, RigExample, learn_convention
-from nfrtool.rigfit.fitcache import fit_neutral_cached
+from nfrtool.rigfit.convention import ASSET, Convention, ConventionParams, RigExample, learn_convention
 from nfrtool.standardize.frame import prepare
 
 WILD = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "wild"
@@ -40,8 +38,7 @@ WILD = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "wild"
 RIGS = (("arkit", "arkit_reference_neutral.obj", "arkit_reference_blendshapes.zip", {}, True),
         ("rocketbox", "rigged/rocketbox_f002_head_neutral.obj", "rigged/rocketbox_f002_head_blendshapes.npz", {},
          True),
-        ("sloth", "rigged/unity_sloth_neutral.obj", "rigged/unity_sloth_blendshapes.npz",
-         {"front": "+z", "up": "+y"}, False))
+        ("sloth", "rigged/unity_sloth_neutral.obj", "rigged/unity_sloth_blendshapes.npz", {}, False))
 
 
 @dataclass
@@ -55,16 +52,24 @@ class Head:
     redistributable: bool
 
     def example(self) -> RigExample:
-        c = {k: self.tp.to_canonical(self.tp.user.vertices + d) - self.tp.vertices for k, d in self.user.items()}
+        c = {k: self.tp.to_canonical(self.tp.user.vertices + _on_split(self.tp, d)) - self.tp.vertices
+             for k, d in self.user.items()}
         return RigExample(self.fit, c, self.name)
+
+
+def _on_split(tp, d: np.ndarray) -> np.ndarray:
+    """Artist deltas (V, 3) of the input's vertices carried onto the head as rigged (its sealed lips split:
+    each copy moves as the vertex it copies)."""
+    dup = (tp.report.get("lips_split") or {}).get("duplicated_vertices")
+    return d if not dup else np.concatenate([d, d[np.asarray(dup, np.int64)]])
 
 
 def load_heads(fk: FaceKit, rig) -> list[Head]:
     heads = []
     for name, neu, tgt, axes, ok in RIGS:
         mesh = read_mesh(WILD / neu)
-        tp = prepare(mesh, True, "auto", fk, **axes)
-        fit = fit_neutral_cached(tp.vertices, tp.faces, rig)
+        tp = prepare(mesh, True, "auto", fk, split_lips=True, **axes)  # as the CLI prepares a head to rig
+        fit = RigTarget(rig, tp.vertices, tp.faces, convention=None, landmarks=tp.landmarks()).fit
         user = {k: v for k, v in read_target_deltas(WILD / tgt, mesh.vertices).items()
                 if k.lower() != "tongueout" and not k.lower().startswith("viseme")}
         heads.append(Head(name, tp, fit, user, ok))
@@ -74,9 +79,10 @@ def load_heads(fk: FaceKit, rig) -> list[Head]:
 def user_shapes(head: Head, rig, fields=None) -> dict:
     """{lower-case ARKit name: (V, 3) user-frame deltas} as ``nfrtool blendshapes --names arkit`` writes them."""
     tp = head.tp
-    d = blendshape_deltas(head.fit, rig, tp.vertices, tp.faces, shapes=fields)
-    d = noise_floor(d, BLENDSHAPE_FLOOR_CM)
-    user = tp.to_user(tp.vertices[None] + d) - tp.user.vertices
+    conv = None if fields is None else Convention(np.asarray(fields), np.ones(len(fields), bool))
+    d = RigTarget(rig, tp.vertices, tp.faces, convention=conv, landmarks=tp.landmarks()).blendshapes()
+    n = len(next(iter(head.user.values())))
+    user = tp.to_user(tp.vertices[None] + d)[:, :n] - tp.user.vertices[:n]  # the input's own vertices
     arr, names = shapes_for_names(user, "arkit", warn_tongue=False)
     return {n.lower(): a for n, a in zip(names, arr)}
 

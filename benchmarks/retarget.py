@@ -144,7 +144,7 @@ def run(frames: int, model_path: str | None, sizes=SIZES, source_n: int = 48, ba
             for tm in (t_ops, t_poisson, t_render, t_id):
                 tm.t = 0.0
             t = time.perf_counter()
-            rig = backend.target(tp.vertices, tp.faces)
+            rig = backend.target(tp.vertices, tp.faces, landmarks=tp.landmarks())
             t_prep = time.perf_counter() - t
             solve = Timer()
             rig.mesh["solver"].solve = solve.wrap(rig.mesh["solver"].solve)

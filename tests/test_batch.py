@@ -180,3 +180,39 @@ def test_encode_unrelated_meshes_jobs_2_same_weights(wild_dir, facekit_dir, tmp_
                                      "--facekit", str(facekit_dir), "--jobs", jobs])
         assert r.exit_code == 0, r.output
     assert (tmp_path / "w1.csv").read_text() == (tmp_path / "w2.csv").read_text()
+
+
+@pytest.mark.slow
+def test_blendshapes_heads_jobs_2_same_files_and_errors(facekit_dir, tmp_path, monkeypatch):
+    """``blendshapes`` over several heads (:func:`nfrtool.jobs.heads.blendshapes_heads`): a bad head is
+    named and fails alone, the others are written, and ``--jobs 2`` writes the serial run's files."""
+    from test_correspond import grid
+
+    from nfrtool.exchange.mesh import Mesh, write_mesh
+    from nfrtool.faces.facekit import FaceKit
+    from nfrtool.jobs.heads import blendshapes_heads
+    from nfrtool.jobs.options import JobOptions
+
+    monkeypatch.setenv("NFRTOOL_CACHE", str(tmp_path / "cache"))
+    sv, sf = grid(30)
+    heads = [write_mesh(tmp_path / "in" / "a.obj", Mesh(sv, sf)), tmp_path / "in" / "b_bad.obj",
+             write_mesh(tmp_path / "in" / "c.obj", Mesh(sv * 1.05, sf))]
+    heads[1].write_text("v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n")
+    opts = JobOptions(method="rig", facekit=FaceKit.resolve(facekit_dir), standardize=False, units="cm")
+    res = {}
+    for jobs in (1, 2):
+        res[jobs] = blendshapes_heads(heads, tmp_path / f"out{jobs}", glb=False, options=opts,
+                                      batch=BatchOptions(jobs=jobs))
+        assert [Path(f["input"]).name for f in res[jobs]["failed"]] == ["b_bad.obj"]
+        assert "b_bad.obj" in res[jobs]["failed"][0]["error"]
+        assert [Path(w["output"]).name for w in res[jobs]["written"]] == ["a_blendshapes", "c_blendshapes"]
+    for name in ("a_blendshapes", "c_blendshapes"):
+        files = sorted(p.name for p in (tmp_path / "out1" / name).iterdir())
+        assert "jawOpen.obj" in files and files == sorted(p.name for p in (tmp_path / "out2" / name).iterdir())
+        for f in files:
+            assert (tmp_path / "out1" / name / f).read_bytes() == (tmp_path / "out2" / name / f).read_bytes(), f
+    man = json.loads((tmp_path / "out2" / MANIFEST_NAME).read_text())
+    assert len(man["done"]) == 2 and len(man["failed"]) == 1
+    again = blendshapes_heads(heads, tmp_path / "out2", glb=False, options=opts,
+                              batch=BatchOptions(skip_existing=True))
+    assert len(again["skipped"]) == 2 and [Path(f["input"]).name for f in again["failed"]] == ["b_bad.obj"]

@@ -54,7 +54,7 @@ def test_pose_and_units_from_the_landmarks(head, tpl, front, up, k):
     assert abs(rep.scale * rep.units_factor * k - 1) < 0.05
     assert rep.landmarks["residual_cm"] < 0.5 and rep.confidence >= 0.9
     pts = np.array([p for p in rep.landmarks["points_68"] if p is not None])
-    assert len(pts) == len(L.MULTIPIE_68)
+    assert len(pts) == len(L.MULTIPIE_LINES_68)  # the 11 that find the pose, and the lid and lip lines
 
 
 @pytest.mark.slow  # > 5 s on 2 cores

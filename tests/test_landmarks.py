@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from nfrtool.faces.ict import LANDMARKS_68
+from nfrtool.standardize import facefind as FF
 from nfrtool.standardize import landmarks as L
 
 pytestmark = pytest.mark.gl
@@ -50,7 +51,7 @@ def test_ict_known_answer(ict):
     assert lm.source == "landmarks" and lm.points.shape == (468, 3) and lm.visible.sum() > 400
     assert 0.8 <= lm.score <= 1.0
     assert _deg(lm.front, [0, 0, 1]) < 10 and _deg(lm.up, [0, 1, 0]) < 10
-    assert 0.8 < L.estimate_scale_cm(lm) < 1.25 and L.estimate_unit(lm) == "cm"
+    assert 0.8 < FF.estimate_scale_cm(lm) < 1.25 and FF.estimate_unit(lm) == "cm"
     # the 68-point view of the same result, and the rotation it implies
     p68 = lm.as_68()
     assert np.isfinite(p68).all(axis=1).sum() == len(L.MULTIPIE_68)
@@ -68,7 +69,7 @@ def test_pose_recovered_in_other_conventions(ict, axes):
     R = _axes_rotation(*axes)
     lm = L.detect_face_landmarks(0.01 * V @ R.T, F)
     assert _deg(lm.front, axes[0]) < 10 and _deg(lm.up, axes[1]) < 10
-    assert L.estimate_unit(lm) == "m"
+    assert FF.estimate_unit(lm) == "m"
 
 
 def _sphere(n: int = 40):
@@ -121,7 +122,7 @@ def test_landmark_init_puts_the_landmarks_on_the_template():
     pts[idx] = (0.37 * tpl[idx]) @ R.T + [3.0, -2.0, 1.0]  # template -> mesh: R, scale 0.37, shift
     lm = L.FaceLandmarks(points=np.zeros((468, 3)), visible=np.ones(468, bool), score=0.9,
                          front=R @ [0, 0, 1.0], up=R @ [0, 1.0, 0])
-    s, Rm, t = L.landmark_init(lm, pts, tpl)
+    s, Rm, t = FF.landmark_init(lm, pts, tpl)
     np.testing.assert_allclose(Rm, R.T, atol=1e-12)
     assert s == pytest.approx(1 / 0.37)
     np.testing.assert_allclose(s * pts[idx] @ Rm.T + t, tpl[idx], atol=1e-9)

@@ -113,7 +113,7 @@ def test_arkit_face_mesh_no_spikes(facekit_dir, wild_dir):
     mesh = read_mesh(neutral)
     tp = prepare(mesh, True, "auto", facekit_dir)
     backend = RigBackend(facekit_dir)
-    deltas = backend.target(tp.vertices, tp.faces).blendshapes()
+    deltas = backend.target(tp.vertices, tp.faces, landmarks=tp.landmarks()).blendshapes()
     shapes = tp.to_user(tp.vertices[None] + deltas)
     from nfrtool.exchange.names import AU_NAMES
 

@@ -37,8 +37,8 @@ class Backend(Protocol):
                neutral: np.ndarray | None = None) -> np.ndarray:
         """Codes (N, CODE_SIZE) of frames (N, V, 3) cm sharing faces (F, 3), relative to ``neutral`` (V, 3) if given."""
 
-    def target(self, vertices: np.ndarray, faces: np.ndarray) -> Target:
-        """A neutral target, vertices (V, 3) cm and faces (F, 3), prepared once for :meth:`Target.deform`."""
+    def target(self, vertices: np.ndarray, faces: np.ndarray, landmarks: np.ndarray | None = None) -> Target:
+        """A neutral target (V, 3) cm, (F, 3), prepared once; ``landmarks`` (68, 3) cm: its face's, or None."""
 
 
 @runtime_checkable

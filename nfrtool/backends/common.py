@@ -31,6 +31,25 @@ __all__ = ["BLENDSHAPE_FLOOR_CM", "NeutralParams", "RigTarget", "estimate_neutra
 BLENDSHAPE_FLOOR_CM = 0.03
 
 
+@dataclass(frozen=True)
+class FitLandmarkParams:
+    """How a target's landmarks (found by standardization) constrain its ICT-rig fit.
+
+    weight: their total weight in the rigid, coefficient and non-rigid fits, against the dense
+    closest-point pairs' ~2 (:func:`nfrtool.rigfit.neutral.fit_neutral` ``landmark_weight``); 0 leaves
+    them out. Measured (``benchmarks/blendshapes.py`` on the rigged dev heads, ICT's shapes one-to-one,
+    sealed lips split, weight 0 -> 0.3): ARKit face mesh 0.606 -> 0.612, Rocketbox 3.163 -> 2.438, sloth
+    1.620 -> 1.552; Rocketbox's ICT mouth, 1 cm up on its philtrum without them, lands on its lips."""
+
+    weight: float = 0.3
+    #: the Multi-PIE 68 landmarks used: nose (27-35), lips (48-67) and chin (8); not the eyes, whose
+    #: detected corners sit 5-8 mm low on untextured renders (``benchmarks/landmark_corners.py``)
+    use: tuple = (8, *range(27, 36), *range(48, 68))
+
+
+FIT_LANDMARKS = FitLandmarkParams()
+
+
 def rig_codes(rig, frames: np.ndarray, faces: np.ndarray, neutral: np.ndarray | None = None) -> np.ndarray:
     """Codes (N, CODE_SIZE) (53 weights, zeros after) of canonical frames (N, V, 3) by fitting the
     ICT ``rig`` (:class:`nfrtool.faces.ict.ICTRig`). With the subject's ``neutral`` (V, 3) identity and
@@ -54,9 +73,11 @@ class RigTarget:
     ``convention``: the ARKit convention its exported shapes follow (:meth:`blendshapes`):
     ``"default"`` the packaged one learned from artist rigs (:func:`nfrtool.rigfit.convention.default_convention`;
     ICT's own shapes when it does not belong to this rig), None ICT's shapes one-to-one, or a
-    :class:`~nfrtool.rigfit.convention.Convention`."""
+    :class:`~nfrtool.rigfit.convention.Convention`. ``landmarks`` (68, 3) cm, NaN rows ignored: the
+    face's landmarks found by standardization, constraints of the fit (:data:`FIT_LANDMARKS`)."""
 
-    def __init__(self, rig, vertices: np.ndarray, faces: np.ndarray, convention="default"):
+    def __init__(self, rig, vertices: np.ndarray, faces: np.ndarray, convention="default",
+                 landmarks: np.ndarray | None = None):
         from nfrtool.rigfit.convention import default_convention
         from nfrtool.rigfit.fitcache import blendshape_deltas_cached, fit_neutral_cached
 
@@ -64,7 +85,14 @@ class RigTarget:
         self.faces = np.asarray(faces, np.int64)
         self.rig = rig
         info(f"fitting the ICT rig to the target ({len(self.vertices)} vertices)")
-        self.fit = fit_neutral_cached(self.vertices, faces, rig)  # fit_neutral, never redone
+        lm = None
+        if landmarks is not None and FIT_LANDMARKS.weight > 0:
+            lm = np.full((68, 3), np.nan)
+            use = list(FIT_LANDMARKS.use)
+            lm[use] = np.asarray(landmarks, np.float64)[use]
+        self.landmarks = lm
+        self.fit = fit_neutral_cached(self.vertices, faces, rig, **({} if lm is None else {  # never redone
+            "landmarks": lm, "landmark_weight": FIT_LANDMARKS.weight}))
         self.deltas = blendshape_deltas_cached(self.fit, rig, self.vertices, faces)  # (53, V, 3)
         self.convention = default_convention(rig) if isinstance(convention, str) else convention
         self._exported: np.ndarray | None = None
@@ -167,6 +195,16 @@ def neutral_from_rest(frames: np.ndarray, disp: np.ndarray, still: np.ndarray, s
     displacement (error ``params.rig_error_cm``); then, with at least ``params.hull_min_frames``
     frames, projected onto the frames' affine hull (:func:`project_to_hull`). All cm.
     """
+    est, _ = _rest_estimate(frames, disp, still, still_disp, params)
+    if len(frames) >= params.hull_min_frames:
+        est = project_to_hull(est, np.asarray(frames, np.float64))
+    return est
+
+
+def _rest_estimate(frames: np.ndarray, disp: np.ndarray, still: np.ndarray, still_disp: np.ndarray,
+                   params: NeutralParams) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`neutral_from_rest` before the hull projection: the per-vertex estimate (V, 3) and its
+    error variance (V,) cm^2 (the two estimates' variances combined)."""
     F = np.asarray(frames, np.float64)
     w = _rest_weights(disp, params)
     raw = np.einsum("nv,nvd->vd", w, F)
@@ -177,9 +215,8 @@ def neutral_from_rest(frames: np.ndarray, disp: np.ndarray, still: np.ndarray, s
     rig_est = np.einsum("nv,nvd->vd", w2, still - keep[..., None] * still_disp)
     a = params.rig_error_cm ** 2 / (params.rig_error_cm ** 2 + raw_var)  # share of the frames as they are
     est = a[:, None] * raw + (1.0 - a[:, None]) * rig_est
-    if len(F) >= params.hull_min_frames:
-        est = project_to_hull(est, F)
-    return est
+    var = 1.0 / (1.0 / np.maximum(raw_var, 1e-12) + 1.0 / params.rig_error_cm ** 2)
+    return est, var
 
 
 def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: NeutralParams = NeutralParams(),
@@ -200,6 +237,7 @@ def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: Neutral
     """
     from nfrtool.rigfit.expressions import fit_expressions
     from nfrtool.rigfit.neutral import NeutralFit
+    from nfrtool.rigfit.sequence_neutral import neutral_report, warn_uncertain
 
     Fr = np.asarray(frames, np.float64)
     sub = np.unique(np.linspace(0, len(Fr) - 1, min(len(Fr), params.neutral_frames)).round().astype(int))
@@ -210,8 +248,10 @@ def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: Neutral
     disp = _rig_displacements(ef, Fs, rig)  # (n, V, 3)
     motion = np.sqrt((disp ** 2).sum(-1)).mean(axis=1)  # (n,) cm
     still = np.sort(np.argsort(motion, kind="stable")[:max(int(params.still_frames), 1)])
-    if np.median(ef.residual) <= params.rig_explains_cm:  # rig-made motion: its displacements are exact
+    explains = np.median(ef.residual) <= params.rig_explains_cm
+    if explains:  # rig-made motion: its displacements are exact
         est = np.einsum("nv,nvd->vd", _rest_weights(disp, params), Fs - disp)
+        per_vertex, var = est, None
     else:
         still_disp = disp[still]
         if len(still) < len(sub):
@@ -219,9 +259,13 @@ def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: Neutral
                                np.zeros(rig.expression.shape[0]), None, None, None, None, None, None)
             ef2 = fit_expressions(Fs[still], faces, rig, neutral_fit=start, n_track=params.still_track)
             still_disp = _rig_displacements(ef2, Fs[still], rig)
-        est = neutral_from_rest(Fs, disp, Fs[still], still_disp, params)
+        per_vertex, var = _rest_estimate(Fs, disp, Fs[still], still_disp, params)
+        est = project_to_hull(per_vertex, Fs) if len(Fs) >= params.hull_min_frames else per_vertex
+    report = neutral_report(Fs, per_vertex, est, var)
+    if not explains:  # (ICT-made motion is carried by the rig's weights, not relative to this estimate)
+        warn_uncertain(report)
     return est, {"frames": len(sub), "weights_sum_mean": float(W.sum(axis=1).mean()),
                  "rig_residual_cm": float(np.median(ef.residual)), "frame_ids": sub, "weights": W,
-                 "still_frames": sub[still], "solver": getattr(ef, "solver", None)}
+                 "still_frames": sub[still], "solver": getattr(ef, "solver", None), "uncertainty": report}
 
 

@@ -184,8 +184,9 @@ class NFRBackend:
             out.append(z.detach().cpu().numpy().astype(np.float64))
         return np.concatenate(out)
 
-    def target(self, vertices: np.ndarray, faces: np.ndarray) -> NFRTarget:
-        """A neutral target (V, 3), (F, 3) prepared once (operators, identity code, Poisson factor)."""
+    def target(self, vertices: np.ndarray, faces: np.ndarray, landmarks: np.ndarray | None = None) -> NFRTarget:
+        """A neutral target (V, 3), (F, 3) prepared once (operators, identity code, Poisson factor;
+        ``landmarks``: unused, the network reads the surface)."""
         return NFRTarget(self, vertices, faces)
 
 

@@ -33,6 +33,7 @@ class RigBackend:
         or a few frames); without, they are estimated jointly from all frames (one subject)."""
         return rig_codes(self.rig, frames, faces, neutral=neutral)
 
-    def target(self, vertices: np.ndarray, faces: np.ndarray) -> RigTarget:
-        """A neutral target (V, 3), (F, 3) fitted once: its (53, V, 3) ICT deltas."""
-        return RigTarget(self.rig, vertices, faces)
+    def target(self, vertices: np.ndarray, faces: np.ndarray, landmarks: np.ndarray | None = None) -> RigTarget:
+        """A neutral target (V, 3), (F, 3) fitted once (``landmarks`` (68, 3): constraints of the fit):
+        its (53, V, 3) ICT deltas."""
+        return RigTarget(self.rig, vertices, faces, landmarks=landmarks)

@@ -72,8 +72,10 @@ class TransferTarget:
     ``deform`` / ``blendshapes`` (weights -> shapes) are the ICT-rig fit's (built on first use).
     """
 
-    def __init__(self, backend: TransferBackend, vertices: np.ndarray, faces: np.ndarray):
+    def __init__(self, backend: TransferBackend, vertices: np.ndarray, faces: np.ndarray,
+                 landmarks: np.ndarray | None = None):
         self.backend = backend
+        self.landmarks = landmarks
         self.vertices = np.asarray(vertices, np.float64)
         self.faces = np.asarray(faces, np.int64)
         t = time.perf_counter()
@@ -85,7 +87,7 @@ class TransferTarget:
 
     def _rig(self):
         if self._rig_target is None:
-            self._rig_target = RigTarget(self.backend.ict_rig(), self.vertices, self.faces)
+            self._rig_target = RigTarget(self.backend.ict_rig(), self.vertices, self.faces, landmarks=self.landmarks)
         return self._rig_target
 
     def deform(self, codes: np.ndarray, batch: int = 0) -> np.ndarray:
@@ -276,9 +278,10 @@ class TransferBackend:
         """The rig fit's codes (N, 128) (53 named weights, zeros after)."""
         return rig_codes(self.ict_rig(), frames, faces, neutral=neutral)
 
-    def target(self, vertices: np.ndarray, faces: np.ndarray) -> TransferTarget:
-        """A neutral target (V, 3), (F, 3) prepared once (Poisson factor; correspondences per source)."""
-        return TransferTarget(self, vertices, faces)
+    def target(self, vertices: np.ndarray, faces: np.ndarray, landmarks: np.ndarray | None = None) -> TransferTarget:
+        """A neutral target (V, 3), (F, 3) prepared once (Poisson factor; correspondences per source;
+        ``landmarks`` (68, 3): constraints of its ICT-rig fit)."""
+        return TransferTarget(self, vertices, faces, landmarks=landmarks)
 
     def estimate_neutral(self, frames: np.ndarray, faces: np.ndarray) -> np.ndarray:
         """See :func:`estimate_neutral` (needs the ICT FaceKit); what it found is in ``last_estimate``."""

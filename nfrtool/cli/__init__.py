@@ -39,8 +39,8 @@ def _register_commands() -> None:
     from nfrtool.cli.data import data_group
     from nfrtool.cli.exchange import view_cmd
     from nfrtool.cli.ict import ict_group
-    from nfrtool.cli.live import live_cmd
     from nfrtool.cli.jobs import animate_cmd, blendshapes_cmd, encode_cmd, retarget_cmd, rig_cmd
+    from nfrtool.cli.live import live_cmd
     from nfrtool.cli.meshes import aus_cmd, check_cmd, demo_cmd, render_cmd, transfer_cmd
     from nfrtool.cli.standardize import augment_cmd, standardize_cmd
     from nfrtool.cli.train import eval_cmd, info_cmd, train_cmd

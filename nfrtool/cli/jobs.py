@@ -6,9 +6,9 @@ from pathlib import Path
 import click
 import numpy as np
 
-from nfrtool.cli.base import command, done, read_table
+from nfrtool.cli.base import cli_message, command, done, read_table
 from nfrtool.cli.exchange import check_rig_output, formats_option, fps_option, names_option
-from nfrtool.cli.options import InputPath, OutputPath, arkit_option, job_options, out_option
+from nfrtool.cli.options import InputPath, OutputPath, arkit_option, batch_of, batch_options, job_options, out_option
 from nfrtool.core.errors import UsageError
 
 
@@ -144,19 +144,42 @@ def animate_cmd(tgt, arkit, out, every, start, end, skip_existing, names, fps, j
 
 
 @command("blendshapes")
-@click.argument("tgt")
-@out_option("Output folder (default: ./<TGT name>_blendshapes).", kind="dir", required=False)
+@click.argument("tgt", nargs=-1, required=True)
+@out_option("Output folder (default: ./<TGT name>_blendshapes; with several TGT: each head's <name>_blendshapes/ "
+            "inside it, default .).", kind="dir", required=False)
 @click.option("--no-glb", is_flag=True, help="Only the OBJs: no .glb (or other --format) rig file.")
 @names_option
 @formats_option
+@batch_options
 @job_options
-def blendshapes_cmd(tgt, out, no_glb, names, formats, json_path, **job):
+def blendshapes_cmd(tgt, out, no_glb, names, formats, jobs, scheduler, skip_existing, manifest, json_path, **job):
     """Export the blendshapes of a neutral face: OBJs (ICT names unless --names arkit) + a .glb with ARKit-named
-    morph targets (--format for USD/FBX too)."""
-    from nfrtool.exchange.sequence import check_writable
-    from nfrtool.jobs.retarget import blendshapes
+    morph targets (--format for USD/FBX too).
 
-    if out is None:
-        out = f"{Path(tgt).stem}_blendshapes"
-        check_writable([out], kind="dir")
-    done(blendshapes(tgt, out, glb=not no_glb, formats=formats, options=_job(**job, names=names)), json_path)
+    Several TGT (or --jobs/--scheduler/--skip-existing): each head into OUT/<name>_blendshapes/, --jobs N
+    worker processes or a Dask --scheduler (same files); heads that fail are named one per line, the others
+    are still written (exit 1)."""
+    from nfrtool.exchange.sequence import check_writable, resolve_inputs
+
+    options = _job(**job, names=names)
+    if len(tgt) == 1 and not Path(tgt[0]).is_dir() and jobs == 1 and scheduler is None and not skip_existing \
+            and manifest is None:  # one head: as before
+        from nfrtool.jobs.retarget import blendshapes
+
+        if out is None:
+            out = f"{Path(tgt[0]).stem}_blendshapes"
+            check_writable([out], kind="dir")
+        done(blendshapes(tgt[0], out, glb=not no_glb, formats=formats, options=options), json_path)
+        return
+    from nfrtool.jobs.heads import blendshapes_heads
+
+    out = out or "."
+    check_writable([out], kind="dir")
+    res = blendshapes_heads(resolve_inputs(list(tgt)), out, glb=not no_glb, formats=formats, options=options,
+                            batch=batch_of(jobs, scheduler, skip_existing, manifest))
+    for f in res["failed"]:
+        f["error"] = cli_message(f["error"])
+        click.echo(f"error: {f['error']}", err=True)
+    done(res, json_path)
+    if res["failed"]:
+        raise SystemExit(2 if all(f["usage"] for f in res["failed"]) else 1)

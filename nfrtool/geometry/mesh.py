@@ -69,11 +69,48 @@ def vertex_face_matrix(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
     return sp.csr_matrix((np.ones(3 * F), (rows, cols)), shape=(n_vertices, F))
 
 
+def unique_rows(a: np.ndarray, return_inverse: bool = False, return_counts: bool = False):
+    """``np.unique(a, axis=0, ...)`` of non-negative integer rows (N, k): the same rows in the same
+    (lexicographic) order, the inverse (N,) and the counts, from one int64 key per row (a 1-D sort:
+    ~20x faster on the millions of edges of a large scan). Other input: ``np.unique`` itself."""
+    a = np.asarray(a)
+    n = len(a)
+    k = a.shape[1] if a.ndim == 2 else 0
+    m = int(a.max()) + 1 if n and k else 0
+    if not (n and k and np.issubdtype(a.dtype, np.integer) and int(a.min()) >= 0 and m ** k < 2 ** 62):
+        res = np.unique(a, axis=0, return_inverse=return_inverse, return_counts=return_counts)
+        if return_inverse:
+            res = (res[0], res[1].reshape(-1), *res[2:])
+        return res
+    key = a[:, 0].astype(np.int64)
+    for j in range(1, k):
+        key = key * m + a[:, j]
+    order = np.argsort(key, kind="stable")
+    sk = key[order]
+    new = np.empty(n, bool)
+    new[0] = True
+    np.not_equal(sk[1:], sk[:-1], out=new[1:])
+    out = [a[order[new]]]
+    if return_inverse:
+        inv = np.empty(n, np.int64)
+        inv[order] = np.cumsum(new) - 1
+        out.append(inv)
+    if return_counts:
+        out.append(np.diff(np.append(np.flatnonzero(new), n)))
+    return tuple(out) if len(out) > 1 else out[0]
+
+
+def used_vertices(faces: np.ndarray, n_vertices: int = 0) -> np.ndarray:
+    """The vertex ids ``faces`` uses, sorted (``np.unique(faces)`` of non-negative ids, in O(F))."""
+    f = np.asarray(faces).reshape(-1)
+    return np.flatnonzero(np.bincount(f, minlength=n_vertices)) if len(f) else np.zeros(0, np.int64)
+
+
 def edges_with_counts(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unique undirected edges (E, 2) and how many faces share each."""
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     e = np.sort(e, axis=1)
-    uniq, counts = np.unique(e, axis=0, return_counts=True)
+    uniq, counts = unique_rows(e, return_counts=True)
     return uniq, counts
 
 
@@ -81,7 +118,7 @@ def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
     """Boundary loops as ordered vertex index arrays (edges used by exactly one face)."""
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     key = np.sort(e, axis=1)
-    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    _, inv, counts = unique_rows(key, return_inverse=True, return_counts=True)
     bnd = e[counts[inv.reshape(-1)] == 1]
     nxt: dict[int, int] = {}
     for a, b in bnd:
@@ -215,11 +252,11 @@ def validate_mesh(vertices: np.ndarray, faces: np.ndarray, path: str | Path | No
     rep.zero_area_faces = int(np.sum(area <= ZERO_AREA * scale * scale))
     if rep.zero_area_faces == len(f):
         raise MeshError("every face has zero area", path)
-    rep.unreferenced_vertices = int(len(v) - len(np.unique(f)))
+    rep.unreferenced_vertices = int(len(v) - len(used_vertices(f, len(v))))
     _, counts = edges_with_counts(f)
     rep.non_manifold_edges = int(np.sum(counts > 2))
     rep.boundary_edges = int(np.sum(counts == 1))
-    rep.duplicate_faces = int(len(f) - len(np.unique(np.sort(f, axis=1), axis=0)))
+    rep.duplicate_faces = int(len(f) - len(unique_rows(np.sort(f, axis=1))))
     rep.components = connected_components(f, len(v))[0]
     for name in ("degenerate_faces", "zero_area_faces", "unreferenced_vertices", "non_manifold_edges", "duplicate_faces"):
         if getattr(rep, name):

@@ -8,7 +8,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from nfrtool.geometry.mesh import face_normals
+from nfrtool.geometry.mesh import face_normals, unique_rows
 
 __all__ = ['Correspondence', 'closest_points', 'embed_trajectories']
 
@@ -73,7 +73,7 @@ def boundary_edge_mask(faces: np.ndarray) -> np.ndarray:
     """(F, 3) bool: edge k of face f (corners k, k+1) is a boundary edge."""
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     key = np.sort(e, axis=1)
-    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    _, inv, counts = unique_rows(key, return_inverse=True, return_counts=True)
     return (counts[inv.reshape(-1)] == 1).reshape(3, -1).T
 
 

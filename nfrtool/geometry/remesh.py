@@ -38,6 +38,29 @@ def decimate_keep_ids(points: np.ndarray, tris: np.ndarray, target_faces: int) -
     return np.asarray(kept, np.int64), np.asarray(faces, np.int64)
 
 
+def decimate_survivors(points: np.ndarray, tris: np.ndarray, target_faces: int) -> np.ndarray:
+    """fast-simplification's decimation of (points, tris) to about ``target_faces`` triangles, in one pass,
+    as faces over the surviving input vertices (F', 3) int64 (their original positions and ids: every
+    collapse's removed vertex follows its chain of collapses to the survivor it ended in; faces that
+    collapse are dropped). A proxy for work that needs the shape, not every triangle."""
+    import fast_simplification
+
+    n = len(points)
+    _, _, collapses = fast_simplification.simplify(np.asarray(points, np.float32), np.asarray(tris, np.int32),
+                                                   target_count=int(target_faces), return_collapses=True)
+    root = np.arange(n, dtype=np.int64)
+    c = np.asarray(collapses, np.int64).reshape(-1, 2)
+    if len(c):
+        root[c[:, 1]] = c[:, 0]
+        while True:  # pointer jumping: log(chain length) rounds
+            nxt = root[root]
+            if np.array_equal(nxt, root):
+                break
+            root = nxt
+    f = root[np.asarray(tris, np.int64)]
+    return f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+
+
 def normal_agreement(v: np.ndarray, f: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """Cosine between each face's normal and the summed reference normals of its corners (-1 if degenerate)."""
     n = face_cross(v, f)

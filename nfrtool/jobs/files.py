@@ -112,17 +112,22 @@ def standardize_one(task: StandardizeTask, item: tuple[Path, Path]) -> dict:
     """Standardize the input ``item[0]`` into ``item[1]`` (atomically): a batch row ``{"input", "output", "ok",
     "report", "summary", "images"}``, or ``{"input", "ok": False, "error", "usage"}`` naming the input when its
     data is bad. The ICT template is loaded once per process (:func:`ict_template` keeps it)."""
+    from nfrtool.core.progress import Steps
     from nfrtool.exchange.mesh import check_surface, read_mesh, write_mesh
-    from nfrtool.standardize.pipeline import standardize_mesh
+    from nfrtool.standardize.pipeline import STEP_BAR_FACES, standardize_mesh
     from nfrtool.standardize.template import ict_template
 
     p, o = item
+    big = p.is_file() and p.stat().st_size > 40 * STEP_BAR_FACES  # an OBJ takes ~40 bytes a triangle
     try:
-        mesh = check_surface(read_mesh(p))
-        out, rep = standardize_mesh(mesh, ict_template(task.facekit), units=task.units, pose=task.pose,
-                                    cut="auto" if task.cut else "none", cut_mask=task.cut_mask,
-                                    max_faces=task.max_faces)
-        write_mesh(o, out)
+        with Steps(f"standardize {p.name}", ["read"], disable=not big) as steps:
+            steps.next("read")
+            mesh = check_surface(read_mesh(p))
+            out, rep = standardize_mesh(mesh, ict_template(task.facekit), units=task.units, pose=task.pose,
+                                        cut="auto" if task.cut else "none", cut_mask=task.cut_mask,
+                                        max_faces=task.max_faces, steps=steps)
+            steps.next("write")
+            write_mesh(o, out)
     except (NfrError, OSError) as exc:
         msg = one_line(error_message(exc))
         return {"input": str(p), "ok": False, "error": msg if str(p) in msg else f"{p}: {msg}",

@@ -95,8 +95,9 @@ class JobOptions:
             check_landmark_models()
 
     def prepare(self, mesh: Mesh) -> CanonicalFrame:
-        """``mesh`` in the canonical frame (:func:`nfrtool.standardize.frame.prepare`)."""
-        return prepare(mesh, self.standardize, self.units, self.facekit, pose=self.pose)
+        """A target ``mesh`` in the canonical frame (:func:`nfrtool.standardize.frame.prepare`), its sealed
+        lips split (the frame's ``user`` is then the split mesh: write outputs in its topology)."""
+        return prepare(mesh, self.standardize, self.units, self.facekit, pose=self.pose, split_lips=True)
 
     def prepare_sequence(self, first: Mesh, frames: np.ndarray) -> tuple[CanonicalFrame, np.ndarray]:
         """Frames (N, V, 3) of one topology in the canonical frame fixed by ``first``."""

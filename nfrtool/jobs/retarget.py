@@ -79,10 +79,21 @@ def _suffix(m: Mesh) -> str:
 
 def standardized_entry(frame: CanonicalFrame, path: str | Path | None) -> dict:
     """The report's entry for one standardized (or not) mesh: ``mesh``, ``standardized``, ``pose``
-    (front/up in the mesh's axes), ``confidence`` (0..1), ``units`` (None/None when not standardized)."""
+    (front/up in the mesh's axes), ``confidence`` (0..1), ``units`` (None/None when not standardized),
+    ``landmarks`` (source, detector score, residual cm) and ``lips_split`` (sealed lips split: the outputs
+    then carry ``added_vertices`` more vertices, after the input's)."""
     s = frame.summary()
-    return {"mesh": None if path is None else str(path), "standardized": bool(s.get("standardized")),
-            "pose": s.get("pose"), "confidence": s.get("confidence"), "units": frame.report.get("units")}
+    out = {"mesh": None if path is None else str(path), "standardized": bool(s.get("standardized")),
+           "pose": s.get("pose"), "confidence": s.get("confidence"), "units": frame.report.get("units")}
+    if s.get("standardized"):
+        split = frame.report.get("lips_split") or {}
+        out["landmarks"] = s.get("landmarks")
+        out["lips_split"] = bool(split.get("split", False))
+        if split.get("split"):
+            out["added_vertices"] = int(split.get("added_vertices", 0))
+        elif split.get("reason"):
+            out["lips_split_reason"] = split["reason"]
+    return out
 
 
 def output_axes(frame: CanonicalFrame, pose: Pose) -> tuple[np.ndarray | None, dict]:
@@ -172,6 +183,7 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     clock["read_s"] = clock["standardize_s"] - clock["read_s"]
     sp, src_canon, neutral = _prepare_source(first, frames, source_neutral, opts)
     tp = opts.prepare(tgt)
+    tgt = tp.user  # the split mesh where its sealed lips were split
     clock["standardize_s"] = time.perf_counter() - clock["standardize_s"]
     pos = {i: k for k, i in enumerate(need)}
 
@@ -185,7 +197,7 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
         z[need], motion = retarget_canonical(
             backend, src_canon, sp.faces, tp.vertices, tp.faces, neutral=neutral, todo=[pos[i] for i in todo],
             codes=bool(codes), batch=opts.batch, emit=lambda idx, canon: writer.submit(lambda: write_run(idx, canon)),
-            timings=clock)
+            timings=clock, target_landmarks=tp.landmarks())
         t = time.perf_counter()
     clock["frames_s"] += time.perf_counter() - t  # the last run's writing
     if codes:
@@ -228,8 +240,10 @@ def carries_motion(backend: Backend) -> bool:
 def retarget_canonical(backend: Backend, frames: np.ndarray, faces: np.ndarray, target_vertices: np.ndarray,
                        target_faces: np.ndarray, *, neutral: np.ndarray | None = None, todo: list[int] | None = None,
                        codes: bool = False, batch: int = 16, emit: Callable[[list[int], np.ndarray], None],
-                       progress: bool = True, timings: dict | None = None) -> tuple[np.ndarray, str]:
+                       progress: bool = True, timings: dict | None = None,
+                       target_landmarks: np.ndarray | None = None) -> tuple[np.ndarray, str]:
     """The retarget in the canonical frame (cm), shared by :func:`retarget` and :func:`retarget_arrays`.
+    ``target_landmarks`` (68, 3): the target's landmarks (:meth:`CanonicalFrame.landmarks`), for its fit.
 
     ``frames`` (N, V, 3) of one subject sharing ``faces`` (F, 3), its ``neutral`` (V, 3) or None; the
     neutral target ``target_vertices`` (V', 3), ``target_faces`` (F', 3). ``todo``: the frames (positions
@@ -252,7 +266,7 @@ def retarget_canonical(backend: Backend, frames: np.ndarray, faces: np.ndarray, 
         z[:] = backend.encode(frames, faces, batch=batch, neutral=neutral)
     clock["fit_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    rig = backend.target(target_vertices, target_faces) if todo else None
+    rig = backend.target(target_vertices, target_faces, landmarks=target_landmarks) if todo else None
     clock["target_s"] = time.perf_counter() - t
     motion = "transfer" if carries else "codes"
     t = time.perf_counter()
@@ -292,8 +306,10 @@ def _retarget_rig_file(backend, src_paths: list[Path], target: str | Path, tgt: 
     first, frames = read_sequence(src_paths, progress=True)
     sp, src_canon, neutral = _prepare_source(first, frames, source_neutral, opts)
     tp = opts.prepare(tgt)
+    tgt = tp.user  # the split mesh where its sealed lips were split
     z = backend.encode(src_canon, sp.faces, batch=opts.batch, neutral=neutral)
-    rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces), backend.name, names=opts.names,
+    rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces, landmarks=tp.landmarks()), backend.name,
+                     names=opts.names,
                      animation=z[:, :N_AU], fps=opts.fps, pose=opts.pose)
     if codes:
         write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=opts.names or "ict")
@@ -444,9 +460,11 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
         check_writable([out], kind="file")
         opts.check_components([out])
         tp = opts.prepare(tgt)
+        tgt = tp.user  # the split mesh where its sealed lips were split
         w = np.asarray(weights, np.float64)
         one = len(w) == 1
-        rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces), backend.name, names=opts.names,
+        rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces, landmarks=tp.landmarks()), backend.name,
+                     names=opts.names,
                          weights=w[0] if one else None, animation=None if one else w, fps=opts.fps, pose=opts.pose)
         dt = time.perf_counter() - t0
         what = "a posed rig" if one else f"{len(w)} frames at {opts.fps:g} fps"
@@ -466,7 +484,9 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
     opts.check_components()
     remove_stale_temps([outs[i] for i in todo])  # what a killed run left half-written
     tp = opts.prepare(tgt)
-    rig = backend.target(tp.vertices, tp.faces) if todo else None  # nothing missing: no target preparation
+    tgt = tp.user  # the split mesh where its sealed lips were split
+    # nothing missing: no target preparation
+    rig = backend.target(tp.vertices, tp.faces, landmarks=tp.landmarks()) if todo else None
     step = opts.batch
 
     def write_run(idx: list[int], user: np.ndarray) -> None:
@@ -518,7 +538,8 @@ def blendshapes(target: str | Path, out: str | Path, method: str = "auto", model
     opts.check_components(rig_paths)  # every format's component, before any work: all formats or none
     tgt = read_mesh(target)
     tp = opts.prepare(tgt)
-    rig = backend.target(tp.vertices, tp.faces)
+    tgt = tp.user  # the split mesh where its sealed lips were split
+    rig = backend.target(tp.vertices, tp.faces, landmarks=tp.landmarks())
     deltas = tp.to_user(tp.vertices[None] + rig.blendshapes()) - tgt.vertices  # (53, V, 3) user frame
     report = {"command": "blendshapes", "method": backend.name, "inputs": [str(target)], "names": names or "ict",
               "output": str(out), "standardization": [standardized_entry(tp, target)],
@@ -611,6 +632,7 @@ def retarget_arrays(source_frames: np.ndarray, source_faces: np.ndarray, target_
     opts.check_components()
     sp, canon = opts.prepare_sequence(src, frames)
     tp = opts.prepare(tgt)
+    tgt = tp.user  # the split mesh where its sealed lips were split
     neutral = None if source_neutral is None else sp.to_canonical(np.asarray(source_neutral, np.float64))
     out = np.empty((len(canon), len(tp.vertices), 3))
 
@@ -618,5 +640,5 @@ def retarget_arrays(source_frames: np.ndarray, source_faces: np.ndarray, target_
         out[idx] = v
 
     z, _ = retarget_canonical(backend, canon, sp.faces, tp.vertices, tp.faces, neutral=neutral, batch=opts.batch,
-                              emit=keep, progress=False)
+                              emit=keep, progress=False, target_landmarks=tp.landmarks())
     return tp.to_user(out), z

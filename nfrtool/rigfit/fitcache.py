@@ -14,7 +14,11 @@ def fit_neutral_cached(vertices: np.ndarray, faces: np.ndarray, rig, **options):
 
     v = np.ascontiguousarray(vertices, np.float64)
     f = np.ascontiguousarray(faces, np.int64)
-    key = cache_key("neutral", [v, f], {"rig": rig_key(rig), **options}, modules=("nfrtool.rigfit", "nfrtool.geometry"))
+    arrays, opts = [v, f], dict(options)
+    if opts.get("landmarks") is not None:  # hashed as an array (NaN rows: none), not listed in the options
+        arrays.append(np.nan_to_num(np.ascontiguousarray(opts.pop("landmarks"), np.float64), nan=1e30))
+        opts["landmarks"] = True
+    key = cache_key("neutral", arrays, {"rig": rig_key(rig), **opts}, modules=("nfrtool.rigfit", "nfrtool.geometry"))
     hit = load("neutral", key)
     if hit is not None and complete(NeutralFit, hit, "n_"):
         try:

@@ -286,7 +286,9 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
     contours = (lambda X_: contour_pairs(X_, t_use, P, m_open, prm.rim_mode)) \
         if t_use and prm.contour_weight > 0 else None
     X = _refine(Xm, tf, mesh, mesh_vn, t_bmask, normal_cos, refine_steps, m_sub, t_sub, sides=sides,
-                contours=contours, params=prm) if refine else Xm
+                contours=contours, params=prm,
+                landmarks=None if lm_t is None or landmark_weight <= 0 else (lm_t, lm_p, landmark_weight)) \
+        if refine else Xm
     corr = _mesh_on_template(X, tf, t_bmask, P, sides, t_use, m_open, prm)
     pr = cp.find(X, prm.final_thr, normal_cos, sides)
     wid = c[is_id]
@@ -300,11 +302,12 @@ def fit_neutral(vertices: np.ndarray, faces: np.ndarray, rig, n_iter: int = 15, 
 
 
 def _refine(X0, tf, mesh, mesh_vn, t_bmask, normal_cos, steps, m_sub, t_sub, per_step: int = 2, *,
-            sides=None, contours=None, params: FitParams = DEFAULT_PARAMS):
+            sides=None, contours=None, params: FitParams = DEFAULT_PARAMS, landmarks=None):
     """Non-rigid refinement: offsets D minimising two-way closest-point distances +
     alpha |L D|^2 + eps |D|^2, for decreasing alpha (uniform Laplacian, point-to-point).
     ``sides``: side labels for :func:`find_pairs`; ``contours``: X -> (template ids, mesh-frame
-    targets) rim-to-rim pairs with total weight ``params.contour_weight``."""
+    targets) rim-to-rim pairs with total weight ``params.contour_weight``; ``landmarks``: (template
+    ids, mesh-frame targets, total weight) pulling the template's landmark vertices onto the face's."""
     V = len(X0)
     L = uniform_laplacian(tf, V)
     LtL = (L.T @ L).tocsr()
@@ -322,6 +325,12 @@ def _refine(X0, tf, mesh, mesh_vn, t_bmask, normal_cos, steps, m_sub, t_sub, per
             # unit scale: data weights sum to ~2; Laplacian weighted per vertex
             A = (S1.T @ W1 @ S1 + S2.T @ W2 @ S2) + (alpha / V) * LtL + (params.refine_eps / V) * sp.eye(V)
             rhs = S1.T @ (W1 @ (pr.t_target - S1 @ X0)) + S2.T @ (W2 @ (pr.m_target - S2 @ X0))
+            if landmarks is not None:
+                lt, lp, lw = landmarks
+                S4 = sp.csr_matrix((np.ones(len(lt)), (np.arange(len(lt)), lt)), shape=(len(lt), V))
+                W4 = sp.diags(np.full(len(lt), lw / len(lt)))
+                A = A + S4.T @ W4 @ S4
+                rhs = rhs + S4.T @ (W4 @ (lp - S4 @ X0))
             if contours is not None:
                 ct, cp = contours(X)
                 if len(ct):

@@ -10,13 +10,19 @@ from scipy.spatial import cKDTree
 
 from nfrtool.core.errors import NfrError
 from nfrtool.geometry.align import similarity_transform
-from nfrtool.geometry.mesh import boundary_loops, connected_components, face_areas, face_centroids
+from nfrtool.geometry.mesh import boundary_loops, connected_components, face_areas, face_centroids, used_vertices
 from nfrtool.standardize.params import CUT, CutParams
 from nfrtool.standardize.template import StdTemplate
 
 
 def _points_in_polygon(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
     """Even-odd rule: (N,2) points inside the closed (M,2) polygon."""
+    lo, hi = poly.min(axis=0), poly.max(axis=0)
+    box = np.flatnonzero((p[:, 0] >= lo[0]) & (p[:, 0] <= hi[0]) & (p[:, 1] >= lo[1]) & (p[:, 1] <= hi[1]))
+    if len(box) < len(p):  # outside the polygon's box a point is outside (an even count): test the rest only
+        out = np.zeros(len(p), bool)
+        out[box] = _points_in_polygon(p[box], poly) if len(box) else False
+        return out
     x, y = p[:, 0][:, None], p[:, 1][:, None]
     x1, y1 = poly[:, 0][None], poly[:, 1][None]
     x2, y2 = np.roll(poly[:, 0], -1)[None], np.roll(poly[:, 1], -1)[None]
@@ -54,9 +60,42 @@ def _nudge_loop(tpl: StdTemplate, loop: np.ndarray, x: np.ndarray) -> np.ndarray
     return s * loop_pts @ R.T + t
 
 
+_CORNERS = {"mouth": (48, 54), "eye_right": (36, 39), "eye_left": (42, 45)}
+
+
+def _landmark_loop(tpl: StdTemplate, name: str, loop: np.ndarray, placed: np.ndarray, landmarks: np.ndarray | None,
+                   params: CutParams) -> np.ndarray | None:
+    """The template's opening ``loop`` placed by the face landmarks' corners (a similarity in the
+    image plane and the corners' depth), when the template's own placement ``placed`` (K, 3) is that far
+    off them (``landmark_override_*``); None otherwise."""
+    ab = _CORNERS.get(name)
+    if landmarks is None or ab is None or tpl.landmarks is None or (tpl.landmarks[list(ab)] < 0).any():
+        return None
+    L = np.asarray(landmarks, np.float64)[list(ab)]
+    if not np.isfinite(L).all():
+        return None
+    T = tpl.vertices[tpl.landmarks[list(ab)]]
+    width = float(np.linalg.norm(T[1] - T[0]))
+    ends = placed[[np.argmin(placed[:, 0]), np.argmax(placed[:, 0])]]
+    off = float(np.linalg.norm((ends.mean(0) - L.mean(0))[:2])) / max(width, 1e-9)
+    if off <= (params.landmark_override_mouth if name == "mouth" else params.landmark_override_eye):
+        return None
+    # 2D similarity (complex numbers) taking the template's corners onto the landmarks'
+    t0, t1 = complex(*T[0, :2]), complex(*T[1, :2])
+    l0, l1 = complex(*L[0, :2]), complex(*L[1, :2])
+    k = (l1 - l0) / (t1 - t0) if t1 != t0 else 1.0
+    q = (tpl.vertices[loop, 0] + 1j * tpl.vertices[loop, 1] - t0) * k + l0
+    z = tpl.vertices[loop, 2] + float(np.mean(L[:, 2] - T[:, 2]))
+    return np.stack([q.real, q.imag, z], axis=1)
+
+
 def cut_openings(x: np.ndarray, f: np.ndarray, ao: np.ndarray, tpl: StdTemplate,
-                  params: CutParams = CUT) -> tuple[np.ndarray, dict]:
-    """Mask of faces to remove for the eye/mouth openings, and per-opening status."""
+                  params: CutParams = CUT, landmarks: np.ndarray | None = None,
+                  placed: list | None = None) -> tuple[np.ndarray, dict]:
+    """Mask of faces to remove for the eye/mouth openings, and per-opening status.
+
+    ``landmarks`` (68, 3) canonical (NaN rows: none): an opening whose template placement they disagree
+    with (:func:`_landmark_loop`) is placed by them; its name is appended to ``placed``."""
     c = params
     remove = np.zeros(len(f), bool)
     status = {}
@@ -67,6 +106,11 @@ def cut_openings(x: np.ndarray, f: np.ndarray, ao: np.ndarray, tpl: StdTemplate,
     loops = boundary_loops(f)
     for name, loop in tpl.openings.items():
         lp = _nudge_loop(tpl, loop, x)
+        by_lm = _landmark_loop(tpl, name, loop, lp, landmarks, c)
+        if by_lm is not None:
+            lp = by_lm
+            if placed is not None:
+                placed.append(name)
         c2 = lp[:, :2].mean(axis=0)
         poly = lp[:, :2]
         zc = float(lp[:, 2].mean())
@@ -120,7 +164,7 @@ def component_filter(v: np.ndarray, f: np.ndarray, ao: np.ndarray | None,
 
 def subset(v, f, vid, fid, keep_face):
     f2 = f[keep_face]
-    used = np.unique(f2)
+    used = used_vertices(f2, len(v))
     remap = np.full(len(v), -1, np.int64)
     remap[used] = np.arange(len(used))
     return v[used], remap[f2], vid[used], fid[keep_face], used

@@ -18,8 +18,8 @@ from nfrtool.standardize.landmarks import (
     FaceLandmarks,
     LandmarkError,
     LandmarkModelError,
+    LandmarkParams,
     detect_face_landmarks,
-    landmark_init,
     runtime_available,
 )
 from nfrtool.standardize.params import FACE_FIND, FaceFindParams
@@ -36,10 +36,13 @@ def _angle_deg(R1: np.ndarray, R2: np.ndarray) -> float:
 
 
 def find_face(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, given: tuple, path: str | None,
-              params: FaceFindParams | None = None) -> tuple[FaceLandmarks | None, list | None, dict]:
+              params: FaceFindParams | None = None, *, whole: tuple | None = None
+              ) -> tuple[FaceLandmarks | None, list | None, dict]:
     """(landmarks or None, the pose search's initial poses or None, the report's ``landmarks`` entry).
 
-    v (V, 3) in the input's frame and units, f (F, 3); ``k_units``: cm per input unit; ``given``: the
+    v (V, 3) in the input's frame and units, f (F, 3); ``whole``: the input's (vertices, faces) before
+    hidden parts (eyeballs, teeth) were set aside, same frame: the landmarks' second look renders it
+    (:func:`detect_face_landmarks`); ``k_units``: cm per input unit; ``given``: the
     user's (front, up) axes or Nones; when given they are used as given, and the landmark step only
     checks them (:func:`_check_given_axes`). A face
     that no view shows raises :class:`MeshError` naming --front/--up; a missing or corrupt model
@@ -54,7 +57,7 @@ def find_face(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, gi
     if fixed:
         return None, None, _check_given_axes(v, f, given, path, params)
     try:
-        lm = detect_face_landmarks(v, f, name=path or "mesh")
+        lm = detect_face_landmarks(v, f, name=path or "mesh", whole=whole)
     except LandmarkModelError:
         raise
     except LandmarkError as exc:
@@ -70,6 +73,7 @@ def find_face(v: np.ndarray, f: np.ndarray, tpl: StdTemplate, k_units: float, gi
     info(f"{path or 'mesh'}: face found by {lm.source} (score {lm.score:.2f}; render {t.get('render', 0):.0f} ms, "
          f"models {t.get('detect', 0) + t.get('landmark', 0):.0f} ms)")
     entry = {"source": lm.source, "score": round(lm.score, 3), "face_flag": round(lm.face_flag, 3),
+             "evidence": round(lm.evidence, 3),
              "timings_ms": {k: round(x, 1) for k, x in t.items()}}
     return lm, [init], entry
 
@@ -80,7 +84,7 @@ def landmark_confidence(lm: FaceLandmarks, entry: dict, tpl: StdTemplate, scale:
     fit scale x cm per unit, R, t) and the landmarks' own rotation R0. Fills ``entry`` with the
     landmark residual (cm) and the fitted landmarks in the canonical frame."""
     params = FACE_FIND if params is None else params
-    c_score = _ramp(lm.score, params.score_zero, params.score_full)
+    c_score = _ramp(lm.evidence, params.score_zero, params.score_full)
     c_agree = _ramp(_angle_deg(R0, R), params.agree_zero, params.agree_full)
     entry["agreement_deg"] = round(_angle_deg(R0, R), 2)
     if lm.source == "landmarks" and tpl.landmarks is not None:
@@ -89,6 +93,7 @@ def landmark_confidence(lm: FaceLandmarks, entry: dict, tpl: StdTemplate, scale:
         d = np.linalg.norm(P[ok] - tpl.vertices[tpl.landmarks[ok]], axis=1)
         residual = float(d.mean()) if len(d) else float("inf")
         entry["residual_cm"] = round(residual, 3)
+        P = scale * lm.as_68(lines=True) @ R.T + t  # the report carries the lid and lip lines too
         entry["points_68"] = [None if not np.all(np.isfinite(p)) else np.round(p, 4).tolist() for p in P]
         c_resid = _ramp(residual, params.residual_zero, params.residual_full)
         conf = min(c_score, c_agree, c_resid)
@@ -127,3 +132,53 @@ def _deg(a: np.ndarray, b: np.ndarray) -> float:
 def _axis_label(v: np.ndarray) -> str:
     k = int(np.argmax(np.abs(v)))
     return ("+" if v[k] >= 0 else "-") + "xyz"[k]
+
+
+# ----------------------------------------------------------------------------- initial pose and scale
+
+def landmark_init(lm: FaceLandmarks, points_cm: np.ndarray, template_68: np.ndarray,
+                  key_cm: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray]:
+    """The initial similarity (s, R, t) of the pose search: R from the landmarks' front/up, and
+    the scale and shift that put the landmarks (``points_cm`` (68, 3) in the mesh frame, cm-converted,
+    NaN where unknown) on the template's (``template_68`` (68, 3)) with R fixed. Without placed
+    landmarks (a detector-only result) the detector's eye, nose and mouth keypoints ``key_cm`` (4, 3)
+    set the scale (eye distance) and the shift (their centroid)."""
+    R = lm.rotation()
+    ok = np.all(np.isfinite(points_cm), axis=1) & np.all(np.isfinite(template_68), axis=1)
+    if ok.sum() >= 3:
+        a = points_cm[ok] @ R.T
+        b = template_68[ok]
+        ac, bc = a - a.mean(0), b - b.mean(0)
+        s = float(np.sum(ac * bc) / max(float(np.sum(ac * ac)), 1e-30))
+        return s, R, b.mean(0) - s * a.mean(0)
+    # detector only: eye, eye, nose, mouth keypoints against the template's eye centres, nose tip, mouth
+    k = key_cm @ R.T
+    eyes_t = [0.5 * (template_68[36] + template_68[39]), 0.5 * (template_68[42] + template_68[45])]
+    b = np.stack([*eyes_t, template_68[30], 0.5 * (template_68[51] + template_68[57])])
+    s = float(np.linalg.norm(eyes_t[1] - eyes_t[0]) / max(float(np.linalg.norm(k[1] - k[0])), 1e-30))
+    return s, R, b.mean(0) - s * k.mean(0)
+
+
+# ----------------------------------------------------------------------------- scale
+
+#: unit name -> centimetres per unit
+UNIT_CM = {"mm": 0.1, "cm": 1.0, "inch": 2.54, "dm": 10.0, "m": 100.0}
+
+
+def estimate_scale_cm(lm: FaceLandmarks, params: LandmarkParams = LandmarkParams()) -> float:
+    """Continuous factor (cm per mesh unit) from the outer-eye-corner distance (33-263).
+
+    Reference: biocular width ex-ex, adult mean ~9 cm (Farkas, Anthropometry of the Head and
+    Face, 2nd ed. 1994: North American Caucasian adults, ex-ex about 9.1 cm men / 8.7 cm women).
+    MediaPipe's 33/263 sit near the exocanthia; stylised heads can be far off (a guess only).
+    """
+    d = float(np.linalg.norm(lm.points[263] - lm.points[33]))
+    if d <= 0:
+        raise LandmarkError("degenerate landmarks: outer eye corners coincide")
+    return params.scale_reference_cm / d
+
+
+def estimate_unit(lm: FaceLandmarks, params: LandmarkParams = LandmarkParams()) -> str:
+    """Nearest (in log scale) of :data:`UNIT_CM` to :func:`estimate_scale_cm`."""
+    s = estimate_scale_cm(lm, params)
+    return min(UNIT_CM, key=lambda u: abs(math.log(UNIT_CM[u] / s)))

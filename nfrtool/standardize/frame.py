@@ -56,7 +56,15 @@ class CanonicalFrame:
         return {"standardized": True, "pose": {k: r.get("pose", {}).get(k) for k in ("front", "up")},
                 "confidence": r.get("confidence"), "units": r.get("units"),
                 "landmarks": {k: lm[k] for k in ("source", "score", "residual_cm", "agrees") if k in lm},
-                "lips_split": False}
+                "lips_split": bool((r.get("lips_split") or {}).get("split", False))}
+
+    def landmarks(self) -> np.ndarray | None:
+        """(68, 3) the face's Multi-PIE landmarks found on it, canonical frame cm (NaN rows where none
+        was placed), or None when standardization found none (the ICT fits' landmark constraints)."""
+        pts = (self.report.get("landmarks") or {}).get("points_68")
+        if not pts or len(pts) != 68:
+            return None
+        return np.array([[np.nan] * 3 if p is None else p for p in pts], np.float64)
 
     def to_canonical(self, frames_user: np.ndarray) -> np.ndarray:
         """User-topology frames (…, V, 3) -> canonical (…, V', 3)."""
@@ -320,10 +328,10 @@ def _mouth_of(report: dict) -> tuple[np.ndarray, float] | None:
     pts = (report.get("landmarks") or {}).get("points_68")
     if not pts or len(pts) < 68:
         return None
-    P = np.array([[np.nan] * 3 if p is None else p for p in pts[48:68]], np.float64)
-    if not np.isfinite(P[[0, 6]]).all():
+    P = np.array([[np.nan] * 3 if p is None else p for p in pts[48:60:3]], np.float64)  # corners, midlines
+    if not np.isfinite(P[[0, 2]]).all():
         return None
-    return np.nanmean(P, axis=0), float(np.linalg.norm(P[6] - P[0]))
+    return np.nanmean(P, axis=0), float(np.linalg.norm(P[2] - P[0]))
 
 
 def _chin_ring(kept_canon: np.ndarray, mouth, params: FollowParams) -> np.ndarray:
@@ -365,9 +373,41 @@ def _mouth_groups(canon: np.ndarray, solids: list, mouth, params: FollowParams):
 
 
 def prepare(mesh: Mesh, standardize: bool = True, units: str = "auto", facekit: FaceKit | str | Path | None = None, *,
-            front: str | None = None, up: str | None = None, pose: Pose | None = None) -> CanonicalFrame:
+            front: str | None = None, up: str | None = None, pose: Pose | None = None,
+            split_lips: bool = False) -> CanonicalFrame:
     """Move a user mesh into the canonical frame (see module docstring). ``front``/``up`` (or one
-    ``pose``): the face's axes in the mesh ('+z', '-y', ...) when standardization should not search for them."""
+    ``pose``): the face's axes in the mesh ('+z', '-y', ...) when standardization should not search for them.
+
+    ``split_lips`` (a head about to be rigged): when its surface has no mouth opening (sealed lips),
+    it is split along the landmarks' lip line (:func:`nfrtool.standardize.lips.split_sealed_lips`) and
+    the split mesh, with its new vertices after the input's, is standardized instead: the frame's
+    ``user`` is then that mesh, and its report says ``lips_split``."""
+    tp = _prepare(mesh, standardize, units, facekit, front=front, up=up, pose=pose)
+    if not (split_lips and tp.report.get("standardized")):
+        return tp
+    if (tp.report.get("openings") or {}).get("mouth") != "cut" or tp.landmarks() is None:
+        return tp  # an opening of its own (or none to be found): nothing to split
+    from nfrtool.standardize.lips import split_sealed_lips
+
+    split, how = split_sealed_lips(mesh, tp.matrix, tp.landmarks())
+    if split is None:
+        from nfrtool.core.progress import warn
+
+        warn(f"{mesh.path or 'mesh'}: the mouth has no opening and was not split ({how['reason']}): "
+             "jawOpen will stretch the lips")
+        tp.report["lips_split"] = how
+        return tp
+    info(f"{Path(mesh.path).name if mesh.path else 'mesh'}: sealed lips split along the landmarks' lip line "
+         f"({how['path_edges']} edges, {how['added_vertices']} vertices added after the input's)")
+    tp2 = _prepare(split, standardize, units, facekit, front=front, up=up, pose=pose)
+    tp2.report["lips_split"] = {k: v for k, v in how.items() if k != "duplicated"} | {
+        "duplicated_vertices": how["duplicated"]}
+    return tp2
+
+
+def _prepare(mesh: Mesh, standardize: bool, units: str, facekit, *, front: str | None, up: str | None,
+             pose: Pose | None) -> CanonicalFrame:
+    """:func:`prepare` without the lip split."""
     check_surface(mesh)
     if not standardize:
         k, unit = units_scale(units, mesh.vertices)

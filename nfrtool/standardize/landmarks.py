@@ -39,57 +39,16 @@ from nfrtool.core.errors import NfrError
 from nfrtool.geometry.mesh import check_arrays
 from nfrtool.geometry.proximity import Surface
 from nfrtool.geometry.render import gl_platform, look_at, release_offscreen
+from nfrtool.standardize.landmark_tables import MULTIPIE_68, MULTIPIE_LINES_68, NAMED_INDICES, SYMMETRIC_PAIRS
 
-__all__ = ["LandmarkParams", "FaceLandmarks", "LandmarkError", "detect_face_landmarks",
-           "estimate_scale_cm", "estimate_unit", "NAMED_INDICES", "MODEL_DIR"]
+__all__ = ["LandmarkParams", "FaceLandmarks", "LandmarkError", "detect_face_landmarks", "NAMED_INDICES",
+           "MULTIPIE_68", "MULTIPIE_LINES_68", "SYMMETRIC_PAIRS", "MODEL_DIR"]
 
 MODEL_DIR = Path(__file__).resolve().parents[1] / "assets" / "landmarks"
 DETECTOR_FILE = "face_detection_short_range.tflite"
 LANDMARK_FILE = "face_landmark.tflite"
 NUM_LANDMARKS = 468
 
-# ----------------------------------------------------------------------------- indices
-# MediaPipe canonical Face Mesh indices (face_mesh_connections.py: FACEMESH_LEFT_EYE,
-# FACEMESH_RIGHT_EYE, FACEMESH_LIPS). Subject's own left/right.
-NAMED_INDICES: dict[str, tuple[int, ...]] = {
-    "eye_outer_right": (33,),
-    "eye_inner_right": (133,),
-    "eye_inner_left": (362,),
-    "eye_outer_left": (263,),
-    "mouth_right": (61,),
-    "mouth_left": (291,),
-    "nose_tip": (4,),           # pronasale: most protruding nose point of the canonical mesh
-    "chin": (152,),
-    "upper_lip_top": (0,),        # outer contour, midline
-    "lower_lip_bottom": (17,),    # outer contour, midline
-    "between_eyes": (168,),       # nasion region
-    # inner lip contours, subject's right corner (78) -> left corner (308)
-    "upper_lip_line": (78, 191, 80, 81, 82, 13, 312, 311, 310, 415, 308),
-    "lower_lip_line": (78, 95, 88, 178, 87, 14, 317, 402, 318, 324, 308),
-    # outer lip contours, right corner (61) -> left corner (291)
-    "upper_lip_outer": (61, 185, 40, 39, 37, 0, 267, 269, 270, 409, 291),
-    "lower_lip_outer": (61, 146, 91, 181, 84, 17, 314, 405, 321, 375, 291),
-    # eyelid margins, outer corner -> inner corner
-    "right_upper_lid": (33, 246, 161, 160, 159, 158, 157, 173, 133),
-    "right_lower_lid": (33, 7, 163, 144, 145, 153, 154, 155, 133),
-    "left_upper_lid": (263, 466, 388, 387, 386, 385, 384, 398, 362),
-    "left_lower_lid": (263, 249, 390, 373, 374, 380, 381, 382, 362),
-}
-
-
-#: MediaPipe index -> Multi-PIE 68-point index (0-based) of the landmarks both tables name: eye and
-#: mouth corners, nose tip, chin, lip midlines, top of the nose bridge
-MULTIPIE_68: dict[int, int] = {33: 36, 133: 39, 362: 42, 263: 45, 61: 48, 291: 54, 4: 30, 152: 8, 0: 51, 17: 57,
-                               168: 27}
-
-
-#: mirror-symmetric landmark pairs (subject's right, left): eyes, brows, lips, nose, cheeks, jaw contour
-SYMMETRIC_PAIRS: tuple[tuple[int, int], ...] = (
-    (33, 263), (133, 362), (159, 386), (145, 374), (70, 300), (105, 334), (107, 336),
-    (61, 291), (78, 308), (40, 270), (91, 321), (98, 327), (64, 294), (129, 358), (48, 278),
-    (50, 280), (205, 425), (234, 454), (127, 356), (93, 323), (132, 361), (58, 288),
-    (172, 397), (136, 365), (150, 379), (149, 378), (176, 400), (148, 377),
-)
 
 
 class LandmarkError(NfrError):
@@ -128,6 +87,14 @@ class LandmarkParams:
     roi_scale: float = 1.5                # landmark crop edge / detector box long edge (~25 % margin)
     min_face_flag: float = 0.5            # landmark model's own face-presence score (0..1)
     min_detector_only_score: float = 0.8  # detector score needed to take the pose from its keypoints alone
+    # second pass when no axis view's landmark model takes the face (stylised heads): the best
+    # detector views re-rendered upright in each of 4 turns under other shadings (ambient, gain,
+    # gamma of |n.l|); the view the landmark model is surest of is kept (its flag must reach
+    # min_face_flag). Measured: the sloth dev head's flag 0.02 -> 0.79 on its upright view (next
+    # best view 0.29); sphere, box, torus, capsule <= 0.03 in every view and shading.
+    retry_min_score: float = 0.5          # detector score a view needs to be retried / kept there
+    retry_axes: int = 2                   # distinct camera axes (best detector scores first) retried
+    retry_shadings: tuple = ((0.15, 0.75, 1.0), (0.1, 0.8, 1.0), (0.15, 0.75, 1.5))
     refine: bool = True                   # re-render from the estimated front/up and redo the landmarks
     refine_min_gain: float = -0.05        # keep the refined pass unless its score drops by more
     snap_candidates: int = 16             # nearest triangles (by centroid) checked when snapping
@@ -158,13 +125,23 @@ class FaceLandmarks:
     face_flag: float = 1.0    # the landmark model's own face-presence score, 0..1
     keypoints: np.ndarray | None = None  # (6, 3) detector keypoints lifted: eye, eye, nose, mouth, ear, ear
 
-    def as_68(self) -> np.ndarray:
-        """(68, 3) the Multi-PIE 68 landmarks this result places (:data:`MULTIPIE_68`), NaN elsewhere."""
+    def as_68(self, lines: bool = False) -> np.ndarray:
+        """(68, 3) the Multi-PIE 68 landmarks this result places (:data:`MULTIPIE_68`: the 11 that find
+        the pose; with ``lines`` also the lid, lip and nose lines, :data:`MULTIPIE_LINES_68`), NaN elsewhere."""
         out = np.full((68, 3), np.nan)
         if self.source == "landmarks":
-            for mp, k in MULTIPIE_68.items():
+            for mp, k in (MULTIPIE_LINES_68 if lines else MULTIPIE_68).items():
                 out[k] = self.points[mp]
         return out
+
+    @property
+    def evidence(self) -> float:
+        """How sure the two models together are that this is a face, 0..1: the detector's score and,
+        when the landmark model placed the face, its own face-presence flag as a second, independent
+        opinion (1 - (1 - score)(1 - flag)); the detector's score alone otherwise."""
+        if self.source != "landmarks":
+            return float(self.score)
+        return float(1.0 - (1.0 - self.score) * (1.0 - self.face_flag))
 
     def rotation(self) -> np.ndarray:
         """(3, 3) the rotation taking the mesh's frame to the canonical one (front -> +z, up -> +y)."""
@@ -263,8 +240,9 @@ class _View:
 
 
 def _render(V: np.ndarray, F: np.ndarray, direction: np.ndarray, up: np.ndarray, centre: np.ndarray,
-            radius: float, p: LandmarkParams, name: str) -> _View:
-    """Flat grey Lambert render with a headlight from centre + direction (unit, mesh coords)."""
+            radius: float, p: LandmarkParams, name: str, shading: tuple | None = None) -> _View:
+    """Flat grey Lambert render with a headlight from centre + direction (unit, mesh coords);
+    ``shading`` = (ambient, gain, gamma): grey = ambient + gain |n.l|^gamma (default (0, albedo, 1))."""
     pr, r = _renderer(p.image_size)
     yfov = math.radians(p.yfov_deg)
     dist = radius * p.frame_margin / math.sin(yfov / 2)
@@ -275,7 +253,8 @@ def _render(V: np.ndarray, F: np.ndarray, direction: np.ndarray, up: np.ndarray,
     tri = V[F]
     to_eye = eye[None, :] - tri.mean(axis=1)
     to_eye /= np.maximum(np.linalg.norm(to_eye, axis=1, keepdims=True), 1e-30)
-    shade = np.clip(p.albedo * np.abs(np.sum(fn * to_eye, axis=1)), 0.0, 1.0)  # two-sided
+    amb, gain, gamma = (0.0, p.albedo, 1.0) if shading is None else shading
+    shade = np.clip(amb + gain * np.abs(np.sum(fn * to_eye, axis=1)) ** gamma, 0.0, 1.0)  # two-sided
     col = np.repeat(shade, 3)[:, None].repeat(3, axis=1)
     prim = pr.Primitive(positions=tri.reshape(-1, 3).astype(np.float32),
                         indices=np.arange(3 * len(F), dtype=np.uint32).reshape(-1, 3),
@@ -525,6 +504,7 @@ def _best_axis_view(V: np.ndarray, F: np.ndarray, centre: np.ndarray, radius: fl
     import time  # noqa: PLC0415
 
     best = None
+    ranked = []
     for label, d in _AXES:
         t0 = time.perf_counter()
         view = _render(V, F, d, _axis_up(d), centre, radius, p, label)
@@ -539,27 +519,71 @@ def _best_axis_view(V: np.ndarray, F: np.ndarray, centre: np.ndarray, radius: fl
             view_scores.append((f"camera on {label}, image rot {90 * k}", det.score))
             if best is None or det.score > best[0].score:
                 best = (det, view)
+            if not ranked or ranked[-1][1] != label:
+                ranked.append([det.score, label, d])
+            ranked[-1][0] = max(ranked[-1][0], det.score)
         t["render"] = t.get("render", 0.0) + 1e3 * (t1 - t0)
         t["detect"] = t.get("detect", 0.0) + 1e3 * (time.perf_counter() - t1)
-    return best
+    return best[0], best[1], sorted(ranked, key=lambda r: -r[0])
+
+
+def _shading_retry(V: np.ndarray, F: np.ndarray, centre: np.ndarray, radius: float, ranked: list, surf: Surface,
+                   p: LandmarkParams, t: dict, view_scores: list):
+    """The second pass (``LandmarkParams.retry_*``): the best-scoring camera axes re-rendered upright
+    in 4 turns under each retry shading; returns (detection, view, points, visible, flag) of the
+    view the landmark model is surest of, or None when none reaches ``min_face_flag``."""
+    import time  # noqa: PLC0415
+
+    t0 = time.perf_counter()
+    best = None
+    for score, label, d in ranked[:p.retry_axes]:
+        if score < p.retry_min_score:
+            break
+        up0 = _axis_up(d)
+        for k in range(4):
+            up = [up0, np.cross(d, up0), -up0, -np.cross(d, up0)][k]
+            for sh in p.retry_shadings:
+                view = _render(V, F, d, up, centre, radius, p, f"camera on {label}, turn {90 * k}, shading {sh}",
+                               shading=sh)
+                det = _detect(_small(view, p), p)
+                if det.score < p.retry_min_score:
+                    continue
+                xy, zpx, flag = _landmarks_2d(view.image, det, p)
+                view_scores.append((view.name, det.score))
+                if best is None or flag > best[0]:
+                    best = (flag, det, view)
+    t["retry"] = 1e3 * (time.perf_counter() - t0)
+    if best is None or best[0] < p.min_face_flag:
+        return None
+    flag, det, view = best
+    P, vis, flag = _landmark_view(view, det, surf, radius, p, t)
+    return det, view, P, vis, flag
 
 
 def detect_face_landmarks(vertices: np.ndarray, faces: np.ndarray, params: LandmarkParams = LandmarkParams(),
-                          name: str = "mesh") -> FaceLandmarks:
+                          name: str = "mesh", whole: tuple | None = None) -> FaceLandmarks:
     """Find the face on a mesh (vertices (V,3) any units/pose, faces (F,3)) and its 468 landmarks.
+
+    ``whole``: the same mesh with every part (vertices, faces; same frame), e.g. with the eyeballs a
+    clean-up set aside: when no axis view of the mesh is taken, the second look
+    (``LandmarkParams.retry_*``) renders it, since eyes are what a stylised face is read by
+    (the sloth dev head: face flag 0.39 at best without its eyeballs, 0.79 with). Landmarks are
+    always lifted onto ``vertices``/``faces``.
 
     Raises :class:`LandmarkError` when a model file is missing/corrupt, or when no view's
     detector score reaches ``params.min_score``.
     """
     V, F = check_arrays(vertices, faces, name)
+    W = None if whole is None else check_arrays(whole[0], whole[1], name)
     with _LOCK:
         try:
-            return _detect_locked(V, F, params, name)
+            return _detect_locked(V, F, params, name, W)
         finally:
             _release_renderers()
 
 
-def _detect_locked(V: np.ndarray, F: np.ndarray, params: LandmarkParams, name: str) -> FaceLandmarks:
+def _detect_locked(V: np.ndarray, F: np.ndarray, params: LandmarkParams, name: str,
+                   whole: tuple | None = None) -> FaceLandmarks:
     """:func:`detect_face_landmarks` once the mesh is checked, under the module lock."""
     import time  # noqa: PLC0415
 
@@ -574,11 +598,20 @@ def _detect_locked(V: np.ndarray, F: np.ndarray, params: LandmarkParams, name: s
         raise LandmarkError(f"{name}: degenerate mesh (all vertices coincide)")
     surf = Surface(V, F)
     view_scores: list = []
-    det, view = _best_axis_view(V, F, centre, radius, p, t, view_scores)
+    det, view, ranked = _best_axis_view(V, F, centre, radius, p, t, view_scores)
+    retried = None
     if det.score < p.min_score:
-        raise LandmarkError(f"no face detected in any view (best detector score {det.score:.2f} "
-                            f"< {p.min_score})", name)
-    P, vis, flag = _landmark_view(view, det, surf, radius, p, t)
+        retried = _shading_retry(*(whole or (V, F)), centre, radius, ranked, surf, p, t, view_scores)
+        if retried is None:
+            raise LandmarkError(f"no face detected in any view (best detector score {det.score:.2f} "
+                                f"< {p.min_score})", name)
+        det, view, P, vis, flag = retried
+    else:
+        P, vis, flag = _landmark_view(view, det, surf, radius, p, t)
+    if flag < p.min_face_flag and retried is None:
+        retried = _shading_retry(*(whole or (V, F)), centre, radius, ranked, surf, p, t, view_scores)
+        if retried is not None:
+            det, view, P, vis, flag = retried
     if flag < p.min_face_flag:
         if det.score < p.min_detector_only_score:
             raise LandmarkError(f"no face detected in any view (landmark model face score {flag:.2f} < "
@@ -646,51 +679,3 @@ def _detector_only(view: _View, det: _Detection, surf: Surface, radius: float, p
     return FaceLandmarks(points=points, visible=np.zeros(NUM_LANDMARKS, bool), score=float(det.score),
                          front=front, up=up, view_scores=view_scores, timings_ms=t, source="detector",
                          face_flag=float(flag), keypoints=K)
-
-
-def landmark_init(lm: FaceLandmarks, points_cm: np.ndarray, template_68: np.ndarray,
-                  key_cm: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray]:
-    """The initial similarity (s, R, t) of the pose search: R from the landmarks' front/up, and
-    the scale and shift that put the landmarks (``points_cm`` (68, 3) in the mesh frame, cm-converted,
-    NaN where unknown) on the template's (``template_68`` (68, 3)) with R fixed. Without placed
-    landmarks (a detector-only result) the detector's eye, nose and mouth keypoints ``key_cm`` (4, 3)
-    set the scale (eye distance) and the shift (their centroid)."""
-    R = lm.rotation()
-    ok = np.all(np.isfinite(points_cm), axis=1) & np.all(np.isfinite(template_68), axis=1)
-    if ok.sum() >= 3:
-        a = points_cm[ok] @ R.T
-        b = template_68[ok]
-        ac, bc = a - a.mean(0), b - b.mean(0)
-        s = float(np.sum(ac * bc) / max(float(np.sum(ac * ac)), 1e-30))
-        return s, R, b.mean(0) - s * a.mean(0)
-    # detector only: eye, eye, nose, mouth keypoints against the template's eye centres, nose tip, mouth
-    k = key_cm @ R.T
-    eyes_t = [0.5 * (template_68[36] + template_68[39]), 0.5 * (template_68[42] + template_68[45])]
-    b = np.stack([*eyes_t, template_68[30], 0.5 * (template_68[51] + template_68[57])])
-    s = float(np.linalg.norm(eyes_t[1] - eyes_t[0]) / max(float(np.linalg.norm(k[1] - k[0])), 1e-30))
-    return s, R, b.mean(0) - s * k.mean(0)
-
-
-# ----------------------------------------------------------------------------- scale
-
-#: unit name -> centimetres per unit
-UNIT_CM = {"mm": 0.1, "cm": 1.0, "inch": 2.54, "dm": 10.0, "m": 100.0}
-
-
-def estimate_scale_cm(lm: FaceLandmarks, params: LandmarkParams = LandmarkParams()) -> float:
-    """Continuous factor (cm per mesh unit) from the outer-eye-corner distance (33-263).
-
-    Reference: biocular width ex-ex, adult mean ~9 cm (Farkas, Anthropometry of the Head and
-    Face, 2nd ed. 1994: North American Caucasian adults, ex-ex about 9.1 cm men / 8.7 cm women).
-    MediaPipe's 33/263 sit near the exocanthia; stylised heads can be far off (a guess only).
-    """
-    d = float(np.linalg.norm(lm.points[263] - lm.points[33]))
-    if d <= 0:
-        raise LandmarkError("degenerate landmarks: outer eye corners coincide")
-    return params.scale_reference_cm / d
-
-
-def estimate_unit(lm: FaceLandmarks, params: LandmarkParams = LandmarkParams()) -> str:
-    """Nearest (in log scale) of :data:`UNIT_CM` to :func:`estimate_scale_cm`."""
-    s = estimate_scale_cm(lm, params)
-    return min(UNIT_CM, key=lambda u: abs(math.log(UNIT_CM[u] / s)))

@@ -27,6 +27,13 @@ class CutParams:
     existing_front_cm: float = 3.0  #: ...at most this far in front of the rim...
     existing_max_size: float = 4.0  #: ...at most this many opening sizes wide, is the opening itself
     existing_min_loop: int = 4
+    #: an opening's loop is placed by the face landmarks' corners (48/54, 36/39, 42/45) instead of the
+    #: template's, where the two centres disagree by more than this share of its width (measured on the
+    #: dev heads, template against landmarks: mouths 0.01-0.05 except Rocketbox 0.26 and the sloth 0.19,
+    #: whose template fits are poor; eyes 0.05-0.33, the landmarks' lid lines sitting low, except
+    #: Rocketbox 0.78-0.84, whose template eyes sit 2 cm off)
+    landmark_override_mouth: float = 0.15
+    landmark_override_eye: float = 0.5
     hidden_grow: float = 1.8  #: hidden faces (mouth bag, sockets) removed within this grown polygon
     nudge_radius: float = 1.8  #: local ICP patch: opening radius times this (at least nudge_min_cm)
     nudge_min_cm: float = 1.5
@@ -137,8 +144,10 @@ class FaceFindParams:
     """How the face landmarks (:mod:`nfrtool.standardize.landmarks`) find the pose, and how sure
     standardization must be before it writes anything (distances in cm, angles in degrees).
 
-    confidence = min(detector score, landmark residual, agreement) terms, each mapped to 0..1:
-    the detector's score from ``score_zero`` (0) to ``score_full`` (1); the mean distance of the
+    confidence = min(detector evidence, landmark residual, agreement) terms, each mapped to 0..1:
+    the models' evidence (:attr:`~nfrtool.standardize.landmarks.FaceLandmarks.evidence`: the
+    detector's score joined with the landmark model's face flag) from ``score_zero`` (0) to
+    ``score_full`` (1); the mean distance of the
     fitted landmarks to the template's from ``residual_full`` (1) to ``residual_zero`` (0); the angle
     between the landmarks' rotation and the fitted one from ``agree_full`` (1) to ``agree_zero`` (0).
     Below ``refuse_below`` a command that standardizes stops (exit 1) and names ``--front/--up``.
