@@ -97,7 +97,7 @@ def main(argv=None) -> int:
     backend = make_backend(a.method, facekit=a.facekit, command="blendshapes")
     deltas = backend.target(tp.vertices, tp.faces, landmarks=tp.landmarks()).blendshapes()
     split = tp.user.vertices  # the head as rigged: the input, or its sealed lips split (copies appended)
-    shapes_split = tp.to_user(tp.vertices[None] + deltas)
+    shapes_split = split + tp.shape_deltas(deltas)  # as the CLI exports them (eyeLook* turn the eyeballs)
     shapes = shapes_split[:, :mesh.n_vertices]  # the input's own vertices, compared with the artist's
     if len(split) > mesh.n_vertices:
         print(f"sealed lips split: {len(split) - mesh.n_vertices} vertices added (stretch counted on the split mesh)")

@@ -82,7 +82,7 @@ def user_shapes(head: Head, rig, fields=None) -> dict:
     conv = None if fields is None else Convention(np.asarray(fields), np.ones(len(fields), bool))
     d = RigTarget(rig, tp.vertices, tp.faces, convention=conv, landmarks=tp.landmarks()).blendshapes()
     n = len(next(iter(head.user.values())))
-    user = tp.to_user(tp.vertices[None] + d)[:, :n] - tp.user.vertices[:n]  # the input's own vertices
+    user = tp.shape_deltas(d)[:, :n]  # as exported (eyeLook* turn the eyeballs), the input's own vertices
     arr, names = shapes_for_names(user, "arkit", warn_tongue=False)
     return {n.lower(): a for n, a in zip(names, arr)}
 

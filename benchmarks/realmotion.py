@@ -6,7 +6,7 @@ recordings, and pymeshlab):
 
     python benchmarks/realmotion.py WORK build [--frames 12]       # the cases below
     python benchmarks/realmotion.py WORK run [--method transfer] [--no-neutral] [--only case3]
-    python benchmarks/realmotion.py WORK score                      # per case + overall (1.0 = doing nothing)
+    python benchmarks/realmotion.py WORK score                      # per case, overall, high / low motion apart
     python benchmarks/realmotion.py WORK speed [--frames 1000] [--vertices 10000] [--no-neutral]
 
 Kind (as the shared tool): source = the ARKit face mesh driven by real Live Link frames through its
@@ -139,7 +139,23 @@ def run(work: Path, method: str, neutral: bool, only: str | None) -> None:
         print(f"{case.name}: {time.perf_counter() - t:.1f} s" + ("" if r.returncode == 0 else f" FAILED (exit {r.returncode})"))
 
 
+#: mm: a case whose source moves less than this on average (mean vertex distance from its neutral over
+#: the frames) is low-motion (speech: about 1 mm): a small error in an estimated neutral dominates there,
+#: so those cases are summarised on their own
+LOW_MOTION_MM = 2.0
+
+
+def source_motion_mm(case: Path) -> float:
+    """Mean distance (mm; the ARKit face mesh is in metres) of the case's source vertices from its neutral."""
+    v0, _ = read_tri(case / "source_neutral.obj")
+    d = [np.linalg.norm(read_tri(p)[0] - v0, axis=1).mean() for p in sorted((case / "src").glob("*.obj"))]
+    return 1000.0 * float(np.mean(d)) if d else 0.0
+
+
 def score(work: Path) -> dict:
+    """Per case: relative error mean and worst frame (1.0 = doing nothing), the source's motion (mm);
+    then all cases, and the high- and low-motion cases (:data:`LOW_MOTION_MM`) apart. Also written to
+    WORK/score.json."""
     res = {}
     for case in sorted(p for p in work.glob("case*") if p.is_dir()):
         t0, _ = read_tri(case / "target.obj")
@@ -152,12 +168,23 @@ def score(work: Path) -> dict:
             out, _ = read_tri(o)
             rel.append(np.linalg.norm(out - ref, axis=1).sum() / max(np.linalg.norm(ref - t0, axis=1).sum(), 1e-12))
         if rel:
-            res[case.name] = {"mean": float(np.mean(rel)), "worst": float(np.max(rel))}
-            print(f"{case.name}: relative error mean {np.mean(rel):.3f}, worst {np.max(rel):.3f}")
-    allm = [v["mean"] for v in res.values()]
-    if allm:
-        print(f"all cases: mean {np.mean(allm):.3f}, worst case mean {np.max(allm):.3f}, "
-              f"worst frame {max(v['worst'] for v in res.values()):.3f} (doing nothing = 1.000)")
+            mm = source_motion_mm(case)
+            res[case.name] = {"mean": float(np.mean(rel)), "worst": float(np.max(rel)), "motion_mm": mm,
+                              "low_motion": bool(mm < LOW_MOTION_MM)}
+            print(f"{case.name}: relative error mean {np.mean(rel):.3f}, worst {np.max(rel):.3f} "
+                  f"(source motion {mm:.2f} mm{', low' if mm < LOW_MOTION_MM else ''})")
+    groups = {"all cases": list(res.values()), "high-motion cases": [v for v in res.values() if not v["low_motion"]],
+              f"low-motion cases (< {LOW_MOTION_MM:g} mm)": [v for v in res.values() if v["low_motion"]]}
+    summary = {}
+    for name, g in groups.items():
+        if g:
+            m = [v["mean"] for v in g]
+            summary[name] = {"cases": len(g), "mean": float(np.mean(m)), "worst_case_mean": float(np.max(m)),
+                             "worst_frame": float(max(v["worst"] for v in g))}
+            print(f"{name} ({len(g)}): mean {np.mean(m):.3f}, worst case mean {np.max(m):.3f}, "
+                  f"worst frame {summary[name]['worst_frame']:.3f} (doing nothing = 1.000)")
+    if res:
+        (work / "score.json").write_text(json.dumps({"cases": res, "summary": summary}, indent=1))
     return res
 
 

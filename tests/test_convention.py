@@ -103,7 +103,8 @@ def test_broken_convention_file_names_it(tmp_path):
 def _median_error(tp, deltas, targets):
     from nfrtool.exchange.names import shapes_for_names
 
-    user = tp.to_user(tp.vertices[None] + deltas) - tp.user.vertices
+    n = len(next(iter(targets.values())))
+    user = tp.shape_deltas(deltas)[:, :n]  # as exported; the input's own vertices (sealed lips split after)
     arr, names = shapes_for_names(user, "arkit", warn_tongue=False)
     ours = {n.lower(): a for n, a in zip(names, arr)}
     err = [np.linalg.norm(ours[k.lower()] - g, axis=1).sum() / np.linalg.norm(g, axis=1).sum()
@@ -113,8 +114,7 @@ def _median_error(tp, deltas, targets):
 
 @pytest.mark.slow
 @pytest.mark.facekit
-@pytest.mark.parametrize("head, axes", [("unity_sloth", {"front": "+z", "up": "+y"}),
-                                        ("rocketbox_f002_head", {})])
+@pytest.mark.parametrize("head, axes", [("unity_sloth", {}), ("rocketbox_f002_head", {})])
 def test_packaged_convention_beats_icts_shapes(facekit_dir, wild_dir, head, axes):
     """The exported shapes follow the packaged convention, not ICT's shapes one-to-one: on the sloth
     (held out of the package) and the Rocketbox head its artist's targets are matched better
@@ -132,9 +132,9 @@ def test_packaged_convention_beats_icts_shapes(facekit_dir, wild_dir, head, axes
     mesh = read_mesh(wild_dir / "rigged" / f"{head}_neutral.obj")
     targets = {k: v for k, v in read_target_deltas(wild_dir / "rigged" / f"{head}_blendshapes.npz",
                                                    mesh.vertices).items() if k.lower() != "tongueout"}
-    tp = prepare(mesh, True, "auto", fk, **axes)
-    learned = RigTarget(rig, tp.vertices, tp.faces)
-    one_to_one = RigTarget(rig, tp.vertices, tp.faces, convention=None)
+    tp = prepare(mesh, True, "auto", fk, split_lips=True, **axes)  # as the CLI prepares a head to rig
+    learned = RigTarget(rig, tp.vertices, tp.faces, landmarks=tp.landmarks())
+    one_to_one = RigTarget(rig, tp.vertices, tp.faces, convention=None, landmarks=tp.landmarks())
     m_l, better_l = _median_error(tp, learned.blendshapes(), targets)
     m_i, better_i = _median_error(tp, one_to_one.blendshapes(), targets)
     assert m_l < 0.85 * m_i, (m_l, m_i)

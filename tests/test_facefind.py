@@ -122,3 +122,33 @@ def test_report_carries_the_landmarks_and_the_sheet_draws_them(head, tpl, tmp_pa
     img = np.asarray(Image.open(tmp_path / "sheet.png").convert("RGB")).astype(int)
     blue = (img[..., 2] > 200) & (img[..., 0] < 60) & (img[..., 1] < 110)
     assert blue.sum() > 50  # the landmarks drawn on the before/after views
+
+
+def test_trusted_landmarks_need_a_sure_landmark_model():
+    """Landmarks place geometry only when the landmark model's face flag reaches trust_flag."""
+    from nfrtool.standardize.facefind import trusted_landmarks
+    from nfrtool.standardize.params import FACE_FIND
+
+    pts = [None] * 68
+    pts[48], pts[54] = [-2.0, -4.0, 5.0], [2.0, -4.0, 5.0]
+    sure = trusted_landmarks({"points_68": pts, "face_flag": 1.0})
+    assert sure.shape == (68, 3) and np.allclose(sure[48], [-2, -4, 5]) and np.isnan(sure[0]).all()
+    assert trusted_landmarks({"points_68": pts, "face_flag": FACE_FIND.trust_flag - 0.01}) is None
+    assert trusted_landmarks({"points_68": pts}) is None and trusted_landmarks(None) is None
+
+
+@pytest.mark.slow
+def test_stylised_head_found_by_the_second_look(wild_dir, tpl):
+    """The sloth dev head, which no axis view shows to the landmark model, is found by the second look
+    (its eyeballs back in, other shadings) and its pose comes out right, turned onto its side in mm;
+    its landmarks are not trusted to place geometry (face flag below trust_flag). Fails if the second
+    look is skipped (refused: no face in any view)."""
+    from nfrtool.standardize.facefind import trusted_landmarks
+
+    m = read_mesh(wild_dir / "rigged" / "unity_sloth_neutral.obj")
+    R = _turn((1, 0, 0), (0, 0, 1))  # face +x, up +z
+    out, rep = standardize_mesh(Mesh(10 * m.vertices @ R.T, m.faces), tpl, quiet=True)
+    assert rep.landmarks["source"] == "landmarks" and "retry" in rep.landmarks["timings_ms"]
+    Rf = np.asarray(rep.rotation) @ R
+    assert _deg(Rf @ [0, 0, 1], [0, 0, 1]) < 10 and _deg(Rf @ [0, 1, 0], [0, 1, 0]) < 10
+    assert rep.confidence >= 0.5 and trusted_landmarks(rep.landmarks) is None

@@ -204,3 +204,20 @@ def test_relax_stretch_weighs_edges_by_length():
     st = edge_stretch(w, w + weighted[0], f)
     assert st.count == 0 and st.worst < 2.6, (st.count, st.worst)  # measured 0, worst 2.49
     assert np.abs(weighted[0][np.abs(x) > 0.5] - D[0][np.abs(x) > 0.5]).max() < 1e-12  # far away: untouched
+
+
+@pytest.mark.slow  # > 10 s on 2 cores
+def test_landmarks_pull_the_refined_template(rigs):
+    """Landmark constraints reach the non-rigid refinement: with the mouth-corner landmarks moved 3 mm
+    along the surface outward, the refined template's corner vertices follow them (they stay put without)."""
+    from nfrtool.rigfit.solve import landmark_rows
+
+    full, low, high = rigs
+    rows = landmark_rows(low)
+    L = np.full((68, 3), np.nan)
+    L[[48, 54]] = low.neutral[rows[[48, 54]]] + np.array([[-0.3, 0, 0], [0.3, 0, 0]])
+    plain = fit_neutral(low.neutral, low.faces, low, n_iter=4)
+    pulled = fit_neutral(low.neutral, low.faces, low, n_iter=4, landmarks=L, landmark_weight=0.5)
+    d0 = np.linalg.norm(plain.vertices[rows[[48, 54]]] - L[[48, 54]], axis=1)
+    d1 = np.linalg.norm(pulled.vertices[rows[[48, 54]]] - L[[48, 54]], axis=1)
+    assert d0.min() > 0.2 and d1.max() < 0.5 * d0.min(), (d0, d1)

@@ -77,3 +77,37 @@ def test_ict_head_teeth_move_as_two_rigid_sets_and_eyes_stay(facekit_dir):
     assert np.linalg.norm(X[jaw, lower] - m.vertices[lower], axis=1).min() > 1.0  # the whole set drops
     for blink in ("eyeBlink_L", "eyeBlink_R"):
         assert np.linalg.norm(X[AU_NAMES.index(blink), eyes] - m.vertices[eyes], axis=1).max() <= 0.01
+
+
+@pytest.mark.slow
+def test_ict_head_eye_look_turns_each_eyeball_about_its_centre(facekit_dir):
+    """eyeLook* shapes exported through the canonical frame turn the eyeballs rigidly about their own
+    centres by :data:`EYE_LOOK`'s angles (the eye of the shape's side only); with eyes=False they stay."""
+    from nfrtool.backends.common import RigTarget
+    from nfrtool.exchange.mesh import read_mesh
+    from nfrtool.exchange.names import AU_NAMES
+    from nfrtool.faces.facekit import FaceKit
+    from nfrtool.geometry.align import apply_matrix, similarity_transform
+    from nfrtool.standardize.frame import EYE_LOOK, prepare
+
+    fk = FaceKit.of(facekit_dir)
+    m = read_mesh(fk.require() / "generic_neutral_mesh.obj")
+    tp = prepare(m, facekit=fk)
+    balls = {side: (ids, c) for side, ids, c in tp.eyeballs()}
+    assert set(balls) == {1, -1}
+    left, right = balls[1][0], balls[-1][0]
+    X = apply_matrix(tp.matrix, m.vertices)
+    assert X[left, 0].mean() > 2 and X[right, 0].mean() < -2 and len(left) > 500 and len(right) > 500
+    d = tp.shape_deltas(RigTarget(fk.fit_rig(), tp.vertices, tp.faces, convention=None).blendshapes())
+    k = AU_NAMES.index("eyeLookOut_L")
+    moved = apply_matrix(tp.matrix, m.vertices + d[k])
+    s, R, _t = similarity_transform(X[left], moved[left], np.ones(len(left)))
+    angle = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+    assert abs(s - 1) < 1e-6 and abs(angle - EYE_LOOK.outward) < 0.1
+    assert R[0, 2] > 0  # the front (+z) turns towards +x: out, for the left eye
+    assert np.abs(d[k, right]).max() < 1e-9  # the other eye stays
+    # the centre stays put: it is the eyeball's own
+    c = balls[1][1]
+    assert np.linalg.norm((c - X[left].mean(0))[:2]) < 0.5
+    still = tp.shape_deltas(RigTarget(fk.fit_rig(), tp.vertices, tp.faces, convention=None).blendshapes(), eyes=False)
+    assert np.linalg.norm(still[k, left], axis=1).max() < 0.05  # with the skull (0.2 mm: the lids nearby)

@@ -209,3 +209,26 @@ def test_pose_confidence_margin_uses_the_best_rival():
     # no other orientation: the relief alone; a clear margin: 1
     assert pose_confidence(best, [best, near_copy], P) == (1.0, None)
     assert pose_confidence(best, [best, _Pose(1.0, rot(180), np.zeros(3), score=3.0)], P)[0] == 1.0
+
+
+def test_cut_loop_placed_by_the_landmarks_only_where_the_template_misses():
+    """An opening's template loop is moved onto the landmark corners when the two disagree by more than
+    the opening's override share of its width, and left alone otherwise."""
+    from nfrtool.standardize.cut import _landmark_loop
+    from nfrtool.standardize.params import CUT
+    from nfrtool.standardize.template import StdTemplate
+
+    t = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    V = np.stack([2.0 * np.cos(t), -4.0 + 0.5 * np.sin(t), np.full_like(t, 5.0)], 1)  # a mouth loop, 4 cm wide
+    lmk = np.full(68, -1)
+    lmk[48], lmk[54] = 12, 0  # the loop's own corners (x = -2, +2)
+    tpl = StdTemplate("t", V, np.zeros((0, 3), np.int64), np.ones(len(V), bool), {"mouth": np.arange(24)},
+                      np.zeros(3), landmarks=lmk)
+    L = np.full((68, 3), np.nan)
+    L[48], L[54] = [-2.0, -3.9, 5.0], [2.0, -3.9, 5.0]  # 1 mm off: the template's placement stands
+    assert _landmark_loop(tpl, "mouth", np.arange(24), V, L, CUT) is None
+    L[48], L[54] = [-1.5, -5.0, 5.2], [2.5, -5.0, 5.2]  # 1.1 cm off (0.28 of the width): placed by them
+    lp = _landmark_loop(tpl, "mouth", np.arange(24), V, L, CUT)
+    ends = lp[[np.argmin(lp[:, 0]), np.argmax(lp[:, 0])]]
+    assert np.allclose(ends, L[[48, 54]], atol=1e-9)
+    assert _landmark_loop(tpl, "mouth", np.arange(24), V, None, CUT) is None

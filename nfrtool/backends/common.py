@@ -37,11 +37,19 @@ class FitLandmarkParams:
 
     weight: their total weight in the rigid, coefficient and non-rigid fits, against the dense
     closest-point pairs' ~2 (:func:`nfrtool.rigfit.neutral.fit_neutral` ``landmark_weight``); 0 leaves
-    them out. Measured (``benchmarks/blendshapes.py`` on the rigged dev heads, ICT's shapes one-to-one,
-    sealed lips split, weight 0 -> 0.3): ARKit face mesh 0.606 -> 0.612, Rocketbox 3.163 -> 2.438, sloth
-    1.620 -> 1.552; Rocketbox's ICT mouth, 1 cm up on its philtrum without them, lands on its lips."""
+    them out. Measured on Rocketbox, the one dev head refitted (``benchmarks/blendshapes.py``, ICT's
+    shapes one-to-one, sealed lips split, weight 0 -> 0.3): median 3.163 -> 2.438; its ICT mouth, 1 cm up
+    on its philtrum without them, lands on its lips. (Pulling every head's fit: the ARKit face mesh
+    0.606 -> 0.612, the sloth 1.620 -> 1.552, before its landmarks were found untrusted.)"""
 
     weight: float = 0.3
+    #: cm: the landmarks correct a fit only where it lies farther than this from them (mean over the mouth's
+    #: ``misfit_points``: corners, lip midlines, the surest); they are noisy, so a fit that already agrees
+    #: stays exact. Landmark-free fits on the dev heads: 1.6-4.2 mm (ARKit face mesh, Walt, Lee Perry-Smith,
+    #: COMA, MeshTalk), Rocketbox 11.4 mm (its ICT mouth on its philtrum); pulling every fit to them took
+    #: the ICT cross-topology retarget from 0.03 to 0.19 mm
+    misfit_cm: float = 0.6
+    misfit_points: tuple = (48, 51, 54, 57, 62, 66)
     #: the Multi-PIE 68 landmarks used: nose (27-35), lips (48-67) and chin (8); not the eyes, whose
     #: detected corners sit 5-8 mm low on untextured renders (``benchmarks/landmark_corners.py``)
     use: tuple = (8, *range(27, 36), *range(48, 68))
@@ -90,9 +98,20 @@ class RigTarget:
             lm = np.full((68, 3), np.nan)
             use = list(FIT_LANDMARKS.use)
             lm[use] = np.asarray(landmarks, np.float64)[use]
-        self.landmarks = lm
-        self.fit = fit_neutral_cached(self.vertices, faces, rig, **({} if lm is None else {  # never redone
-            "landmarks": lm, "landmark_weight": FIT_LANDMARKS.weight}))
+        self.fit = fit_neutral_cached(self.vertices, faces, rig)  # fit_neutral, never redone
+        self.landmarks_used = False
+        if lm is not None:
+            from nfrtool.rigfit.solve import landmark_rows
+
+            rows = landmark_rows(rig)
+            m = np.asarray(FIT_LANDMARKS.misfit_points)
+            m = m[np.isfinite(lm[m]).all(axis=1) & (rows[m] >= 0)]
+            off = float(np.mean(np.linalg.norm(self.fit.vertices[rows[m]] - lm[m], axis=1))) if len(m) else 0.0
+            if off > FIT_LANDMARKS.misfit_cm:  # the dense fit missed the face: the landmarks correct it
+                info(f"the ICT fit lies {10 * off:.1f} mm off the face's landmarks (mean): fitted again with them")
+                self.fit = fit_neutral_cached(self.vertices, faces, rig, landmarks=lm,
+                                              landmark_weight=FIT_LANDMARKS.weight)
+                self.landmarks_used = True
         self.deltas = blendshape_deltas_cached(self.fit, rig, self.vertices, faces)  # (53, V, 3)
         self.convention = default_convention(rig) if isinstance(convention, str) else convention
         self._exported: np.ndarray | None = None
@@ -137,7 +156,14 @@ class NeutralParams:
     unreliable displacements are not subtracted); rig_error_cm: the error assumed of the refit's
     estimate when each vertex mixes it with its stillest frames as they are (error: the rig's
     displacement there) by inverse variance; hull_min_frames: with at least this many frames the
-    estimate is projected onto the frames' affine hull (what the frames never move along goes).
+    estimate is projected onto the frames' affine hull (what the frames never move along goes);
+    hull_weighted: that projection weighs each vertex by the per-vertex estimate's precision (its
+    assumed error variance's inverse, :func:`nfrtool.rigfit.sequence_neutral.project_to_hull_weighted`)
+    instead of orthogonally. Off, as measured (real-motion benchmarks without a neutral, orthogonal ->
+    weighted: ``../shared/tools/realmotion.py`` 0.248 -> 0.243, worst frame 0.529 -> 0.512;
+    ``benchmarks/realmotion.py`` 0.374 -> 0.354, but by recording ROM -0.01, happy speech -0.12, angry
+    speech +0.01, fearful speech +0.09 with a frame at 1.03, worse than doing nothing: where no frame
+    rests, the vertices it is surest of are the wrong ones).
     """
 
     rig_explains_cm: float = 0.01
@@ -149,6 +175,7 @@ class NeutralParams:
     rest_shrink_cm: float = 0.05
     rig_error_cm: float = 0.15
     hull_min_frames: int = 8
+    hull_weighted: bool = False
 
 
 def _rig_displacements(ef, frames: np.ndarray, rig) -> np.ndarray:
@@ -195,10 +222,20 @@ def neutral_from_rest(frames: np.ndarray, disp: np.ndarray, still: np.ndarray, s
     displacement (error ``params.rig_error_cm``); then, with at least ``params.hull_min_frames``
     frames, projected onto the frames' affine hull (:func:`project_to_hull`). All cm.
     """
-    est, _ = _rest_estimate(frames, disp, still, still_disp, params)
-    if len(frames) >= params.hull_min_frames:
-        est = project_to_hull(est, np.asarray(frames, np.float64))
-    return est
+    est, var = _rest_estimate(frames, disp, still, still_disp, params)
+    return _to_hull(est, var, np.asarray(frames, np.float64), params)
+
+
+def _to_hull(est: np.ndarray, var: np.ndarray | None, frames: np.ndarray, params: NeutralParams) -> np.ndarray:
+    """The per-vertex estimate (V, 3) into the frames' affine hull, with at least ``params.hull_min_frames``
+    frames: orthogonally, or weighted by 1 / ``var`` with ``params.hull_weighted``."""
+    if len(frames) < params.hull_min_frames:
+        return est
+    if params.hull_weighted and var is not None:
+        from nfrtool.rigfit.sequence_neutral import project_to_hull_weighted
+
+        return project_to_hull_weighted(est, frames, 1.0 / np.maximum(var, 1e-12))
+    return project_to_hull(est, frames)
 
 
 def _rest_estimate(frames: np.ndarray, disp: np.ndarray, still: np.ndarray, still_disp: np.ndarray,
@@ -233,7 +270,11 @@ def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: Neutral
     ``params.rig_explains_cm`` (ICT-made) is exact: each frame minus its rig displacement.
     ``fit``: an :class:`nfrtool.fit.ExpressionFit` of those frames already made. Returns
     (neutral, info); info's ``weights`` and ``rig_residual_cm`` are the first fit's, its ``solver`` that
-    fit's :class:`~nfrtool.rigfit.expressions.FrameSolver` (the weights of any frame of the subject).
+    fit's :class:`~nfrtool.rigfit.expressions.FrameSolver` (the weights of any frame of the subject), its
+    ``uncertainty`` the estimate's own (:func:`nfrtool.rigfit.sequence_neutral.neutral_report`: what the
+    hull projection removed, against the motion); when that is large against the motion (ratio above
+    :data:`~nfrtool.rigfit.sequence_neutral.UNCERTAIN_RATIO`) one warning on stderr names
+    ``--source-neutral`` (not for ICT-made motion, which the rig's weights carry).
     """
     from nfrtool.rigfit.expressions import fit_expressions
     from nfrtool.rigfit.neutral import NeutralFit
@@ -260,7 +301,7 @@ def estimate_neutral(frames: np.ndarray, faces: np.ndarray, rig, params: Neutral
             ef2 = fit_expressions(Fs[still], faces, rig, neutral_fit=start, n_track=params.still_track)
             still_disp = _rig_displacements(ef2, Fs[still], rig)
         per_vertex, var = _rest_estimate(Fs, disp, Fs[still], still_disp, params)
-        est = project_to_hull(per_vertex, Fs) if len(Fs) >= params.hull_min_frames else per_vertex
+        est = _to_hull(per_vertex, var, Fs, params)
     report = neutral_report(Fs, per_vertex, est, var)
     if not explains:  # (ICT-made motion is carried by the rig's weights, not relative to this estimate)
         warn_uncertain(report)

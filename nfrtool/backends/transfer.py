@@ -288,6 +288,19 @@ class TransferBackend:
         est, self.last_estimate = estimate_neutral(frames, faces, self.ict_rig(), self.params)
         return est
 
+    def neutral_report(self) -> dict | None:
+        """The last neutral estimate for a ``--json`` report (None when none was made): its own
+        uncertainty (:func:`nfrtool.rigfit.sequence_neutral.neutral_report`: ``uncertainty_mm``,
+        ``posterior_sd_mm``, ``motion_mm``, ``relative_uncertainty``, ``warned``: whether the
+        ``--source-neutral`` warning was given), the frames it read and the rig fit's residual (mm)."""
+        e = self.last_estimate
+        if not e or e.get("uncertainty") is None:
+            return None
+        out = {k: (round(float(v), 4) if isinstance(v, float) else v) for k, v in e["uncertainty"].items()}
+        out.update(frames=int(e.get("frames", 0)), rig_residual_mm=round(10 * float(e.get("rig_residual_cm", 0.0)), 4),
+                   rig_explains=bool(self.rig_explains()))
+        return out
+
     def estimate_codes(self, n_frames: int, frames: np.ndarray | None = None) -> np.ndarray | None:
         """The last estimate's rig codes (n_frames, 128): its weights when it used every one of ``n_frames``
         frames, else, given the ``frames`` (n_frames, V, 3) it was estimated from, every frame read by its

@@ -185,12 +185,18 @@ def arkit_option(required: bool = False, multiple: bool = False, help: str | Non
                         help=text)
 
 
+eyes_option = click.option(
+    "--eyes", type=click.Choice(["rotate", "skull"]), default="rotate", show_default=True,
+    help="Eyeballs in exported eyeLook* shapes (blendshapes, rig files): rotate about their centres, as ICT and "
+         "the artist rigs measured do, or stay with the skull (for eyes driven by bones).")
+
+
 def job_options(f):
     """Options of every model-driven job (retarget, encode, rig, animate, blendshapes)."""
     for o in reversed([method_option, model_option(), facekit_option(),
                        click.option("--no-standardize", "no_std", is_flag=True,
                                     help="Meshes are already standardized (canonical frame, eyes/mouth cut)."),
-                       units_option, orientation_options, json_option]):
+                       units_option, orientation_options, eyes_option, json_option]):
         f = o(f)
     return f
 

@@ -53,7 +53,9 @@ class JobOptions:
     ``standardize``: False when the meshes are already in the canonical frame; ``units``: mm|cm|m|auto;
     ``pose``: the face's axes in the inputs (:class:`Pose`; by default standardization finds them);
     ``batch``: frames per batch; ``names``: ``ict`` or ``arkit`` (weights columns, rig-file shapes; None:
-    each output's default); ``fps``: the frame rate of animated outputs.
+    each output's default); ``fps``: the frame rate of animated outputs; ``eyes``: ``rotate`` (exported
+    eyeLook* shapes turn the eyeballs about their centres) or ``skull`` (the eyeballs stay with the skull,
+    for rigs whose eyes are driven by bones).
     """
 
     method: str = "auto"
@@ -65,6 +67,7 @@ class JobOptions:
     batch: int = 16
     names: str | None = None
     fps: float = 30.0
+    eyes: str = "rotate"
 
     def __post_init__(self):
         object.__setattr__(self, "facekit", FaceKit.of(self.facekit))

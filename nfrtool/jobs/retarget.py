@@ -203,7 +203,10 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     if codes:
         write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=opts.names or "ict")
     dt = time.perf_counter() - t0
-    return {"command": "retarget", "method": backend.name, "motion": motion, "frames": len(src_paths), "written": len(todo),
+    est = backend.neutral_report() if source_neutral is None and hasattr(backend, "neutral_report") else None
+    return {"command": "retarget", "method": backend.name, "motion": motion,
+            **({"neutral_estimate": est} if est else {}),
+            "frames": len(src_paths), "written": len(todo),
             "timings": _timings(clock, dt, len(todo)),
             "skipped": len(outs) - len(todo), "target": str(target), "seconds": round(dt, 3),
             **_io(src_paths, target, source_neutral, [*(outs[i] for i in todo), *([codes] if codes else [])]),
@@ -309,8 +312,7 @@ def _retarget_rig_file(backend, src_paths: list[Path], target: str | Path, tgt: 
     tgt = tp.user  # the split mesh where its sealed lips were split
     z = backend.encode(src_canon, sp.faces, batch=opts.batch, neutral=neutral)
     rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces, landmarks=tp.landmarks()), backend.name,
-                     names=opts.names,
-                     animation=z[:, :N_AU], fps=opts.fps, pose=opts.pose)
+                     names=opts.names, animation=z[:, :N_AU], fps=opts.fps, pose=opts.pose, eyes=opts.eyes)
     if codes:
         write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=opts.names or "ict")
     dt = time.perf_counter() - t0
@@ -464,8 +466,8 @@ def rig_frames(target: str | Path, weights: np.ndarray, out: str | Path, frame_n
         w = np.asarray(weights, np.float64)
         one = len(w) == 1
         rep = _write_rig(out, tgt, tp, backend.target(tp.vertices, tp.faces, landmarks=tp.landmarks()), backend.name,
-                     names=opts.names,
-                         weights=w[0] if one else None, animation=None if one else w, fps=opts.fps, pose=opts.pose)
+                         names=opts.names, weights=w[0] if one else None, animation=None if one else w,
+                         fps=opts.fps, pose=opts.pose, eyes=opts.eyes)
         dt = time.perf_counter() - t0
         what = "a posed rig" if one else f"{len(w)} frames at {opts.fps:g} fps"
         return {**head, "frames": len(w), "written": 1, "skipped": 0, "outputs": [str(out)],
@@ -540,7 +542,7 @@ def blendshapes(target: str | Path, out: str | Path, method: str = "auto", model
     tp = opts.prepare(tgt)
     tgt = tp.user  # the split mesh where its sealed lips were split
     rig = backend.target(tp.vertices, tp.faces, landmarks=tp.landmarks())
-    deltas = tp.to_user(tp.vertices[None] + rig.blendshapes()) - tgt.vertices  # (53, V, 3) user frame
+    deltas = tp.shape_deltas(rig.blendshapes(), eyes=opts.eyes == "rotate")  # (53, V, 3) user frame
     report = {"command": "blendshapes", "method": backend.name, "inputs": [str(target)], "names": names or "ict",
               "output": str(out), "standardization": [standardized_entry(tp, target)],
               "target_standardization": tp.summary()}
@@ -578,15 +580,17 @@ def _write_shape_meshes(out: Path, tgt: Mesh, deltas: np.ndarray, names: str, wr
 
 def _write_rig(out: str | Path, tgt: Mesh, tp: CanonicalFrame, rig, method: str, *, names: str | None,
                weights: np.ndarray | None = None, animation: np.ndarray | None = None, fps: float = 30.0,
-               deltas: np.ndarray | None = None, warn_tongue: bool = True, pose: Pose | None = None) -> dict:
+               deltas: np.ndarray | None = None, warn_tongue: bool = True, pose: Pose | None = None,
+               eyes: str = "rotate") -> dict:
     """One rig file (:func:`nfrtool.exchange.rigfile.write_rig_file`) of the target: its 53 blendshapes in
     the user's frame, ARKit-named unless ``names`` says ``ict``, with a pose or an animation (ICT weights),
-    in the format's axes (:func:`output_axes`: the pose standardization found, or ``pose``)."""
+    in the format's axes (:func:`output_axes`: the pose standardization found, or ``pose``); ``eyes``:
+    ``rotate`` (eyeLook* turn the eyeballs) or ``skull`` (:meth:`CanonicalFrame.shape_deltas`)."""
     from nfrtool.exchange.rigfile import describe_axes, write_rig_file
     from nfrtool.exchange.units import UNIT_TO_CM
 
     if deltas is None:
-        deltas = tp.to_user(tp.vertices[None] + rig.blendshapes()) - tgt.vertices
+        deltas = tp.shape_deltas(rig.blendshapes(), eyes=eyes == "rotate")
     if method != "rig" and (weights is not None or animation is not None):
         info(f"{Path(out).name}: the file blends the 53 {method} blendshapes linearly (the OBJ frames of "
              f"--method {method} can differ where the model is not linear in the weights)")

@@ -86,7 +86,7 @@ def warn_uncertain(report: dict, ratio: float = UNCERTAIN_RATIO) -> bool:
     if report.get("relative_uncertainty", 0.0) > ratio:
         warn(f"the estimated source neutral is uncertain: about {report['uncertainty_mm']:.2f} mm against "
              f"{report['motion_mm']:.2f} mm of motion ({100 * report['relative_uncertainty']:.0f} %); that error "
-             "is a constant wrong expression in every output frame: give the source's neutral with "
-             "--source-neutral NEUTRAL")
+             "is a constant wrong expression in every output frame: give the source's neutral "
+             "(retarget --source-neutral NEUTRAL, encode --neutral NEUTRAL)")
         report["warned"] = True
     return bool(report.get("warned"))

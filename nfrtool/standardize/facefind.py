@@ -104,6 +104,17 @@ def landmark_confidence(lm: FaceLandmarks, entry: dict, tpl: StdTemplate, scale:
     return round(conf, 3)
 
 
+def trusted_landmarks(entry: dict | None, params: FaceFindParams | None = None) -> np.ndarray | None:
+    """(68, 3) canonical landmarks (NaN rows: none) of a report's ``landmarks`` entry, when the landmark
+    model was sure enough of the face for them to place geometry (``FaceFindParams.trust_flag``); else None."""
+    params = FACE_FIND if params is None else params
+    entry = entry or {}
+    pts = entry.get("points_68")
+    if not pts or len(pts) != 68 or float(entry.get("face_flag", 0.0)) < params.trust_flag:
+        return None
+    return np.array([[np.nan] * 3 if p is None else p for p in pts], np.float64)
+
+
 def _check_given_axes(v: np.ndarray, f: np.ndarray, given: tuple, path: str | None, params: FaceFindParams) -> dict:
     """The report entry for axes the user gave: the landmarks' own score and whether they agree
     (within ``params.given_axes_deg``) with the given front/up; a warning when they do not."""

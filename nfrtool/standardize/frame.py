@@ -60,11 +60,50 @@ class CanonicalFrame:
 
     def landmarks(self) -> np.ndarray | None:
         """(68, 3) the face's Multi-PIE landmarks found on it, canonical frame cm (NaN rows where none
-        was placed), or None when standardization found none (the ICT fits' landmark constraints)."""
-        pts = (self.report.get("landmarks") or {}).get("points_68")
-        if not pts or len(pts) != 68:
-            return None
-        return np.array([[np.nan] * 3 if p is None else p for p in pts], np.float64)
+        was placed), or None when standardization found none or the landmark model was not sure of the
+        face (:func:`~nfrtool.standardize.facefind.trusted_landmarks`): the lip split, the ICT fit's
+        constraints and the mouth's teeth read them."""
+        from nfrtool.standardize.facefind import trusted_landmarks
+
+        return trusted_landmarks(self.report.get("landmarks"))
+
+    def eyeballs(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """[(side +1 left / -1 right, user vertex ids, centre (3,) canonical cm)] of the eyeballs
+        (:func:`_eye_parts`; centre: the sphere through the largest part of each), or []."""
+        if len(self.kept) >= self.user.n_vertices:
+            return []
+        rest = self._nearest()[0]
+        X = apply_matrix(self.matrix, self.user.vertices)
+        out = []
+        for side, kind in ((1, "eye_L"), (-1, "eye_R")):
+            parts = [rest[b.part] for b in self._bodies() if b.kind == kind]
+            if parts:
+                out.append((side, np.concatenate(parts), _sphere_centre(X[max(parts, key=len)])))
+        return out
+
+    def shape_deltas(self, canonical: np.ndarray, names=None, eyes: bool = True) -> np.ndarray:
+        """Blendshape displacements (K, V', 3) canonical -> (K, V, 3) in the user's frame and topology
+        (:meth:`to_user`); with ``eyes`` the eyeLook* slots (ICT ``names``, default the 53) turn the
+        eyeballs about their centres (:data:`EYE_LOOK`) instead of leaving them with the skull."""
+        from nfrtool.exchange.names import AU_NAMES
+
+        d = self.to_user(self.vertices[None] + np.asarray(canonical, np.float64)) - self.user.vertices
+        names = list(AU_NAMES if names is None else names)
+        if not eyes:
+            return d
+        balls = self.eyeballs()
+        if not balls:
+            return d
+        U = self.user.vertices
+        X = apply_matrix(self.matrix, U)
+        for name, (side, R) in eye_look_rotations().items():
+            if name not in names:
+                continue
+            k = names.index(name)
+            for s_, ids, c in balls:
+                if s_ == side:
+                    d[k, ids] = apply_matrix_inverse(self.matrix, (X[ids] - c) @ R.T + c) - U[ids]
+        return d
 
     def to_canonical(self, frames_user: np.ndarray) -> np.ndarray:
         """User-topology frames (…, V, 3) -> canonical (…, V', 3)."""
@@ -124,7 +163,8 @@ class CanonicalFrame:
 
     def _bodies(self) -> list[_Body]:
         """The detached set-aside parts as bodies that move as one (see :meth:`to_user`): strips
-        (lashes), solids (eyeballs, teeth, closed shells), and -- where the landmarks place the mouth --
+        (lashes), the eyeballs (``eye_L``/``eye_R``: :func:`_eye_parts`, found first), other solids (teeth,
+        closed shells), and -- where the landmarks place the mouth --
         the mouth interior's solids split at the teeth's occlusal gap into one ``upper`` body (moves with
         the skull) and one ``lower`` body (moves rigidly with the nearest skin where that moves rigidly:
         the jaw). Each body's ``ring``: the kept vertices nearest its points (indices into ``kept``)."""
@@ -143,6 +183,13 @@ class CanonicalFrame:
                     solids.append(part)
                 else:
                     bodies.append(_Body(part, "strip", np.zeros(0, np.int64)))
+            eyes = _eye_parts(canon, solids, EYE_LOOK)  # the eyeballs first: never teeth
+            taken = {i for _side, idx in eyes for i in idx}
+            for side, idx in eyes:
+                for i in idx:
+                    bodies.append(_Body(solids[i], "eye_L" if side > 0 else "eye_R",
+                                        _ring(tree, U[rest[solids[i]]], len(self.kept))))
+            solids = [p for i, p in enumerate(solids) if i not in taken]
             mouth = _mouth_of(self.report)
             groups = _mouth_groups(canon, solids, mouth, FOLLOW) if mouth is not None else None
             if groups is not None:
@@ -275,6 +322,78 @@ class FollowParams:
 FOLLOW = FollowParams()
 
 
+@dataclass(frozen=True)
+class EyeLookParams:
+    """How exported eyeLook* shapes turn the eyeballs (:meth:`CanonicalFrame.shape_deltas`), degrees at
+    weight 1. The median over the rigs that turn them: ICT FaceKit (down 25, in 7, out 6.5, up 11), the
+    Rocketbox avatar (10, 19, 22, 8) and the sloth (43, 38, 45, 47), each eyeball rigidly about its centre.
+    Eyeballs (:meth:`CanonicalFrame.eyeballs`): set-aside solids above ``above_cm`` (canonical y: the ICT
+    template's nose tip is at about -0.5, its eyes at +3), ``lateral_cm`` (min, max) from the midline;
+    their parts within ``reach`` times the largest one's radius; a pair whose sizes (vertices) differ by at
+    most ``pair_ratio``."""
+
+    down: float = 25.0
+    inward: float = 19.0
+    outward: float = 22.0
+    up: float = 11.0
+    above_cm: float = -0.5
+    lateral_cm: tuple = (1.0, 7.0)
+    reach: float = 1.2
+    pair_ratio: float = 2.0
+
+
+EYE_LOOK = EyeLookParams()
+
+
+def _eye_parts(canon: np.ndarray, solids: list, params: EyeLookParams) -> list[tuple[int, list[int]]]:
+    """[(side +1 left / -1 right, indices into ``solids``)] of the eyeballs among the set-aside solids
+    (canonical points ``canon``): on each side of the midline, the largest solid above ``params.above_cm``
+    within ``params.lateral_cm``, with the solids whose centroids lie within ``params.reach`` times its
+    radius (iris, cornea); a pair whose sizes differ by at most ``params.pair_ratio``, else none."""
+    out = []
+    for side in (1, -1):
+        cand = [i for i, p in enumerate(solids) if canon[p, 1].mean() > params.above_cm
+                and params.lateral_cm[0] < side * canon[p, 0].mean() < params.lateral_cm[1]]
+        if not cand:
+            return []
+        big = max(cand, key=lambda i: len(solids[i]))
+        c = _sphere_centre(canon[solids[big]])
+        r = float(np.linalg.norm(canon[solids[big]] - c, axis=1).max())
+        out.append((side, [i for i in cand if np.linalg.norm(canon[solids[i]].mean(0) - c) <= params.reach * r],
+                    len(solids[big])))
+    if max(out[0][2], out[1][2]) > params.pair_ratio * min(out[0][2], out[1][2]):
+        return []
+    return [o[:2] for o in out]
+
+
+def _sphere_centre(P: np.ndarray) -> np.ndarray:
+    """Least-squares sphere centre (3,) of points P (N, 3): |p|^2 = 2 c.p + k."""
+    A = np.hstack([2 * P, np.ones((len(P), 1))])
+    sol, *_ = np.linalg.lstsq(A, (P ** 2).sum(1), rcond=None)
+    return sol[:3]
+
+
+def _rot(axis: int, deg: float) -> np.ndarray:
+    """(3, 3) rotation by ``deg`` about canonical axis 0 (x) or 1 (y)."""
+    a = np.radians(deg)
+    c, s_ = np.cos(a), np.sin(a)
+    if axis == 0:
+        return np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]])
+    return np.array([[c, 0, s_], [0, 1, 0], [-s_, 0, c]])
+
+
+def eye_look_rotations(params: EyeLookParams = EYE_LOOK) -> dict[str, tuple[int, np.ndarray]]:
+    """{ICT eyeLook slot name: (side +1 left / -1 right, (3, 3) canonical rotation)}: up turns the front
+    (+z) towards +y, out towards the eye's own side (+x is the subject's left)."""
+    out = {}
+    for side, sfx in ((1, "_L"), (-1, "_R")):
+        out["eyeLookUp" + sfx] = (side, _rot(0, -params.up))
+        out["eyeLookDown" + sfx] = (side, _rot(0, params.down))
+        out["eyeLookOut" + sfx] = (side, _rot(1, side * params.outward))
+        out["eyeLookIn" + sfx] = (side, _rot(1, -side * params.inward))
+    return out
+
+
 def _skull_motion(rest: np.ndarray, moved: np.ndarray, params: FollowParams = FOLLOW):
     """The rigid motion of the most rigid ``skull_fraction`` of the surface rest (V, 3) -> moved
     (…, V, 3) (least trimmed squares by C-steps): what an expression leaves still (forehead, nose
@@ -325,10 +444,12 @@ def _ring(tree, points: np.ndarray, n_kept: int) -> np.ndarray:
 def _mouth_of(report: dict) -> tuple[np.ndarray, float] | None:
     """(mouth centre (3,), mouth width) in the canonical frame from the report's landmarks (Multi-PIE
     48..67), or None without them."""
-    pts = (report.get("landmarks") or {}).get("points_68")
-    if not pts or len(pts) < 68:
+    from nfrtool.standardize.facefind import trusted_landmarks
+
+    L = trusted_landmarks(report.get("landmarks"))
+    if L is None:
         return None
-    P = np.array([[np.nan] * 3 if p is None else p for p in pts[48:60:3]], np.float64)  # corners, midlines
+    P = L[48:60:3]  # corners, midlines
     if not np.isfinite(P[[0, 2]]).all():
         return None
     return np.nanmean(P, axis=0), float(np.linalg.norm(P[2] - P[0]))

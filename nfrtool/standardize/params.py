@@ -163,6 +163,11 @@ class FaceFindParams:
     detector_only_factor: float = 0.6  #: a pose from the detector's keypoints alone is worth this share
     given_axes_deg: float = 45.0  #: given --front/--up farther than this from the landmarks' are warned about
     refuse_below: float = 0.5
+    #: the landmarks also place geometry (the lip split, the cut where the template misses, the ICT fit's
+    #: constraints) only when the landmark model's face flag reaches this: every human dev head 1.000, the
+    #: stylised sloth 0.787, whose landmarks are a human face laid over it (eyes on its brow, mouth under
+    #: its nose) although they give its pose right
+    trust_flag: float = 0.95
 
 
 FACE_FIND = FaceFindParams()

@@ -69,7 +69,7 @@ from nfrtool.standardize.cut import (
     load_cut_mask,
     subset,
 )
-from nfrtool.standardize.facefind import find_face, landmark_confidence
+from nfrtool.standardize.facefind import find_face, landmark_confidence, trusted_landmarks
 from nfrtool.standardize.params import ALIGN, CUT, FACE_FIND, FACE_SIZE
 from nfrtool.standardize.pose import align_pose, pose_confidence
 from nfrtool.standardize.repair import ambient_occlusion, decimate, repair_mesh
@@ -318,8 +318,7 @@ def _cut(x, f, vid, fid, ao, tpl: StdTemplate, cut: str, cut_mask, n_in: int, re
         rep.cut_faces = int(rm.sum())
         rep.openings = {"mask": "cut"}
     elif cut == "auto":
-        lm = (rep.landmarks or {}).get("points_68")
-        lm = None if not lm else np.array([[np.nan] * 3 if q is None else q for q in lm], np.float64)
+        lm = trusted_landmarks(rep.landmarks)
         placed: list = []
         rm, rep.openings = cut_openings(x, f, ao, tpl, landmarks=lm, placed=placed)
         if placed:
