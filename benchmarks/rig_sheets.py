@@ -36,7 +36,8 @@ def main(argv=None) -> None:
     R = axes_rotation(a.front, a.up)
     P = m.vertices @ R.T
     gt = {k.lower(): v for k, v in read_target_deltas(a.gt, m.vertices).items()} if a.gt != "-" else {}
-    ours = {p.stem.lower(): read_mesh(p).vertices - m.vertices for p in Path(a.ours).glob("*.obj")}
+    # the input's own vertices (a head rigged with its sealed lips split has copies after them)
+    ours = {p.stem.lower(): read_mesh(p).vertices[:m.n_vertices] - m.vertices for p in Path(a.ours).glob("*.obj")}
     cells, labels = [], []
     with Renderer(size=256, flat=False) as r:
         for name in a.shapes.split(","):

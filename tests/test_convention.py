@@ -118,7 +118,7 @@ def _median_error(tp, deltas, targets):
 def test_packaged_convention_beats_icts_shapes(facekit_dir, wild_dir, head, axes):
     """The exported shapes follow the packaged convention, not ICT's shapes one-to-one: on the sloth
     (held out of the package) and the Rocketbox head its artist's targets are matched better
-    (measured: sloth 1.65 -> 1.26, Rocketbox 2.68 -> 0.26 in-sample; benchmarks/conventions.py)."""
+    (measured: sloth 1.59 -> 1.24, Rocketbox 2.33 -> 0.73 in-sample; benchmarks/conventions.py)."""
     from nfrtool.backends.common import RigTarget
     from nfrtool.exchange.mesh import read_mesh, read_target_deltas
     from nfrtool.faces.facekit import FaceKit

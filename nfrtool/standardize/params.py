@@ -30,10 +30,11 @@ class CutParams:
     #: an opening's loop is placed by the face landmarks' corners (48/54, 36/39, 42/45) instead of the
     #: template's, where the two centres disagree by more than this share of its width (measured on the
     #: dev heads, template against landmarks: mouths 0.01-0.05 except Rocketbox 0.26 and the sloth 0.19,
-    #: whose template fits are poor; eyes 0.05-0.33, the landmarks' lid lines sitting low, except
-    #: Rocketbox 0.78-0.84, whose template eyes sit 2 cm off)
+    #: whose template fits are poor). Eyes: off (inf). Their landmark corners sit 5-8 mm low on untextured
+    #: renders; on Rocketbox (template eyes 0.78-0.84 of a width off) the eye cuts placed by them took its
+    #: blinks from 0.42/0.38 to 1.33/1.15 against the artist's
     landmark_override_mouth: float = 0.15
-    landmark_override_eye: float = 0.5
+    landmark_override_eye: float = float("inf")
     hidden_grow: float = 1.8  #: hidden faces (mouth bag, sockets) removed within this grown polygon
     nudge_radius: float = 1.8  #: local ICP patch: opening radius times this (at least nudge_min_cm)
     nudge_min_cm: float = 1.5
