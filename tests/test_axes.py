@@ -107,7 +107,10 @@ def _chrome_probe(page, indices) -> list:
     from test_viewer import CHROMIUM, _chrome
 
     assert CHROMIUM is not None
-    dom = _chrome(f"file://{page}#probe={','.join(map(str, indices))}", "--dump-dom").stdout
+    for _ in range(2):  # a second try: headless Chromium on a loaded 2-core machine can run out of its
+        dom = _chrome(f"file://{page}#probe={','.join(map(str, indices))}", "--dump-dom").stdout  # time budget
+        if 'data-ready="1"' in dom:
+            break
     assert 'data-ready="1"' in dom, re.search(r'<div id="error">([^<]*)', dom)
     probe = json.loads(re.search(r'data-probe="([^"]+)"', dom).group(1).replace("&quot;", '"'))
     return probe
