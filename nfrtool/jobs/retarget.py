@@ -203,9 +203,7 @@ def retarget(sources: list[str], target: str | Path, out: str | Path, method: st
     if codes:
         write_weights(codes, z[:, :N_AU], frames=[p.stem for p in src_paths], names=opts.names or "ict")
     dt = time.perf_counter() - t0
-    est = backend.neutral_report() if source_neutral is None and hasattr(backend, "neutral_report") else None
-    return {"command": "retarget", "method": backend.name, "motion": motion,
-            **({"neutral_estimate": est} if est else {}),
+    return {"command": "retarget", "method": backend.name, "motion": motion, **_estimate(backend, source_neutral),
             "frames": len(src_paths), "written": len(todo),
             "timings": _timings(clock, dt, len(todo)),
             "skipped": len(outs) - len(todo), "target": str(target), "seconds": round(dt, 3),
@@ -228,6 +226,13 @@ def _io(src_paths: list[Path], target, source_neutral, outputs: list) -> dict:
     """The report's ``inputs`` (sources, the target, the source neutral) and ``outputs`` (as strings)."""
     ins = [*map(str, src_paths), str(target), *([str(source_neutral)] if source_neutral is not None else [])]
     return {"inputs": ins, "outputs": [str(o) for o in outputs]}
+
+
+def _estimate(backend, source_neutral) -> dict:
+    """The report's ``neutral_estimate`` (its uncertainty, :meth:`TransferBackend.neutral_report`) when the
+    back end estimated the source's neutral; {} otherwise."""
+    est = backend.neutral_report() if source_neutral is None and hasattr(backend, "neutral_report") else None
+    return {"neutral_estimate": est} if est else {}
 
 
 def _entries(sp: CanonicalFrame, source, tp: CanonicalFrame, target) -> list[dict]:
