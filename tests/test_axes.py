@@ -194,7 +194,9 @@ def test_rocketbox_head_rig_file_faces_forward(tmp_path, facekit_dir):
     R = c.matrix[:3, :3] / 0.01
     np.testing.assert_allclose(R @ [0, -1, 0], [0, 0, 1], atol=1e-9)
     np.testing.assert_allclose(R @ [0, 0, 1], [0, 1, 0], atol=1e-9)
-    np.testing.assert_allclose(c.vertices[:c.n_input], read_mesh(src).vertices, atol=1e-4)  # the input's coordinates
+    n = read_mesh(src).n_vertices  # its sealed lips were split: the copies come after the input's vertices
+    assert rep["standardization"][0]["lips_split"] and c.n_input == n + rep["standardization"][0]["added_vertices"]
+    np.testing.assert_allclose(c.vertices[:n], read_mesh(src).vertices, atol=1e-4)  # the input's coordinates
     if len(outs) > 1:
         from nfrtool.exchange.usd import read_usd
 

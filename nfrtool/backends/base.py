@@ -57,6 +57,9 @@ class MotionBackend(Backend, Protocol):
     def rig_explains(self) -> bool:
         """Whether the last estimate found ICT-made motion (its rig weights then carry it better than a transfer)."""
 
+    def neutral_report(self) -> dict | None:
+        """The last neutral estimate's uncertainty for a ``--json`` report (JSON-able), or None when none was made."""
+
     def estimate_codes(self, n_frames: int, frames: np.ndarray | None = None) -> np.ndarray | None:
         """The last estimate's codes (n_frames, CODE_SIZE), from its fit (held fixed for ``frames`` it did not use), or None."""
 

@@ -231,7 +231,7 @@ def _io(src_paths: list[Path], target, source_neutral, outputs: list) -> dict:
 def _estimate(backend, source_neutral) -> dict:
     """The report's ``neutral_estimate`` (its uncertainty, :meth:`TransferBackend.neutral_report`) when the
     back end estimated the source's neutral; {} otherwise."""
-    est = backend.neutral_report() if source_neutral is None and hasattr(backend, "neutral_report") else None
+    est = backend.neutral_report() if source_neutral is None and carries_motion(backend) else None
     return {"neutral_estimate": est} if est else {}
 
 
