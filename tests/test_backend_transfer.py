@@ -182,20 +182,11 @@ def test_estimate_neutral_known_answer(exact):
     far closer to the neutral than the first frame or the mean frame."""
     from types import SimpleNamespace
 
-    from test_correspond import grid
+    from test_sequence_neutral import take
 
     from nfrtool.backends.transfer import TransferParams, estimate_neutral
 
-    rng = np.random.default_rng(4)
-    v, f = grid(24)
-    ext = np.ptp(v, axis=0)[:2].max()
-    D = np.zeros((6, len(v), 3))
-    for k in range(6):
-        c, r, d = v[rng.integers(len(v))], (0.1 + 0.15 * rng.random()) * ext, rng.normal(size=3)
-        D[k] = np.exp(-((v - c) ** 2).sum(1) / r ** 2)[:, None] * d * (0.3 + 0.5 * rng.random()) / np.linalg.norm(d)
-    W = rng.random((12, 6)) * (rng.random((12, 6)) < 0.5)
-    W[:, 0] = np.maximum(W[:, 0], 0.2)
-    F = v[None] + np.einsum("nk,kvd->nvd", W, D)
+    v, f, D, W, F = take(12, 4)
     rig = SimpleNamespace(neutral=v, identity=np.zeros((1, len(v), 3)), expression=D, faces=f)
     fit = SimpleNamespace(weights=W if exact else 1.2 * W, scale=1.0, rotation=np.eye(3), translation=np.zeros(3),
                           identity=np.zeros(1), residual=np.full(12, 0.001 if exact else 0.5))

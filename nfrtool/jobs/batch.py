@@ -76,6 +76,21 @@ def check_scheduler(options: BatchOptions) -> None:
         raise MissingComponentError("a Dask scheduler needs Dask distributed", DASK_INSTALL) from None
 
 
+def sort_rows(pairs: Sequence, rows: Sequence[dict], res: dict) -> list[tuple]:
+    """Each (input, output) pair's batch row into ``res``'s ``skipped`` / ``failed`` / ``written`` lists
+    ({input, output}; failed: {input, error, usage}); returns the (input, output, row) of those written."""
+    done = []
+    for (p, o), row in zip(pairs, rows):
+        if row.get("skipped"):
+            res["skipped"].append({"input": str(p), "output": str(o)})
+        elif not row["ok"]:
+            res["failed"].append({k: row[k] for k in ("input", "error", "usage")})
+        else:
+            res["written"].append({"input": str(p), "output": str(o)})
+            done.append((p, o, row))
+    return done
+
+
 def run_batch(task: Callable[[object], dict], items: Sequence, options: BatchOptions = BatchOptions(), *,
               desc: str = "batch", command: str = "batch", skip: Sequence[bool] | None = None) -> list[dict]:
     """Run ``task`` on every item (see the module docstring); returns one row per item, in order.

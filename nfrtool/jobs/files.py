@@ -15,7 +15,7 @@ import numpy as np
 
 from nfrtool.core.errors import MissingComponentError, NfrError, UsageError, error_message, one_line
 from nfrtool.core.progress import info, progress_bar
-from nfrtool.jobs.batch import BatchOptions, check_scheduler, run_batch, with_manifest
+from nfrtool.jobs.batch import BatchOptions, check_scheduler, run_batch, sort_rows, with_manifest
 
 
 def standardize_files(paths: list[Path], out_dir: str | Path, *, units: str = "auto", front: str | None = None,
@@ -68,18 +68,12 @@ def standardize_files(paths: list[Path], out_dir: str | Path, *, units: str = "a
     res: dict = {"inputs": len(paths), "written": [], "failed": [], "skipped": [], "reports": [], "summaries": [],
                  "manifest": None if batch.manifest is None else str(batch.manifest)}
     images, labels = [], []
-    for p, o, row in zip(paths, outs, rows):
-        if row.get("skipped"):
-            res["skipped"].append({"input": str(p), "output": str(o)})
-        elif not row["ok"]:
-            res["failed"].append({k: row[k] for k in ("input", "error", "usage")})
-        else:
-            res["reports"].append(row["report"])
-            res["written"].append({"input": str(p), "output": str(o)})
-            res["summaries"].append(row["summary"])
-            if row.get("images"):
-                images += row["images"]
-                labels += [f"{p.stem[:18]} before", "after"]
+    for p, _o, row in sort_rows(list(zip(paths, outs)), rows, res):
+        res["reports"].append(row["report"])
+        res["summaries"].append(row["summary"])
+        if row.get("images"):
+            images += row["images"]
+            labels += [f"{p.stem[:18]} before", "after"]
     if sheet and images:  # nothing standardized: no sheet either
         from nfrtool.geometry.render import contact_sheet, save_png
 

@@ -12,7 +12,7 @@ from functools import partial
 from pathlib import Path
 
 from nfrtool.core.errors import NfrError, UsageError, error_message, one_line
-from nfrtool.jobs.batch import BatchOptions, check_scheduler, run_batch, with_manifest
+from nfrtool.jobs.batch import BatchOptions, check_scheduler, run_batch, sort_rows, with_manifest
 
 __all__ = ["BlendshapesTask", "blendshapes_heads", "blendshapes_one", "head_folders"]
 
@@ -91,14 +91,8 @@ def blendshapes_heads(targets: list[str | Path], out: str | Path, *, glb: bool =
                      skip=[batch.skip_existing and _done(o) for o in outs])
     res: dict = {"command": "blendshapes", "inputs": [str(t) for t in targets], "written": [], "failed": [],
                  "skipped": [], "reports": [], "manifest": None if batch.manifest is None else str(batch.manifest)}
-    for p, o, row in zip(targets, outs, rows):
-        if row.get("skipped"):
-            res["skipped"].append({"input": str(p), "output": str(o)})
-        elif not row["ok"]:
-            res["failed"].append({k: row[k] for k in ("input", "error", "usage")})
-        else:
-            res["written"].append({"input": str(p), "output": str(o)})
-            res["reports"].append(row["report"])
+    for _p, _o, row in sort_rows(list(zip(targets, outs)), rows, res):
+        res["reports"].append(row["report"])
     res["outputs"] = [w["output"] for w in res["written"]]
     res["method"] = res["reports"][0]["method"] if res["reports"] else None
     res["standardization"] = [e for r in res["reports"] for e in r.get("standardization", [])]
