@@ -6,7 +6,8 @@ For each rigged dev head (the ARKit face mesh, the Rocketbox game avatar, the sl
 standardized as ``nfrtool standardize`` does it, and the six corner landmarks it reports (Multi-PIE
 36, 39, 42, 45: eye corners; 48, 54: mouth corners; canonical frame) are compared with the reference
 corners: the two ends (least and most canonical x) of the mesh's own eye and mouth openings (the
-boundary loops nearest each landmark pair), or, where the surface has no such opening (a sealed
+boundary loops nearest each landmark pair, of the surface standardization kept: not the rims of set-aside
+parts such as eyeball caps), or, where the surface has no such opening (a sealed
 mouth), the vertices listed in ``MANUAL`` (picked on a front render with their ids drawn). ``--sheet``
 draws both on each head (blue: landmarks, red: reference) to check the references by eye. Prints the
 distance (mm) of each corner and the mean per head; the goal of issue 21 is <= 3 mm each.
@@ -38,7 +39,9 @@ PAIRS = (("eye_outer_right", "eye_inner_right"), ("eye_inner_left", "eye_outer_l
 def reference_corners(tp, lm: np.ndarray, name: str) -> dict[str, np.ndarray]:
     """{corner: canonical point} from the user mesh's openings (see module docstring)."""
     user = apply_matrix(tp.matrix, tp.user.vertices)
-    loops = [lp for lp in boundary_loops(tp.user.faces) if len(lp) >= 6]
+    kept = np.zeros(tp.user.n_vertices, bool)
+    kept[tp.kept] = True  # the surface standardization kept: an eyeball cap's rim is no eye opening
+    loops = [lp for lp in boundary_loops(tp.user.faces) if len(lp) >= 6 and kept[lp].all()]
     out = {}
     for a, b in PAIRS:
         mid = 0.5 * (lm[CORNERS[a]] + lm[CORNERS[b]])

@@ -186,3 +186,63 @@ def test_blink_closes_the_heads_own_aperture():
     assert np.abs(out[k][far] - d[k][far]).max() < 1e-9
     assert np.abs(out[k][lower] - d[k][lower]).max() < 1e-9
     assert np.array_equal(out[AU_INDEX["eyeBlink_R"]], d[AU_INDEX["eyeBlink_R"]])  # no right eye: unchanged
+
+
+def test_eye_loops_matched_well_off_a_human_templates_corners(face):
+    """A stylised head's eye holes sit up to half an eye width off the fitted human template's: matched
+    (their blinks close them); a mouth-style corner tolerance would leave them out."""
+    from dataclasses import replace
+
+    from nfrtool.rigfit.params import DEFAULT_PARAMS
+
+    v, f = face
+    tops = openings_of_template(v, f)
+    eye = next(o for o in tops if o.name == "eye_pos_x")
+    shift = np.array([0.0, 0.42 * float(np.ptp(v[eye.loop, 0])), 0.0])  # the template's eyes up by 0.42 widths
+    found = {o.name for o in find_openings(v, f, v + shift, tops, np.eye(3))}
+    assert {"eye_pos_x", "eye_neg_x"} <= found
+    strict = replace(DEFAULT_PARAMS, eye_corner_off_tol=DEFAULT_PARAMS.corner_off_tol)
+    assert not {"eye_pos_x", "eye_neg_x"} & {o.name for o in find_openings(v, f, v + shift, tops, np.eye(3), strict)}
+
+
+def _sealed_eye_plane(n=41, half_height=0.45):
+    """A plane (cm) without a hole and the 68 landmarks of one eye (canonical +x eye: 42-47) on a lens of
+    the given half height: (vertices, faces, landmarks (68, 3), NaN elsewhere)."""
+    x, y = np.meshgrid(np.linspace(-3, 3, n), np.linspace(-3, 3, n))
+    V = np.c_[x.ravel(), y.ravel(), np.zeros(n * n)]
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    F = np.r_[np.c_[a, b, d], np.c_[a, d, c]]
+    L = np.full((68, 3), np.nan)
+    h = lambda u: half_height * (1 - (u / 1.2) ** 2)  # noqa: E731
+    L[42], L[45] = [-1.2, 0, 0], [1.2, 0, 0]
+    L[43], L[44] = [-0.4, h(-0.4), 0], [0.4, h(0.4), 0]
+    L[47], L[46] = [-0.4, -h(-0.4), 0], [0.4, -h(0.4), 0]
+    return V, F, L
+
+
+def test_sealed_eye_lids_from_landmarks_close():
+    """A sealed eye (no hole) takes its lid margins from the landmarks' lid lines: two edge paths
+    between shared corners, the upper one higher; the blink then closes them to the residual gap.
+    A slit already closed (lid lines together) has no aperture and gets none."""
+    from types import SimpleNamespace
+
+    from nfrtool.exchange.names import AU_INDEX
+    from nfrtool.rigfit.blendshapes import LIDS, close_lids, eye_rims, landmark_lid_rims, lid_gaps
+
+    V, F, L = _sealed_eye_plane()
+    rims = landmark_lid_rims(V, F, L)
+    assert list(rims) == ["eye_pos_x"]
+    r = rims["eye_pos_x"]
+    up, lo = np.asarray(r["upper"]), np.asarray(r["lower"])
+    assert up[0] == lo[0] and up[-1] == lo[-1] and np.isclose(r["width"], 2.4)
+    assert V[up[1:-1], 1].min() >= 0 >= V[lo[1:-1], 1].max()  # each on its own lid line
+    assert abs(V[up[1:-1], 1].max() - 0.45) < 0.1 and abs(V[lo[1:-1], 1].min() + 0.45) < 0.1
+    fit = SimpleNamespace(info={"rims": {}})
+    assert eye_rims(fit, V, F, L) == rims and eye_rims(fit, V, F, None) == {}
+    d = np.zeros((53, len(V), 3))
+    out = close_lids(V, F, fit, d, rims=rims)
+    gap = lid_gaps(V, out, fit, rims=rims)["eyeBlink_L"]
+    assert abs(gap - LIDS.residual) < 0.02 and np.abs(out[AU_INDEX["eyeBlink_R"]]).max() == 0
+    V2, F2, L2 = _sealed_eye_plane(half_height=0.04)
+    assert landmark_lid_rims(V2, F2, L2) == {}

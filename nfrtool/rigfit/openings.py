@@ -123,7 +123,8 @@ def find_openings(vertices: np.ndarray, faces: np.ndarray, template_X: np.ndarra
         along = dc @ ax
         inward = np.array([along[0], -along[1]])  # > 0: the mesh's corner lies inside the template's
         off = np.linalg.norm(dc - along[:, None] * ax[None], axis=1)
-        if inward.max() > params.corner_tol * tw or off.max() > params.corner_off_tol * tw:
+        off_tol = params.corner_off_tol if to.name == "mouth" else params.eye_corner_off_tol
+        if inward.max() > params.corner_tol * tw or off.max() > off_tol * tw:
             continue
         used.add(best)
         out.append(Opening(to.name, loops[best], up, lo, w, to.labels))

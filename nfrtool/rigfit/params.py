@@ -38,7 +38,10 @@ class FitParams:
     fraction off that axis (up-down, depth). Corners *outside* the template's are bounded by
     ``width_ratio`` only: a mouth or eye wider than ICT's is still that opening (the ARKit face
     mesh's eyes are 1.2x ICT's, an artist's head's mouth 1.37x; without their labels the
-    eyelids or lips were not kept apart).
+    eyelids or lips were not kept apart). ``eye_corner_off_tol``: ``corner_off_tol`` for the eyes,
+    whose loops are whole holes (no part-cut slit to tell from them) and whose corners a stylised
+    head puts well off a human template's (the sloth's: 0.36-0.64 of the width; its eyes were not
+    matched, so its blinks did not close them).
     """
 
     side_radius: float = 0.35
@@ -53,6 +56,7 @@ class FitParams:
     rim_fit_tol: float = 0.01
     corner_tol: float = 0.15
     corner_off_tol: float = 0.35
+    eye_corner_off_tol: float = 1.0
     rigid_iters: int = 6
     rigid_wide_iters: int = 2
     rigid_wide: float = 2.0

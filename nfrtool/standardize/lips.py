@@ -21,11 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import dijkstra
 
 from nfrtool.exchange.mesh import Mesh
 from nfrtool.geometry.align import apply_matrix
-from nfrtool.geometry.mesh import boundary_loops, edges_with_counts
+from nfrtool.geometry.mesh import boundary_loops
+from nfrtool.geometry.paths import distance_to_polyline, path_along_line
 
 __all__ = ["LipSplitParams", "LIP_SPLIT", "lip_line", "split_sealed_lips", "split_along_path"]
 
@@ -66,22 +66,6 @@ def lip_line(landmarks: np.ndarray) -> np.ndarray | None:
     return np.asarray(pts)
 
 
-def _distance_to_polyline(P: np.ndarray, line: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(distance (N,), signed height (N,): + above the line, in the canonical x-y plane) of points P (N, 3)."""
-    best = np.full(len(P), np.inf)
-    side = np.zeros(len(P))
-    for a, b in zip(line[:-1], line[1:]):
-        ab = b - a
-        t = np.clip((P - a) @ ab / max(ab @ ab, 1e-30), 0.0, 1.0)
-        q = a + t[:, None] * ab
-        d = np.linalg.norm(P - q, axis=1)
-        closer = d < best
-        best[closer] = d[closer]
-        cross = ab[0] * (P[:, 1] - a[1]) - ab[1] * (P[:, 0] - a[0])  # z of ab x (P - a): + above
-        side[closer] = np.sign(cross[closer]) * np.where(ab[0] >= 0, 1.0, -1.0)
-    return best, side
-
-
 def split_along_path(faces: np.ndarray, n_vertices: int, path: np.ndarray, below: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Split a mesh along a vertex path: (new faces (F, 3), duplicated vertex ids (K,)).
@@ -95,23 +79,6 @@ def split_along_path(faces: np.ndarray, n_vertices: int, path: np.ndarray, below
     sel = below[:, None] & (new_id[F] >= 0)
     F[sel] = new_id[F[sel]]
     return F, inner
-
-
-def _straighten(path: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """The path without its detours through one triangle: where three consecutive path vertices are one
-    triangle's corners, the middle one goes (the path takes that triangle's third edge). A path that
-    turns inside a triangle leaves it on neither side, and the cut would not separate the lips."""
-    tris = {tuple(sorted(t)) for t in F.tolist()}
-    p = list(path.tolist())
-    changed = True
-    while changed and len(p) > 2:
-        changed = False
-        for i in range(1, len(p) - 1):
-            if tuple(sorted((p[i - 1], p[i], p[i + 1]))) in tris:
-                del p[i]
-                changed = True
-                break
-    return np.asarray(p, np.int64)
 
 
 def _sides(X: np.ndarray, F: np.ndarray, path: np.ndarray) -> np.ndarray:
@@ -166,28 +133,11 @@ def split_sealed_lips(mesh: Mesh, matrix: np.ndarray, landmarks: np.ndarray,
     X = apply_matrix(matrix, mesh.vertices)
     F = np.asarray(mesh.faces, np.int64)
     width = float(np.linalg.norm(line[-1] - line[0]))
-    e, _ = edges_with_counts(F)
-    mid = 0.5 * (X[e[:, 0]] + X[e[:, 1]])
-    d_mid, _ = _distance_to_polyline(mid, line)
-    near = d_mid < params.region * width
-    if not near.any():
-        return None, {"split": False, "reason": "no surface near the lip line"}
-    e, d_mid = e[near], d_mid[near]
-    length = np.linalg.norm(X[e[:, 0]] - X[e[:, 1]], axis=1)
-    cost = length * (1.0 + (d_mid / (params.tolerance * width)) ** 2) + 1e-12
-    n = len(X)
-    G = sp.coo_matrix((np.concatenate([cost, cost]), (np.concatenate([e[:, 0], e[:, 1]]),
-                                                      np.concatenate([e[:, 1], e[:, 0]]))), shape=(n, n)).tocsr()
-    on = np.unique(e)
-    ends = [int(on[np.argmin(np.linalg.norm(X[on] - line[k], axis=1))]) for k in (0, -1)]
-    dist, pred = dijkstra(G, indices=ends[0], return_predecessors=True)
-    if not np.isfinite(dist[ends[1]]) or ends[0] == ends[1]:
+    path = path_along_line(X, F, line, params.region * width, params.tolerance * width)
+    if path is None:
         return None, {"split": False, "reason": "no surface path between the mouth corners"}
-    path = [ends[1]]
-    while path[-1] != ends[0]:
-        path.append(int(pred[path[-1]]))
-    path = _straighten(np.asarray(path[::-1], np.int64), F)
-    dev = float(np.mean(_distance_to_polyline(X[path], line)[0]))
+    n = len(X)
+    dev = float(np.mean(distance_to_polyline(X[path], line)[0]))
     rep = {"path_edges": int(len(path) - 1), "deviation_cm": round(dev, 3)}
     if len(path) - 1 < params.min_edges:
         return None, {"split": False, "reason": f"lip path of {len(path) - 1} edges", **rep}
