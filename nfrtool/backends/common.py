@@ -112,11 +112,9 @@ class RigTarget:
                 self.fit = fit_neutral_cached(self.vertices, faces, rig, landmarks=lm,
                                               landmark_weight=FIT_LANDMARKS.weight)
                 self.landmarks_used = True
-        self.lid_landmarks = None if landmarks is None else np.asarray(landmarks, np.float64)
         self.deltas = blendshape_deltas_cached(self.fit, rig, self.vertices, faces)  # (53, V, 3)
         self.convention = default_convention(rig) if isinstance(convention, str) else convention
         self._exported: np.ndarray | None = None
-        self._rims: dict | None = None
 
     def deform(self, codes: np.ndarray, batch: int = 0) -> np.ndarray:
         """Codes (N, CODE_SIZE) or AU weights (N, 53) -> vertices (N, V, 3): the neutral plus the
@@ -130,9 +128,8 @@ class RigTarget:
         motion (:func:`nfrtool.rigfit.blendshapes.noise_floor`, ``BLENDSHAPE_FLOOR_CM``; ARKit face
         mesh vs its artist's targets with ICT's shapes: median 0.685 -> 0.604). ``deform`` keeps ICT's
         exact deltas (a floor costs the ICT cross-topology retarget 0.03 -> 0.33 mm). Blinks close the
-        head's own lid aperture (:func:`nfrtool.rigfit.blendshapes.close_lids`; the eye holes the fit
-        matched, or a sealed eye's lid margins from the landmarks), after the floor, which would open
-        the closed lids again by twice its length (ARKit face mesh: gap 0.05 -> 0.11 of the open gap)."""
+        head's own lid aperture (:func:`nfrtool.rigfit.blendshapes.close_lids`: the eye holes the fit
+        matched), after the floor, which would open the closed lids again by twice its length (ARKit face mesh: gap 0.05 -> 0.11 of the open gap)."""
         from nfrtool.rigfit.blendshapes import close_lids, noise_floor
         from nfrtool.rigfit.fitcache import blendshape_deltas_cached
 
@@ -140,16 +137,8 @@ class RigTarget:
             d = self.deltas if self.convention is None else blendshape_deltas_cached(
                 self.fit, self.rig, self.vertices, self.faces, shapes=self.convention.fields)
             d = noise_floor(d, BLENDSHAPE_FLOOR_CM)
-            self._exported = close_lids(self.vertices, self.faces, self.fit, d, rims=self.eye_rims())
+            self._exported = close_lids(self.vertices, self.faces, self.fit, d)
         return self._exported
-
-    def eye_rims(self) -> dict:
-        """The eyes' rims its blinks close (:func:`nfrtool.rigfit.blendshapes.eye_rims`)."""
-        from nfrtool.rigfit.blendshapes import eye_rims
-
-        if self._rims is None:
-            self._rims = eye_rims(self.fit, self.vertices, self.faces, self.lid_landmarks)
-        return self._rims
 
 
 @dataclass(frozen=True)

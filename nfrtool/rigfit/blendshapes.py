@@ -15,8 +15,7 @@ from nfrtool.rigfit.neutral import NeutralFit
 from nfrtool.rigfit.openings import OPENING_LABELS, face_labels, query_sided
 from nfrtool.rigfit.solve import falloff_weights
 
-__all__ = ['LidParams', 'blendshape_deltas', 'close_lids', 'eye_rims', 'lid_gaps', 'landmark_lid_rims', 'relax_stretch',
-           'noise_floor']
+__all__ = ['LidParams', 'blendshape_deltas', 'close_lids', 'lid_gaps', 'relax_stretch', 'noise_floor']
 
 
 # --------------------------------------------------------------------------- blendshapes
@@ -87,26 +86,11 @@ class LidParams:
     residual: share of the open gap left at weight 1 (the lids meet, not cross); reach: the closure's
     correction fades out within this many eye widths of the upper rim; shapes: (opening name of
     :data:`nfrtool.rigfit.openings.OPENING_LABELS`, ICT blink slot) pairs (+x is the character's left).
-
-    Sealed eyes (lids modelled as one surface, no eye hole: game avatars) take their lid margins from
-    the landmarks (:func:`landmark_lid_rims`): the edge paths between the eye corners that follow the
-    landmarks' upper and lower lid lines in the front view, searched within ``path_region`` eye widths
-    of each line, an edge ``path_tolerance`` eye widths off costing twice its length; the margins are
-    taken only when each path has at least ``min_path_edges`` edges and they lie at least
-    ``min_open`` eye widths apart (median, at rest): a closed slit has no aperture to close."""
+"""
 
     residual: float = 0.05
     reach: float = 0.6
     shapes: tuple = (("eye_pos_x", "eyeBlink_L"), ("eye_neg_x", "eyeBlink_R"))
-    path_region: float = 0.3
-    path_tolerance: float = 0.05
-    min_path_edges: int = 2
-    min_open: float = 0.08
-
-
-#: Multi-PIE 68 points of each eye: (corner at -x, upper lid -x -> +x, lower lid -x -> +x, corner at +x);
-#: the subject's right eye (36-41) lies at canonical -x
-LID_LANDMARKS = {"eye_neg_x": (36, (37, 38), (41, 40), 39), "eye_pos_x": (42, (43, 44), (47, 46), 45)}
 
 
 LIDS = LidParams()
@@ -130,60 +114,10 @@ def _at(poly: np.ndarray, seg: np.ndarray, t: np.ndarray) -> np.ndarray:
     return poly[seg] * (1.0 - t)[:, None] + poly[seg + 1] * t[:, None]
 
 
-def landmark_lid_rims(vertices: np.ndarray, faces: np.ndarray, landmarks: np.ndarray | None,
-                      params: LidParams | None = None) -> dict:
-    """{eye opening name: {upper, lower (vertex ids, -x corner to +x corner, corners shared), width}}:
-    each eye's lid margins as edge paths following the landmarks' lid lines (:class:`LidParams`;
-    :func:`nfrtool.geometry.paths.path_along_line` in the front view's x-y plane). vertices (V, 3)
-    canonical frame (face +z, up +y), cm; landmarks (68, 3) the same frame, NaN rows ignored; an eye
-    without its six landmarks, paths or an open aperture is left out."""
-    from nfrtool.geometry.paths import distance_to_polyline, path_along_line
-
-    prm = LIDS if params is None else params
-    if landmarks is None:
-        return {}
-    P, F = check_arrays(vertices, faces)
-    L = np.asarray(landmarks, np.float64)
-    out = {}
-    for name, (c0, upper, lower, c1) in LID_LANDMARKS.items():
-        ids = [c0, *upper, *lower, c1]
-        if not np.isfinite(L[ids]).all():
-            continue
-        width = float(np.linalg.norm((L[c1] - L[c0])[:2]))
-        if width <= 0:
-            continue
-        paths = []
-        for side in (upper, lower):
-            line = L[[c0, *side, c1]]
-            paths.append(path_along_line(P, F, line, prm.path_region * width, prm.path_tolerance * width, dims=(0, 1)))
-        up, lo = paths
-        if up is None or lo is None or min(len(up), len(lo)) - 1 < prm.min_path_edges or up[0] != lo[0] \
-                or up[-1] != lo[-1]:
-            continue
-        gap = float(np.median(distance_to_polyline(P[up[1:-1]], P[lo])[0])) if len(up) > 2 else 0.0
-        if gap < prm.min_open * width:
-            continue
-        out[name] = {"upper": up.tolist(), "lower": lo.tolist(), "width": width, "source": "landmarks"}
-    return out
-
-
-def eye_rims(fit: NeutralFit, vertices: np.ndarray, faces: np.ndarray, landmarks: np.ndarray | None = None,
-             params: LidParams | None = None) -> dict:
-    """The rims :func:`close_lids` closes: every opening the fit matched (``fit.info["rims"]``: the
-    mesh's own eye holes) and, for an eye it did not match, the lid margins the landmarks give
-    (:func:`landmark_lid_rims`: sealed eyes)."""
-    rims = dict(fit.info.get("rims") or {})
-    names = [n for n, _ in (LIDS if params is None else params).shapes]
-    if landmarks is not None and any(n not in rims for n in names):
-        for n, r in landmark_lid_rims(vertices, faces, landmarks, params).items():
-            rims.setdefault(n, r)
-    return rims
-
-
 def lid_gaps(vertices: np.ndarray, deltas: np.ndarray, fit: NeutralFit, params: LidParams = LIDS,
              rims: dict | None = None) -> dict:
     """{blink slot: median gap between the lids at weight 1 / the open gap} for each eye opening the
-    fit matched (``fit.info["rims"]``, or ``rims``: :func:`eye_rims`); gaps measured from the upper
+    fit matched (``fit.info["rims"]``, or ``rims``: {name: {upper, lower, width}}); gaps measured from the upper
     rim's inner vertices to the lower rim (polyline), each at the point its rest position faces.
     vertices (V, 3), deltas (53, V, 3)."""
     from nfrtool.exchange.names import AU_INDEX
@@ -228,8 +162,8 @@ def close_lids(vertices: np.ndarray, faces: np.ndarray, fit: NeutralFit, deltas:
     rim moved onto the lower rim as that shape leaves it (``residual`` of the open gap kept, each rim
     vertex to the point it faces at rest), the correction spread harmonically over the upper lid
     (within ``reach`` eye widths of the rim; the lower lid and the rest held). Eye openings as the fit
-    matched them (``fit.info["rims"]``) or ``rims`` (:func:`eye_rims`: with sealed eyes' landmark
-    margins); a head without eye openings is returned unchanged. ARKit face mesh: the gap at eyeBlink
+    matched them (``fit.info["rims"]``, or ``rims`` in that form); a head without eye openings is
+    returned unchanged. ARKit face mesh: the gap at eyeBlink
     1.0 goes from (ICT's shape carried) to the residual."""
     from nfrtool.exchange.names import AU_INDEX
 
