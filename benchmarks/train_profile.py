@@ -169,6 +169,14 @@ ARMS: dict[str, dict] = {
     "basis": {"_preset": "basis", "objective": "basis", "lr": 2e-3, "warmup_steps": 0, "batch_size": 4,
               "enc_every": 4, "full_every": 0, "augment": 0.25, "augment_pool": 2, "basis_pool": 64,
               "clip_grad": 10.0, "retriangulate": 0.0},
+    # issue 23: DN_e alone on L_enc (objective encoder) from the packaged model, its DN_e afresh: the
+    # paper's global-mean head against the pooled, normalised head (ModelConfig.expr_head)
+    "enc-mean": {"_preset": "basis", "objective": "encoder", "init": "nfrtool/assets/nfr-default.pt",
+                 "init_skip": ["dn_e."], "lr": 1e-3, "warmup_steps": 0, "lambda_e": 1.0, "basis_pool": 12,
+                 "retriangulate": 0.2, "augment": 0.0, "clip_grad": 10.0, "model": {"expr_head": "mean"}},
+    "enc-pooled": {"_preset": "basis", "objective": "encoder", "init": "nfrtool/assets/nfr-default.pt",
+                   "init_skip": ["dn_e."], "lr": 1e-3, "warmup_steps": 0, "lambda_e": 1.0, "basis_pool": 12,
+                   "retriangulate": 0.2, "augment": 0.0, "clip_grad": 10.0, "model": {"expr_head": "pooled"}},
 }
 
 

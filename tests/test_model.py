@@ -333,3 +333,67 @@ def test_basis_decoder_reads_template_points_when_given(meshes):
         assert np.allclose(placed[:, :3].numpy(), 0.1 * mesh.template_points[mesh.faces].mean(axis=1), atol=1e-5)
         assert torch.allclose(placed[:, 3:6], plain[:, 3:6])  # normals are the mesh's own
         assert not torch.allclose(model.bases(mesh)[0], model.bases(meshes[0])[0])
+
+
+def _deformed_batch(mesh, n=16, seed=0):
+    """(n, V, 6 + C_IMG) expression inputs: the mesh with a smooth bump of random height near one spot."""
+    from nfrtool.nn.inputs import mesh_features
+
+    rng = np.random.default_rng(seed)
+    V = np.asarray(mesh.vertices, np.float64)
+    spot = V[np.argmax(V[:, 1])]
+    w = np.exp(-np.linalg.norm(V - spot, axis=1) ** 2 / (2 * (0.15 * np.ptp(V[:, 0])) ** 2))
+    X = []
+    for h in rng.uniform(0, 1.0, n):
+        P = V + h * w[:, None] * [0.0, 0.0, 1.0]
+        X.append(mesh_features(P, mesh.faces.cpu().numpy() if hasattr(mesh.faces, "cpu") else mesh.faces)[0])
+    x = torch.as_tensor(np.stack(X))
+    return torch.cat([x, torch.zeros(n, x.shape[1], C_IMG)], dim=-1)
+
+
+def test_pooled_expression_head_sees_a_local_expression(meshes):
+    """A local bump changes the paper's global-mean head's codes by ~1e-3 of their size; the pooled,
+    normalised head's by order one. After recalibration one frame encodes as it does in a batch."""
+    from nfrtool.nn.model import PooledExpressionEncoder
+
+    m = meshes[0]
+    x = _deformed_batch(m)
+    spread = {}
+    for head in ("mean", "pooled"):
+        model = _tiny(expr_head=head, use_image=False)
+        model.train()
+        with torch.no_grad():
+            z = model.dn_e(x, m.ops)
+        spread[head] = float(z.std(dim=0).mean() / z.abs().mean().clamp_min(1e-12))
+    assert spread["pooled"] > 100 * spread["mean"] and spread["pooled"] > 0.1  # measured 0.26 and 0.0011
+    model = _tiny(expr_head="pooled", use_image=False)
+    enc = model.dn_e
+    assert isinstance(enc, PooledExpressionEncoder)
+    with torch.no_grad():
+        enc.recalibrate([enc.pooled(x, m.ops)])
+        model.eval()
+        batch = enc(x, m.ops)
+        one = torch.stack([enc(x[i], m.ops)[0] for i in range(3)])
+    assert torch.allclose(one, batch[:3], atol=1e-5)
+    with pytest.raises(Exception, match="expression head"):
+        _tiny(expr_head="attention")
+
+
+def test_pooled_head_checkpoint_round_trip(tmp_path, meshes):
+    """The pooled head's normalisation statistics travel with the checkpoint; older checkpoints (no
+    expr_head in their config) load with the paper's head."""
+    from nfrtool.nn.model import ModelConfig
+
+    m = meshes[0]
+    model = _tiny(expr_head="pooled", use_image=False)
+    x = _deformed_batch(m, n=4)
+    with torch.no_grad():
+        model.dn_e.recalibrate([model.dn_e.pooled(x, m.ops)])
+    model.eval()
+    save_checkpoint(tmp_path / "p.pt", model, None, 3)
+    back = load_model(tmp_path / "p.pt", device="cpu")
+    back.eval()
+    with torch.no_grad():
+        assert torch.equal(model.dn_e(x, m.ops), back.dn_e(x, m.ops))
+    old = {k: v for k, v in dataclasses.asdict(ModelConfig()).items() if k != "expr_head"}
+    assert ModelConfig.from_dict(old).expr_head == "mean"

@@ -464,3 +464,45 @@ def test_gpu_script_default_run_is_the_packaged_models_configuration(tmp_path):
     assert cfg.objective == "basis" and cfg.lr == 2e-3 and cfg.warmup_steps == 0 and cfg.batch_size == 4
     assert cfg.retriangulate == 0.5 and cfg.max_time_s == 480 and cfg.time_schedule is True
     assert mod.RUNS["small"].preset == "small"
+
+
+@pytest.mark.slow  # ~15 s: prepares an identity and trains a few steps
+def test_encoder_objective_trains_only_the_expression_encoder(tmp_path, tiny_data):
+    """objective 'encoder' from an init checkpoint with a new (pooled) expression head: L_enc every step,
+    every weight but DN_e's and the CNN's exactly as in the checkpoint, the head's normalisation
+    recalibrated at the end; init_skip starts named weights afresh."""
+    import torch
+
+    from nfrtool.nn.checkpoint import load_checkpoint
+
+    small = dict(width=16, k_eig=16, image_size=32, dec_width=32, dec_depth=3, groups=4, n_freq=3,
+                 local_features=8, residual_width=16)
+    base = tmp_path / "base"
+    train(TrainConfig.from_preset("basis", out=str(base), data=[str(tiny_data)], steps=1, threads=1, progress=False,
+                                  model=small, basis_pool=1, basis_triangles=64, augment=0.0, retriangulate=0.0,
+                                  val_every=100, val_samples=2))
+    out = tmp_path / "enc"
+    s = train(TrainConfig.from_preset("basis", out=str(out), data=[str(tiny_data)], steps=4, threads=1, progress=False,
+                                      objective="encoder", init=str(base / "model.pt"), model={"expr_head": "pooled"},
+                                      basis_pool=2, batch_size=3, lambda_e=1.0, augment=0.0, retriangulate=0.0,
+                                      val_every=100, val_samples=2))
+    rows = list(csv.DictReader(open(out / "log.csv")))
+    assert len(rows) == 4 == s["steps"] and all(float(r["L_enc"]) > 0 and float(r["L_g"]) == 0 for r in rows)
+    a, b = load_checkpoint(base / "model.pt")["model"], load_checkpoint(out / "model.pt")
+    assert b["config"].expr_head == "pooled"
+    w = b["model"]
+    for k, v in a.items():
+        if not k.startswith(("dn_e.", "cnn.")):
+            assert torch.equal(v, w[k]), k
+    assert any(not torch.equal(a[k], w[k]) for k in a if k.startswith("cnn."))
+    rm, rv = w["dn_e.norm.running_mean"], w["dn_e.norm.running_var"]
+    assert rm.abs().sum() > 0 and not torch.allclose(rv, torch.ones_like(rv))  # recalibrated, not the fresh 0 / 1
+    # init_skip: the same head, DN_e afresh (its weights differ from the checkpoint's before any step)
+    out2 = tmp_path / "skip"
+    train(TrainConfig.from_preset("basis", out=str(out2), data=[str(tiny_data)], steps=1, threads=1, progress=False,
+                                  objective="encoder", init=str(base / "model.pt"), init_skip=["dn_e."], lr=0.0,
+                                  basis_pool=1, batch_size=2, augment=0.0, retriangulate=0.0, val_every=100,
+                                  val_samples=2))
+    c = load_checkpoint(out2 / "model.pt")["model"]
+    assert not torch.equal(c["dn_e.first.weight"], a["dn_e.first.weight"])
+    assert torch.equal(c["dn_i.first.weight"], a["dn_i.first.weight"])

@@ -9,6 +9,11 @@ Architecture (paper Sec. "Architecture"; what the paper leaves open, as the auth
   neutral M_i concatenated with c_i broadcast to the vertices; mass-weighted global mean -> z_i (100).
 * ``DN_e`` (expression encoder): DiffusionNet, 4 blocks, same input built from the expression
   mesh M_e and its own image code c_e; global mean -> z_e (128) = [z_FACS (53), z_ext (75)].
+  ``ModelConfig.expr_head = "pooled"`` (:class:`PooledExpressionEncoder`) instead pools the per-vertex
+  features by their mean and maximum and standardises the pooled features (batch normalisation)
+  before a two-layer head: an expression moves a few per cent of the face, so its trace in a global
+  mean of per-vertex features is ~1e-3 of their spread, and the paper's head stays static on CPU
+  budgets (measured: code motion 0.001 after 300 steps on one identity; 0.32 with this head).
 * decoder (NJF): MLP over triangles of M_i; input [centroid (3), normal (3), c_i, z_i, z_e];
   bias-free linear layers, GroupNorm(32) + ReLU after each hidden layer; output 9 = 3x3
   Jacobian in *normalised* units, un-normalised with the stored training mean/std buffers
@@ -33,7 +38,7 @@ from nfrtool.core.errors import UsageError
 from nfrtool.nn.diffusionnet import DiffusionNet, Operators
 from nfrtool.nn.inputs import POSITION_SCALE, PreparedMesh, mesh_features
 
-__all__ = ['ModelConfig', 'PRESETS', 'preset', 'ImageEncoder', 'NFR', 'BasisDecoder', 'FeatureGrid', 'GRID_BOX_DM', 'positional_encoding', 'Z_E', 'Z_I', 'C_IMG']
+__all__ = ['ModelConfig', 'PRESETS', 'preset', 'ImageEncoder', 'NFR', 'BasisDecoder', 'PooledExpressionEncoder', 'FeatureGrid', 'GRID_BOX_DM', 'positional_encoding', 'Z_E', 'Z_I', 'C_IMG']
 
 Z_E = 128  #: expression code size (first 53 = z_FACS)
 Z_I = 100  #: identity code size
@@ -61,6 +66,7 @@ class ModelConfig:
     grid_levels: int = 3  #: basis decoder: levels of the canonical-space feature grid (0 = off)
     grid_base: int = 16  #: basis decoder: resolution of the coarsest level (doubling per level)
     grid_channels: int = 8  #: basis decoder: features per level
+    expr_head: str = "mean"  #: DN_e's output: "mean" (the paper's global mean) or "pooled" (PooledExpressionEncoder)
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
@@ -115,6 +121,45 @@ class ImageEncoder(nn.Module):
             img = img.unsqueeze(0)
         h = self.convs(img[:, : self.in_channels])
         return self.fc(h.mean(dim=(2, 3)))
+
+
+class PooledExpressionEncoder(nn.Module):
+    """DN_e with a pooled, standardised head: DiffusionNet per-vertex features (width) -> [mass-weighted
+    mean, maximum] over the vertices (2 width) -> BatchNorm -> Linear -> ReLU -> Linear -> z_e.
+
+    The batch normalisation is what lets the head see an expression at all (module docstring). In
+    evaluation mode it uses running statistics: :meth:`recalibrate` recomputes them over frames with the
+    final weights (training ends with it), so one mesh encodes as it would in a batch."""
+
+    def __init__(self, c_in: int, c_out: int, width: int, n_block: int):
+        super().__init__()
+        self.c_in, self.c_out, self.width, self.n_block = c_in, c_out, width, n_block
+        self.dn = DiffusionNet(c_in, width, width=width, n_block=n_block, outputs_at="vertices")
+        self.norm = nn.BatchNorm1d(2 * width)
+        self.head = nn.Sequential(nn.Linear(2 * width, 2 * width), nn.ReLU(), nn.Linear(2 * width, c_out))
+
+    def pooled(self, x: torch.Tensor, ops: Operators) -> torch.Tensor:
+        """(B, 2 width) pooled per-vertex features of x (B, V, c_in)."""
+        h = self.dn(x if x.dim() == 3 else x[None], ops)  # (B, V, width)
+        w = ops.mass / ops.mass.sum()
+        return torch.cat([torch.einsum("bvc,v->bc", h, w), h.amax(dim=1)], dim=-1)
+
+    def forward(self, x: torch.Tensor, ops: Operators) -> torch.Tensor:
+        g = self.pooled(x, ops)
+        if self.training and g.shape[0] == 1:  # one frame has no batch statistics: use the running ones
+            g = nn.functional.batch_norm(g, self.norm.running_mean, self.norm.running_var, self.norm.weight,
+                                         self.norm.bias, False, 0.0, self.norm.eps)
+        else:
+            g = self.norm(g)
+        return self.head(g)
+
+    @torch.no_grad()
+    def recalibrate(self, pooled: list[torch.Tensor]) -> None:
+        """Set the normalisation's running mean and variance to those of ``pooled`` [(B, 2 width)]
+        (from :meth:`pooled` with the current weights)."""
+        g = torch.cat(pooled, dim=0)
+        self.norm.running_mean.copy_(g.mean(dim=0))
+        self.norm.running_var.copy_(g.var(dim=0, unbiased=True) if len(g) > 1 else torch.ones_like(g[0]))
 
 
 class JacobianDecoder(nn.Module):
@@ -243,7 +288,12 @@ class NFR(nn.Module):
         self.config = cfg = config or ModelConfig()
         self.cnn = ImageEncoder(cfg.image_channels) if cfg.use_image else None
         self.dn_i = DiffusionNet(6 + C_IMG, Z_I, width=cfg.width, n_block=cfg.n_blocks_i, outputs_at="global_mean")
-        self.dn_e = DiffusionNet(6 + C_IMG, Z_E, width=cfg.width, n_block=cfg.n_blocks_e, outputs_at="global_mean")
+        if cfg.expr_head == "pooled":
+            self.dn_e = PooledExpressionEncoder(6 + C_IMG, Z_E, cfg.width, cfg.n_blocks_e)
+        elif cfg.expr_head == "mean":
+            self.dn_e = DiffusionNet(6 + C_IMG, Z_E, width=cfg.width, n_block=cfg.n_blocks_e, outputs_at="global_mean")
+        else:
+            raise UsageError(f"unknown expression head {cfg.expr_head!r} (use mean or pooled)")
         self.dn_f = self.grid = None
         if cfg.decoder == "basis":
             if cfg.local_features:

@@ -21,15 +21,16 @@ class _BasisSubject:
         self.src, self.shapes, self.targets, self.aug = src, shapes, targets, aug
 
 
-def _basis_subject(run: Run, i: int, aug: int | None, retri: bool = False) -> _BasisSubject:
+def _basis_subject(run: Run, i: int, aug: int | None, retri: bool = False, targets: bool = True) -> _BasisSubject:
     """Identity ``i`` of the pool (N(0,1) on the training modes, seeded by i), on its own new
     triangulation when ``retri`` (:func:`nfrtool.augment.retriangulate`, ratio seeded by i),
     augmented by ``aug``: neutral + the rig's 53 shapes, and the target bases in normalised units,
     (F, 1 + 128, 9):
-    b_0 = norm(J(neutral)), b_k = (J(neutral + delta_k) - J(neutral)) / std: (F, 54, 9) (zero beyond)."""
+    b_0 = norm(J(neutral)), b_k = (J(neutral + delta_k) - J(neutral)) / std: (F, 54, 9) (zero beyond);
+    without ``targets`` (the encoder objective) none are computed (``targets`` None)."""
     from nfrtool.nn.data import train_identities
 
-    key = ("basis", i, aug, bool(retri))
+    key = ("basis", i, aug, bool(retri)) if targets else ("encoder", i, aug, bool(retri))
     cache = run.data.basis_subjects
     if key in cache:
         return cache[key]
@@ -53,6 +54,9 @@ def _basis_subject(run: Run, i: int, aug: int | None, retri: bool = False) -> _B
         shapes, faces, template = a.shapes, a.faces, template[a.kept_vertices]
     src = run.data.source(key, shapes[0], faces)
     src.mesh.template_points = template
+    if not targets:
+        subj = cache[key] = _BasisSubject(src, shapes, None, aug)
+        return subj
     J = src.jop(shapes).reshape(len(shapes), len(faces), 9)  # (54, F, 9)
     std = run.model.jac_std.cpu().numpy().astype(np.float64)
     T = np.zeros((len(faces), 1 + N_AU, 9), np.float32)  # the extra entries' targets (zero) are implicit
@@ -104,8 +108,6 @@ def basis_step(run: Run, step: int, sched: int) -> tuple[dict, int, int]:
       (measured: browDown's 0.24 mm shape decodes with 0.35 mm of error over half the face).
     L = lambda_b L_b + lambda_e L_enc + lambda_v L_v + lambda_n L_n + lambda_bv L_bv.
     """
-    from nfrtool.nn.data import random_aus
-
     cfg, model, rng = run.cfg, run.model, run.rng
     if cfg.rigs and step % max(1, cfg.rig_every) == 0:
         return _rig_step(run, step)
@@ -140,21 +142,87 @@ def basis_step(run: Run, step: int, sched: int) -> tuple[dict, int, int]:
         return {"loss": cfg.lambda_b * L_b + cfg.lambda_bv * L_bv, "L_v": L_bv, "L_g": L_b, "L_n": L_n,
                 "L_enc": L_enc}, 1, 1
     nb = max(1, int(cfg.batch_size))
-    aus = _au_pool(run)
-    W = np.where(rng.random((nb, 1)) < 0.5, aus[rng.integers(len(aus), size=nb)], random_aus(rng, nb))
-    frames = subj.shapes[0][None] + np.einsum("bk,kvd->bvd", W, subj.shapes[1:] - subj.shapes[0][None])
-    batch = run.data._frames(subj.src, frames, [("basis", step, j) for j in range(nb)])
-    z_gt = torch.zeros(nb, Z_E, device=run.device)
-    z_gt[:, :N_AU] = torch.as_tensor(W, dtype=torch.float32, device=run.device)
+    batch, z_gt = _expression_batch(run, subj, step, nb)
     if cfg.lambda_e > 0 and step % max(1, cfg.enc_every) == 0:
-        z_pred = model.expression_code(batch["vfeat"], mesh.ops, batch["image"])
-        L_enc = (z_pred[:, :N_AU] - z_gt[:, :N_AU]).square().sum(-1).mean() + z_pred[:, N_AU:].square().sum(-1).mean()
+        L_enc = _encoder_loss(model, batch, mesh, z_gt)
     if full:
         X = model.reconstruct(mesh, z_gt, bases=bases)
         L_v = (X - batch["v_gt"]).square().sum(-1).mean()
         L_n = (torch_vertex_normals(X, mesh.faces_t) - batch["n_gt"]).square().sum(-1).mean()
     loss = cfg.lambda_b * L_b + cfg.lambda_e * L_enc + cfg.lambda_v * L_v + cfg.lambda_n * L_n + cfg.lambda_bv * L_bv
     return {"loss": loss, "L_v": L_v + L_bv, "L_g": L_b, "L_n": L_n, "L_enc": L_enc}, 1, nb
+
+
+def _expression_batch(run: Run, subj: _BasisSubject, step: int, nb: int) -> tuple[dict, torch.Tensor]:
+    """``nb`` frames of one pool identity (AU vectors from the training data or random, half each) as the
+    data pipeline builds them (features, renders): (batch, true codes (nb, Z_E): the AUs, zeros beyond)."""
+    from nfrtool.nn.data import random_aus
+
+    rng = run.rng
+    aus = _au_pool(run)
+    W = np.where(rng.random((nb, 1)) < 0.5, aus[rng.integers(len(aus), size=nb)], random_aus(rng, nb))
+    frames = subj.shapes[0][None] + np.einsum("bk,kvd->bvd", W, subj.shapes[1:] - subj.shapes[0][None])
+    batch = run.data._frames(subj.src, frames, [("basis", step, j) for j in range(nb)])
+    z_gt = torch.zeros(nb, Z_E, device=run.device)
+    z_gt[:, :N_AU] = torch.as_tensor(W, dtype=torch.float32, device=run.device)
+    return batch, z_gt
+
+
+def _encoder_loss(model: NFR, batch: dict, mesh, z_gt: torch.Tensor) -> torch.Tensor:
+    """L_enc: squared error of the predicted z_FACS against the true AUs, extra entries pulled to zero."""
+    z_pred = model.expression_code(batch["vfeat"], mesh.ops, batch["image"])
+    return (z_pred[:, :N_AU] - z_gt[:, :N_AU]).square().sum(-1).mean() + z_pred[:, N_AU:].square().sum(-1).mean()
+
+
+def _encoder_subject(run: Run) -> _BasisSubject:
+    cfg, rng = run.cfg, run.rng
+    aug = int(rng.integers(max(1, cfg.augment_pool))) if cfg.augment > 0 and rng.random() < cfg.augment else None
+    retri = cfg.retriangulate > 0 and rng.random() < cfg.retriangulate
+    return _basis_subject(run, int(rng.integers(max(1, cfg.basis_pool))), None if retri else aug, retri, targets=False)
+
+
+def encoder_step(run: Run, step: int, sched: int) -> tuple[dict, int, int]:
+    """One step of the encoder objective: the expression encoder (DN_e and the image CNN) alone, L_enc on
+    ``batch_size`` frames of one pool identity (retriangulated and augmented as the basis objective's),
+    the rest of the model frozen (:func:`freeze_for_encoder`). The paper's stage 1 for DN_e, at the
+    cost of the encoder and the data only: no decoder, no Poisson solve. The identity's spectral
+    operators are its neutral's, reused for every expression of it (the DiffusionNet operators of a
+    frame differ from its neutral's by the expression's metric change: a few per cent around the
+    mouth and eyes)."""
+    subj = _encoder_subject(run)
+    nb = max(1, int(run.cfg.batch_size))
+    batch, z_gt = _expression_batch(run, subj, step, nb)
+    L_enc = _encoder_loss(run.model, batch, subj.src.mesh, z_gt)
+    zero = torch.zeros((), device=run.device)
+    return {"loss": run.cfg.lambda_e * L_enc, "L_v": zero, "L_g": zero, "L_n": zero, "L_enc": L_enc}, 1, nb
+
+
+def freeze_for_encoder(model: NFR) -> None:
+    """Only the expression encoder (DN_e, the image CNN) learns: every other weight stops taking gradients."""
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for m in (model.dn_e, model.cnn):
+        if m is not None:
+            for p in m.parameters():
+                p.requires_grad_(True)
+
+
+@torch.no_grad()
+def recalibrate_expression(run: Run, batches: int = 8) -> None:
+    """A pooled expression head's normalisation statistics (:meth:`PooledExpressionEncoder.recalibrate`)
+    recomputed with the final weights over ``batches`` batches of training frames; other heads: nothing."""
+    from nfrtool.nn.model import PooledExpressionEncoder
+
+    enc = run.model.dn_e
+    if not isinstance(enc, PooledExpressionEncoder):
+        return
+    pooled = []
+    for b in range(batches):
+        subj = _encoder_subject(run)
+        batch, _ = _expression_batch(run, subj, -1 - b, max(2, int(run.cfg.batch_size)))
+        x = run.model._dn_input(batch["vfeat"], run.model.image_code(batch["image"], batch["vfeat"].shape[0]))
+        pooled.append(enc.pooled(x, subj.src.mesh.ops))
+    enc.recalibrate(pooled)
 
 
 class _RigSubject:

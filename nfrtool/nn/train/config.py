@@ -82,7 +82,7 @@ class TrainConfig:
     decoder_out_scale: float = 1.0  #: scale of the decoder's initial output layer (< 1: start near the mean Jacobian)
     jac_subset: int = 0  #: > 0: decode only this many random triangles and supervise their Jacobians (L_g) ...
     full_every: int = 4  #: ... except every full_every-th step: all triangles, Poisson solve, L_v + L_g + L_n
-    objective: str = "paper"  #: paper (the paper's losses) or basis (rig bases supervised directly: _loop_basis)
+    objective: str = "paper"  #: paper (the paper's losses), basis (rig bases supervised directly: _loop_basis) or encoder (DN_e alone on L_enc: encoder_step)
     basis_pool: int = 64  #: basis objective: distinct random training identities (each prepared once)
     basis_triangles: int = 2048  #: basis objective: random triangles whose 54 bases are supervised per step
     lambda_b: float = 1.0  #: basis objective: weight of the basis loss L_b
@@ -94,6 +94,7 @@ class TrainConfig:
     retriangulate: float = 0.0  #: basis objective: probability that a pool identity comes on its own new triangulation
     retriangulate_ratio: list = field(default_factory=lambda: [0.6, 3.0])  #: its face count / the template's (uniform)
     init: str | None = None  #: checkpoint whose weights (and model config) the run starts from (fine-tuning)
+    init_skip: list = field(default_factory=list)  #: weight-name prefixes not taken from init (e.g. ["dn_e."]: a fresh DN_e)
     rigs: list = field(default_factory=list)  #: basis objective, stage 2: artist rigs, [{neutral, targets}] (see _rig_step)
     rig_every: int = 2  #: with rigs: every rig_every-th step is a rig step
     rig_triangles: int = 2048  #: rig step: random triangles supervised

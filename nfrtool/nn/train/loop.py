@@ -58,7 +58,7 @@ from nfrtool.exchange.names import N_AU
 from nfrtool.nn.checkpoint import save_checkpoint
 from nfrtool.nn.inputs import torch_vertex_normals
 from nfrtool.nn.model import NFR
-from nfrtool.nn.train.basis import basis_step
+from nfrtool.nn.train.basis import basis_step, encoder_step, freeze_for_encoder, recalibrate_expression
 from nfrtool.nn.train.config import TrainConfig, range_penalty, resolve, use_amp, use_device_solver
 from nfrtool.nn.train.distributed import allreduce_grads, open_tensorboard
 from nfrtool.nn.train.setup import Data, Run, Source, resume_run, sample, setup_run
@@ -367,6 +367,11 @@ def train(config: TrainConfig | dict) -> dict:
     resume_run(run)
     if run.cfg.objective == "basis":
         return _finish(run, *_loop(run, basis_step))
+    if run.cfg.objective == "encoder":
+        freeze_for_encoder(run.model)
+        res = _loop(run, encoder_step)
+        recalibrate_expression(run)
+        return _finish(run, *res)
     if run.cfg.objective != "paper":
-        raise UsageError(f"objective must be paper or basis, not {run.cfg.objective!r}")
+        raise UsageError(f"objective must be paper, basis or encoder, not {run.cfg.objective!r}")
     return _finish(run, *_loop(run))

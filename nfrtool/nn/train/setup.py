@@ -295,12 +295,7 @@ def setup_run(cfg: TrainConfig) -> Run:
         info("stage 2 skipped: no scan sequences given")
     model = NFR(model_cfg).to(device)
     if init_doc is not None:
-        try:
-            model.load_state_dict(init_doc["model"])
-        except RuntimeError as exc:
-            raise UsageError(f"{cfg.init}: its weights do not fit the model config "
-                             f"({str(exc).strip().splitlines()[0]})") from None
-        info(f"starting from the weights of {cfg.init} (step {init_doc['step']})")
+        _load_init(model, init_doc, cfg.init, list(cfg.init_skip))
     if cfg.decoder_out_scale != 1.0 and init_doc is None:
         with torch.no_grad():
             model.decoder.out.weight.mul_(float(cfg.decoder_out_scale))
@@ -314,6 +309,29 @@ def setup_run(cfg: TrainConfig) -> Run:
         val_items = [val_items[i] for i in sorted(val_rng.choice(len(val_items), cfg.val_samples, replace=False))]
     return Run(cfg, out, rank, world, device, model_cfg, rng, data, n_train, steps, warmup, decay_every,
                 val_every, total, model, optimizer, val_items)
+
+
+def _load_init(model: NFR, doc: dict, path, skip: list | None = None) -> None:
+    """The ``init`` checkpoint's weights into ``model``, but those whose names start with a ``skip``
+    prefix (they keep their fresh initialisation); a model whose expression head differs from the
+    checkpoint's (``model.expr_head`` given) starts its DN_e afresh too."""
+    state = doc["model"]
+    skip = tuple(skip or ()) + (("dn_e.",) if model.config.expr_head != doc["config"].expr_head else ())
+    fresh = bool(skip)
+    try:
+        if fresh:
+            missing, unexpected = model.load_state_dict({k: v for k, v in state.items()
+                                                         if not k.startswith(skip)}, strict=False)
+            bad = [k for k in missing if not k.startswith(skip)] + list(unexpected)
+            if bad:
+                raise RuntimeError(f"missing or unexpected weights: {', '.join(bad[:3])}")
+        else:
+            model.load_state_dict(state)
+    except RuntimeError as exc:
+        raise UsageError(f"{path}: its weights do not fit the model config "
+                         f"({str(exc).strip().splitlines()[0]})") from None
+    info(f"starting from the weights of {path} (step {doc['step']})"
+         + (f"; fresh: {', '.join(p.rstrip('.') for p in skip)}" if fresh else ""))
 
 
 def resume_run(run: Run) -> None:
