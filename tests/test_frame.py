@@ -111,3 +111,52 @@ def test_ict_head_eye_look_turns_each_eyeball_about_its_centre(facekit_dir):
     assert np.linalg.norm((c - X[left].mean(0))[:2]) < 0.5
     still = tp.shape_deltas(RigTarget(fk.fit_rig(), tp.vertices, tp.faces, convention=None).blendshapes(), eyes=False)
     assert np.linalg.norm(still[k, left], axis=1).max() < 0.05  # with the skull (0.2 mm: the lids nearby)
+
+
+def test_torn_cut_inside_is_mended():
+    """A cut opening's inside copies its nearest kept vertex's motion; where two neighbours copy the two
+    lips of an opening jaw the strip tears. Those vertices take their surroundings' harmonic motion: the
+    strip stretches about evenly (its 0.8 cm between the kept rows become 2.3: 2.9x at best), the kept
+    surface is unchanged, and an inside that does not tear keeps the nearest-vertex copy exactly."""
+    from nfrtool.exchange.mesh import Mesh
+    from nfrtool.standardize.frame import CanonicalFrame
+
+    n = 21
+    x, y = np.meshgrid(np.linspace(-2, 2, n), np.linspace(-2, 2, n))
+    V = np.c_[x.ravel(), y.ravel(), np.zeros(n * n)]
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    F = np.r_[np.c_[a, b, d], np.c_[a, d, c]]
+    inside = (np.abs(V[:, 1]) < 0.3) & (np.abs(V[:, 0]) < 1.0)  # the mouth's inside, set aside
+    kept = np.flatnonzero(~inside)
+    pos = np.full(len(V), -1)
+    pos[kept] = np.arange(len(kept))
+    Fk = pos[F[(~inside[F]).all(axis=1)]]
+    fr = CanonicalFrame(Mesh(V, F), V[kept].copy(), Fk, kept, np.eye(4), {"standardized": True})
+    low = V[kept, 1] < 0
+    frame = V[kept].copy()
+    frame[low, 1] -= 1.5 * np.clip(1.0 - np.abs(V[kept][low, 0]) / 2.0, 0, None)  # the jaw opens
+    out = fr.to_user(frame)
+    e = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    e = e[inside[e].any(axis=1)]
+    ratio = np.linalg.norm(out[e[:, 0]] - out[e[:, 1]], axis=1) / np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1)
+    assert ratio.max() <= 1.25 * 2.3 / 0.8  # measured 3.44
+    assert np.allclose(out[kept], frame)
+    # without the mend the nearest-vertex copy tears the strip
+    copy = out.copy()
+    fr2 = CanonicalFrame(Mesh(V, F), V[kept].copy(), Fk, kept, np.eye(4), {"standardized": True})
+    from dataclasses import replace
+
+    import nfrtool.standardize.frame as frame_mod
+    old = frame_mod.FOLLOW
+    frame_mod.FOLLOW = replace(old, mend_stretch=0.0)
+    try:
+        torn = fr2.to_user(frame)
+    finally:
+        frame_mod.FOLLOW = old
+    r2 = np.linalg.norm(torn[e[:, 0]] - torn[e[:, 1]], axis=1) / np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1)
+    assert r2.max() > 2 * ratio.max() and not np.allclose(copy, torn)
+    # a small motion tears nothing: the copy stays exact
+    small = V[kept].copy()
+    small[:, 2] += 0.01
+    assert np.allclose(fr.to_user(small)[inside, 2], 0.01)

@@ -44,6 +44,7 @@ class CanonicalFrame:
     _follow: tuple | None = None
     _spread: tuple | None = None
     _body_list: list | None = None
+    _inside_edges: tuple | None = None
 
     def summary(self) -> dict:
         """What the reports of the commands that standardize carry about it: whether it ran, the pose
@@ -159,6 +160,61 @@ class CanonicalFrame:
                     continue
                 out[..., rest_idx[body.part], :] = _solid_follow(pts, U[self.kept[body.ring]],
                                                                  back[..., body.ring, :], skull, FOLLOW)
+            if harmonic is None and FOLLOW.mend_stretch > 0:
+                out = self._mend_torn(out)
+        return out
+
+    def _mend_torn(self, frames: np.ndarray) -> np.ndarray:
+        """Frames (…, V, 3) whose set-aside vertices joined to the kept surface (a cut opening's inside),
+        where an edge of theirs stretched beyond ``FollowParams.mend_stretch`` x its rest length, take
+        the harmonic interpolation of the motion around them instead (uniform graph Laplacian over those
+        vertices and one ring more, everything else held): each copies its nearest kept vertex's motion,
+        and two neighbours whose nearest kept vertices lie on the two lips tear apart when the jaw
+        opens (Rocketbox: 0.4 mm apart, 0.1 and 2.1 cm of motion). Elsewhere unchanged."""
+        import scipy.sparse as sp
+        import scipy.sparse.linalg as spla
+
+        if self._inside_edges is None:
+            n = self.user.n_vertices
+            rest = self._nearest()[0]
+            fu = np.asarray(self.user.faces, np.int64)
+            e = np.unique(np.sort(np.concatenate([fu[:, [0, 1]], fu[:, [1, 2]], fu[:, [2, 0]]]), axis=1), axis=0)
+            inside = np.zeros(n, bool)
+            inside[rest] = True
+            for b in self._bodies():  # bodies move as one; only the cut insides are mended
+                inside[rest[b.part]] = False
+            e = e[inside[e].any(axis=1)]
+            A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+                              shape=(n, n)).tocsr()
+            rest_len = np.linalg.norm(self.user.vertices[e[:, 0]] - self.user.vertices[e[:, 1]], axis=1)
+            self._inside_edges = (e, rest_len, inside, A)
+        e, rest_len, inside, A = self._inside_edges
+        if not len(e):
+            return frames
+        U = self.user.vertices
+        out = np.array(frames, np.float64, copy=True)
+        flat = out.reshape(-1, *out.shape[-2:])
+        for X in flat:
+            for _ in range(FOLLOW.mend_iters):
+                torn = np.linalg.norm(X[e[:, 0]] - X[e[:, 1]], axis=1) > FOLLOW.mend_stretch * np.maximum(rest_len, 1e-12)
+                if not torn.any():
+                    break
+                free = np.zeros(len(U), bool)
+                free[e[torn].ravel()] = True
+                free |= (A @ free.astype(np.float64)) > 0  # one ring more
+                free &= inside
+                f = np.flatnonzero(free)
+                if not len(f):
+                    break
+                Af = A[f]
+                deg = np.asarray(Af.sum(axis=1)).ravel()
+                L = sp.diags(deg) - Af[:, f]
+                D = X - U
+                rhs = Af @ (D * ~free[:, None]) # the held neighbours' motion
+                try:
+                    X[f] = U[f] + spla.splu(L.tocsc()).solve(np.asarray(rhs))
+                except RuntimeError:  # a free patch without a held neighbour: leave it
+                    break
         return out
 
     def _bodies(self) -> list[_Body]:
@@ -303,6 +359,11 @@ class FollowParams:
     #: 3x), but on crosstopo's ICT targets the cut-away vertices land farther from the truth (mean 1.73 ->
     #: 1.96 mm, max 22.4 -> 7.0 mm) and, centred with them, the median error doubles (0.0044 -> 0.011 mm)
     spread_cut_insides: bool = False
+    #: where the nearest-vertex copy tears a cut inside's edge beyond this factor of its rest length, those
+    #: vertices take the harmonic motion of their surroundings (CanonicalFrame._mend_torn; 0 = off), at most
+    #: mend_iters times per frame
+    mend_stretch: float = 2.5
+    mend_iters: int = 3
     #: a set-aside part's driving skin: this many nearest kept vertices per point (a rigid fit needs a patch)
     ring_neighbours: int = 4
     #: an open detached part whose smallest extent is at least this share of its largest is a solid
