@@ -60,13 +60,22 @@ class GpuRun:
     use_image: bool = True  #: the image CNN (needs OpenGL renders)
     retriangulate: float = 0.0  #: basis objective: share of pool identities on a new triangulation
     basis_vertex_every: int = 0  #: basis objective: L_bv (bases through the Poisson solve) every N-th step (0: off)
+    objective: str = ""  #: the preset's objective unless given (``encoder``: DN_e alone, issue 23)
+    init: str = ""  #: checkpoint the run starts from ("" = none)
+    init_skip: tuple = ()  #: weight-name prefixes not taken from ``init``
+    expr_head: str = ""  #: DN_e's head (ModelConfig.expr_head; "" = the preset's)
 
 
 #: the run per --preset: ``basis`` (default) is the configuration the packaged model was trained
 #: with (MODEL_CARD.md); ``small`` the best paper-decoder arm of the CPU ablation
 RUNS = {"basis": GpuRun(preset="basis", lr=2e-3, warmup_frac=0.0, batch_size=4, lr_decays=3, use_image=True,
                         retriangulate=0.5, basis_vertex_every=2),
-        "small": GpuRun()}
+        "small": GpuRun(),
+        # --encoder: DN_e alone (objective encoder) with the pooled head, from the packaged model (issue 23;
+        # MODEL_CARD.md, "DN_e on its own")
+        "encoder": GpuRun(preset="basis", objective="encoder", lr=1e-3, warmup_frac=0.0, batch_size=16, lr_decays=3,
+                          retriangulate=0.2, expr_head="pooled", init_skip=("dn_e.",),
+                          init=str(Path(__file__).resolve().parents[1] / "nfrtool" / "assets" / "nfr-default.pt"))}
 
 
 def cuda_problem(device: str) -> str | None:
@@ -112,7 +121,9 @@ def train_config(run: GpuRun, out: Path, data: Path, device: str, amp: bool, thr
         batch_size=run.batch_size, max_time_s=60.0 * minutes, time_schedule=True,
         ckpt_every=max(1, n // 20), val_every=max(1, n // 10), progress=True,
         retriangulate=run.retriangulate, basis_vertex_every=run.basis_vertex_every,
-        model={} if run.use_image else {"use_image": False})
+        model=({} if run.use_image else {"use_image": False}) | ({"expr_head": run.expr_head} if run.expr_head else {}),
+        **({"objective": run.objective, "lambda_e": 1.0, "basis_pool": 64, "augment": 0.0} if run.objective else {}),
+        **({"init": run.init, "init_skip": list(run.init_skip)} if run.init else {}))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -130,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--preset", default="basis", choices=("tiny", "small", "paper", "basis"))
     ap.add_argument("--batch-size", type=int, default=None, help="default: the preset's run (RUNS)")
     ap.add_argument("--no-image", action="store_true", help="no image CNN (no OpenGL renders)")
+    ap.add_argument("--encoder", action="store_true",
+                    help="train DN_e alone (objective encoder, pooled head) from the packaged model")
     ap.add_argument("--lr", type=float, default=None, help="default: the preset's run (RUNS)")
     a = ap.parse_args(argv)
 
@@ -161,8 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     from dataclasses import replace
 
-    base = RUNS.get(a.preset, GpuRun())
-    run = replace(base, preset=a.preset, batch_size=a.batch_size or base.batch_size, lr=a.lr or base.lr,
+    base = RUNS["encoder"] if a.encoder else RUNS.get(a.preset, GpuRun())
+    run = replace(base, preset="basis" if a.encoder else a.preset, batch_size=a.batch_size or base.batch_size, lr=a.lr or base.lr,
                   use_image=base.use_image and not a.no_image)
     env = environment(a.device)
     write_json(a.out / "env.json", env)

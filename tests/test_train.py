@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -464,6 +465,9 @@ def test_gpu_script_default_run_is_the_packaged_models_configuration(tmp_path):
     assert cfg.objective == "basis" and cfg.lr == 2e-3 and cfg.warmup_steps == 0 and cfg.batch_size == 4
     assert cfg.retriangulate == 0.5 and cfg.max_time_s == 480 and cfg.time_schedule is True
     assert mod.RUNS["small"].preset == "small"
+    enc = mod.train_config(mod.RUNS["encoder"], tmp_path / "run", tmp_path / "data", "cpu", False, 1, minutes=8)
+    assert enc.objective == "encoder" and enc.model == {"expr_head": "pooled"} and enc.init_skip == ["dn_e."]
+    assert Path(enc.init).is_file() and enc.init.endswith("nfr-default.pt")
 
 
 @pytest.mark.slow  # ~15 s: prepares an identity and trains a few steps
