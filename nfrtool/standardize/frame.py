@@ -210,7 +210,7 @@ class CanonicalFrame:
                 deg = np.asarray(Af.sum(axis=1)).ravel()
                 L = sp.diags(deg) - Af[:, f]
                 D = X - U
-                rhs = Af @ (D * ~free[:, None]) # the held neighbours' motion
+                rhs = Af @ (D * ~free[:, None])  # the held neighbours' motion
                 try:
                     X[f] = U[f] + spla.splu(L.tocsc()).solve(np.asarray(rhs))
                 except RuntimeError:  # a free patch without a held neighbour: leave it
