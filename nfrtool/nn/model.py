@@ -145,7 +145,14 @@ class PooledExpressionEncoder(nn.Module):
         return torch.cat([torch.einsum("bvc,v->bc", h, w), h.amax(dim=1)], dim=-1)
 
     def forward(self, x: torch.Tensor, ops: Operators) -> torch.Tensor:
-        g = self.pooled(x, ops)
+        return self.from_pooled(self.pooled(x, ops))
+
+    def from_pooled(self, g: torch.Tensor) -> torch.Tensor:
+        """(B, 2 width) pooled features -> (B, c_out) codes (normalised with the batch's statistics in
+        training, with the running ones in evaluation or for a single frame). Train on batches that mix
+        identities (:meth:`NFR.expression_codes`): a batch of one identity's frames normalises its
+        identity away, which no single mesh can do at inference (measured: codes moving at random,
+        correlation 0.09 with the truth)."""
         if self.training and g.shape[0] == 1:  # one frame has no batch statistics: use the running ones
             g = nn.functional.batch_norm(g, self.norm.running_mean, self.norm.running_var, self.norm.weight,
                                          self.norm.bias, False, 0.0, self.norm.eps)
@@ -349,6 +356,19 @@ class NFR(nn.Module):
         B = 1 if vfeat.dim() == 2 else vfeat.shape[0]
         c_e = self.image_code(image, B)
         return self.dn_e(self._dn_input(vfeat, c_e), ops)
+
+    def expression_codes(self, groups: list) -> list[torch.Tensor]:
+        """Codes of several meshes' frames in one batch: ``groups`` [(vfeat (B_g, V_g, 6), ops_g, image_g or
+        None)] -> [z_e (B_g, 128)]. With the pooled head the normalisation sees all groups at once (frames
+        of several identities); with the paper's head it is :meth:`expression_code` per group."""
+        if not isinstance(self.dn_e, PooledExpressionEncoder):
+            return [self.expression_code(v, o, im) for v, o, im in groups]
+        pooled = []
+        for v, o, im in groups:
+            B = 1 if v.dim() == 2 else v.shape[0]
+            pooled.append(self.dn_e.pooled(self._dn_input(v, self.image_code(im, B)), o))
+        z = self.dn_e.from_pooled(torch.cat(pooled, dim=0))
+        return list(torch.split(z, [len(g) for g in pooled]))
 
     # -- decoder
     @property

@@ -144,7 +144,7 @@ def basis_step(run: Run, step: int, sched: int) -> tuple[dict, int, int]:
     nb = max(1, int(cfg.batch_size))
     batch, z_gt = _expression_batch(run, subj, step, nb)
     if cfg.lambda_e > 0 and step % max(1, cfg.enc_every) == 0:
-        L_enc = _encoder_loss(model, batch, mesh, z_gt)
+        L_enc = _encoder_loss(model.expression_code(batch["vfeat"], mesh.ops, batch["image"]), z_gt)
     if full:
         X = model.reconstruct(mesh, z_gt, bases=bases)
         L_v = (X - batch["v_gt"]).square().sum(-1).mean()
@@ -168,9 +168,8 @@ def _expression_batch(run: Run, subj: _BasisSubject, step: int, nb: int) -> tupl
     return batch, z_gt
 
 
-def _encoder_loss(model: NFR, batch: dict, mesh, z_gt: torch.Tensor) -> torch.Tensor:
+def _encoder_loss(z_pred: torch.Tensor, z_gt: torch.Tensor) -> torch.Tensor:
     """L_enc: squared error of the predicted z_FACS against the true AUs, extra entries pulled to zero."""
-    z_pred = model.expression_code(batch["vfeat"], mesh.ops, batch["image"])
     return (z_pred[:, :N_AU] - z_gt[:, :N_AU]).square().sum(-1).mean() + z_pred[:, N_AU:].square().sum(-1).mean()
 
 
@@ -183,16 +182,22 @@ def _encoder_subject(run: Run) -> _BasisSubject:
 
 def encoder_step(run: Run, step: int, sched: int) -> tuple[dict, int, int]:
     """One step of the encoder objective: the expression encoder (DN_e and the image CNN) alone, L_enc on
-    ``batch_size`` frames of one pool identity (retriangulated and augmented as the basis objective's),
+    ``batch_size`` frames of ``encoder_identities`` pool identities (retriangulated and augmented as the
+    basis objective's; one batch, so a pooled head's normalisation sees several identities),
     the rest of the model frozen (:func:`freeze_for_encoder`). The paper's stage 1 for DN_e, at the
     cost of the encoder and the data only: no decoder, no Poisson solve. The identity's spectral
     operators are its neutral's, reused for every expression of it (the DiffusionNet operators of a
     frame differ from its neutral's by the expression's metric change: a few per cent around the
     mouth and eyes)."""
-    subj = _encoder_subject(run)
     nb = max(1, int(run.cfg.batch_size))
-    batch, z_gt = _expression_batch(run, subj, step, nb)
-    L_enc = _encoder_loss(run.model, batch, subj.src.mesh, z_gt)
+    k = max(1, min(int(run.cfg.encoder_identities), nb))
+    groups, truth = [], []
+    for g, n in enumerate(np.diff(np.linspace(0, nb, k + 1).round().astype(int))):
+        subj = _encoder_subject(run)
+        batch, z_gt = _expression_batch(run, subj, step * 1000 + g, int(n))
+        groups.append((batch["vfeat"], subj.src.mesh.ops, batch["image"]))
+        truth.append(z_gt)
+    L_enc = _encoder_loss(torch.cat(run.model.expression_codes(groups)), torch.cat(truth))
     zero = torch.zeros((), device=run.device)
     return {"loss": run.cfg.lambda_e * L_enc, "L_v": zero, "L_g": zero, "L_n": zero, "L_enc": L_enc}, 1, nb
 
@@ -217,9 +222,9 @@ def recalibrate_expression(run: Run, batches: int = 8) -> None:
     if not isinstance(enc, PooledExpressionEncoder):
         return
     pooled = []
-    for b in range(batches):
+    for b in range(batches * max(1, int(run.cfg.encoder_identities))):  # many identities, as at inference
         subj = _encoder_subject(run)
-        batch, _ = _expression_batch(run, subj, -1 - b, max(2, int(run.cfg.batch_size)))
+        batch, _ = _expression_batch(run, subj, -1 - b, max(2, int(run.cfg.batch_size) // 2))
         x = run.model._dn_input(batch["vfeat"], run.model.image_code(batch["image"], batch["vfeat"].shape[0]))
         pooled.append(enc.pooled(x, subj.src.mesh.ops))
     enc.recalibrate(pooled)

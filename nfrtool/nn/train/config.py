@@ -94,6 +94,7 @@ class TrainConfig:
     retriangulate: float = 0.0  #: basis objective: probability that a pool identity comes on its own new triangulation
     retriangulate_ratio: list = field(default_factory=lambda: [0.6, 3.0])  #: its face count / the template's (uniform)
     init: str | None = None  #: checkpoint whose weights (and model config) the run starts from (fine-tuning)
+    encoder_identities: int = 4  #: encoder objective: identities per batch (batch_size frames shared among them)
     init_skip: list = field(default_factory=list)  #: weight-name prefixes not taken from init (e.g. ["dn_e."]: a fresh DN_e)
     rigs: list = field(default_factory=list)  #: basis objective, stage 2: artist rigs, [{neutral, targets}] (see _rig_step)
     rig_every: int = 2  #: with rigs: every rig_every-th step is a rig step
