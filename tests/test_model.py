@@ -397,3 +397,24 @@ def test_pooled_head_checkpoint_round_trip(tmp_path, meshes):
         assert torch.equal(model.dn_e(x, m.ops), back.dn_e(x, m.ops))
     old = {k: v for k, v in dataclasses.asdict(ModelConfig()).items() if k != "expr_head"}
     assert ModelConfig.from_dict(old).expr_head == "mean"
+
+
+def test_expression_codes_normalise_several_meshes_together(meshes):
+    """expression_codes: the pooled head normalises the frames of several meshes (identities) as one
+    batch; the paper's head codes each group on its own, as expression_code does."""
+    a, b = meshes
+    xa, xb = _deformed_batch(a, n=3, seed=1)[..., :6], _deformed_batch(b, n=2, seed=2)[..., :6]
+    for head in ("pooled", "mean"):
+        model = _tiny(expr_head=head, use_image=False)
+        model.train()
+        with torch.no_grad():
+            za, zb = model.expression_codes([(xa, a.ops, None), (xb, b.ops, None)])
+            if head == "pooled":
+                enc = model.dn_e
+                g = torch.cat([enc.pooled(model._dn_input(xa, model.image_code(None, 3)), a.ops),
+                               enc.pooled(model._dn_input(xb, model.image_code(None, 2)), b.ops)])
+                want = torch.split(enc.from_pooled(g), [3, 2])
+            else:
+                want = (model.expression_code(xa, a.ops), model.expression_code(xb, b.ops))
+        assert za.shape == (3, Z_E) and zb.shape == (2, Z_E)
+        assert torch.allclose(za, want[0], atol=1e-6) and torch.allclose(zb, want[1], atol=1e-6)
