@@ -129,7 +129,8 @@ class RigTarget:
         mesh vs its artist's targets with ICT's shapes: median 0.685 -> 0.604). ``deform`` keeps ICT's
         exact deltas (a floor costs the ICT cross-topology retarget 0.03 -> 0.33 mm). Blinks close the
         head's own lid aperture (:func:`nfrtool.rigfit.blendshapes.close_lids`: the eye holes the fit
-        matched), after the floor, which would open the closed lids again by twice its length (ARKit face mesh: gap 0.05 -> 0.11 of the open gap)."""
+        matched), after the floor, which would open the closed lids again by twice its length (ARKit
+        face mesh: gap 0.05 -> 0.11 of the open gap)."""
         from nfrtool.rigfit.blendshapes import close_lids, noise_floor
         from nfrtool.rigfit.fitcache import blendshape_deltas_cached
 

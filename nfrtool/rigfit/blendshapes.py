@@ -85,8 +85,7 @@ class LidParams:
 
     residual: share of the open gap left at weight 1 (the lids meet, not cross); reach: the closure's
     correction fades out within this many eye widths of the upper rim; shapes: (opening name of
-    :data:`nfrtool.rigfit.openings.OPENING_LABELS`, ICT blink slot) pairs (+x is the character's left).
-"""
+    :data:`nfrtool.rigfit.openings.OPENING_LABELS`, ICT blink slot) pairs (+x is the character's left)."""
 
     residual: float = 0.05
     reach: float = 0.6
@@ -114,16 +113,14 @@ def _at(poly: np.ndarray, seg: np.ndarray, t: np.ndarray) -> np.ndarray:
     return poly[seg] * (1.0 - t)[:, None] + poly[seg + 1] * t[:, None]
 
 
-def lid_gaps(vertices: np.ndarray, deltas: np.ndarray, fit: NeutralFit, params: LidParams = LIDS,
-             rims: dict | None = None) -> dict:
+def lid_gaps(vertices: np.ndarray, deltas: np.ndarray, fit: NeutralFit, params: LidParams = LIDS) -> dict:
     """{blink slot: median gap between the lids at weight 1 / the open gap} for each eye opening the
-    fit matched (``fit.info["rims"]``, or ``rims``: {name: {upper, lower, width}}); gaps measured from the upper
-    rim's inner vertices to the lower rim (polyline), each at the point its rest position faces.
-    vertices (V, 3), deltas (53, V, 3)."""
+    fit matched (``fit.info["rims"]``); gaps measured from the upper rim's inner vertices to the lower
+    rim (polyline), each at the point its rest position faces. vertices (V, 3), deltas (53, V, 3)."""
     from nfrtool.exchange.names import AU_INDEX
 
     P = np.asarray(vertices, np.float64)
-    rims = (fit.info.get("rims") or {}) if rims is None else rims
+    rims = fit.info.get("rims") or {}
     out = {}
     for name, slot in params.shapes:
         r = rims.get(name)
@@ -157,19 +154,18 @@ def _harmonic_spread(P: np.ndarray, F: np.ndarray, fixed: np.ndarray, values: np
 
 
 def close_lids(vertices: np.ndarray, faces: np.ndarray, fit: NeutralFit, deltas: np.ndarray,
-               params: LidParams = LIDS, rims: dict | None = None) -> np.ndarray:
+               params: LidParams = LIDS) -> np.ndarray:
     """Blinks that close this head's own lid aperture: deltas (53, V, 3) with each blink slot's upper
     rim moved onto the lower rim as that shape leaves it (``residual`` of the open gap kept, each rim
     vertex to the point it faces at rest), the correction spread harmonically over the upper lid
     (within ``reach`` eye widths of the rim; the lower lid and the rest held). Eye openings as the fit
-    matched them (``fit.info["rims"]``, or ``rims`` in that form); a head without eye openings is
-    returned unchanged. ARKit face mesh: the gap at eyeBlink
-    1.0 goes from (ICT's shape carried) to the residual."""
+    matched them (``fit.info["rims"]``); a head without eye openings is returned unchanged. ARKit face
+    mesh: the gap at eyeBlink 1.0 goes from (ICT's shape carried) to the residual."""
     from nfrtool.exchange.names import AU_INDEX
 
     P, F = check_arrays(vertices, faces)
     out = np.array(deltas, np.float64, copy=True)
-    rims = (fit.info.get("rims") or {}) if rims is None else rims
+    rims = fit.info.get("rims") or {}
     for name, slot in params.shapes:
         r = rims.get(name)
         if not r or len(r["upper"]) < 3:
