@@ -9,8 +9,14 @@ corners: the two ends (least and most canonical x) of the mesh's own eye and mou
 boundary loops nearest each landmark pair, of the surface standardization kept: not the rims of set-aside
 parts such as eyeball caps), or, where the surface has no such opening (a sealed
 mouth), the vertices listed in ``MANUAL`` (picked on a front render with their ids drawn). ``--sheet``
-draws both on each head (blue: landmarks, red: reference) to check the references by eye. Prints the
-distance (mm) of each corner and the mean per head; the goal of issue 21 is <= 3 mm each.
+draws both on each head (blue: landmarks with the lid and inner lip lines, red: reference) to check the
+references by eye. Prints the distance (mm) of each corner and the mean per head; the goal of issue 21
+is <= 3 mm each.
+
+Where the kept surface has an eye opening, standardization now places the eye corner and lid
+landmarks on it (``FaceFindParams.snap_openings``), so there the distance is 0 by construction and what
+is checked is that the right loop was taken (on the sheet); the landmark model's own corners' distance
+from it is printed as the report's ``snapped_to_openings`` (mean of the two corners, mm).
 """
 from __future__ import annotations
 
@@ -80,6 +86,10 @@ def main(argv=None) -> int:
         dxy = {c: round(10 * float(np.linalg.norm((lm[k] - ref[c])[:2])), 2) for c, k in CORNERS.items() if c in ref}
         print(f"{name:10s} in the image plane (x, y): " + "  ".join(f"{c} {v:.1f}" for c, v in dxy.items()))
         rows[name] = d
+        snapped = (tp.report.get("landmarks") or {}).get("snapped_to_openings") or {}
+        if snapped:
+            print(f"{name:10s} snapped onto its openings; the landmark model's corners were off by: "
+                  + "  ".join(f"{k} {10 * v:.1f} mm" for k, v in snapped.items()))
         vals = list(d.values())
         print(f"{name:10s} " + "  ".join(f"{c} {v:.1f}" for c, v in d.items())
               + (f"  | mean {np.mean(vals):.2f} mm, max {np.max(vals):.2f} mm" if vals else "  | no reference"))
@@ -91,6 +101,8 @@ def main(argv=None) -> int:
             if ref:
                 img = draw_points(img, project_front(np.array(list(ref.values())), 768), color=(0.95, 0.1, 0.1),
                                   radius=3)
+            lines = [k for k in list(range(36, 48)) + list(range(60, 68)) if np.all(np.isfinite(lm[k]))]
+            img = draw_points(img, project_front(lm[lines], 768), color=(0.2, 0.8, 0.95), radius=1)
             img = draw_points(img, project_front(lm[list(CORNERS.values())], 768), radius=2)
             images.append((img[150:620, 150:620], name))
     if a.sheet and images:

@@ -116,6 +116,9 @@ def test_report_carries_the_landmarks_and_the_sheet_draws_them(head, tpl, tmp_pa
     res = standardize_files([p], tmp_path / "out", facekit=facekit_dir, sheet=tmp_path / "sheet.png")
     rep = res["reports"][0]
     assert rep["landmarks"]["source"] == "landmarks" and "residual_cm" in rep["landmarks"]
+    # ICT's eye openings show between its lids: the eye landmarks are placed on them (a few mm)
+    snapped = rep["landmarks"].get("snapped_to_openings") or {}
+    assert set(snapped) == {"eye_right", "eye_left"} and all(0 < v < 0.6 for v in snapped.values()), snapped
     assert read_mesh(tmp_path / "out" / "head.obj").n_vertices > 0
     from PIL import Image
 
@@ -152,3 +155,81 @@ def test_stylised_head_found_by_the_second_look(wild_dir, tpl):
     Rf = np.asarray(rep.rotation) @ R
     assert _deg(Rf @ [0, 0, 1], [0, 0, 1]) < 10 and _deg(Rf @ [0, 1, 0], [0, 1, 0]) < 10
     assert rep.confidence >= 0.5 and trusted_landmarks(rep.landmarks) is None
+
+
+def _plate(hole=None, z: float = 0.0, xs=(-3.0, 3.0), ys=(-2.0, 2.0), step: float = 0.05):
+    """A flat grid (cm) facing +z, with the triangles whose centroid ``hole(x, y)`` holds taken out."""
+    gx = np.arange(xs[0], xs[1] + 1e-9, step)
+    gy = np.arange(ys[0], ys[1] + 1e-9, step)
+    X, Y = np.meshgrid(gx, gy)
+    V = np.stack([X.ravel(), Y.ravel(), np.full(X.size, z)], 1)
+    n = len(gx)
+    q = np.array([[i * n + j, i * n + j + 1, (i + 1) * n + j + 1, (i + 1) * n + j]
+                  for i in range(len(gy) - 1) for j in range(n - 1)])
+    F = np.vstack([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+    if hole is not None:
+        c = V[F].mean(1)
+        F = F[~hole(c[:, 0], c[:, 1])]
+    return V, F
+
+
+def _eye_points():
+    """Multi-PIE 68 points (NaN but the eyes): a landmark model's left eye, corners 2 mm inside the
+    opening and its lid line low (as on untextured renders); a right eye where the plate is closed."""
+    P = np.full((68, 3), np.nan)
+    P[42], P[45] = [0.5, -0.1, 0.0], [2.5, -0.1, 0.0]
+    P[43], P[44], P[46], P[47] = [1.2, -0.1, 0], [1.8, -0.1, 0], [1.8, -0.3, 0], [1.2, -0.3, 0]
+    P[36], P[39] = [-2.5, 0.0, 0.0], [-0.6, 0.0, 0.0]
+    P[37:39] = [[-1.9, 0.2, 0], [-1.2, 0.2, 0]]
+    P[40:42] = [[-1.2, -0.2, 0], [-1.9, -0.2, 0]]
+    return P
+
+
+def _ellipse(x, y):
+    return ((x - 1.5) / 1.2) ** 2 + (y / 0.45) ** 2 < 1.0
+
+
+def test_eye_landmarks_snap_onto_the_opening_the_surface_shows():
+    """Eye corners go to the ends of the region seen through the opening, lid points to its upper and
+    lower edges; an eye with no opening keeps the landmark model's points."""
+    from nfrtool.standardize.facefind import snap_to_openings
+
+    V, F = _plate(_ellipse)
+    P0 = _eye_points()
+    P, done = snap_to_openings(P0, V, F)
+    assert set(done) == {"eye_left"} and abs(done["eye_left"] - 0.2) < 0.06
+    np.testing.assert_allclose(P[42][:2], [0.3, 0.0], atol=0.08)
+    np.testing.assert_allclose(P[45][:2], [2.7, 0.0], atol=0.08)
+    rim = lambda x: 0.45 * np.sqrt(1 - ((x - 1.5) / 1.2) ** 2)  # noqa: E731
+    for k, sign in ((43, 1), (44, 1), (46, -1), (47, -1)):
+        assert abs(P[k][1] - sign * rim(P[k][0])) < 0.1, (k, P[k])
+        assert abs(P[k][0] - P0[k][0]) < 0.05  # at its own place along the eye
+    np.testing.assert_array_equal(P[36:42], P0[36:42])
+    assert np.isnan(P[0]).all()
+
+
+def test_overhanging_lid_is_the_margin_not_the_hole_rim():
+    """A hole larger than what the lids leave open (ICT's template): the upper lid points go to the
+    overhanging lid's edge, on the lid, not to the hole's rim behind it."""
+    from nfrtool.standardize.facefind import snap_to_openings
+
+    V1, F1 = _plate(_ellipse)
+    V2, F2 = _plate(None, z=0.3, xs=(0.0, 3.0), ys=(0.2, 1.0))  # the upper lid in front of the hole
+    V, F = np.vstack([V1, V2]), np.vstack([F1, F2 + len(V1)])
+    P, done = snap_to_openings(_eye_points(), V, F)
+    assert "eye_left" in done
+    for k in (43, 44):
+        assert abs(P[k][1] - 0.2) < 0.06 and abs(P[k][2] - 0.3) < 1e-6, P[k]
+    for k in (46, 47):
+        assert P[k][1] < -0.3 and abs(P[k][2]) < 1e-6
+
+
+def test_closed_eyes_and_openings_off_the_eye_are_left_alone():
+    from nfrtool.standardize.facefind import snap_to_openings
+
+    P0 = _eye_points()
+    V, F = _plate(None)
+    P, done = snap_to_openings(P0, V, F)
+    assert done == {} and np.array_equal(np.isnan(P), np.isnan(P0)) and np.allclose(P[36:48], P0[36:48])
+    V, F = _plate(lambda x, y: (x - 1.5) ** 2 + (y + 1.5) ** 2 < 0.16)  # a hole below the eye
+    assert snap_to_openings(P0, V, F)[1] == {}

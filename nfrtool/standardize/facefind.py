@@ -115,6 +115,114 @@ def trusted_landmarks(entry: dict | None, params: FaceFindParams | None = None) 
     return np.array([[np.nan] * 3 if p is None else p for p in pts], np.float64)
 
 
+#: Multi-PIE 68 rows of each eye opening: (name, corner a, corner b, the upper lid points, the lower ones).
+#: Not the mouth: what a mouth opening shows from the front runs on into the lips' inner side, behind
+#: the visible corners
+OPENING_ROWS = (("eye_right", 36, 39, (37, 38), (40, 41)), ("eye_left", 42, 45, (43, 44), (46, 47)))
+
+
+def _aperture(X: np.ndarray, F: np.ndarray, mid: np.ndarray, w: float, prm: FaceFindParams):
+    """What the surface shows through an eye opening from the front (along -z): (the see-through
+    pixels' centres (k, 2), the z-buffer (ny, nx), its origin, the pixel size), or None when no
+    see-through region lies at the eye (a closed or sealed eye)."""
+    from scipy import ndimage
+
+    from nfrtool.geometry.raster import zbuffer
+
+    px = w / prm.snap_pixels
+    half = np.array([prm.snap_window[0] * w, prm.snap_window[1] * w])
+    origin = mid[:2] - half
+    shape = (int(round(2 * half[1] / px)), int(round(2 * half[0] / px)))
+    near = np.all(np.abs(X[F][:, :, :2] - mid[:2]).max(axis=1) < 2 * half, axis=1)
+    Z = zbuffer(X, F[near], origin, px, shape, depth_range=(mid[2] - prm.snap_depth * w, np.inf))
+    lab, n = ndimage.label(np.isnan(Z))
+    if n == 0:
+        return None
+    border = set(np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))) - {0}
+    best = None
+    for k in range(1, n + 1):
+        if k in border:  # the mesh's outside, not an opening
+            continue
+        ii, jj = np.nonzero(lab == k)
+        C = origin + (np.stack([jj, ii], axis=1) + 0.5) * px
+        d = float(np.linalg.norm(C.mean(0) - mid[:2]))
+        if d < prm.snap_centre * w and (best is None or d < best[0]):
+            best = (d, C)
+    return None if best is None else (best[1], Z, origin, px)
+
+
+def _seen(Z: np.ndarray, origin: np.ndarray, px: float, xy: np.ndarray, away: np.ndarray) -> np.ndarray:
+    """The surface point (3,) seen just past the see-through pixel centre ``xy`` (2,), stepping along
+    ``away`` (2,) unit until the z-buffer covers the pixel."""
+    for s in range(1, 8):
+        q = xy + s * px * away
+        j, i = (np.floor((q - origin) / px)).astype(int)
+        if 0 <= i < Z.shape[0] and 0 <= j < Z.shape[1] and np.isfinite(Z[i, j]):
+            return np.array([q[0], q[1], Z[i, j]])
+    return np.array([xy[0], xy[1], np.nan])
+
+
+def snap_to_openings(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                     params: FaceFindParams | None = None) -> tuple[np.ndarray, dict[str, float]]:
+    """(68, 3) canonical landmarks (NaN rows: none) moved onto the lid margins the surface itself shows
+    where it has an eye opening (``FaceFindParams.snap_*``): seen from the front, the region one sees
+    through (between the lids) is found on a z-buffer of the surface; the two corners go to its ends
+    along the corner line and each upper (lower) lid point to its upper (lower) edge at the same place
+    along that line, each onto the surface just outside it. The margin that is seen is the one that
+    counts: where the lids overhang a larger hole (ICT's template) the hole's own rim is not it.
+    vertices (V, 3), faces (F, 3): the surface, canonical frame (front +z, up +y). Returns (points,
+    {eye snapped: how far its two corners moved, mean, in the points' units})."""
+    from nfrtool.geometry.proximity import Surface
+
+    prm = FACE_FIND if params is None else params
+    P = np.array(points, np.float64)
+    X = np.asarray(vertices, np.float64)
+    F = np.asarray(faces, np.int64)
+    done: dict[str, float] = {}
+    surf = None
+    for name, a, b, upper, lower in OPENING_ROWS:
+        if not np.all(np.isfinite(P[[a, b]])):
+            continue
+        mid = 0.5 * (P[a] + P[b])
+        w = float(np.linalg.norm((P[b] - P[a])[:2]))
+        if w <= 0:
+            continue
+        ap = _aperture(X, F, mid, w, prm)
+        if ap is None:
+            continue
+        C, Z, origin, px = ap
+        u = (P[b] - P[a])[:2] / w
+        nu = np.array([-u[1], u[0]]) * (1.0 if u[0] >= 0 else -1.0)  # up in the image (+y)
+        t = (C - mid[:2]) @ u
+        if not prm.snap_span[0] * w < float(np.ptp(t)) < prm.snap_span[1] * w:
+            continue
+        h = (C - mid[:2]) @ nu
+
+        def end(sign: float) -> np.ndarray:  # the end's column, at its middle height
+            col = np.flatnonzero(sign * t >= float((sign * t).max()) - px)
+            return C[col[np.argmin(np.abs(h[col] - np.median(h[col])))]]
+
+        new = {a: _seen(Z, origin, px, end(-1.0), -u), b: _seen(Z, origin, px, end(1.0), u)}
+        for ks, sign in ((upper, 1.0), (lower, -1.0)):
+            for k in ks:
+                if not np.all(np.isfinite(P[k])):
+                    continue
+                col = np.abs(t - float((P[k] - mid)[:2] @ u)) <= px
+                if col.any():
+                    i = np.flatnonzero(col)[np.argmax(sign * h[col])]
+                    new[k] = _seen(Z, origin, px, C[i], sign * nu)
+        if not all(np.isfinite(q).all() for q in (new[a], new[b])):
+            continue
+        surf = Surface(X, F) if surf is None else surf
+        ks = [k for k, q in new.items() if np.isfinite(q).all()]
+        Q = surf.query(np.array([new[k] for k in ks])).point
+        shift = 0.5 * float(np.linalg.norm(Q[ks.index(a)] - P[a]) + np.linalg.norm(Q[ks.index(b)] - P[b]))
+        for k, q in zip(ks, Q):
+            P[k] = q
+        done[name] = round(shift, 4)
+    return P, done
+
+
 def _check_given_axes(v: np.ndarray, f: np.ndarray, given: tuple, path: str | None, params: FaceFindParams) -> dict:
     """The report entry for axes the user gave: the landmarks' own score and whether they agree
     (within ``params.given_axes_deg``) with the given front/up; a warning when they do not."""

@@ -169,6 +169,19 @@ class FaceFindParams:
     #: stylised sloth 0.787, whose landmarks are a human face laid over it (eyes on its brow, mouth under
     #: its nose) although they give its pose right
     trust_flag: float = 0.95
+    #: where the surface shows an eye opening from the front (a see-through region between the lids on a
+    #: z-buffer of ``snap_window`` x the landmark corner distance w around the eye, ``snap_pixels`` pixels
+    #: per w, surface within ``snap_depth`` x w behind the corners counted), the eye corner and lid
+    #: landmarks are moved onto its edge (:func:`~nfrtool.standardize.facefind.snap_to_openings`): when its
+    #: centre lies within ``snap_centre`` x w of the corners' midpoint and its extent along the corner line
+    #: is between ``snap_span`` x w. The landmark model reads an untextured eye poorly (the ARKit face
+    #: mesh: corners 4.9-8.3 mm off its opening's ends, the lid line on the lower lid)
+    snap_openings: bool = True
+    snap_window: tuple = (1.0, 0.6)
+    snap_pixels: float = 100.0
+    snap_depth: float = 0.6
+    snap_centre: float = 0.5
+    snap_span: tuple = (0.5, 1.6)
 
 
 FACE_FIND = FaceFindParams()

@@ -69,7 +69,7 @@ from nfrtool.standardize.cut import (
     load_cut_mask,
     subset,
 )
-from nfrtool.standardize.facefind import find_face, landmark_confidence, trusted_landmarks
+from nfrtool.standardize.facefind import find_face, landmark_confidence, snap_to_openings, trusted_landmarks
 from nfrtool.standardize.params import ALIGN, CUT, FACE_FIND, FACE_SIZE
 from nfrtool.standardize.pose import align_pose, pose_confidence
 from nfrtool.standardize.repair import ambient_occlusion, decimate, repair_mesh
@@ -304,6 +304,19 @@ def _align(v, f, tpl: StdTemplate, k_units: float, units: str, axes: Pose, rep: 
     return err
 
 
+def _snap_landmarks(x: np.ndarray, f: np.ndarray, rep: StandardizeReport) -> None:
+    """The report's landmarks moved onto the surface's own eye openings (canonical ``x``, ``f``;
+    :func:`~nfrtool.standardize.facefind.snap_to_openings`); the report's ``landmarks`` says which."""
+    pts = (rep.landmarks or {}).get("points_68")
+    if not FACE_FIND.snap_openings or not pts or len(pts) != 68:
+        return
+    P = np.array([[np.nan] * 3 if p is None else p for p in pts], np.float64)
+    P, done = snap_to_openings(P, x, f)
+    if done:
+        rep.landmarks["points_68"] = [None if not np.all(np.isfinite(p)) else np.round(p, 4).tolist() for p in P]
+        rep.landmarks["snapped_to_openings"] = done
+
+
 def _cut(x, f, vid, fid, ao, tpl: StdTemplate, cut: str, cut_mask, n_in: int, rep: StandardizeReport, path):
     """Step 5: the eye/mouth cut (or the user's cut mask) -> (x, f, vid, fid)."""
     if cut_mask is not None:
@@ -318,6 +331,7 @@ def _cut(x, f, vid, fid, ao, tpl: StdTemplate, cut: str, cut_mask, n_in: int, re
         rep.cut_faces = int(rm.sum())
         rep.openings = {"mask": "cut"}
     elif cut == "auto":
+        _snap_landmarks(x, f, rep)
         lm = trusted_landmarks(rep.landmarks)
         placed: list = []
         rm, rep.openings = cut_openings(x, f, ao, tpl, landmarks=lm, placed=placed)
