@@ -109,10 +109,12 @@ def main(argv=None) -> int:
     ap.add_argument("--write-asset", action="store_true", help="learn and write the packaged convention")
     ap.add_argument("--smooth", type=float, default=ConventionParams.smooth)
     ap.add_argument("--ict-weight", type=float, default=ConventionParams.ict_weight)
+    ap.add_argument("--still-weight", type=float, default=ConventionParams.still_weight,
+                    help="doing nothing as this many more voters (ConventionParams.still_weight)")
     a = ap.parse_args(argv)
     fk = FaceKit.of(a.facekit)
     rig = fk.fit_rig()
-    prm = ConventionParams(smooth=a.smooth, ict_weight=a.ict_weight)
+    prm = ConventionParams(smooth=a.smooth, ict_weight=a.ict_weight, still_weight=a.still_weight)
     t0 = time.perf_counter()
     heads = load_heads(fk, rig)
     print(f"{len(heads)} heads standardized and fitted in {time.perf_counter() - t0:.0f} s")

@@ -68,6 +68,22 @@ def test_consensus_of_artists_is_learned_where_they_agree(toy):
     assert np.array_equal(conv.fields[other], rig.expression[other].astype(np.float32))  # no data: ICT's
 
 
+def test_doing_nothing_as_a_voter_takes_the_smaller_amount(toy):
+    """Three rigs disagree on the patch's amount (0.5, 0.5, 0.4): the consensus takes 0.5; with doing
+    nothing as a heavy enough voter (``still_weight``) the smaller, 0.4; still where they are still."""
+    V, F, rig, local, near = toy
+    fit = _identity_fit(V, F)
+    ex = [RigExample(fit, {"jawOpen": local}, "a"), RigExample(fit, {"jawOpen": local}, "b"),
+          RigExample(fit, {"jawOpen": 0.8 * local}, "c")]
+    k = AU_NAMES.index("jawOpen")
+    prm = dict(iters=25, smooth=0.01, post_smooth=0.0)
+    plain = learn_convention(ex, rig, ConventionParams(**prm), progress=False).fields[k]
+    still = learn_convention(ex, rig, ConventionParams(**prm, still_weight=10.0), progress=False).fields[k]
+    assert np.abs(plain[near, 2] - 0.5).mean() < 0.03
+    assert np.abs(still[near, 2] - 0.4).mean() < 0.03
+    assert np.abs(still[~near]).max() < 0.05
+
+
 def test_pairs_split_by_ict_shares(toy):
     """browInnerUp (one ARKit name, two ICT slots) is learned whole; the halves sum to it."""
     V, F, rig, local, _ = toy

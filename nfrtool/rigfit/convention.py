@@ -51,7 +51,14 @@ class ConventionParams:
     post_smooth: the learned difference from ICT's shape is then diffused, (I + post_smooth L^T L)^-1
     (uniform template Laplacian): the per-vertex L1 consensus switches between rigs from vertex to
     vertex, which crumpled the ARKit face mesh's jawOpen and smile (0 = off; 30: its jawOpen 6 -> 0
-    edges stretched over 3x, median 0.697 -> 0.707).
+    edges stretched over 3x, median 0.697 -> 0.707); still_weight: "doing nothing" (C = 0) counts as
+    this many more rigs, with ICT's L1 size: where the rigs disagree on whether a vertex moves, or by
+    how much, the field takes the smaller (an unseen artist's shape may be more local and smaller than
+    any example's, and the score punishes an overshoot without bound but a shortfall by at most 1).
+    Off: leave-one-out (``benchmarks/conventions.py --still-weight W``, median per held-out head, ARKit
+    face mesh / Rocketbox / sloth) 0: 0.800 / 1.699 / 1.233; 1: 0.853 / 1.497 / 1.076; 3: 0.897 / 1.077 /
+    1.014. It trades the head like ICT for the ones unlike it, and moves every head towards doing
+    nothing (1.0); the best-gain medians stay 0.74-0.82 / 0.99 / 1.00, so the shapes are no better placed.
     """
 
     smooth: float = 1.0
@@ -64,6 +71,7 @@ class ConventionParams:
     cg_tol: float = 1e-7
     rings: int = 3
     post_smooth: float = 30.0
+    still_weight: float = 0.0
 
 
 @dataclass
@@ -205,6 +213,11 @@ def _irls(E: np.ndarray, terms: list[_Term], LtL: sp.csr_matrix, prm: Convention
             rhs += Tt @ (om[:, None] * b)
         r = np.linalg.norm(R, axis=1) if it else np.full(len(S), NE / Vt)
         A = A + sp.diags(prm.ict_weight / (NE * np.maximum(r, prm.eps * NE / Vt)))
+        if prm.still_weight > 0:  # |C|_1 = |R + E|_1: doing nothing as one more voter
+            c = np.linalg.norm(R + E[S], axis=1) if it else np.full(len(S), NE / Vt)
+            om0 = prm.still_weight / (NE * np.maximum(c, prm.eps * NE / Vt))
+            A = A + sp.diags(om0)
+            rhs -= om0[:, None] * E[S]
         if not it:  # the smoothness scale: the least-squares step's mean data weight, then fixed
             s = float(A.diagonal().mean()) * prm.smooth
         A = (A + s * LSS).tocsr()
