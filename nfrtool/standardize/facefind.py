@@ -162,6 +162,13 @@ def _seen(Z: np.ndarray, origin: np.ndarray, px: float, xy: np.ndarray, away: np
     return np.array([xy[0], xy[1], np.nan])
 
 
+def _end(C: np.ndarray, t: np.ndarray, h: np.ndarray, px: float, sign: float) -> np.ndarray:
+    """The see-through pixel (2,) at one end (``sign`` -1: least ``t``, +1: most) of the region ``C``
+    (k, 2) along the corner line, at the middle height ``h`` of that end's pixel column."""
+    col = np.flatnonzero(sign * t >= float((sign * t).max()) - px)
+    return C[col[np.argmin(np.abs(h[col] - np.median(h[col])))]]
+
+
 def snap_to_openings(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
                      params: FaceFindParams | None = None) -> tuple[np.ndarray, dict[str, float]]:
     """(68, 3) canonical landmarks (NaN rows: none) moved onto the lid margins the surface itself shows
@@ -197,12 +204,8 @@ def snap_to_openings(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
         if not prm.snap_span[0] * w < float(np.ptp(t)) < prm.snap_span[1] * w:
             continue
         h = (C - mid[:2]) @ nu
-
-        def end(sign: float) -> np.ndarray:  # the end's column, at its middle height
-            col = np.flatnonzero(sign * t >= float((sign * t).max()) - px)
-            return C[col[np.argmin(np.abs(h[col] - np.median(h[col])))]]
-
-        new = {a: _seen(Z, origin, px, end(-1.0), -u), b: _seen(Z, origin, px, end(1.0), u)}
+        new = {a: _seen(Z, origin, px, _end(C, t, h, px, -1.0), -u),
+               b: _seen(Z, origin, px, _end(C, t, h, px, 1.0), u)}
         for ks, sign in ((upper, 1.0), (lower, -1.0)):
             for k in ks:
                 if not np.all(np.isfinite(P[k])):
