@@ -35,7 +35,12 @@ WILD = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "wild"
 HEADS = {"arkit": "arkit_reference_neutral.obj", "rocketbox": "rigged/rocketbox_f002_head_neutral.obj",
          "sloth": "rigged/unity_sloth_neutral.obj"}
 #: head -> {corner: user-mesh vertex id} where the mesh has no opening there (checked on renders)
-MANUAL: dict[str, dict[str, int]] = {}
+#: Rocketbox: its eyes are sealed and its mouth was split from a sealed one, so the corners are the tips of
+#: its visible eye almonds and lip outline, picked on a 2048 px front render (the frontmost vertex within 7 px
+#: of each tip)
+MANUAL: dict[str, dict[str, int]] = {"rocketbox": {"eye_outer_right": 1177, "eye_inner_right": 1182,
+                                                   "eye_inner_left": 1730, "eye_outer_left": 1713,
+                                                   "mouth_right": 1157, "mouth_left": 1649}}
 CORNERS = {"eye_outer_right": 36, "eye_inner_right": 39, "eye_inner_left": 42, "eye_outer_left": 45,
            "mouth_right": 48, "mouth_left": 54}
 PAIRS = (("eye_outer_right", "eye_inner_right"), ("eye_inner_left", "eye_outer_left"),
