@@ -107,7 +107,8 @@ def register(info: BackendInfo) -> None:
 #:   0.031, nfr 0.39, doing nothing 3.22);
 #: * encode: rig — the same fit reads the weights (nfr by analysis by synthesis through the Poisson
 #:   solve: AU error 0.0149 on ICT test meshes, zeros 0.054; on crosstopo's sources 0.040-0.044
-#:   against 0.177 for zeros, the rig's fit exact);
+#:   against 0.177 for zeros, the rig's fit exact; single expression meshes with no neutral,
+#:   ``benchmarks/encode_single.py``: rig 0.0241, zeros 0.0903);
 #: * rig / animate / blendshapes: rig — ARKit face-mesh blendshapes median 0.606, 47/51 better than
 #:   nothing (nfr 0.67, nothing 1.0); transfer delegates these to the rig.
 #:
