@@ -39,3 +39,19 @@ def test_sloped_triangle_interpolates_depth():
     # pixel (row 0, col 0) centre (0.125, 0.125): z = x + 2 y
     assert abs(Z[0, 0] - 0.375) < 1e-12 and np.isnan(Z[3, 3])
     assert np.isnan(zbuffer(V, np.zeros((0, 3), int), (0, 0), 1.0, (2, 2))).all()
+
+
+def test_small_triangles_rasterised_at_once_agree_with_the_loop():
+    """A finely triangulated sloped patch (every triangle takes the vectorised path) gives the z-buffer
+    its two big triangles give (the per-triangle loop), pixel for pixel."""
+    n = 41
+    x, y = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
+    V = np.c_[x.ravel(), y.ravel(), 0.3 * x.ravel() + 0.5 * y.ravel()]
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    F = np.r_[np.c_[a, b, d], np.c_[a, d, c]]
+    fine = zbuffer(V, F, origin=(-0.1, -0.1), pixel=0.01, shape=(120, 120))
+    Vb = np.array([[0, 0, 0], [1, 0, 0.3], [1, 1, 0.8], [0, 1, 0.5]], float)
+    coarse = zbuffer(Vb, np.array([[0, 1, 2], [0, 2, 3]]), origin=(-0.1, -0.1), pixel=0.01, shape=(120, 120))
+    np.testing.assert_array_equal(np.isfinite(fine), np.isfinite(coarse))
+    np.testing.assert_allclose(fine[np.isfinite(fine)], coarse[np.isfinite(coarse)], atol=1e-9)

@@ -10,6 +10,42 @@ import numpy as np
 __all__ = ["zbuffer"]
 
 
+#: triangles whose pixel bounding box is narrower than this are rasterised all at once (a dense scan's)
+SMALL = 4
+#: triangles per block of that (bounds the memory: CHUNK x SMALL^2 pixel tests)
+CHUNK = 32768
+
+
+def _inside(T: np.ndarray, X: np.ndarray, Y: np.ndarray, depth_range) -> tuple[np.ndarray, np.ndarray]:
+    """(inside, z) of the points (X, Y) (..., k) against the triangles T (..., 3, 3) broadcast to them."""
+    ax, ay, az = T[..., 0, 0, None], T[..., 0, 1, None], T[..., 0, 2, None]
+    bx, by, bz = T[..., 1, 0, None], T[..., 1, 1, None], T[..., 1, 2, None]
+    cx, cy, cz = T[..., 2, 0, None], T[..., 2, 1, None], T[..., 2, 2, None]
+    det = (by - cy) * (ax - cx) + (cx - bx) * (ay - cy)
+    ok = np.abs(det) >= 1e-18
+    det = np.where(ok, det, 1.0)
+    l1 = ((by - cy) * (X - cx) + (cx - bx) * (Y - cy)) / det
+    l2 = ((cy - ay) * (X - cx) + (ax - cx) * (Y - cy)) / det
+    l3 = 1.0 - l1 - l2
+    z = l1 * az + l2 * bz + l3 * cz
+    inside = ok & (l1 >= -1e-9) & (l2 >= -1e-9) & (l3 >= -1e-9) & (z >= depth_range[0]) & (z <= depth_range[1])
+    return inside, z
+
+
+def _small_triangles(out: np.ndarray, T: np.ndarray, lo: np.ndarray, origin, pixel: float, depth_range) -> None:
+    """Rasterise triangles T (n, 3, 3) with pixel boxes from ``lo`` (n, 2) narrower than :data:`SMALL` into
+    ``out`` (max z), all at once over a SMALL x SMALL block of pixels each."""
+    ny, nx = out.shape
+    dj, di = np.meshgrid(np.arange(SMALL), np.arange(SMALL))
+    for s in range(0, len(T), CHUNK):
+        J = lo[s:s + CHUNK, 0, None] + dj.reshape(-1)[None]  # (n, k)
+        Iy = lo[s:s + CHUNK, 1, None] + di.reshape(-1)[None]
+        inside, z = _inside(T[s:s + CHUNK], origin[0] + (J + 0.5) * pixel, origin[1] + (Iy + 0.5) * pixel,
+                            depth_range)
+        inside &= (J >= 0) & (J < nx) & (Iy >= 0) & (Iy < ny)
+        np.maximum.at(out, (Iy[inside], J[inside]), z[inside])
+
+
 def zbuffer(vertices: np.ndarray, faces: np.ndarray, origin: tuple[float, float], pixel: float,
             shape: tuple[int, int], depth_range: tuple[float, float] = (-np.inf, np.inf)) -> np.ndarray:
     """(ny, nx) float: the largest z (the frontmost surface seen along -z) of the triangles covering each
@@ -30,7 +66,10 @@ def zbuffer(vertices: np.ndarray, faces: np.ndarray, origin: tuple[float, float]
     lo = np.floor((T[:, :, :2].min(axis=1) - (x0, y0)) / pixel - 0.5).astype(int)
     hi = np.ceil((T[:, :, :2].max(axis=1) - (x0, y0)) / pixel - 0.5).astype(int)
     keep = (hi[:, 0] >= 0) & (lo[:, 0] < nx) & (hi[:, 1] >= 0) & (lo[:, 1] < ny)
-    for t, (jx0, iy0), (jx1, iy1) in zip(T[keep], lo[keep], hi[keep]):
+    small = keep & np.all(hi - lo < SMALL, axis=1)
+    _small_triangles(out, T[small], lo[small], (x0, y0), pixel, depth_range)
+    big = keep & ~small
+    for t, (jx0, iy0), (jx1, iy1) in zip(T[big], lo[big], hi[big]):
         jx0, iy0 = max(jx0, 0), max(iy0, 0)
         jx1, iy1 = min(jx1, nx - 1), min(iy1, ny - 1)
         if jx1 < jx0 or iy1 < iy0:
@@ -38,15 +77,8 @@ def zbuffer(vertices: np.ndarray, faces: np.ndarray, origin: tuple[float, float]
         xs = x0 + (np.arange(jx0, jx1 + 1) + 0.5) * pixel
         ys = y0 + (np.arange(iy0, iy1 + 1) + 0.5) * pixel
         X, Y = np.meshgrid(xs, ys)
-        (ax, ay, az), (bx, by, bz), (cx, cy, cz) = t
-        det = (by - cy) * (ax - cx) + (cx - bx) * (ay - cy)
-        if abs(det) < 1e-18:
-            continue
-        l1 = ((by - cy) * (X - cx) + (cx - bx) * (Y - cy)) / det
-        l2 = ((cy - ay) * (X - cx) + (ax - cx) * (Y - cy)) / det
-        l3 = 1.0 - l1 - l2
-        z = l1 * az + l2 * bz + l3 * cz
-        inside = (l1 >= -1e-9) & (l2 >= -1e-9) & (l3 >= -1e-9) & (z >= depth_range[0]) & (z <= depth_range[1])
+        inside, z = _inside(t, X.reshape(-1), Y.reshape(-1), depth_range)
+        inside, z = inside.reshape(X.shape), z.reshape(X.shape)
         sub = out[iy0:iy1 + 1, jx0:jx1 + 1]
         np.copyto(sub, np.maximum(sub, np.where(inside, z, -np.inf)))
     return np.where(np.isfinite(out), out, np.nan)
