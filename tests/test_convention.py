@@ -156,3 +156,57 @@ def test_packaged_convention_beats_icts_shapes(facekit_dir, wild_dir, head, axes
     assert m_l < 0.85 * m_i, (m_l, m_i)
     assert better_l >= better_i
     assert np.array_equal(learned.deform(np.eye(53)[:2]), one_to_one.deform(np.eye(53)[:2]))  # frames: ICT's
+
+
+@pytest.mark.slow
+@pytest.mark.facekit
+def test_shapes_move_as_far_as_the_head_s_own_proportions(facekit_dir, wild_dir, monkeypatch):
+    """The stylised sloth's features are smaller than ICT's generic face's (its fitted identity 0.67-0.86
+    of it locally): ICT's shapes scaled by its proportions match its artist better than as far as on
+    ICT's face (measured: median 1.592 -> 1.456); deform keeps ICT's exact deltas."""
+    import dataclasses
+
+    import nfrtool.rigfit.convention as conv_mod
+    from nfrtool.backends.common import RigTarget
+    from nfrtool.exchange.mesh import read_mesh, read_target_deltas
+    from nfrtool.faces.facekit import FaceKit
+    from nfrtool.standardize.frame import prepare
+
+    fk = FaceKit.of(facekit_dir)
+    rig = fk.fit_rig()
+    mesh = read_mesh(wild_dir / "rigged" / "unity_sloth_neutral.obj")
+    targets = {k: v for k, v in read_target_deltas(wild_dir / "rigged" / "unity_sloth_blendshapes.npz",
+                                                   mesh.vertices).items() if k.lower() != "tongueout"}
+    tp = prepare(mesh, True, "auto", fk, split_lips=True)
+    scaled = RigTarget(rig, tp.vertices, tp.faces, convention=None, landmarks=tp.landmarks())
+    s = conv_mod.proportion_scale(scaled.fit, rig)
+    assert np.percentile(s, 10) < 0.8
+    m_s, _ = _median_error(tp, scaled.blendshapes(), targets)
+    monkeypatch.setattr(conv_mod, "PROPORTIONS", dataclasses.replace(conv_mod.PROPORTIONS, on=False))
+    plain = RigTarget(rig, tp.vertices, tp.faces, convention=None, landmarks=tp.landmarks())
+    m_p, _ = _median_error(tp, plain.blendshapes(), targets)
+    assert m_s < m_p - 0.05, (m_s, m_p)
+    assert np.array_equal(scaled.deform(np.eye(53)[:3]), plain.deform(np.eye(53)[:3]))
+
+
+def _fit_at(V, F, model_vertices, scale=1.0):
+    fit = _identity_fit(V, F)
+    return NeutralFit(scale, np.eye(3), np.zeros(3), np.zeros(100), np.zeros(53), np.asarray(model_vertices, float),
+                      fit.vertices, F, fit.triangle, fit.bary, fit.distance)
+
+
+def test_proportion_scale_reads_the_identity_s_local_size(toy):
+    """1 on ICT's generic face at any overall scale; where the fitted identity is locally half as
+    large (a smaller feature), about 0.5 there and 1 far from it; off: 1 everywhere."""
+    from nfrtool.rigfit.convention import ProportionParams, proportion_scale
+
+    V, F, rig, _, _ = toy
+    np.testing.assert_allclose(proportion_scale(_fit_at(V, F, 2.0 * V, scale=2.0), rig), 1.0, atol=1e-9)
+    small = V.copy()
+    near = np.linalg.norm(V[:, :2], axis=1) < 2.2
+    small[near, :2] *= 0.5  # a feature at half size (its surroundings stretched to meet it)
+    s = proportion_scale(_fit_at(V, F, small), rig, ProportionParams(smooth=0.5))
+    centre = np.linalg.norm(V[:, :2], axis=1) < 1.0
+    far = np.linalg.norm(V[:, :2], axis=1) > 5.5
+    assert 0.4 < s[centre].mean() < 0.65 and np.abs(s[far] - 1).max() < 0.1
+    assert np.all(proportion_scale(_fit_at(V, F, small), rig, ProportionParams(on=False)) == 1.0)

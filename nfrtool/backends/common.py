@@ -132,11 +132,14 @@ class RigTarget:
         matched), after the floor, which would open the closed lids again by twice its length (ARKit
         face mesh: gap 0.05 -> 0.11 of the open gap)."""
         from nfrtool.rigfit.blendshapes import close_lids, noise_floor
+        from nfrtool.rigfit.convention import proportion_scale
         from nfrtool.rigfit.fitcache import blendshape_deltas_cached
 
         if self._exported is None:
-            d = self.deltas if self.convention is None else blendshape_deltas_cached(
-                self.fit, self.rig, self.vertices, self.faces, shapes=self.convention.fields)
+            fields = np.asarray(self.rig.expression if self.convention is None else self.convention.fields)
+            s = proportion_scale(self.fit, self.rig)  # as far as this head's own proportions move
+            d = blendshape_deltas_cached(self.fit, self.rig, self.vertices, self.faces,
+                                         shapes=(fields * s[None, :, None]).astype(np.float32))
             d = noise_floor(d, BLENDSHAPE_FLOOR_CM)
             self._exported = close_lids(self.vertices, self.faces, self.fit, d)
         return self._exported

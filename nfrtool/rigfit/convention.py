@@ -31,8 +31,8 @@ from nfrtool.exchange.names import AU_NAMES, ict_to_arkit_name
 from nfrtool.rigfit.neutral import NeutralFit
 from nfrtool.rigfit.solve import falloff_weights, uniform_laplacian
 
-__all__ = ["Convention", "ConventionParams", "RigExample", "default_convention", "learn_convention",
-           "template_operator"]
+__all__ = ["Convention", "ConventionParams", "ProportionParams", "RigExample", "default_convention",
+           "learn_convention", "proportion_scale", "template_operator"]
 
 #: the packaged convention (learned by ``benchmarks/conventions.py --write-asset``)
 ASSET = Path(__file__).resolve().parents[1] / "assets" / "conventions" / "arkit-convention.npz"
@@ -72,6 +72,55 @@ class ConventionParams:
     rings: int = 3
     post_smooth: float = 30.0
     still_weight: float = 0.0
+
+
+@dataclass(frozen=True)
+class ProportionParams:
+    """How far a head's exported shapes move relative to its own proportions (:func:`proportion_scale`).
+
+    ICT's expressions are one set of displacements for every identity; carried onto a head they move as
+    far as on ICT's generic face, scaled only by the head's overall size. A head whose features are
+    smaller than that face's (a stylised snout, a game avatar's small mouth) moves them as far as a large
+    face would. Each template vertex's displacements are scaled by how large the fitted identity is
+    there against ICT's generic face at the fit's overall scale: the mean log ratio of its edges'
+    lengths, diffused by (I + smooth L^T L)^-1 (uniform template Laplacian), within ``clip``. The
+    learned conventions are learned and applied per unit of that scale. ``on`` False: 1 everywhere.
+    Measured (``benchmarks/conventions.py``, median per head, ARKit face mesh / Rocketbox / sloth): ICT's
+    shapes one-to-one 0.606 / 2.334 / 1.592 -> 0.608 / 2.239 / 1.456; leave-one-out 0.800 / 1.699 / 1.233 ->
+    0.793 / 1.618 / 1.124; packaged 0.679 / 0.728 / 1.233 -> 0.664 / 0.710 / 1.124 (the sloth held out).
+    ``deform`` (what the ICT inverse rig's weights mean) keeps ICT's exact deltas.
+    """
+
+    on: bool = True
+    smooth: float = 20.0
+    clip: tuple = (0.2, 5.0)
+
+
+PROPORTIONS = ProportionParams()
+
+
+def proportion_scale(fit: NeutralFit, rig, params: ProportionParams | None = None) -> np.ndarray:
+    """(Vt,) the fitted identity's local size at each template vertex against ICT's generic face
+    (``rig.neutral``) at the fit's overall ``scale`` (see :class:`ProportionParams`); 1 for ICT's generic
+    face itself. ``params`` None: :data:`PROPORTIONS`."""
+    params = PROPORTIONS if params is None else params
+    G = np.asarray(rig.neutral, np.float64)
+    Vt = len(G)
+    if not params.on:
+        return np.ones(Vt)
+    F = np.asarray(rig.faces, np.int64)
+    X = np.asarray(fit.model_vertices, np.float64)
+    e = np.unique(np.sort(np.r_[F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]], axis=1), axis=0)
+    lg = np.linalg.norm(G[e[:, 0]] - G[e[:, 1]], axis=1) * float(fit.scale)
+    r = np.linalg.norm(X[e[:, 0]] - X[e[:, 1]], axis=1) / np.maximum(lg, 1e-12)
+    lr = np.log(np.clip(r, *params.clip))
+    acc = np.bincount(e[:, 0], lr, Vt) + np.bincount(e[:, 1], lr, Vt)
+    cnt = np.bincount(e[:, 0], None, Vt) + np.bincount(e[:, 1], None, Vt)
+    lv = acc / np.maximum(cnt, 1)
+    if params.smooth > 0:
+        Lu = uniform_laplacian(F, Vt)
+        lv = spla.splu((sp.eye(Vt) + params.smooth * (Lu.T @ Lu)).tocsc()).solve(lv)
+    return np.exp(np.clip(lv, *np.log(params.clip)))
 
 
 @dataclass
@@ -230,7 +279,7 @@ def _irls(E: np.ndarray, terms: list[_Term], LtL: sp.csr_matrix, prm: Convention
 
 
 def learn_convention(examples: list[RigExample], rig, params: ConventionParams | None = None,
-                     progress: bool = True) -> Convention:
+                     progress: bool = True, proportions: ProportionParams | None = None) -> Convention:
     """Fit one field per ARKit name to the ``examples`` and ICT's ``rig`` (see the module docstring):
     a :class:`Convention`. Names no example has keep ICT's shape. ``browInnerUp`` / ``cheekPuff``
     (one ARKit name, two ICT slots) are learned whole and split by ICT's own left/right shares."""
@@ -239,7 +288,8 @@ def learn_convention(examples: list[RigExample], rig, params: ConventionParams |
     Lu = uniform_laplacian(rig.faces, Vt)
     LtL = (Lu.T @ Lu).tocsr()
     A_graph = (abs(Lu) > 0).astype(np.float64).tocsr()
-    ops = [template_operator(ex.fit, prm.near, prm.far) for ex in examples]
+    ops = [template_operator(ex.fit, prm.near, prm.far) @ sp.diags(proportion_scale(ex.fit, rig, proportions))
+           for ex in examples]  # fields per unit of each head's own proportions
     E_all = np.asarray(rig.expression, np.float64)
     fields = E_all.astype(np.float32).copy()
     learned = np.zeros(len(E_all), bool)
