@@ -163,7 +163,7 @@ def test_packaged_convention_beats_icts_shapes(facekit_dir, wild_dir, head, axes
 def test_shapes_move_as_far_as_the_head_s_own_proportions(facekit_dir, wild_dir, monkeypatch):
     """The stylised sloth's features are smaller than ICT's generic face's (its fitted identity 0.67-0.86
     of it locally): ICT's shapes scaled by its proportions match its artist better than as far as on
-    ICT's face (measured: median 1.592 -> 1.456); deform keeps ICT's exact deltas."""
+    ICT's face (measured: median 1.592 -> 1.420); deform keeps ICT's exact deltas."""
     import dataclasses
 
     import nfrtool.rigfit.convention as conv_mod

@@ -83,17 +83,22 @@ class ProportionParams:
     smaller than that face's (a stylised snout, a game avatar's small mouth) moves them as far as a large
     face would. Each template vertex's displacements are scaled by how large the fitted identity is
     there against ICT's generic face at the fit's overall scale: the mean log ratio of its edges'
-    lengths, diffused by (I + smooth L^T L)^-1 (uniform template Laplacian), within ``clip``. The
+    lengths (each within ``edge_clip``), diffused by (I + smooth L^T L)^-1 (uniform template Laplacian),
+    within ``clip``: at most 1, so no head's shapes move farther than on ICT's face (the score punishes
+    an overshoot without bound; uncapped, MediaPipe's canonical face, whose mouth the identity fit makes
+    larger than ICT's, went from 57 to 84 edges stretched over 3x in its 53 shapes, capped 65). The
     learned conventions are learned and applied per unit of that scale. ``on`` False: 1 everywhere.
     Measured (``benchmarks/conventions.py``, median per head, ARKit face mesh / Rocketbox / sloth): ICT's
-    shapes one-to-one 0.606 / 2.334 / 1.592 -> 0.608 / 2.239 / 1.456; leave-one-out 0.800 / 1.699 / 1.233 ->
-    0.793 / 1.618 / 1.124; packaged 0.679 / 0.728 / 1.233 -> 0.664 / 0.710 / 1.124 (the sloth held out).
+    shapes one-to-one 0.606 / 2.334 / 1.592 -> 0.607 / 2.235 / 1.420; leave-one-out 0.800 / 1.699 / 1.233 ->
+    0.792 / 1.628 / 1.124; packaged 0.679 / 0.728 / 1.233 -> 0.659 / 0.712 / 1.124 (the sloth held out).
+    Uncapped: leave-one-out 0.793 / 1.618 / 1.124.
     ``deform`` (what the ICT inverse rig's weights mean) keeps ICT's exact deltas.
     """
 
     on: bool = True
     smooth: float = 20.0
-    clip: tuple = (0.2, 5.0)
+    clip: tuple = (0.2, 1.0)
+    edge_clip: tuple = (0.2, 5.0)
 
 
 PROPORTIONS = ProportionParams()
@@ -113,7 +118,7 @@ def proportion_scale(fit: NeutralFit, rig, params: ProportionParams | None = Non
     e = np.unique(np.sort(np.r_[F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]], axis=1), axis=0)
     lg = np.linalg.norm(G[e[:, 0]] - G[e[:, 1]], axis=1) * float(fit.scale)
     r = np.linalg.norm(X[e[:, 0]] - X[e[:, 1]], axis=1) / np.maximum(lg, 1e-12)
-    lr = np.log(np.clip(r, *params.clip))
+    lr = np.log(np.clip(r, *params.edge_clip))
     acc = np.bincount(e[:, 0], lr, Vt) + np.bincount(e[:, 1], lr, Vt)
     cnt = np.bincount(e[:, 0], None, Vt) + np.bincount(e[:, 1], None, Vt)
     lv = acc / np.maximum(cnt, 1)
