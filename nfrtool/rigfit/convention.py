@@ -28,6 +28,7 @@ import scipy.sparse.linalg as spla
 from nfrtool.core.errors import NfrError
 from nfrtool.core.progress import progress_bar
 from nfrtool.exchange.names import AU_NAMES, ict_to_arkit_name
+from nfrtool.geometry.mesh import edges_with_counts
 from nfrtool.rigfit.neutral import NeutralFit
 from nfrtool.rigfit.solve import falloff_weights, uniform_laplacian
 
@@ -115,7 +116,7 @@ def proportion_scale(fit: NeutralFit, rig, params: ProportionParams | None = Non
         return np.ones(Vt)
     F = np.asarray(rig.faces, np.int64)
     X = np.asarray(fit.model_vertices, np.float64)
-    e = np.unique(np.sort(np.r_[F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]], axis=1), axis=0)
+    e, _ = edges_with_counts(F)
     lg = np.linalg.norm(G[e[:, 0]] - G[e[:, 1]], axis=1) * float(fit.scale)
     r = np.linalg.norm(X[e[:, 0]] - X[e[:, 1]], axis=1) / np.maximum(lg, 1e-12)
     lr = np.log(np.clip(r, *params.edge_clip))

@@ -94,7 +94,7 @@ def landmark_confidence(lm: FaceLandmarks, entry: dict, tpl: StdTemplate, scale:
         residual = float(d.mean()) if len(d) else float("inf")
         entry["residual_cm"] = round(residual, 3)
         P = scale * lm.as_68(lines=True) @ R.T + t  # the report carries the lid and lip lines too
-        entry["points_68"] = [None if not np.all(np.isfinite(p)) else np.round(p, 4).tolist() for p in P]
+        entry["points_68"] = points_entry(P)
         c_resid = _ramp(residual, params.residual_zero, params.residual_full)
         conf = min(c_score, c_agree, c_resid)
     else:
@@ -112,7 +112,17 @@ def trusted_landmarks(entry: dict | None, params: FaceFindParams | None = None) 
     pts = entry.get("points_68")
     if not pts or len(pts) != 68 or float(entry.get("face_flag", 0.0)) < params.trust_flag:
         return None
+    return entry_points(pts)
+
+
+def entry_points(pts: list) -> np.ndarray:
+    """A report's ``points_68`` list (None: no point) as a (68, 3) array (NaN rows)."""
     return np.array([[np.nan] * 3 if p is None else p for p in pts], np.float64)
+
+
+def points_entry(P: np.ndarray) -> list:
+    """(68, 3) points (NaN rows) as a report's ``points_68`` list (None: no point; 1e-4 rounded)."""
+    return [None if not np.all(np.isfinite(p)) else np.round(p, 4).tolist() for p in P]
 
 
 #: Multi-PIE 68 rows of each eye opening: (name, corner a, corner b, the upper lid points, the lower ones).

@@ -69,7 +69,14 @@ from nfrtool.standardize.cut import (
     load_cut_mask,
     subset,
 )
-from nfrtool.standardize.facefind import find_face, landmark_confidence, snap_to_openings, trusted_landmarks
+from nfrtool.standardize.facefind import (
+    entry_points,
+    find_face,
+    landmark_confidence,
+    points_entry,
+    snap_to_openings,
+    trusted_landmarks,
+)
 from nfrtool.standardize.params import ALIGN, CUT, FACE_FIND, FACE_SIZE
 from nfrtool.standardize.pose import align_pose, pose_confidence
 from nfrtool.standardize.repair import ambient_occlusion, decimate, repair_mesh
@@ -310,10 +317,9 @@ def _snap_landmarks(x: np.ndarray, f: np.ndarray, rep: StandardizeReport) -> Non
     pts = (rep.landmarks or {}).get("points_68")
     if not FACE_FIND.snap_openings or not pts or len(pts) != 68:
         return
-    P = np.array([[np.nan] * 3 if p is None else p for p in pts], np.float64)
-    P, done = snap_to_openings(P, x, f)
+    P, done = snap_to_openings(entry_points(pts), x, f)
     if done:
-        rep.landmarks["points_68"] = [None if not np.all(np.isfinite(p)) else np.round(p, 4).tolist() for p in P]
+        rep.landmarks["points_68"] = points_entry(P)
         rep.landmarks["snapped_to_openings"] = done
 
 
